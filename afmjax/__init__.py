@@ -1,0 +1,77 @@
+"""afmjax: a JAX differentiable simulator of tapping-mode and bimodal AFM.
+
+Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulate` -> `Result`
+-> `observables`. See DESIGN notes in the README for units and conventions.
+"""
+
+from . import units
+from .errors import ParameterError, SimulationDiverged
+from .forces import effective_modulus, interaction_force
+from .model import Model, build_model, free_response
+from .observables import (
+    check_finite,
+    half_peak_to_peak,
+    impact_list,
+    mean_deflection,
+    mode_lockin,
+    summary,
+    tone_lockin,
+)
+from .params import Params, apply_overrides, modal_mass, params_to_dict, replace, validate_params
+from .presets import PRESETS, Preset, get_preset, preset_names
+from .simulate import Result, Run, make_run, simulate
+from .surfaces import (
+    Surface,
+    flat,
+    named_surface,
+    profile,
+    ramp,
+    sinusoid,
+    square,
+    step,
+    with_material,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "units",
+    "ParameterError",
+    "SimulationDiverged",
+    "effective_modulus",
+    "interaction_force",
+    "Model",
+    "build_model",
+    "free_response",
+    "check_finite",
+    "half_peak_to_peak",
+    "impact_list",
+    "mean_deflection",
+    "mode_lockin",
+    "summary",
+    "tone_lockin",
+    "Params",
+    "apply_overrides",
+    "modal_mass",
+    "params_to_dict",
+    "replace",
+    "validate_params",
+    "PRESETS",
+    "Preset",
+    "get_preset",
+    "preset_names",
+    "Result",
+    "Run",
+    "make_run",
+    "simulate",
+    "Surface",
+    "flat",
+    "named_surface",
+    "profile",
+    "ramp",
+    "sinusoid",
+    "square",
+    "step",
+    "with_material",
+    "__version__",
+]

@@ -1,0 +1,239 @@
+"""Command line: ``afmjax simulate``, ``afmjax presets``.
+
+Bad input prints one line ``afmjax: error: ...`` naming the parameter and exits with status 2;
+a run that diverges prints why and exits with status 3. Flags are in the units their names say.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from .errors import ParameterError, SimulationDiverged
+from .presets import PRESETS, get_preset
+from .simulate import IMPACTS, MODES, STARTS
+
+__all__ = ["main", "build_parser"]
+
+DEFAULT_SURFACE_LENGTH_UM = 1.0
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, no usage dump
+        self.exit(2, f"afmjax: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="afmjax", description="Differentiable tapping-mode / bimodal AFM simulator")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    sim = sub.add_parser("simulate", help="run one fixed-base simulation and report window observables")
+    sim.add_argument("--preset", default="tapping", help=f"parameter set: {', '.join(PRESETS)} (default tapping)")
+    sim.add_argument("--base-nm", type=float, help="fixed base height b [nm] (default: the preset's)")
+    sim.add_argument(
+        "--surface",
+        default=None,
+        help="flat (6 nm), zero, ramp (1-375 nm), square (5/15 nm), step, sine, or profile:FILE.csv "
+        "(two columns x_m,h_m); default: the preset's",
+    )
+    sim.add_argument("--surface-length-um", type=float, default=DEFAULT_SURFACE_LENGTH_UM, help="surface extent [um]")
+    sim.add_argument("--scan-speed-um-s", type=float, help="scan speed [um/s] (default: the surface spans the run)")
+    sim.add_argument("--periods", type=float, help="run length in periods of the lowest drive tone")
+    sim.add_argument("--window", type=float, help="periods at the end used for observables (default 20)")
+    sim.add_argument("--dt-ns", type=float, help="time step [ns] (default: the preset's)")
+    sim.add_argument("--mode", default="exact", help="exact (impact reset) or smooth (penalty contact)")
+    sim.add_argument("--impact", default=None, help="reset (impact law) or none (forces only); default: preset's")
+    sim.add_argument("--start", default="rest", help="rest (zero state) or free (steady free oscillation)")
+    sim.add_argument("--x64", action="store_true", help="integrate in float64 (default float32)")
+    sim.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field (SI)")
+    sim.add_argument("--plot", metavar="FILE", help="save the trajectory plot (PNG)")
+    sim.add_argument("--json", action="store_true", help="print one JSON object")
+
+    pre = sub.add_parser("presets", help="list the presets and their parameters")
+    pre.add_argument("--json", action="store_true", help="every field of every preset, SI, as JSON")
+    return parser
+
+
+def _choice(name, value, allowed):
+    if value not in allowed:
+        raise ParameterError(name, value, f"one of {', '.join(allowed)}")
+    return value
+
+
+def _positive(name, value):
+    if value is None:
+        return None
+    if not (math.isfinite(value) and value > 0):
+        raise ParameterError(name, value, "a finite number > 0")
+    return value
+
+
+def _load_profile(path):
+    from . import surfaces
+
+    try:
+        data = np.loadtxt(path, delimiter=",", ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise ParameterError("--surface profile", path, f"a readable CSV of x_m,h_m ({exc})") from None
+    if data.shape[1] != 2:
+        raise ParameterError("--surface profile", path, "two columns x_m,h_m")
+    return surfaces.profile(data[:, 0], data[:, 1])
+
+
+def _surface(args, name, duration_s):
+    import dataclasses
+
+    from . import surfaces
+
+    length = _positive("--surface-length-um", args.surface_length_um) * 1e-6
+    speed_um_s = args.scan_speed_um_s
+    if speed_um_s is not None and not (math.isfinite(speed_um_s) and speed_um_s >= 0):
+        raise ParameterError("--scan-speed-um-s", speed_um_s, "a finite speed >= 0")
+    speed = length / duration_s if speed_um_s is None else speed_um_s * 1e-6
+    if name.startswith("profile:"):
+        return dataclasses.replace(_load_profile(name.split(":", 1)[1]), scan_speed=speed)
+    return surfaces.named_surface(name, length, scan_speed=speed)
+
+
+def _check_plot_path(path):
+    if path is None:
+        return
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ParameterError("--plot", path, f"a file in an existing folder ({folder} does not exist)")
+
+
+def _simulate(args) -> int:
+    import jax
+
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
+    from . import surfaces
+    from .observables import summary
+    from .params import apply_overrides, replace
+    from .simulate import make_run, simulate
+
+    preset = get_preset(args.preset)
+    mode = _choice("--mode", args.mode, MODES)
+    impact = _choice("--impact", args.impact or preset.impact, IMPACTS)
+    start = _choice("--start", args.start, STARTS)
+    _check_plot_path(args.plot)
+    params = apply_overrides(preset.params, args.set)
+    dt = _positive("--dt-ns", args.dt_ns)
+    dt = preset.dt if dt is None else dt * 1e-9
+    periods = _positive("--periods", args.periods) or preset.periods
+    window = _positive("--window", args.window) or min(20.0, periods)
+    duration = periods / float(np.min(params.drive_frequency))
+    surface = _surface(args, args.surface or preset.surface, duration)
+    if args.base_nm is not None:
+        if not math.isfinite(args.base_nm):
+            raise ParameterError("--base-nm", args.base_nm, "a finite height in nm")
+        params = replace(params, base=args.base_nm * 1e-9)
+    elif preset.base_above_surface:
+        sigma0 = float(surfaces.height(surface, surface.x_start))
+        params = replace(params, base=params.base + sigma0)
+    n_est = int(round(duration / dt))
+    records = int(min(max(n_est, 1), max(4000, 40 * periods), 20000))
+    run = make_run(
+        params,
+        dt=dt,
+        periods=periods,
+        window=window,
+        mode=mode,
+        impact=impact,
+        start=start,
+        x64=args.x64,
+        records=records,
+    )
+    t0 = time.perf_counter()
+    result = simulate(params, surface, run)
+    jax.block_until_ready(result)
+    wall = time.perf_counter() - t0
+    out = {"preset": preset.name, "mode": mode, "impact": impact, "start": start, "precision": run.dtype.__name__}
+    out.update(summary(result, params, run))
+    out["wall_s"] = wall
+    out["base_nm"] = params.base * 1e9
+    if args.json:
+        print(json.dumps(out))
+    else:
+        _print_summary(out)
+    if args.plot:
+        from .plotting import plot_trajectory
+
+        plot_trajectory(
+            result, params, run, args.plot, title=f"{preset.name}, {mode} mode, b = {out['base_nm']:.2f} nm"
+        )
+        if not args.json:
+            print(f"plot written to {args.plot}")
+    return 0
+
+
+def _print_summary(o):
+    print(f"afmjax simulate: preset {o['preset']}, {o['mode']} mode, impact {o['impact']}, start {o['start']}")
+    print(f"  {o['steps']} steps of {o['dt_s'] * 1e9:.3g} ns ({o['precision']}) in {o['wall_s']:.2f} s")
+    print(f"  base b = {o['base_nm']:.3f} nm; window {o['window_periods']:.1f} periods")
+    print(
+        f"  amplitude (half peak-to-peak) {o['amplitude_nm']:.4f} nm, mean deflection {o['mean_deflection_nm']:.4f} nm"
+    )
+    for k, t in enumerate(o["tones"]):
+        print(
+            f"  tone {k + 1}: {t['frequency_hz'] / 1e3:.3f} kHz  amplitude {t['amplitude_nm']:.4f} nm  "
+            f"phase {t['phase_deg']:.2f} deg"
+        )
+    for i, m in enumerate(o["modes"]):
+        print(f"  mode {i + 1}: amplitude {m['amplitude_nm']:.4f} nm  phase {m['phase_deg']:.2f} deg")
+    print(f"  min tip-sample distance {o['min_distance_nm']:.4f} nm, peak force {o['peak_force_nN']:.4g} nN")
+    print(
+        f"  impacts {o['impacts_per_period']:.3f} per period, mean speed {o['impact_speed_mean_m_s']:.4g} m/s; "
+        f"dissipated {o['dissipated_energy_aJ_per_period']:.4g} aJ per period"
+    )
+
+
+def _presets(args) -> int:
+    from .params import params_to_dict
+
+    if args.json:
+        data = {
+            name: {
+                "description": p.description,
+                "dt_s": p.dt,
+                "periods": p.periods,
+                "surface": p.surface,
+                "impact": p.impact,
+                "base_above_surface": p.base_above_surface,
+                "params": params_to_dict(p.params),
+            }
+            for name, p in PRESETS.items()
+        }
+        print(json.dumps(data, indent=2))
+        return 0
+    for name, p in PRESETS.items():
+        print(f"{name}: {p.description}")
+        print(f"  run: dt {p.dt * 1e9:g} ns, {p.periods:g} periods, surface {p.surface}, impact {p.impact}")
+        for field, value in params_to_dict(p.params).items():
+            print(f"  {field} = {value}")
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "simulate":
+            return _simulate(args)
+        return _presets(args)
+    except ParameterError as exc:
+        print(f"afmjax: error: {exc}", file=sys.stderr)
+        return 2
+    except SimulationDiverged as exc:
+        print(f"afmjax: {exc}", file=sys.stderr)
+        return 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())

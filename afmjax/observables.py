@@ -1,0 +1,134 @@
+"""Observables of a run, from the window reductions of a `Result`.
+
+`tone_lockin` and `mode_lockin` are jax functions (usable under `grad`/`vmap`) in internal
+units; `summary` converts everything to SI-named plain Python values for reports and JSON.
+First harmonics follow the sign convention of DESIGN.md: a response A sin(w t + psi + phi) to
+the drive sin(w t + psi) has phase phi (-90 deg at resonance, free).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import units
+from .errors import SimulationDiverged
+from .params import Params
+from .simulate import Acc, Result, Run, _own_tones
+
+__all__ = [
+    "tone_lockin",
+    "mode_lockin",
+    "half_peak_to_peak",
+    "mean_deflection",
+    "summary",
+    "check_finite",
+    "impact_list",
+]
+
+
+def _acc(result: Result, params: Params) -> tuple[Acc, jnp.ndarray]:
+    return Acc(params.n_modes, params.n_tones), result.acc
+
+
+def _harmonic(s, c, count):
+    X = 2.0 * s / count  # A cos(phi)
+    Y = 2.0 * c / count  # A sin(phi)
+    return jnp.hypot(X, Y), jnp.arctan2(Y, X)
+
+
+def tone_lockin(result: Result, params: Params):
+    """First harmonic of the tip deflection at every tone: (amplitude [nm], phase [rad]), (K,)."""
+    A, a = _acc(result, params)
+    return _harmonic(a[A.block("tone_sin")], a[A.block("tone_cos")], a[A.block("tone_count")])
+
+
+def mode_lockin(result: Result, params: Params):
+    """First harmonic of each modal coordinate at its own tone: (amplitude [nm], phase [rad]), (N,)."""
+    A, a = _acc(result, params)
+    count = a[A.block("tone_count")][_own_tones(A)]
+    return _harmonic(a[A.block("mode_sin")], a[A.block("mode_cos")], count)
+
+
+def half_peak_to_peak(result: Result, params: Params):
+    """Half the peak-to-peak tip deflection in the window [nm]."""
+    A, a = _acc(result, params)
+    return 0.5 * (a[A.index("max_z")] + a[A.index("neg_min_z")])
+
+
+def mean_deflection(result: Result, params: Params):
+    """Mean tip deflection in the window [nm]."""
+    A, a = _acc(result, params)
+    return a[A.index("sum_z")] / a[A.index("count")]
+
+
+def check_finite(result: Result, run: Run) -> None:
+    """Raise `SimulationDiverged` if the run left the finite range."""
+    step = int(np.asarray(result.counters)[2])
+    if step >= 0:
+        raise SimulationDiverged(step, step * run.dt)
+
+
+def impact_list(result: Result):
+    """First impacts as (times [s], approach speeds [m/s]) numpy arrays."""
+    n = min(int(np.asarray(result.counters)[1]), result.impacts.shape[0])
+    ib = np.asarray(result.impacts, dtype=float)[:n]
+    return ib[:, 0] * units.TIME, ib[:, 1] * units.VELOCITY
+
+
+def summary(result: Result, params: Params, run: Run) -> dict:
+    """Every window observable in SI-named units (plain floats and lists).
+
+    Energies are per period of the lowest drive tone; ``dissipated_energy_aJ_per_period`` is the
+    work done by the tip-sample interaction (forces and impact impulses) on the cantilever,
+    negated; ``mode_energy_transfer_aJ_per_period`` is eq. 2.5 per mode (positive: energy
+    leaving the mode); ``virial_aJ`` the time average of F_ts z.
+    """
+    check_finite(result, run)
+    A, acc = _acc(result, params)
+    a = np.asarray(acc, dtype=float)
+    g = lambda name: float(a[A.index(name)])  # noqa: E731
+    dt_us = run.dt / units.TIME
+    count = g("count")
+    window_us = count * dt_us
+    f_low = float(np.min(params.drive_frequency))
+    periods = window_us * units.TIME * f_low
+    amp, ph = (np.asarray(x, dtype=float) for x in tone_lockin(result, params))
+    mamp, mph = (np.asarray(x, dtype=float) for x in mode_lockin(result, params))
+    impacts = g("impacts")
+    y = np.asarray(result.state, dtype=float)
+    N = params.n_modes
+    m = np.asarray(result.model.m, dtype=float)
+    w2 = np.asarray(result.model.w2, dtype=float)
+    energy_end = 0.5 * float(np.sum(m * (y[N : 2 * N] ** 2 + w2 * y[:N] ** 2)))
+    times, speeds = impact_list(result)
+    return {
+        "dt_s": run.dt,
+        "steps": run.n_steps,
+        "window_periods": periods,
+        "amplitude_nm": 0.5 * (g("max_z") + g("neg_min_z")),
+        "tones": [
+            {
+                "frequency_hz": float(params.drive_frequency[k]),
+                "amplitude_nm": float(amp[k]),
+                "phase_deg": math.degrees(float(ph[k])),
+            }
+            for k in range(params.n_tones)
+        ],
+        "modes": [{"amplitude_nm": float(mamp[i]), "phase_deg": math.degrees(float(mph[i]))} for i in range(N)],
+        "mean_deflection_nm": g("sum_z") / count,
+        "min_distance_nm": -g("neg_min_l"),
+        "peak_force_nN": g("max_force"),
+        "impacts_per_period": impacts / periods,
+        "impact_speed_mean_m_s": (g("sum_speed") / impacts * units.VELOCITY) if impacts else 0.0,
+        "dissipated_energy_aJ_per_period": g("dissipated") / periods,
+        "mode_energy_transfer_aJ_per_period": [float(x) / periods for x in a[A.block("transfer")]],
+        "virial_aJ": g("virial") / window_us,
+        "drive_work_aJ_per_period": g("drive_work") / periods,
+        "damping_loss_aJ_per_period": g("damping_loss") / periods,
+        "energy_change_aJ": energy_end - g("energy_start"),
+        "impacts_total": int(np.asarray(result.counters)[1]),
+        "first_impacts": {"time_s": times.tolist(), "speed_m_s": speeds.tolist()},
+    }
