@@ -19,7 +19,7 @@ from .observables import (
 )
 from .params import Params, apply_overrides, modal_mass, params_to_dict, replace, validate_params
 from .presets import PRESETS, Preset, get_preset, preset_names
-from .simulate import Result, Run, make_run, simulate
+from .simulation import Result, Run, make_run, simulate
 from .surfaces import (
     Surface,
     flat,

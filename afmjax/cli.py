@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import ParameterError, SimulationDiverged
 from .presets import PRESETS, get_preset
-from .simulate import IMPACTS, MODES, STARTS
+from .simulation import IMPACTS, MODES, STARTS
 
 __all__ = ["main", "build_parser"]
 
@@ -117,7 +117,7 @@ def _simulate(args) -> int:
     from . import surfaces
     from .observables import summary
     from .params import apply_overrides, replace
-    from .simulate import make_run, simulate
+    from .simulation import make_run, simulate
 
     preset = get_preset(args.preset)
     mode = _choice("--mode", args.mode, MODES)

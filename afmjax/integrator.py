@@ -2,11 +2,14 @@
 
 State vector ``y`` (one array, so reverse-mode scans stay cheap on CPU; jax issue 40150):
 
-    y = [z_1..z_N, v_1..v_N, cos th_1..cos th_K, sin th_1..sin th_K, sigma, sigma_rate]
+    y = [z (N), v (N), Kahan compensations of z and v (2N), cos th (K), sin th (K),
+         compensations of cos th and sin th (2K), sigma, sigma_rate]
 
 z_i are modal deflections [nm], v_i the modal velocities [nm/us] at the half step before the
 current time (kick-drift form: v_{n+1/2} = v_{n-1/2} + dt a(z_n), z_{n+1} = z_n + dt v_{n+1/2};
-the positions are those of Stormer-Verlet, second order). Damping uses the mean of the old and
+the positions are those of Stormer-Verlet, second order). Sums that add a small increment to a
+large value each step carry a Kahan compensation: in float32 a 1 ns step adds ~1e-4 of z per step, and uncompensated rounding then
+drifts the phase measurably over 1e5 steps (the same holds for v and the phasor). Damping uses the mean of the old and
 new velocity, solved in closed form. The drive phase th_k = w_k t + psi_k is a phasor rotated by
 a fixed angle each step and renormalised, which removes per-step sin/cos.
 """
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from . import surfaces as surf
@@ -40,18 +44,27 @@ class Layout(NamedTuple):
         return slice(self.n_modes, 2 * self.n_modes)
 
     @property
+    def comp(self):  # compensation of (z, v)
+        return slice(2 * self.n_modes, 4 * self.n_modes)
+
+    @property
     def cos(self):
-        o = 2 * self.n_modes
+        o = 4 * self.n_modes
         return slice(o, o + self.n_tones)
 
     @property
     def sin(self):
-        o = 2 * self.n_modes + self.n_tones
+        o = 4 * self.n_modes + self.n_tones
         return slice(o, o + self.n_tones)
 
     @property
+    def phasor_comp(self):  # compensation of (cos, sin)
+        o = 4 * self.n_modes + 2 * self.n_tones
+        return slice(o, o + 2 * self.n_tones)
+
+    @property
     def sigma(self):
-        return 2 * self.n_modes + 2 * self.n_tones
+        return 4 * self.n_modes + 4 * self.n_tones
 
     @property
     def sigma_rate(self):
@@ -72,7 +85,7 @@ class StepOut(NamedTuple):
     drive: jnp.ndarray  # drive force [nN]
     v_mid: jnp.ndarray  # (N,) modal velocity at t_n (mean of the two half-step values)
     impact: jnp.ndarray  # 1.0 if a (non-resting) impact happened in this step
-    impact_time: jnp.ndarray  # crossing time
+    impact_fraction: jnp.ndarray  # crossing time within the step, in steps (theta)
     impact_speed: jnp.ndarray  # approach speed at the crossing [nm/us]
     impulse_work: jnp.ndarray  # (N,) work of reset/projection impulses on each mode [aJ]
     cos: jnp.ndarray  # (K,) drive phasor at t_n
@@ -96,11 +109,10 @@ def initial_state(model: Model, surface, layout: Layout, start: str):
     else:
         raise ValueError(f"unknown start {start!r}")
     ph = model.drive_phase
-    x0 = surf.position(surface, jnp.zeros((), dtype))
-    sigma0 = surf.height(surface, x0)
-    x1 = surf.position(surface, model.dt)
-    rate0 = (surf.height(surface, x1) - sigma0) / model.dt
-    return jnp.concatenate([z, v, jnp.cos(ph), jnp.sin(ph), jnp.stack([sigma0, rate0])]).astype(dtype)
+    sigma0, rate0 = _sample(surface, jnp.zeros((), dtype))
+    zeros = jnp.zeros(2 * (layout.n_modes + layout.n_tones), dtype)
+    parts = [z, v, zeros[: 2 * layout.n_modes], jnp.cos(ph), jnp.sin(ph), zeros[2 * layout.n_modes :]]
+    return jnp.concatenate(parts + [jnp.stack([sigma0, rate0])]).astype(dtype)
 
 
 def _hertz_here(model: Model, surface, x):
@@ -118,8 +130,8 @@ def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str,
     ``impact``: 'reset' (apply the impact law of the mode) or 'none' (interaction forces only).
     """
     dt = model.dt
-    z, v = y[layout.z], y[layout.v]
-    c, s = y[layout.cos], y[layout.sin]
+    z, v, comp = y[layout.z], y[layout.v], y[layout.comp]
+    c, s, pcomp = y[layout.cos], y[layout.sin], y[layout.phasor_comp]
     sigma, sigma_rate = y[layout.sigma], y[layout.sigma_rate]
     t = n.astype(dt.dtype) * dt
 
@@ -133,31 +145,49 @@ def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str,
 
     # kick (damping at the mid-step velocity, closed form) then drift
     acc = (-model.w2 * z + (drive + force) * model.invm - model.g * v) * model.kick_den
-    v_new = v + dt * acc
-    z_new = z + dt * v_new
+    zv = jnp.concatenate([z, v])
+    zv_new, comp_new = _kahan_add(zv, jnp.concatenate([dt * (v + dt * acc), dt * acc]), comp)
+    z_new, v_new = zv_new[layout.z], zv_new[layout.v]
     v_mid = 0.5 * (v + v_new)
 
     # drive phasor: rotate by w dt, then a first-order renormalisation
-    c_new = c - (c * model.rot_omc + s * model.rot_sin)
-    s_new = s - (s * model.rot_omc - c * model.rot_sin)
+    cs = jnp.concatenate([c, s])
+    turn = jnp.concatenate([-(c * model.rot_omc + s * model.rot_sin), -(s * model.rot_omc - c * model.rot_sin)])
+    cs_new, pcomp_new = _kahan_add(cs, turn, pcomp)
+    c_new, s_new = cs_new[: c.shape[0]], cs_new[c.shape[0] :]
     norm = 1.5 - 0.5 * (c_new**2 + s_new**2)
     c_new, s_new = c_new * norm, s_new * norm
 
-    sigma_new = surf.height(surface, surf.position(surface, t + dt))
-    sigma_rate_new = (sigma_new - sigma) / dt
+    sigma_new, sigma_rate_new = _sample(surface, t + dt)
+    # the sample's mean velocity over the step, analytic: a difference of heights would lose
+    # ~3e-4 of the approach speed to float32 cancellation at 1 ns steps
+    sigma_rate_mid = 0.5 * (sigma_rate + sigma_rate_new)
 
     zero = jnp.zeros((), dt.dtype)
-    hit, hit_time, hit_speed = zero, zero, zero
+    hit, hit_theta, hit_speed = zero, zero, zero
     work = jnp.zeros_like(z)
     if impact == "reset" and mode == "exact":
-        z_new, v_new, hit, hit_time, hit_speed, work = _reset(model, l, z_new, v_new, acc, sigma, sigma_new, t)
+        z_new, v_new, hit, hit_theta, hit_speed, work = _reset(model, l, z_new, v_new, acc, sigma_rate_mid, sigma_new, t)
 
-    y_new = jnp.concatenate([z_new, v_new, c_new, s_new, jnp.stack([sigma_new, sigma_rate_new])])
-    out = StepOut(z_tip, z, l, force, drive, v_mid, hit, hit_time, hit_speed, work, c, s)
+    tail = jnp.stack([sigma_new, sigma_rate_new])
+    y_new = jnp.concatenate([z_new, v_new, comp_new, c_new, s_new, pcomp_new, tail])
+    out = StepOut(z_tip, z, l, force, drive, v_mid, hit, hit_theta, hit_speed, work, c, s)
     return y_new, out
 
 
-def _reset(model: Model, l, z_new, v_new, acc, sigma, sigma_new, t):
+def _kahan_add(x, dx, comp):
+    """x + dx with Kahan compensation ``comp``; returns (sum, new compensation)."""
+    d = dx - comp
+    total = x + d
+    return total, (total - x) - d
+
+
+def _sample(surface, t):
+    """Sample height under the tip at time ``t`` and its rate of change."""
+    return jax.jvp(lambda tt: surf.height(surface, surf.position(surface, tt)), (t,), (jnp.ones_like(t),))
+
+
+def _reset(model: Model, l, z_new, v_new, acc, sigma_rate, sigma_new, t):
     """Exact impact law inside the step (see `afmjax.contact`) and projection onto the surface."""
     dt = model.dt
     l_new = tip_distance(model, jnp.sum(z_new), sigma_new)
@@ -165,7 +195,7 @@ def _reset(model: Model, l, z_new, v_new, acc, sigma, sigma_new, t):
     gap = jnp.where(cross, l - l_new, 1.0)
     theta = jnp.where(cross, l / gap, 0.0)
     a_tip = jnp.sum(acc)
-    u_c = (l_new - l) / dt + a_tip * (theta - 0.5) * dt  # relative velocity at the crossing
+    u_c = jnp.sum(v_new) - sigma_rate + a_tip * (theta - 0.5) * dt  # relative velocity at the crossing
     speed = jnp.maximum(-u_c, 0.0)
     resting = 2.0 * model.restitution * speed < jnp.maximum(-a_tip, 0.0) * dt
     r_eff = jnp.where(resting, 0.0, model.restitution)
@@ -181,10 +211,10 @@ def _reset(model: Model, l, z_new, v_new, acc, sigma, sigma_new, t):
     inside = l_end < 0
     share = model.invm * model.m_eff
     z_new = z_new + jnp.where(inside, -l_end, 0.0) * share
-    rel = jnp.sum(v_new) - (sigma_new - sigma) / dt
+    rel = jnp.sum(v_new) - sigma_rate
     dv2 = jnp.where(inside & (rel < 0), -rel, 0.0) * share
     work = work + model.m * dv2 * (v_new + 0.5 * dv2)
     v_new = v_new + dv2
 
     hit = (cross & ~resting).astype(dt.dtype)
-    return z_new, v_new, hit, t + theta * dt, speed, work
+    return z_new, v_new, hit, theta, speed, work

@@ -16,7 +16,7 @@ import numpy as np
 from . import units
 from .errors import SimulationDiverged
 from .params import Params
-from .simulate import Acc, Result, Run, _own_tones
+from .simulation import Acc, Result, Run, _own_tones
 
 __all__ = [
     "tone_lockin",
@@ -71,11 +71,11 @@ def check_finite(result: Result, run: Run) -> None:
         raise SimulationDiverged(step, step * run.dt)
 
 
-def impact_list(result: Result):
+def impact_list(result: Result, run: Run):
     """First impacts as (times [s], approach speeds [m/s]) numpy arrays."""
     n = min(int(np.asarray(result.counters)[1]), result.impacts.shape[0])
     ib = np.asarray(result.impacts, dtype=float)[:n]
-    return ib[:, 0] * units.TIME, ib[:, 1] * units.VELOCITY
+    return (ib[:, 0] + ib[:, 1]) * run.dt, ib[:, 2] * units.VELOCITY
 
 
 def summary(result: Result, params: Params, run: Run) -> dict:
@@ -103,7 +103,7 @@ def summary(result: Result, params: Params, run: Run) -> dict:
     m = np.asarray(result.model.m, dtype=float)
     w2 = np.asarray(result.model.w2, dtype=float)
     energy_end = 0.5 * float(np.sum(m * (y[N : 2 * N] ** 2 + w2 * y[:N] ** 2)))
-    times, speeds = impact_list(result)
+    times, speeds = impact_list(result, run)
     return {
         "dt_s": run.dt,
         "steps": run.n_steps,

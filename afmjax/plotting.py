@@ -7,7 +7,7 @@ import numpy as np
 from . import units
 from .observables import impact_list
 from .params import Params
-from .simulate import Result, Run
+from .simulation import Result, Run
 
 __all__ = ["plot_trajectory"]
 
@@ -25,7 +25,7 @@ def plot_trajectory(result: Result, params: Params, run: Run, path: str, *, titl
     fig, ax = plt.subplots(figsize=(9, 4.2), constrained_layout=True)
     ax.plot(t_us, base_nm + trace[:, 0], lw=0.6, color="tab:blue", label="tip position b + z")
     ax.plot(t_us, trace[:, 1], lw=1.2, color="k", label="sample height sigma")
-    times, _ = impact_list(result)
+    times, _ = impact_list(result, run)
     if times.size:
         ti = times / units.TIME
         ax.plot(ti, np.interp(ti, t_us, trace[:, 1]), "o", mfc="none", color="tab:red", ms=5, label="impacts")

@@ -120,8 +120,8 @@ class Acc(NamedTuple):
 class Result(NamedTuple):
     """Raw simulation output (internal units; see `afmjax.observables` for SI).
 
-    ``state`` final packed state; ``acc`` window reductions (layout `Acc`); ``impacts`` (M, 2)
-    first M impacts as (time [us], approach speed [nm/us]); ``counters`` int32 (steps done,
+    ``state`` final packed state; ``acc`` window reductions (layout `Acc`); ``impacts`` (M, 3)
+    first M impacts as (step index, crossing fraction of that step, approach speed [nm/us]); ``counters`` int32 (steps done,
     total impacts, first diverged step or -1); ``trace`` (records, 3): tip deflection [nm] and
     sample height [nm] at each record's end, impacts during the record;
     ``model`` the internal-unit constants used.
@@ -224,7 +224,7 @@ def _step_terms(out, model: Model, A: Acc):
             -out.z_tip,
             -out.distance,
             out.force,
-            out.impact_time,
+            out.impact_fraction,
             out.impact_speed,
         ]
     )
@@ -242,7 +242,12 @@ def _step_terms(out, model: Model, A: Acc):
 def _weights(n, run: Run, A: Acc, dtype):
     """Per-term weights of the sums at step ``n``: window masks, per tone for the lock-in."""
     w = (n >= run.window_start).astype(dtype)
-    wk = (n >= jnp.asarray(run.tone_window_start)).astype(dtype)
+    # lock-in taper: (4u(1-u))^2 over each tone's window, smooth like a Hann window, so that a
+    # strong tone (mode 1 in bimodal runs) does not leak into a weak one's projection
+    start = jnp.asarray(run.tone_window_start)
+    length = run.n_steps - start
+    u = (n - start + 0.5).astype(dtype) / length.astype(dtype)
+    wk = jnp.where((u > 0) & (u < 1), (4.0 * u * (1.0 - u)) ** 2, 0.0)
     own = _own_tones(A)
     n_s = len(A.SUMS)
     return jnp.concatenate(
@@ -278,8 +283,10 @@ def _simulate(params: Params, surface: surf.Surface, run: Run) -> Result:
     ny = layout.size
     # inner carry: one vector [y, sums, extrema, B impact times, B impact speeds, hits, diverged]
     o_sum, o_ext = ny, ny + A.n_sums
-    o_bt = o_ext + len(A.EXTREMA)
-    o_bs, o_hits = o_bt + B, o_bt + 2 * B
+    # impacts of the record: B step indices, B crossing fractions, B speeds. Step indices are
+    # stored apart from the fraction because a float32 time in us would round to ~1e-5 us.
+    o_bn = o_ext + len(A.EXTREMA)
+    o_bt, o_bs, o_hits = o_bn + B, o_bn + 2 * B, o_bn + 3 * B
     slots = jnp.arange(B, dtype=dtype)
 
     def one_step(carry, _):
@@ -294,30 +301,32 @@ def _simulate(params: Params, surface: surf.Surface, run: Run) -> Result:
         q = _step_terms(out, model, A)
         inw = n >= run.window_start
         sums = C[o_sum:o_ext] + _weights(n, run, A, dtype) * q[sum_index]
-        ext = C[o_ext:o_bt]
+        ext = C[o_ext:o_bn]
         ext = jnp.where(inw, jnp.maximum(ext, q[n_s : n_s + 4]), ext)
         hits = C[o_hits]
         put = (q[i_hit] > 0) & (slots == hits)
-        times = jnp.where(put, q[n_s + 4], C[o_bt:o_bs])
+        steps = jnp.where(put, n.astype(dtype), C[o_bn:o_bt])
+        fracs = jnp.where(put, q[n_s + 4], C[o_bt:o_bs])
         speeds = jnp.where(put, q[n_s + 5], C[o_bs:o_hits])
         bad = ~jnp.isfinite(q[i_z]) | (jnp.abs(q[i_z]) > _RUNAWAY_NM)
         div = C[o_hits + 1]
         div = jnp.where((div < 0) & bad, n.astype(dtype), div)
-        C = jnp.concatenate([y_new, sums, ext, times, speeds, jnp.stack([hits + q[i_hit], div])])
+        C = jnp.concatenate([y_new, sums, ext, steps, fracs, speeds, jnp.stack([hits + q[i_hit], div])])
         return (C, n + 1), None
 
     def chunk(carry, length):
         y, (sums, extrema), ibuf, counters = carry
         C = jnp.concatenate(
-            [y, sums, extrema, jnp.zeros(2 * B, dtype), jnp.stack([jnp.zeros((), dtype), counters[2].astype(dtype)])]
+            [y, sums, extrema, jnp.zeros(3 * B, dtype), jnp.stack([jnp.zeros((), dtype), counters[2].astype(dtype)])]
         )
         (C, n), _ = jax.lax.scan(one_step, (C, counters[0]), None, length=length, unroll=min(run.unroll, length))
         chits = C[o_hits].astype(jnp.int32)
         rank = counters[1] + jnp.arange(B, dtype=jnp.int32)
         slot = jnp.where((jnp.arange(B) < chits) & (rank < run.max_impacts), rank, run.max_impacts)
-        ibuf = ibuf.at[slot].set(jnp.stack([C[o_bt:o_bs], C[o_bs:o_hits]], axis=1), mode="drop")
+        rows = jnp.stack([C[o_bn:o_bt], C[o_bt:o_bs], C[o_bs:o_hits]], axis=1)
+        ibuf = ibuf.at[slot].set(rows, mode="drop")
         counters = jnp.stack([n, counters[1] + chits, C[o_hits + 1].astype(jnp.int32)])
-        return (C[:ny], (C[o_sum:o_ext], C[o_ext:o_bt]), ibuf, counters), chits
+        return (C[:ny], (C[o_sum:o_ext], C[o_ext:o_bn]), ibuf, counters), chits
 
     @jax.checkpoint
     def record(carry, _):
@@ -326,7 +335,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run) -> Result:
         return carry, jnp.stack([jnp.sum(y[layout.z]), y[layout.sigma], chits.astype(dtype)])
 
     y0 = initial_state(model, surface, layout, run.start)
-    carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 2), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
+    carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
     carry, trace = jax.lax.scan(record, carry, None, length=run.n_records)
     tail = run.n_steps - run.n_records * run.record_every
     if tail:

@@ -1,0 +1,53 @@
+"""Far from the sample the cantilever is a linear oscillator: amplitude and phase are analytic."""
+
+import numpy as np
+import pytest
+
+import afmjax as aj
+from helpers import linear_response, run_summary
+
+FAR = 1e-6  # base 1 um above the sample: interaction force ~1e-8 nN, response ~1e-9 nm
+
+
+def _drive_force(p, k):
+    """Tone k's force from its stated free amplitude on mode k (eq. 3.3 / 3.5), written anew."""
+    H = linear_response(p.k[k], p.f[k], p.Q[k], p.drive_frequency[k], 1.0)
+    return p.drive_amplitude[k] / abs(H)
+
+
+def test_tapping_from_rest_reaches_linear_resonance():
+    # from rest the transient decays as exp(-t w/2Q): 12 time constants (= 12 x 32 periods)
+    # leave 6e-6 of it, far below the 0.5 % asked for
+    s, *_ = run_summary("tapping", base=FAR, periods=400, start="rest")
+    p = aj.get_preset("tapping").params
+    expected = abs(linear_response(p.k[0], p.f[0], p.Q[0], p.drive_frequency[0], _drive_force(p, 0)))
+    assert expected == pytest.approx(50e-9, rel=1e-9)  # at resonance the stated A_f
+    tone = s["tones"][0]
+    assert tone["amplitude_nm"] * 1e-9 == pytest.approx(expected, rel=5e-3)
+    assert tone["phase_deg"] == pytest.approx(-90.0, abs=1.0)
+    assert s["amplitude_nm"] * 1e-9 == pytest.approx(expected, rel=5e-3)
+
+
+def test_off_resonance_thesis_single_amplitude_and_phase():
+    # 100 kHz drive on a 285 kHz cantilever: the response is in phase (phi ~ -1.3 deg), |H| analytic
+    s, *_ = run_summary("thesis-single", base=FAR, periods=40, start="free")
+    p = aj.get_preset("thesis-single").params
+    H = linear_response(p.k[0], p.f[0], p.Q[0], p.drive_frequency[0], _drive_force(p, 0))
+    assert s["tones"][0]["amplitude_nm"] * 1e-9 == pytest.approx(abs(H), rel=5e-3)
+    assert s["tones"][0]["phase_deg"] == pytest.approx(np.degrees(np.angle(H)), abs=1.0)
+
+
+def test_bimodal_modes_each_answer_their_own_tone():
+    s, *_ = run_summary("thesis-bimodal", base=FAR, periods=12, window=10, start="free")
+    p = aj.get_preset("thesis-bimodal").params
+    for i in range(2):
+        H = linear_response(p.k[i], p.f[i], p.Q[i], p.drive_frequency[i], _drive_force(p, i))
+        assert abs(H) == pytest.approx(p.drive_amplitude[i], rel=1e-9)
+        assert s["modes"][i]["amplitude_nm"] * 1e-9 == pytest.approx(abs(H), rel=5e-3)
+        assert s["modes"][i]["phase_deg"] == pytest.approx(-90.0, abs=1.0)
+    # the tip deflection at each tone is the sum of both modes' linear responses
+    for k in range(2):
+        F = _drive_force(p, k)
+        total = sum(linear_response(p.k[i], p.f[i], p.Q[i], p.drive_frequency[k], F) for i in range(2))
+        assert s["tones"][k]["amplitude_nm"] * 1e-9 == pytest.approx(abs(total), rel=5e-3)
+        assert s["tones"][k]["phase_deg"] == pytest.approx(np.degrees(np.angle(total)), abs=1.0)
