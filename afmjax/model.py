@@ -24,6 +24,7 @@ class Model(NamedTuple):
     dt: jnp.ndarray
     m: jnp.ndarray  # modal masses
     invm: jnp.ndarray
+    omega: jnp.ndarray  # omega_i
     w2: jnp.ndarray  # omega_i^2
     g: jnp.ndarray  # omega_i / Q_i
     kick_den: jnp.ndarray  # 1 / (1 + g dt / 2): damping taken at the mid-step velocity
@@ -62,7 +63,8 @@ def build_model(params: Params, dt_s, dtype) -> Model:
     K = wd.shape[0]
     # tone k is calibrated on mode k: free amplitude A_k there (eq. 3.3 / eq. 3.5)
     w_own, g_own, m_own = w[:K], g[:K], m[:K]
-    gain = jnp.sqrt((w_own**2 - wd**2) ** 2 + (g_own * wd) ** 2)
+    # (w - wd)(w + wd), not w^2 - wd^2: exactly 0 at resonance whatever the rounding of squares
+    gain = jnp.sqrt(((w_own - wd) * (w_own + wd)) ** 2 + (g_own * wd) ** 2)
     drive_force = m_own * jnp.asarray(params.drive_amplitude) / L * gain
     R = params.R / L
     E_star = effective_modulus(params.E_tip, params.nu_tip, params.E_sample, params.nu_sample) / P
@@ -73,6 +75,7 @@ def build_model(params: Params, dt_s, dtype) -> Model:
         dt=c(dt),
         m=c(m),
         invm=c(invm),
+        omega=c(w),
         w2=c(w**2),
         g=c(g),
         kick_den=c(1.0 / (1.0 + 0.5 * g * dt)),
@@ -102,7 +105,7 @@ def free_response(model: Model, t):
     i g_i w_k). Returns (z, v), each shape (N,).
     """
     wd = model.drive_omega[None, :]
-    re = model.w2[:, None] - wd**2
+    re = (model.omega[:, None] - wd) * (model.omega[:, None] + wd)
     im = model.g[:, None] * wd
     den = re**2 + im**2
     G_re, G_im = re / den, -im / den
