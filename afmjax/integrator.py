@@ -26,7 +26,7 @@ from .contact import penalty_force
 from .forces import interaction_force
 from .model import Model, free_response
 
-__all__ = ["Layout", "StepOut", "initial_state", "step", "tip_distance"]
+__all__ = ["Layout", "StepOut", "initial_state", "project_onto_surface", "step", "tip_distance"]
 
 
 class Layout(NamedTuple):
@@ -180,6 +180,14 @@ def _kahan_add(x, dx, comp):
     d = dx - comp
     total = x + d
     return total, (total - x) - d
+
+
+def project_onto_surface(model: Model, y, layout: Layout):
+    """Move a tip that starts inside the sample onto its surface (mass-weighted, as `_reset`)."""
+    z = y[layout.z]
+    l = tip_distance(model, jnp.sum(z), y[layout.sigma])
+    shift = jnp.where(l < 0, -l, 0.0) * model.invm * model.m_eff
+    return y.at[layout.z].add(shift)
 
 
 def _sample(surface, t):

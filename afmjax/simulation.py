@@ -19,7 +19,7 @@ import numpy as np
 from . import surfaces as surf
 from .contact import MIN_CONTACT_STEPS
 from .errors import ParameterError
-from .integrator import Layout, initial_state, step
+from .integrator import Layout, initial_state, project_onto_surface, step
 from .model import Model, build_model
 from .params import Params
 
@@ -269,7 +269,7 @@ def _own_tones(A: Acc):
     return np.minimum(np.arange(A.n_modes), A.n_tones - 1)
 
 
-def _simulate(params: Params, surface: surf.Surface, run: Run) -> Result:
+def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> Result:
     dtype = run.dtype
     model = build_model(params, run.dt, dtype)
     surface = surf.to_internal(surface, dtype)
@@ -334,7 +334,9 @@ def _simulate(params: Params, surface: surf.Surface, run: Run) -> Result:
         y = carry[0]
         return carry, jnp.stack([jnp.sum(y[layout.z]), y[layout.sigma], chits.astype(dtype)])
 
-    y0 = initial_state(model, surface, layout, run.start)
+    y0 = initial_state(model, surface, layout, run.start) if initial is None else jnp.asarray(initial, dtype)
+    if run.mode == "exact" and run.impact == "reset":
+        y0 = project_onto_surface(model, y0, layout)  # a start inside the sample is carried onto it
     carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
     carry, trace = jax.lax.scan(record, carry, None, length=run.n_records)
     tail = run.n_steps - run.n_records * run.record_every
@@ -347,12 +349,14 @@ def _simulate(params: Params, surface: surf.Surface, run: Run) -> Result:
 _simulate_jit = jax.jit(_simulate, static_argnames=("run",))
 
 
-def simulate(params: Params, surface: surf.Surface, run: Run) -> Result:
+def simulate(params: Params, surface: surf.Surface, run: Run, *, initial=None) -> Result:
     """Integrate ``params`` over ``surface`` with the static settings ``run``.
 
-    Pure and jit-compiled; `vmap` and `grad` apply to the numeric leaves of ``params`` and
-    ``surface``. Returns a `Result` in internal units.
+    ``initial``: optional packed state to start from (``Result.state`` of an earlier run, e.g.
+    an engaged steady state); otherwise ``run.start`` decides. Pure and jit-compiled; `vmap` and
+    `grad` apply to the numeric leaves of ``params``, ``surface`` and ``initial``. Returns a
+    `Result` in internal units.
     """
     if run.x64 and not jax.config.read("jax_enable_x64"):
         raise ParameterError("x64", True, 'needs jax.config.update("jax_enable_x64", True) first')
-    return _simulate_jit(params, surface, run)
+    return _simulate_jit(params, surface, run, initial)

@@ -1,0 +1,79 @@
+"""End-to-end command line: JSON contract, presets, bad input exits 2 with one line."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from afmjax.cli import main
+
+KEYS = {"preset", "mode", "dt_s", "steps", "wall_s", "amplitude_nm", "tones", "modes", "mean_deflection_nm",
+        "min_distance_nm", "peak_force_nN", "impacts_per_period", "impact_speed_mean_m_s",
+        "dissipated_energy_aJ_per_period"}
+
+
+def test_simulate_json_contract(capsys, tmp_path):
+    plot = tmp_path / "traj.png"
+    code = main(["simulate", "--preset", "thesis-single", "--periods", "3", "--window", "2", "--json",
+                 "--plot", str(plot)])
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert KEYS <= set(out)
+    assert out["preset"] == "thesis-single" and out["mode"] == "exact"
+    assert out["steps"] == 30000 and out["dt_s"] == pytest.approx(1e-9)
+    assert len(out["tones"]) == 1 and set(out["tones"][0]) == {"frequency_hz", "amplitude_nm", "phase_deg"}
+    assert out["impacts_per_period"] > 0
+    assert plot.stat().st_size > 10000
+
+
+def test_bimodal_json_has_two_tones_and_modes(capsys):
+    code = main(["simulate", "--preset", "thesis-bimodal", "--periods", "2", "--window", "1", "--start", "free",
+                 "--json", "--set", "base=1e-6"])
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["tones"]) == 2 and len(out["modes"]) == 2
+    assert out["modes"][1]["amplitude_nm"] == pytest.approx(1.0, rel=0.01)
+
+
+def test_presets_json_lists_every_field(capsys):
+    assert main(["presets", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert set(data) == {"thesis-single", "tapping", "thesis-bimodal"}
+    fields = data["tapping"]["params"]
+    assert fields["Q"] == [pytest.approx(100.0, rel=1e-3)]
+    assert fields["k"] == [42.0] and fields["restitution"] == 0.9
+
+
+@pytest.mark.parametrize(
+    "argv, name",
+    [
+        (["--preset", "nope"], "preset"),
+        (["--set", "k=-1"], "k"),
+        (["--set", "Q=0"], "Q"),
+        (["--set", "f=nan"], "f"),
+        (["--set", "restitution=1.5"], "restitution"),
+        (["--set", "bogus=1"], "bogus"),
+        (["--dt-ns", "500"], "dt"),
+        (["--mode", "soft"], "--mode"),
+        (["--impact", "bounce"], "--impact"),
+        (["--surface", "hills"], "surface"),
+        (["--base-nm", "inf"], "--base-nm"),
+        (["--periods", "-3"], "--periods"),
+        (["--mode", "smooth", "--set", "contact_time=2e-9"], "dt"),
+    ],
+)
+def test_bad_input_exits_2_naming_the_parameter(argv, name, capsys):
+    assert main(["simulate", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and name in err and "Traceback" not in err
+
+
+def test_console_script_exit_status_and_no_traceback():
+    proc = subprocess.run([sys.executable, "-m", "afmjax.cli", "simulate", "--set", "Q=-5"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Q" in proc.stderr and "Traceback" not in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "afmjax.cli", "simulate", "--periods", "x"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "--periods" in proc.stderr
