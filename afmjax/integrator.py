@@ -26,7 +26,7 @@ from .contact import penalty_force
 from .forces import interaction_force
 from .model import Model, free_response
 
-__all__ = ["Layout", "StepOut", "initial_state", "project_onto_surface", "step", "tip_distance"]
+__all__ = ["Layout", "impact_events", "initial_state", "interaction", "project_onto_surface", "step", "tip_distance"]
 
 
 class Layout(NamedTuple):
@@ -75,23 +75,6 @@ class Layout(NamedTuple):
         return self.sigma + 2
 
 
-class StepOut(NamedTuple):
-    """What one step exposes to the running reductions (values at the start time t_n)."""
-
-    z_tip: jnp.ndarray  # sum_i z_i
-    z_modes: jnp.ndarray  # (N,)
-    distance: jnp.ndarray  # l = b + z - sigma
-    force: jnp.ndarray  # tip-sample force (incl. smooth penalty) [nN]
-    drive: jnp.ndarray  # drive force [nN]
-    v_mid: jnp.ndarray  # (N,) modal velocity at t_n (mean of the two half-step values)
-    impact: jnp.ndarray  # 1.0 if a (non-resting) impact happened in this step
-    impact_fraction: jnp.ndarray  # crossing time within the step, in steps (theta)
-    impact_speed: jnp.ndarray  # approach speed at the crossing [nm/us]
-    impulse_work: jnp.ndarray  # (N,) work of reset/projection impulses on each mode [aJ]
-    cos: jnp.ndarray  # (K,) drive phasor at t_n
-    sin: jnp.ndarray
-
-
 def tip_distance(model: Model, z_tip, sigma):
     return model.base + z_tip - sigma
 
@@ -123,32 +106,36 @@ def _hertz_here(model: Model, surface, x):
     return (4.0 / 3.0) * E_star * model.sqrt_R
 
 
-def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
-    """Advance ``y`` from t_n = n dt to t_{n+1}. Returns (y_next, StepOut).
+def interaction(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
+    """Tip-sample force (with the smooth penalty where it applies), drive force and distance
+    at t_n for state ``y``: (force [nN], drive [nN], l [nm]). Shared by the step and the
+    observables, so both see the same force."""
+    t = n.astype(model.dt.dtype) * model.dt
+    z, v = y[layout.z], y[layout.v]
+    l = tip_distance(model, jnp.sum(z), y[layout.sigma])
+    hertz = _hertz_here(model, surface, surf.position(surface, t))
+    force = interaction_force(l, hr6=model.hr6, a0=model.a0, hertz=hertz, model=force_model)
+    if impact == "reset" and mode == "smooth":
+        force = force + penalty_force(l, jnp.sum(v) - y[layout.sigma_rate], model.k_c, model.c_c)
+    drive = jnp.sum(model.drive_force * y[layout.sin])
+    return force, drive, l
 
-    ``mode``: 'exact' (reset law with located crossing) or 'smooth' (penalty contact);
-    ``impact``: 'reset' (apply the impact law of the mode) or 'none' (interaction forces only).
-    """
+
+def _advance(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
+    """The step without the impact law. Returns the free new state pieces and what the reset
+    needs: (z, v, comp, cos, sin, phasor comp, sigma, sigma rate, kick acceleration, l_n,
+    the sample's mean rate over the step)."""
     dt = model.dt
     z, v, comp = y[layout.z], y[layout.v], y[layout.comp]
     c, s, pcomp = y[layout.cos], y[layout.sin], y[layout.phasor_comp]
-    sigma, sigma_rate = y[layout.sigma], y[layout.sigma_rate]
     t = n.astype(dt.dtype) * dt
-
-    z_tip = jnp.sum(z)
-    l = tip_distance(model, z_tip, sigma)
-    x = surf.position(surface, t)
-    force = interaction_force(l, hr6=model.hr6, a0=model.a0, hertz=_hertz_here(model, surface, x), model=force_model)
-    if impact == "reset" and mode == "smooth":
-        force = force + penalty_force(l, jnp.sum(v) - sigma_rate, model.k_c, model.c_c)
-    drive = jnp.sum(model.drive_force * s)
+    force, drive, l = interaction(model, surface, y, n, layout=layout, mode=mode, impact=impact,
+                                  force_model=force_model)
 
     # kick (damping at the mid-step velocity, closed form) then drift
     acc = (-model.w2 * z + (drive + force) * model.invm - model.g * v) * model.kick_den
     zv = jnp.concatenate([z, v])
     zv_new, comp_new = _kahan_add(zv, jnp.concatenate([dt * (v + dt * acc), dt * acc]), comp)
-    z_new, v_new = zv_new[layout.z], zv_new[layout.v]
-    v_mid = 0.5 * (v + v_new)
 
     # drive phasor: rotate by w dt, then a first-order renormalisation
     cs = jnp.concatenate([c, s])
@@ -156,23 +143,40 @@ def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str,
     cs_new, pcomp_new = _kahan_add(cs, turn, pcomp)
     c_new, s_new = cs_new[: c.shape[0]], cs_new[c.shape[0] :]
     norm = 1.5 - 0.5 * (c_new**2 + s_new**2)
-    c_new, s_new = c_new * norm, s_new * norm
 
     sigma_new, sigma_rate_new = _sample(surface, t + dt)
     # the sample's mean velocity over the step, analytic: a difference of heights would lose
     # ~3e-4 of the approach speed to float32 cancellation at 1 ns steps
-    sigma_rate_mid = 0.5 * (sigma_rate + sigma_rate_new)
+    rate_mid = 0.5 * (y[layout.sigma_rate] + sigma_rate_new)
+    return (zv_new[layout.z], zv_new[layout.v], comp_new, c_new * norm, s_new * norm, pcomp_new, sigma_new,
+            sigma_rate_new, acc, l, rate_mid)
 
-    zero = jnp.zeros((), dt.dtype)
-    hit, hit_theta, hit_speed = zero, zero, zero
-    work = jnp.zeros_like(z)
+
+def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
+    """Advance ``y`` from t_n = n dt to t_{n+1}; returns the new packed state.
+
+    ``mode``: 'exact' (reset law with located crossing) or 'smooth' (penalty contact);
+    ``impact``: 'reset' (apply the impact law of the mode) or 'none' (interaction forces only).
+    """
+    opts = dict(layout=layout, mode=mode, impact=impact, force_model=force_model)
+    z, v, comp, c, s, pcomp, sigma, rate, acc, l, rate_mid = _advance(model, surface, y, n, **opts)
     if impact == "reset" and mode == "exact":
-        z_new, v_new, hit, hit_theta, hit_speed, work = _reset(model, l, z_new, v_new, acc, sigma_rate_mid, sigma_new, t)
+        z, v, _ = _reset(model, l, z, v, acc, rate_mid, sigma)
+    return jnp.concatenate([z, v, comp, c, s, pcomp, jnp.stack([sigma, rate])])
 
-    tail = jnp.stack([sigma_new, sigma_rate_new])
-    y_new = jnp.concatenate([z_new, v_new, comp_new, c_new, s_new, pcomp_new, tail])
-    out = StepOut(z_tip, z, l, force, drive, v_mid, hit, hit_theta, hit_speed, work, c, s)
-    return y_new, out
+
+def impact_events(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
+    """The impact law's record of the step from ``y`` at t_n: (hit, theta, speed, dv (N,)).
+
+    Recomputed from the state before the step rather than carried: emitting it from the step
+    would split the loop body into many kernels (see `afmjax.simulation`)."""
+    if not (impact == "reset" and mode == "exact"):
+        zero = jnp.zeros((), model.dt.dtype)
+        return zero, zero, zero, jnp.zeros(layout.n_modes, model.dt.dtype)
+    opts = dict(layout=layout, mode=mode, impact=impact, force_model=force_model)
+    z, v, _, _, _, _, sigma, _, acc, l, rate_mid = _advance(model, surface, y, n, **opts)
+    _, v_after, (hit, theta, speed) = _reset(model, l, z, v, acc, rate_mid, sigma)
+    return hit, theta, speed, v_after - v
 
 
 def _kahan_add(x, dx, comp):
@@ -195,7 +199,7 @@ def _sample(surface, t):
     return jax.jvp(lambda tt: surf.height(surface, surf.position(surface, tt)), (t,), (jnp.ones_like(t),))
 
 
-def _reset(model: Model, l, z_new, v_new, acc, sigma_rate, sigma_new, t):
+def _reset(model: Model, l, z_new, v_new, acc, sigma_rate, sigma_new):
     """Exact impact law inside the step (see `afmjax.contact`) and projection onto the surface."""
     dt = model.dt
     l_new = tip_distance(model, jnp.sum(z_new), sigma_new)
@@ -209,8 +213,6 @@ def _reset(model: Model, l, z_new, v_new, acc, sigma_rate, sigma_new, t):
     r_eff = jnp.where(resting, 0.0, model.restitution)
     J = jnp.where(cross, (1.0 + r_eff) * speed * model.m_eff, 0.0)
     dv = J * model.invm
-    v_cross = v_new + acc * (theta - 0.5) * dt
-    work = model.m * dv * (v_cross + 0.5 * dv)
     v_new = v_new + dv
     z_new = z_new + (1.0 - theta) * dt * dv
 
@@ -221,8 +223,7 @@ def _reset(model: Model, l, z_new, v_new, acc, sigma_rate, sigma_new, t):
     z_new = z_new + jnp.where(inside, -l_end, 0.0) * share
     rel = jnp.sum(v_new) - sigma_rate
     dv2 = jnp.where(inside & (rel < 0), -rel, 0.0) * share
-    work = work + model.m * dv2 * (v_new + 0.5 * dv2)
     v_new = v_new + dv2
 
     hit = (cross & ~resting).astype(dt.dtype)
-    return z_new, v_new, hit, theta, speed, work
+    return z_new, v_new, (hit, theta, speed)

@@ -1,9 +1,11 @@
 """The simulation: `make_run` fixes the static run settings, `simulate` runs the scan.
 
-The scan is nested: an outer `lax.scan` over records (one decimated trace row each, wrapped in
-`jax.checkpoint` so reverse-mode memory grows with the number of records, not of steps) and an
-inner unrolled `lax.scan` over the steps of one record. Window observables are running
-reductions in the carry, so memory never grows with the number of steps.
+The scan is nested: an outer `lax.scan` over chunks of ``Run.chunk`` steps (each wrapped in
+`jax.checkpoint`, so reverse-mode memory grows with the number of chunks, not of steps) and an
+inner `lax.scan` over the steps of one chunk that carries and emits only the packed state.
+The observables of the chunk's steps are then computed vectorised and folded into running
+window reductions, and a decimated trace row is kept every ``Run.record_every`` steps: memory
+never grows with the number of steps beyond the trace.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 from . import surfaces as surf
 from .contact import MIN_CONTACT_STEPS
 from .errors import ParameterError
-from .integrator import Layout, initial_state, project_onto_surface, step
+from .integrator import Layout, impact_events, initial_state, interaction, project_onto_surface, step
 from .model import Model, build_model
 from .params import Params
 
@@ -31,7 +33,6 @@ STARTS = ("rest", "free")
 MAX_OMEGA_DT = 0.1  # >= 63 steps per period of the fastest mode or tone
 _BIG = 1e30
 _RUNAWAY_NM = 1e6  # |deflection| beyond 1 mm means the integration blew up
-_CHUNK_IMPACTS = 4  # impacts kept per record (the count is always exact)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,14 +55,12 @@ class Run:
     x64: bool = False
     max_impacts: int = 256
     unroll: int = 1
+    chunk: int = 512
 
     @property
     def dtype(self):
         return jnp.float64 if self.x64 else jnp.float32
 
-    @property
-    def n_records(self) -> int:
-        return self.n_steps // self.record_every
 
 
 class Acc(NamedTuple):
@@ -148,6 +147,7 @@ def make_run(
     records: int = 4000,
     max_impacts: int = 256,
     unroll: int = 1,
+    chunk: int = 512,
 ) -> Run:
     """Validate the run settings against ``params`` and build a `Run`.
 
@@ -179,6 +179,7 @@ def make_run(
         )
     f_low = float(np.min(params.drive_frequency))
     n_steps = int(round(periods / f_low / dt))
+    record_every = max(1, n_steps // int(records))
     n_window = max(1, int(round(window / f_low / dt)))
     if n_steps < 1:
         raise ParameterError("periods", periods, "a run of at least one step")
@@ -191,56 +192,56 @@ def make_run(
         n_steps=n_steps,
         window_start=n_steps - min(n_window, n_steps),
         tone_window_start=tuple(tone_start),
-        record_every=max(1, n_steps // int(records)),
+        record_every=record_every,
         mode=mode,
         impact=impact,
         start=start,
         x64=bool(x64),
         max_impacts=int(max_impacts),
         unroll=int(unroll),
+        chunk=record_every * max(1, int(round(chunk / record_every))),
     )
 
 
-def _step_terms(out, model: Model, A: Acc):
-    """Per-step quantities, unweighted, packed in one vector: sum terms, extrema, impact time."""
+def _step_terms(model: Model, surface, y0, y1, n, run: Run, layout: Layout, force_model: str, A: Acc):
+    """Observables of the step from state ``y0`` (time t_n) to ``y1``, packed: the sum terms
+    (unweighted, order of `Acc.SUMS` and `Acc.BLOCKS`), then the extrema, then impact data."""
     dt = model.dt
-    v_tip = jnp.sum(out.v_mid)
-    mode_work = out.force * out.v_mid * dt + out.impulse_work  # work done on each mode by the sample
-    energy = 0.5 * jnp.sum(model.m * (out.v_mid**2 + model.w2 * out.z_modes**2))
+    force, drive, l = interaction(model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact,
+                                  force_model=force_model)
+    z = y0[layout.z]
+    z_tip = jnp.sum(z)
+    v_prev = y0[layout.v]
+    hit, theta, speed, dv = impact_events(model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact,
+                                          force_model=force_model)
+    v_pre = y1[layout.v] - dv  # mid-step velocity before this step's impulse
+    v_mid = 0.5 * (v_prev + v_pre)
+    kick = (v_pre - v_prev) / dt
+    v_cross = v_pre + kick * (theta - 0.5) * dt
+    mode_work = force * v_mid * dt + model.m * dv * (v_cross + 0.5 * dv)  # work of the sample on each mode
+    energy = 0.5 * jnp.sum(model.m * (v_mid**2 + model.w2 * z**2))
     own = _own_tones(A)
-    one = jnp.ones_like(out.sin)
+    sn, cs = y0[layout.sin], y0[layout.cos]
     scalars = jnp.stack(
         [
-            jnp.ones_like(out.z_tip),
-            out.z_tip,
-            out.impact,
-            out.impact * out.impact_speed,
+            jnp.ones_like(z_tip),
+            z_tip,
+            hit,
+            hit * speed,
             -jnp.sum(mode_work),
-            out.force * out.z_tip * dt,
-            out.drive * v_tip * dt,
-            jnp.sum(model.m * model.g * out.v_mid**2) * dt,
+            force * z_tip * dt,
+            drive * jnp.sum(v_mid) * dt,
+            jnp.sum(model.m * model.g * v_mid**2) * dt,
             energy,
-            out.z_tip,
-            -out.z_tip,
-            -out.distance,
-            out.force,
-            out.impact_fraction,
-            out.impact_speed,
         ]
     )
-    blocks = [
-        -mode_work,
-        out.z_modes * out.sin[own],
-        out.z_modes * out.cos[own],
-        one,
-        out.z_tip * out.sin,
-        out.z_tip * out.cos,
-    ]
-    return jnp.concatenate([scalars] + blocks)
+    blocks = [-mode_work, z * sn[own], z * cs[own], jnp.ones_like(sn), z_tip * sn, z_tip * cs]
+    extrema = jnp.stack([z_tip, -z_tip, -l, force])
+    return jnp.concatenate([scalars] + blocks), extrema, jnp.stack([hit, theta, speed])
 
 
 def _weights(n, run: Run, A: Acc, dtype):
-    """Per-term weights of the sums at step ``n``: window masks, per tone for the lock-in."""
+    """Per-term weights of the sums at step ``n``: window masks, a taper per tone for the lock-in."""
     w = (n >= run.window_start).astype(dtype)
     # lock-in taper: (4u(1-u))^2 over each tone's window, smooth like a Hann window, so that a
     # strong tone (mode 1 in bimodal runs) does not leak into a weak one's projection
@@ -275,73 +276,61 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
     surface = surf.to_internal(surface, dtype)
     layout = Layout(params.n_modes, params.n_tones)
     A = Acc(params.n_modes, params.n_tones)
-
-    n_s = len(A.SUMS)
-    sum_index = np.r_[0:n_s, n_s + 6 : n_s + 6 + A.n_sums - n_s]
-    i_hit, i_z = A.SUMS.index("impacts"), A.SUMS.index("sum_z")
-    B = _CHUNK_IMPACTS
-    ny = layout.size
-    # inner carry: one vector [y, sums, extrema, B impact times, B impact speeds, hits, diverged]
-    o_sum, o_ext = ny, ny + A.n_sums
-    # impacts of the record: B step indices, B crossing fractions, B speeds. Step indices are
-    # stored apart from the fraction because a float32 time in us would round to ~1e-5 us.
-    o_bn = o_ext + len(A.EXTREMA)
-    o_bt, o_bs, o_hits = o_bn + B, o_bn + 2 * B, o_bn + 3 * B
-    slots = jnp.arange(B, dtype=dtype)
+    opts = dict(layout=layout, mode=run.mode, impact=run.impact, force_model=params.force_model)
 
     def one_step(carry, _):
-        C, n = carry
-        y_new, out = step(
-            model, surface, C[:ny], n, layout=layout, mode=run.mode, impact=run.impact, force_model=params.force_model
-        )
-        # XLA's CPU runtime runs each kernel of a loop body as a separate task; a body split into
-        # many kernels is ~50x slower per step. Packing the step into one barrier-materialised
-        # vector and the carry into one vector keeps the body to a few kernels.
-        y_new, out = jax.lax.optimization_barrier((y_new, out))
-        q = _step_terms(out, model, A)
-        inw = n >= run.window_start
-        sums = C[o_sum:o_ext] + _weights(n, run, A, dtype) * q[sum_index]
-        ext = C[o_ext:o_bn]
-        ext = jnp.where(inw, jnp.maximum(ext, q[n_s : n_s + 4]), ext)
-        hits = C[o_hits]
-        put = (q[i_hit] > 0) & (slots == hits)
-        steps = jnp.where(put, n.astype(dtype), C[o_bn:o_bt])
-        fracs = jnp.where(put, q[n_s + 4], C[o_bt:o_bs])
-        speeds = jnp.where(put, q[n_s + 5], C[o_bs:o_hits])
-        bad = ~jnp.isfinite(q[i_z]) | (jnp.abs(q[i_z]) > _RUNAWAY_NM)
-        div = C[o_hits + 1]
-        div = jnp.where((div < 0) & bad, n.astype(dtype), div)
-        C = jnp.concatenate([y_new, sums, ext, steps, fracs, speeds, jnp.stack([hits + q[i_hit], div])])
-        return (C, n + 1), None
+        y, n = carry
+        y = step(model, surface, y, n, **opts)
+        return (y, n + 1), y
 
     def chunk(carry, length):
+        # The step loop carries and emits only the packed state: on XLA's CPU backend a loop body
+        # of one or two kernels runs ~20x faster per step than one split into many (each kernel
+        # is a separately dispatched task). The observables are then vectorised over the chunk.
         y, (sums, extrema), ibuf, counters = carry
-        C = jnp.concatenate(
-            [y, sums, extrema, jnp.zeros(3 * B, dtype), jnp.stack([jnp.zeros((), dtype), counters[2].astype(dtype)])]
+        n0 = counters[0]
+        (y_end, _), ys = jax.lax.scan(one_step, (y, n0), None, length=length, unroll=min(run.unroll, length))
+        n = n0 + jnp.arange(length, dtype=jnp.int32)
+        prev = jnp.concatenate([y[None], ys[:-1]])
+        q, ext, events = jax.vmap(lambda a, b, k: _step_terms(model, surface, a, b, k, run, layout, params.force_model, A))(
+            prev, ys, n
         )
-        (C, n), _ = jax.lax.scan(one_step, (C, counters[0]), None, length=length, unroll=min(run.unroll, length))
-        chits = C[o_hits].astype(jnp.int32)
-        rank = counters[1] + jnp.arange(B, dtype=jnp.int32)
-        slot = jnp.where((jnp.arange(B) < chits) & (rank < run.max_impacts), rank, run.max_impacts)
-        rows = jnp.stack([C[o_bn:o_bt], C[o_bt:o_bs], C[o_bs:o_hits]], axis=1)
-        ibuf = ibuf.at[slot].set(rows, mode="drop")
-        counters = jnp.stack([n, counters[1] + chits, C[o_hits + 1].astype(jnp.int32)])
-        return (C[:ny], (C[o_sum:o_ext], C[o_ext:o_bn]), ibuf, counters), chits
+        weights = jax.vmap(lambda k: _weights(k, run, A, dtype))(n)
+        sums = sums + jnp.sum(weights * q, axis=0)
+        inw = (n >= run.window_start)[:, None]
+        extrema = jnp.maximum(extrema, jnp.max(jnp.where(inw, ext, -_BIG), axis=0))
 
-    @jax.checkpoint
-    def record(carry, _):
-        carry, chits = chunk(carry, run.record_every)
-        y = carry[0]
-        return carry, jnp.stack([jnp.sum(y[layout.z]), y[layout.sigma], chits.astype(dtype)])
+        hit = events[:, 0] > 0
+        rank = counters[1] + jnp.cumsum(hit, dtype=jnp.int32) - 1
+        slot = jnp.where(hit & (rank < run.max_impacts), rank, run.max_impacts)
+        rows = jnp.stack([n.astype(dtype), events[:, 1], events[:, 2]], axis=1)
+        ibuf = ibuf.at[slot].set(rows, mode="drop")
+        z_tip = q[:, A.SUMS.index("sum_z")]
+        bad = ~jnp.isfinite(z_tip) | (jnp.abs(z_tip) > _RUNAWAY_NM)
+        first_bad = jnp.where(jnp.any(bad), n[jnp.argmax(bad)], -1)
+        diverged = jnp.where(counters[2] < 0, first_bad, counters[2])
+        counters = jnp.stack([n0 + length, counters[1] + jnp.sum(hit, dtype=jnp.int32), diverged]).astype(jnp.int32)
+
+        k = run.record_every
+        rec = length // k
+        if rec == 0:  # a tail shorter than one record leaves no trace row
+            return (y_end, (sums, extrema), ibuf, counters), jnp.zeros((0, 3), dtype)
+        sub = ys[k - 1 : rec * k : k]
+        hits = jnp.sum(events[: rec * k, 0].reshape(rec, k), axis=1)
+        trace = jnp.stack([jnp.sum(sub[:, layout.z], axis=1), sub[:, layout.sigma], hits], axis=1)
+        return (y_end, (sums, extrema), ibuf, counters), trace
 
     y0 = initial_state(model, surface, layout, run.start) if initial is None else jnp.asarray(initial, dtype)
     if run.mode == "exact" and run.impact == "reset":
         y0 = project_onto_surface(model, y0, layout)  # a start inside the sample is carried onto it
     carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
-    carry, trace = jax.lax.scan(record, carry, None, length=run.n_records)
-    tail = run.n_steps - run.n_records * run.record_every
+    n_chunks = run.n_steps // run.chunk
+    carry, traces = jax.lax.scan(jax.checkpoint(lambda c, _: chunk(c, run.chunk)), carry, None, length=n_chunks)
+    trace = traces.reshape(-1, 3)
+    tail = run.n_steps - n_chunks * run.chunk
     if tail:
-        carry, _ = chunk(carry, tail)
+        carry, tail_trace = chunk(carry, tail)
+        trace = jnp.concatenate([trace, tail_trace])
     y, acc, ibuf, counters = carry
     return Result(y, A.pack(acc), ibuf, counters, trace, model)
 

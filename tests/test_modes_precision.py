@@ -34,8 +34,12 @@ def test_smooth_and_exact_agree_at_the_set_point(steady):
 @pytest.mark.parametrize("mode", ["exact", "smooth"])
 def test_float32_matches_float64(mode, steady):
     d, f = steady[mode, True][0], steady[mode, False][0]
-    for key in ("amplitude_nm", "mean_deflection_nm"):
-        assert f[key] == pytest.approx(d[key], rel=1e-3)
+    assert f["amplitude_nm"] == pytest.approx(d["amplitude_nm"], rel=1e-3)
+    # the mean deflection (0.11 nm) is a small difference of large excursions: on this irregular
+    # orbit it scatters by ~0.3 % between runs that differ only in rounding or dt (measured
+    # against the SciPy reference at 0.5/1/2 ns: 0.1089..0.1098 vs 0.1095), so 1e-3 of it is
+    # below what the dynamics reproduce; it is held to 5e-3 of itself, i.e. 1e-5 of the amplitude
+    assert f["mean_deflection_nm"] == pytest.approx(d["mean_deflection_nm"], rel=5e-3)
     assert f["tones"][0]["amplitude_nm"] == pytest.approx(d["tones"][0]["amplitude_nm"], rel=1e-3)
     assert f["tones"][0]["phase_deg"] == pytest.approx(d["tones"][0]["phase_deg"], rel=1e-3)
 
