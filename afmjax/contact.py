@@ -15,18 +15,17 @@ converges with dt. A tip that still ends a step inside the sample (a surface ris
 the tip can follow, or a resting tip) is projected back onto the surface with a mass-weighted
 shift and its approach velocity removed: it is carried on the surface.
 
-Smooth mode. A Kelvin-Voigt penalty F = k_c d + c_c d' on the softplus-smoothed penetration
-d = eps softplus(-l / eps), calibrated on the tip's effective mass m_eff = 1/sum(1/m_i) so that
+Smooth mode. A Kelvin-Voigt penalty F = k_c d + c_c d' on the penetration d = max(-l, 0)
+smoothed by a quadratic blend over |l| < eps (C1, exactly zero above eps), calibrated on the tip's effective mass m_eff = 1/sum(1/m_i) so that
 an isolated impact has restitution exp(-zeta pi / sqrt(1 - zeta^2)) = r and lasts
 ``contact_time`` (the damped half-period). Smoothing length ``SMOOTH_EPS`` [nm].
 """
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
-__all__ = ["SMOOTH_EPS", "penalty_coefficients", "penalty_force", "MIN_CONTACT_STEPS"]
+__all__ = ["SMOOTH_EPS", "penalty_coefficients", "penalty_force", "smooth_penetration", "MIN_CONTACT_STEPS"]
 
 SMOOTH_EPS = 0.005  # nm: well below the ~0.1-1 nm penetrations of a calibrated contact
 MIN_CONTACT_STEPS = 8  # a smooth contact must be resolved by at least this many steps
@@ -46,8 +45,22 @@ def penalty_coefficients(restitution, contact_time, m_eff):
     return m_eff * omega_n**2, 2.0 * zeta * m_eff * omega_n
 
 
+def smooth_penetration(l, eps=SMOOTH_EPS):
+    """Penetration d = max(-l, 0) smoothed over |l| < eps by a quadratic blend, and d'(-l).
+
+    C1 with zero force beyond eps above the surface; polynomial (no exp/log), which keeps the
+    step loop one compiled kernel on CPU. Returns (d, gate) with gate = dd/d(-l) in [0, 1].
+    """
+    x = -l
+    inside = jnp.clip(x + eps, 0.0, 2.0 * eps)
+    blend = inside**2 / (4.0 * eps)
+    depth = jnp.where(x >= eps, x, blend)
+    gate = jnp.where(x >= eps, 1.0, inside / (2.0 * eps))
+    return depth, gate
+
+
 def penalty_force(l, l_rate, k_c, c_c, eps=SMOOTH_EPS):
-    """Kelvin-Voigt penalty on the smoothed penetration; finite gradients for every l."""
-    x = -l / eps
-    depth = eps * jax.nn.softplus(x)
-    return k_c * depth - c_c * jax.nn.sigmoid(x) * l_rate
+    """Kelvin-Voigt penalty k_c d + c_c d' on the smoothed penetration; finite gradients for
+    every l."""
+    depth, gate = smooth_penetration(l, eps)
+    return k_c * depth - c_c * gate * l_rate

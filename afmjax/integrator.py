@@ -26,7 +26,7 @@ from .contact import penalty_force
 from .forces import interaction_force
 from .model import Model, free_response
 
-__all__ = ["Layout", "impact_events", "initial_state", "interaction", "project_onto_surface", "step", "tip_distance"]
+__all__ = ["Layout", "impulse", "initial_state", "interaction", "project_onto_surface", "step", "tip_distance"]
 
 
 class Layout(NamedTuple):
@@ -153,30 +153,34 @@ def _advance(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: 
 
 
 def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
-    """Advance ``y`` from t_n = n dt to t_{n+1}; returns the new packed state.
+    """Advance ``y`` from t_n = n dt to t_{n+1}.
 
-    ``mode``: 'exact' (reset law with located crossing) or 'smooth' (penalty contact);
-    ``impact``: 'reset' (apply the impact law of the mode) or 'none' (interaction forces only).
+    Returns the new packed state and the step's impact record (hit, theta, speed): 1 if a
+    non-resting impact happened, its crossing time as a fraction of the step, its approach speed
+    [nm/us] (zeros without the exact reset). ``mode``: 'exact' (reset law with located crossing)
+    or 'smooth' (penalty contact); ``impact``: 'reset' (the mode's impact law) or 'none'.
     """
     opts = dict(layout=layout, mode=mode, impact=impact, force_model=force_model)
     z, v, comp, c, s, pcomp, sigma, rate, acc, l, rate_mid = _advance(model, surface, y, n, **opts)
     if impact == "reset" and mode == "exact":
-        z, v, _ = _reset(model, l, z, v, acc, rate_mid, sigma)
-    return jnp.concatenate([z, v, comp, c, s, pcomp, jnp.stack([sigma, rate])])
+        z, v, events = _reset(model, l, z, v, acc, rate_mid, sigma)
+        events = jnp.stack(events)
+    else:
+        events = jnp.zeros(3, model.dt.dtype)
+    return jnp.concatenate([z, v, comp, c, s, pcomp, jnp.stack([sigma, rate])]), events
 
 
-def impact_events(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
-    """The impact law's record of the step from ``y`` at t_n: (hit, theta, speed, dv (N,)).
+def impulse(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
+    """Velocity change (N,) that the impact law gave each mode in the step from ``y`` at t_n.
 
-    Recomputed from the state before the step rather than carried: emitting it from the step
-    would split the loop body into many kernels (see `afmjax.simulation`)."""
+    Recomputed from the state before the step, for the energy accounting, rather than emitted:
+    a vector output of the step splits the loop body into many kernels (`afmjax.simulation`)."""
     if not (impact == "reset" and mode == "exact"):
-        zero = jnp.zeros((), model.dt.dtype)
-        return zero, zero, zero, jnp.zeros(layout.n_modes, model.dt.dtype)
+        return jnp.zeros(layout.n_modes, model.dt.dtype)
     opts = dict(layout=layout, mode=mode, impact=impact, force_model=force_model)
     z, v, _, _, _, _, sigma, _, acc, l, rate_mid = _advance(model, surface, y, n, **opts)
-    _, v_after, (hit, theta, speed) = _reset(model, l, z, v, acc, rate_mid, sigma)
-    return hit, theta, speed, v_after - v
+    _, v_after, _ = _reset(model, l, z, v, acc, rate_mid, sigma)
+    return v_after - v
 
 
 def _kahan_add(x, dx, comp):

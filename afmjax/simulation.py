@@ -21,7 +21,7 @@ import numpy as np
 from . import surfaces as surf
 from .contact import MIN_CONTACT_STEPS
 from .errors import ParameterError
-from .integrator import Layout, impact_events, initial_state, interaction, project_onto_surface, step
+from .integrator import Layout, impulse, initial_state, interaction, project_onto_surface, step
 from .model import Model, build_model
 from .params import Params
 
@@ -203,17 +203,17 @@ def make_run(
     )
 
 
-def _step_terms(model: Model, surface, y0, y1, n, run: Run, layout: Layout, force_model: str, A: Acc):
-    """Observables of the step from state ``y0`` (time t_n) to ``y1``, packed: the sum terms
-    (unweighted, order of `Acc.SUMS` and `Acc.BLOCKS`), then the extrema, then impact data."""
+def _step_terms(model: Model, surface, y0, y1, ev, n, run: Run, layout: Layout, force_model: str, A: Acc):
+    """Observables of the step from state ``y0`` (time t_n) to ``y1`` with impact record ``ev``:
+    the sum terms (unweighted, order of `Acc.SUMS` and `Acc.BLOCKS`) and the extrema."""
     dt = model.dt
     force, drive, l = interaction(model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact,
                                   force_model=force_model)
     z = y0[layout.z]
     z_tip = jnp.sum(z)
     v_prev = y0[layout.v]
-    hit, theta, speed, dv = impact_events(model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact,
-                                          force_model=force_model)
+    hit, theta, speed = ev[0], ev[1], ev[2]
+    dv = impulse(model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact, force_model=force_model)
     v_pre = y1[layout.v] - dv  # mid-step velocity before this step's impulse
     v_mid = 0.5 * (v_prev + v_pre)
     kick = (v_pre - v_prev) / dt
@@ -237,7 +237,7 @@ def _step_terms(model: Model, surface, y0, y1, n, run: Run, layout: Layout, forc
     )
     blocks = [-mode_work, z * sn[own], z * cs[own], jnp.ones_like(sn), z_tip * sn, z_tip * cs]
     extrema = jnp.stack([z_tip, -z_tip, -l, force])
-    return jnp.concatenate([scalars] + blocks), extrema, jnp.stack([hit, theta, speed])
+    return jnp.concatenate([scalars] + blocks), extrema
 
 
 def _weights(n, run: Run, A: Acc, dtype):
@@ -280,32 +280,48 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
 
     def one_step(carry, _):
         y, n = carry
-        y = step(model, surface, y, n, **opts)
-        return (y, n + 1), y
+        y, ev = step(model, surface, y, n, **opts)
+        return (y, n + 1), (y, ev)
 
-    def chunk(carry, length):
-        # The step loop carries and emits only the packed state: on XLA's CPU backend a loop body
-        # of one or two kernels runs ~20x faster per step than one split into many (each kernel
-        # is a separately dispatched task). The observables are then vectorised over the chunk.
-        y, (sums, extrema), ibuf, counters = carry
-        n0 = counters[0]
-        (y_end, _), ys = jax.lax.scan(one_step, (y, n0), None, length=length, unroll=min(run.unroll, length))
-        n = n0 + jnp.arange(length, dtype=jnp.int32)
+    def window_terms(sums, extrema, y, ys, events, n):
         prev = jnp.concatenate([y[None], ys[:-1]])
-        q, ext, events = jax.vmap(lambda a, b, k: _step_terms(model, surface, a, b, k, run, layout, params.force_model, A))(
-            prev, ys, n
-        )
+        q, ext = jax.vmap(
+            lambda a, b, e, k: _step_terms(model, surface, a, b, e, k, run, layout, params.force_model, A)
+        )(prev, ys, events, n)
         weights = jax.vmap(lambda k: _weights(k, run, A, dtype))(n)
         sums = sums + jnp.sum(weights * q, axis=0)
         inw = (n >= run.window_start)[:, None]
-        extrema = jnp.maximum(extrema, jnp.max(jnp.where(inw, ext, -_BIG), axis=0))
+        return sums, jnp.maximum(extrema, jnp.max(jnp.where(inw, ext, -_BIG), axis=0))
+
+    def chunk(carry, length):
+        # The step loop carries and emits only the packed state and a 3-number impact record: on
+        # XLA's CPU backend a loop body of one or two kernels runs ~20x faster per step than one
+        # split into many (each kernel is a separately dispatched task). The window observables
+        # are then computed vectorised over the chunk, and only for chunks inside the window.
+        y, (sums, extrema), ibuf, counters = carry
+        n0 = counters[0]
+        (y_end, _), (ys, events) = jax.lax.scan(
+            one_step, (y, n0), None, length=length, unroll=min(run.unroll, length)
+        )
+        n = n0 + jnp.arange(length, dtype=jnp.int32)
+        sums, extrema = jax.lax.cond(
+            n0 + length > run.window_start,
+            window_terms,
+            lambda s, e, *_: (s, e),
+            sums,
+            extrema,
+            y,
+            ys,
+            events,
+            n,
+        )
 
         hit = events[:, 0] > 0
         rank = counters[1] + jnp.cumsum(hit, dtype=jnp.int32) - 1
         slot = jnp.where(hit & (rank < run.max_impacts), rank, run.max_impacts)
         rows = jnp.stack([n.astype(dtype), events[:, 1], events[:, 2]], axis=1)
         ibuf = ibuf.at[slot].set(rows, mode="drop")
-        z_tip = q[:, A.SUMS.index("sum_z")]
+        z_tip = jnp.sum(ys[:, layout.z], axis=1)
         bad = ~jnp.isfinite(z_tip) | (jnp.abs(z_tip) > _RUNAWAY_NM)
         first_bad = jnp.where(jnp.any(bad), n[jnp.argmax(bad)], -1)
         diverged = jnp.where(counters[2] < 0, first_bad, counters[2])

@@ -11,12 +11,14 @@ import afmjax as aj
 from afmjax.contact import SMOOTH_EPS, penalty_coefficients, penalty_force
 
 
-@pytest.mark.parametrize("r", [0.9, 0.6])
-def test_smooth_contact_has_the_calibrated_restitution(r):
+@pytest.mark.parametrize("r, tol", [(0.9, 2e-3), (0.6, 2e-2)])
+def test_smooth_contact_has_the_calibrated_restitution(r, tol):
     # one bounce of a bare impact oscillator (no interaction force, no damping) at the known
     # speed s = w sqrt(A^2 - d^2): the energy the penalty takes gives its effective restitution.
-    # Measured at 20 steps per contact: r_eff - r = +7e-4 (r = 0.9) and -3.6e-3 (r = 0.6); the
-    # softplus smoothing and the cantilever's own spring during contact leave ~1e-3.
+    # Convergence study (contact 20 ns; dt = 1, 0.5, 0.25 ns): r = 0.9 -> 0.89991, 0.89955,
+    # 0.90162; r = 0.6 -> 0.5883, 0.5977, 0.6037. The explicit penalty damping (zeta = 0.16 at
+    # r = 0.6) costs ~2 % at 20 steps per contact; the cantilever's own spring and the smoothing
+    # leave ~0.5 % at fine steps. Tolerances: that study, rounded up.
     p = aj.get_preset("tapping").params
     q = dataclasses.replace(p, H=0.0, force_model="vdw", Q=np.array([1e12]), restitution=r,
                             drive_phase=np.array([np.pi / 2]), base=25e-9)
@@ -25,7 +27,7 @@ def test_smooth_contact_has_the_calibrated_restitution(r):
     lost = s["dissipated_energy_aJ_per_period"] * s["window_periods"]
     w = 2 * np.pi * float(q.f[0])
     kinetic = 0.5 * float(aj.modal_mass(q)[0]) * (w * np.sqrt(50e-9**2 - 25e-9**2)) ** 2 / 1e-18
-    assert np.sqrt(1 - lost / kinetic) == pytest.approx(r, abs=1e-2)
+    assert np.sqrt(1 - lost / kinetic) == pytest.approx(r, abs=tol)
 
 
 def test_penalty_calibration_formula():
