@@ -293,7 +293,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
         inw = (n >= run.window_start)[:, None]
         return sums, jnp.maximum(extrema, jnp.max(jnp.where(inw, ext, -_BIG), axis=0))
 
-    def chunk(carry, length):
+    def chunk(carry, length, observe=True):
         # The step loop carries and emits only the packed state and a 3-number impact record: on
         # XLA's CPU backend a loop body of one or two kernels runs ~20x faster per step than one
         # split into many (each kernel is a separately dispatched task). The window observables
@@ -304,17 +304,8 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
             one_step, (y, n0), None, length=length, unroll=min(run.unroll, length)
         )
         n = n0 + jnp.arange(length, dtype=jnp.int32)
-        sums, extrema = jax.lax.cond(
-            n0 + length > run.window_start,
-            window_terms,
-            lambda s, e, *_: (s, e),
-            sums,
-            extrema,
-            y,
-            ys,
-            events,
-            n,
-        )
+        if observe:
+            sums, extrema = window_terms(sums, extrema, y, ys, events, n)
 
         hit = events[:, 0] > 0
         rank = counters[1] + jnp.cumsum(hit, dtype=jnp.int32) - 1
@@ -340,9 +331,17 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
     if run.mode == "exact" and run.impact == "reset":
         y0 = project_onto_surface(model, y0, layout)  # a start inside the sample is carried onto it
     carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
+    # chunks that end before the window need no observables: a static split, so that vmap
+    # (which would turn a traced condition into computing both branches) keeps the saving
     n_chunks = run.n_steps // run.chunk
-    carry, traces = jax.lax.scan(jax.checkpoint(lambda c, _: chunk(c, run.chunk)), carry, None, length=n_chunks)
-    trace = traces.reshape(-1, 3)
+    n_quiet = min(run.window_start // run.chunk, n_chunks)
+    traces = []
+    for count, observe in ((n_quiet, False), (n_chunks - n_quiet, True)):
+        if count:
+            body = jax.checkpoint(lambda c, _, observe=observe: chunk(c, run.chunk, observe))
+            carry, tr = jax.lax.scan(body, carry, None, length=count)
+            traces.append(tr.reshape(-1, 3))
+    trace = jnp.concatenate(traces) if traces else jnp.zeros((0, 3), dtype)
     tail = run.n_steps - n_chunks * run.chunk
     if tail:
         carry, tail_trace = chunk(carry, tail)
