@@ -26,7 +26,7 @@ from .contact import penalty_force
 from .forces import interaction_force
 from .model import Model, free_response
 
-__all__ = ["Layout", "impulse", "initial_state", "interaction", "project_onto_surface", "step", "tip_distance"]
+__all__ = ["Layout", "impact_record", "initial_state", "interaction", "project_onto_surface", "step", "tip_distance"]
 
 
 class Layout(NamedTuple):
@@ -106,81 +106,114 @@ def _hertz_here(model: Model, surface, x):
     return (4.0 / 3.0) * E_star * model.sqrt_R
 
 
+class _State(NamedTuple):
+    """The packed state as Python lists of scalars (N and K are small and static).
+
+    The step is written on scalars, like a hand-written loop: with every intermediate of one
+    shape, XLA fuses the whole step into one kernel (and, under vmap, into one kernel over the
+    batch); mixing (N,)-vectors with scalars splits it into many, which on CPU costs ~20x.
+    """
+
+    z: list
+    v: list
+    cz: list
+    cv: list
+    c: list
+    s: list
+    cc: list
+    cs: list
+    sigma: jnp.ndarray
+    rate: jnp.ndarray
+
+
+def _unpack(y, layout: Layout) -> _State:
+    N, K = layout.n_modes, layout.n_tones
+    at = lambda o, n: [y[o + i] for i in range(n)]  # noqa: E731
+    return _State(
+        at(0, N), at(N, N), at(2 * N, N), at(3 * N, N),
+        at(4 * N, K), at(4 * N + K, K), at(4 * N + 2 * K, K), at(4 * N + 3 * K, K),
+        y[layout.sigma], y[layout.sigma_rate],
+    )
+
+
+def _pack(st: _State):
+    return jnp.stack([*st.z, *st.v, *st.cz, *st.cv, *st.c, *st.s, *st.cc, *st.cs, st.sigma, st.rate])
+
+
+def _forces(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str):
+    t = n.astype(model.dt.dtype) * model.dt
+    l = tip_distance(model, sum(st.z), st.sigma)
+    hertz = _hertz_here(model, surface, surf.position(surface, t))
+    force = interaction_force(l, hr6=model.hr6, a0=model.a0, hertz=hertz, model=force_model)
+    if impact == "reset" and mode == "smooth":
+        force = force + penalty_force(l, sum(st.v) - st.rate, model.k_c, model.c_c)
+    drive = sum(model.drive_force[k] * st.s[k] for k in range(len(st.s)))
+    return force, drive, l
+
+
 def interaction(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
     """Tip-sample force (with the smooth penalty where it applies), drive force and distance
     at t_n for state ``y``: (force [nN], drive [nN], l [nm]). Shared by the step and the
     observables, so both see the same force."""
-    t = n.astype(model.dt.dtype) * model.dt
-    z, v = y[layout.z], y[layout.v]
-    l = tip_distance(model, jnp.sum(z), y[layout.sigma])
-    hertz = _hertz_here(model, surface, surf.position(surface, t))
-    force = interaction_force(l, hr6=model.hr6, a0=model.a0, hertz=hertz, model=force_model)
-    if impact == "reset" and mode == "smooth":
-        force = force + penalty_force(l, jnp.sum(v) - y[layout.sigma_rate], model.k_c, model.c_c)
-    drive = jnp.sum(model.drive_force * y[layout.sin])
-    return force, drive, l
+    return _forces(model, surface, _unpack(y, layout), n, mode=mode, impact=impact, force_model=force_model)
 
 
-def _advance(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
-    """The step without the impact law. Returns the free new state pieces and what the reset
-    needs: (z, v, comp, cos, sin, phasor comp, sigma, sigma rate, kick acceleration, l_n,
-    the sample's mean rate over the step)."""
+def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str):
+    """The step without the impact law: (new state, kick accelerations, l_n, the sample's mean
+    rate over the step)."""
     dt = model.dt
-    z, v, comp = y[layout.z], y[layout.v], y[layout.comp]
-    c, s, pcomp = y[layout.cos], y[layout.sin], y[layout.phasor_comp]
     t = n.astype(dt.dtype) * dt
-    force, drive, l = interaction(model, surface, y, n, layout=layout, mode=mode, impact=impact,
-                                  force_model=force_model)
-
-    # kick (damping at the mid-step velocity, closed form) then drift
-    acc = (-model.w2 * z + (drive + force) * model.invm - model.g * v) * model.kick_den
-    zv = jnp.concatenate([z, v])
-    zv_new, comp_new = _kahan_add(zv, jnp.concatenate([dt * (v + dt * acc), dt * acc]), comp)
-
-    # drive phasor: rotate by w dt, then a first-order renormalisation
-    cs = jnp.concatenate([c, s])
-    turn = jnp.concatenate([-(c * model.rot_omc + s * model.rot_sin), -(s * model.rot_omc - c * model.rot_sin)])
-    cs_new, pcomp_new = _kahan_add(cs, turn, pcomp)
-    c_new, s_new = cs_new[: c.shape[0]], cs_new[c.shape[0] :]
-    norm = 1.5 - 0.5 * (c_new**2 + s_new**2)
-
-    sigma_new, sigma_rate_new = _sample(surface, t + dt)
+    force, drive, l = _forces(model, surface, st, n, mode=mode, impact=impact, force_model=force_model)
+    f_tip = drive + force
+    z, v, cz, cv, acc = [], [], [], [], []
+    for i in range(len(st.z)):
+        # kick (damping at the mid-step velocity, closed form) then drift
+        a = (-model.w2[i] * st.z[i] + f_tip * model.invm[i] - model.g[i] * st.v[i]) * model.kick_den[i]
+        vi, cvi = _kahan_add(st.v[i], dt * a, st.cv[i])
+        zi, czi = _kahan_add(st.z[i], dt * (st.v[i] + dt * a), st.cz[i])
+        z.append(zi), v.append(vi), cz.append(czi), cv.append(cvi), acc.append(a)
+    c, s, cc, cs = [], [], [], []
+    for k in range(len(st.c)):
+        # drive phasor: rotate by w dt, then a first-order renormalisation
+        ck, cck = _kahan_add(st.c[k], -(st.c[k] * model.rot_omc[k] + st.s[k] * model.rot_sin[k]), st.cc[k])
+        sk, csk = _kahan_add(st.s[k], -(st.s[k] * model.rot_omc[k] - st.c[k] * model.rot_sin[k]), st.cs[k])
+        norm = 1.5 - 0.5 * (ck * ck + sk * sk)
+        c.append(ck * norm), s.append(sk * norm), cc.append(cck), cs.append(csk)
+    sigma, rate = _sample(surface, t + dt)
     # the sample's mean velocity over the step, analytic: a difference of heights would lose
     # ~3e-4 of the approach speed to float32 cancellation at 1 ns steps
-    rate_mid = 0.5 * (y[layout.sigma_rate] + sigma_rate_new)
-    return (zv_new[layout.z], zv_new[layout.v], comp_new, c_new * norm, s_new * norm, pcomp_new, sigma_new,
-            sigma_rate_new, acc, l, rate_mid)
+    rate_mid = 0.5 * (st.rate + rate)
+    return _State(z, v, cz, cv, c, s, cc, cs, sigma, rate), acc, l, rate_mid
 
 
 def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
-    """Advance ``y`` from t_n = n dt to t_{n+1}.
+    """Advance ``y`` from t_n = n dt to t_{n+1}; returns the new packed state.
 
-    Returns the new packed state and the step's impact record (hit, theta, speed): 1 if a
-    non-resting impact happened, its crossing time as a fraction of the step, its approach speed
-    [nm/us] (zeros without the exact reset). ``mode``: 'exact' (reset law with located crossing)
-    or 'smooth' (penalty contact); ``impact``: 'reset' (the mode's impact law) or 'none'.
+    ``mode``: 'exact' (reset law with located crossing) or 'smooth' (penalty contact);
+    ``impact``: 'reset' (the mode's impact law) or 'none' (interaction forces only). The step's
+    impact record is not returned: any output derived from the impact test next to the state
+    splits the loop body into many kernels (~15x slower on CPU); `impact_record` recomputes it.
     """
-    opts = dict(layout=layout, mode=mode, impact=impact, force_model=force_model)
-    z, v, comp, c, s, pcomp, sigma, rate, acc, l, rate_mid = _advance(model, surface, y, n, **opts)
+    st, acc, l, rate_mid = _advance(model, surface, _unpack(y, layout), n, mode=mode, impact=impact,
+                                    force_model=force_model)
     if impact == "reset" and mode == "exact":
-        z, v, events = _reset(model, l, z, v, acc, rate_mid, sigma)
-        events = jnp.stack(events)
-    else:
-        events = jnp.zeros(3, model.dt.dtype)
-    return jnp.concatenate([z, v, comp, c, s, pcomp, jnp.stack([sigma, rate])]), events
+        z, v, _ = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma)
+        st = st._replace(z=z, v=v)
+    return _pack(st)
 
 
-def impulse(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
-    """Velocity change (N,) that the impact law gave each mode in the step from ``y`` at t_n.
-
-    Recomputed from the state before the step, for the energy accounting, rather than emitted:
-    a vector output of the step splits the loop body into many kernels (`afmjax.simulation`)."""
+def impact_record(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
+    """The impact law's record of the step from ``y`` at t_n, recomputed with the step's own
+    code: (hit, theta, speed, dv) -- 1 if a non-resting impact happened, its crossing time as a
+    fraction of the step, its approach speed [nm/us], and the velocity change (N,) that the
+    impulses (impact and projection) gave each mode. Zeros without the exact reset."""
+    zero = jnp.zeros((), model.dt.dtype)
     if not (impact == "reset" and mode == "exact"):
-        return jnp.zeros(layout.n_modes, model.dt.dtype)
-    opts = dict(layout=layout, mode=mode, impact=impact, force_model=force_model)
-    z, v, _, _, _, _, sigma, _, acc, l, rate_mid = _advance(model, surface, y, n, **opts)
-    _, v_after, _ = _reset(model, l, z, v, acc, rate_mid, sigma)
-    return v_after - v
+        return zero, zero, zero, jnp.zeros(layout.n_modes, model.dt.dtype)
+    st, acc, l, rate_mid = _advance(model, surface, _unpack(y, layout), n, mode=mode, impact=impact,
+                                    force_model=force_model)
+    _, v_after, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma)
+    return hit, theta, speed, jnp.stack([va - vb for va, vb in zip(v_after, st.v, strict=True)])
 
 
 def _kahan_add(x, dx, comp):
@@ -204,30 +237,32 @@ def _sample(surface, t):
 
 
 def _reset(model: Model, l, z_new, v_new, acc, sigma_rate, sigma_new):
-    """Exact impact law inside the step (see `afmjax.contact`) and projection onto the surface."""
+    """Exact impact law inside the step (see `afmjax.contact`) and projection onto the surface.
+
+    Works on lists of modal scalars; returns (z, v, (hit, theta, speed))."""
     dt = model.dt
-    l_new = tip_distance(model, jnp.sum(z_new), sigma_new)
+    N = len(z_new)
+    l_new = tip_distance(model, sum(z_new), sigma_new)
     cross = (l >= 0) & (l_new < 0)
     gap = jnp.where(cross, l - l_new, 1.0)
     theta = jnp.where(cross, l / gap, 0.0)
-    a_tip = jnp.sum(acc)
-    u_c = jnp.sum(v_new) - sigma_rate + a_tip * (theta - 0.5) * dt  # relative velocity at the crossing
+    a_tip = sum(acc)
+    u_c = sum(v_new) - sigma_rate + a_tip * (theta - 0.5) * dt  # relative velocity at the crossing
     speed = jnp.maximum(-u_c, 0.0)
     resting = 2.0 * model.restitution * speed < jnp.maximum(-a_tip, 0.0) * dt
     r_eff = jnp.where(resting, 0.0, model.restitution)
     J = jnp.where(cross, (1.0 + r_eff) * speed * model.m_eff, 0.0)
-    dv = J * model.invm
-    v_new = v_new + dv
-    z_new = z_new + (1.0 - theta) * dt * dv
+    share = [model.invm[i] * model.m_eff for i in range(N)]
+    v_new = [v_new[i] + J * model.invm[i] for i in range(N)]
+    z_new = [z_new[i] + (1.0 - theta) * dt * J * model.invm[i] for i in range(N)]
 
     # still inside (surface rising faster than the tip, or resting): carry the tip on the surface
-    l_end = tip_distance(model, jnp.sum(z_new), sigma_new)
-    inside = l_end < 0
-    share = model.invm * model.m_eff
-    z_new = z_new + jnp.where(inside, -l_end, 0.0) * share
-    rel = jnp.sum(v_new) - sigma_rate
-    dv2 = jnp.where(inside & (rel < 0), -rel, 0.0) * share
-    v_new = v_new + dv2
+    l_end = tip_distance(model, sum(z_new), sigma_new)
+    lift = jnp.where(l_end < 0, -l_end, 0.0)
+    z_new = [z_new[i] + lift * share[i] for i in range(N)]
+    rel = sum(v_new) - sigma_rate
+    stop = jnp.where((l_end < 0) & (rel < 0), -rel, 0.0)
+    v_new = [v_new[i] + stop * share[i] for i in range(N)]
 
     hit = (cross & ~resting).astype(dt.dtype)
     return z_new, v_new, (hit, theta, speed)

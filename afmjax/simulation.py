@@ -21,7 +21,7 @@ import numpy as np
 from . import surfaces as surf
 from .contact import MIN_CONTACT_STEPS
 from .errors import ParameterError
-from .integrator import Layout, impulse, initial_state, interaction, project_onto_surface, step
+from .integrator import Layout, impact_record, initial_state, interaction, project_onto_surface, step
 from .model import Model, build_model
 from .params import Params
 
@@ -179,7 +179,11 @@ def make_run(
         )
     f_low = float(np.min(params.drive_frequency))
     n_steps = int(round(periods / f_low / dt))
-    record_every = max(1, n_steps // int(records))
+    # chunks of `chunk` steps hold a whole number of trace rows (at least one)
+    chunk = max(1, min(int(chunk), n_steps))
+    rows = max(1, chunk // max(1, n_steps // int(records)))
+    record_every = chunk // rows
+    chunk = rows * record_every
     n_window = max(1, int(round(window / f_low / dt)))
     if n_steps < 1:
         raise ParameterError("periods", periods, "a run of at least one step")
@@ -199,21 +203,21 @@ def make_run(
         x64=bool(x64),
         max_impacts=int(max_impacts),
         unroll=int(unroll),
-        chunk=record_every * max(1, int(round(chunk / record_every))),
+        chunk=chunk,
     )
 
 
-def _step_terms(model: Model, surface, y0, y1, ev, n, run: Run, layout: Layout, force_model: str, A: Acc):
-    """Observables of the step from state ``y0`` (time t_n) to ``y1`` with impact record ``ev``:
-    the sum terms (unweighted, order of `Acc.SUMS` and `Acc.BLOCKS`) and the extrema."""
+def _step_terms(model: Model, surface, y0, y1, record, n, run: Run, layout: Layout, force_model: str, A: Acc):
+    """Observables of the step from state ``y0`` (time t_n) to ``y1`` with impact ``record``
+    (`impact_record`): the sum terms (unweighted, order of `Acc.SUMS` and `Acc.BLOCKS`) and the
+    extrema."""
     dt = model.dt
     force, drive, l = interaction(model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact,
                                   force_model=force_model)
     z = y0[layout.z]
     z_tip = jnp.sum(z)
     v_prev = y0[layout.v]
-    hit, theta, speed = ev[0], ev[1], ev[2]
-    dv = impulse(model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact, force_model=force_model)
+    hit, theta, speed, dv = record
     v_pre = y1[layout.v] - dv  # mid-step velocity before this step's impulse
     v_mid = 0.5 * (v_prev + v_pre)
     kick = (v_pre - v_prev) / dt
@@ -280,32 +284,32 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
 
     def one_step(carry, _):
         y, n = carry
-        y, ev = step(model, surface, y, n, **opts)
-        return (y, n + 1), (y, ev)
+        y = step(model, surface, y, n, **opts)
+        return (y, n + 1), y
 
-    def window_terms(sums, extrema, y, ys, events, n):
-        prev = jnp.concatenate([y[None], ys[:-1]])
+    def window_terms(sums, extrema, prev, ys, records, n):
         q, ext = jax.vmap(
             lambda a, b, e, k: _step_terms(model, surface, a, b, e, k, run, layout, params.force_model, A)
-        )(prev, ys, events, n)
+        )(prev, ys, records, n)
         weights = jax.vmap(lambda k: _weights(k, run, A, dtype))(n)
         sums = sums + jnp.sum(weights * q, axis=0)
         inw = (n >= run.window_start)[:, None]
         return sums, jnp.maximum(extrema, jnp.max(jnp.where(inw, ext, -_BIG), axis=0))
 
     def chunk(carry, length, observe=True):
-        # The step loop carries and emits only the packed state and a 3-number impact record: on
-        # XLA's CPU backend a loop body of one or two kernels runs ~20x faster per step than one
-        # split into many (each kernel is a separately dispatched task). The window observables
-        # are then computed vectorised over the chunk, and only for chunks inside the window.
+        # The step loop carries and emits only the packed state: on XLA's CPU backend a loop body
+        # of one or two kernels runs ~15x faster per step than one split into many (each kernel
+        # is a separately dispatched task). Impacts and window observables are then recomputed
+        # vectorised over the chunk, the observables only for chunks inside the window.
         y, (sums, extrema), ibuf, counters = carry
         n0 = counters[0]
-        (y_end, _), (ys, events) = jax.lax.scan(
-            one_step, (y, n0), None, length=length, unroll=min(run.unroll, length)
-        )
+        (y_end, _), ys = jax.lax.scan(one_step, (y, n0), None, length=length, unroll=min(run.unroll, length))
         n = n0 + jnp.arange(length, dtype=jnp.int32)
+        prev = jnp.concatenate([y[None], ys[:-1]])
+        records = jax.vmap(lambda a, k: impact_record(model, surface, a, k, **opts))(prev, n)
+        events = jnp.stack(records[:3], axis=1)
         if observe:
-            sums, extrema = window_terms(sums, extrema, y, ys, events, n)
+            sums, extrema = window_terms(sums, extrema, prev, ys, records, n)
 
         hit = events[:, 0] > 0
         rank = counters[1] + jnp.cumsum(hit, dtype=jnp.int32) - 1
