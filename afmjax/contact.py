@@ -16,9 +16,10 @@ the tip can follow, or a resting tip) is projected back onto the surface with a 
 shift and its approach velocity removed: it is carried on the surface.
 
 Smooth mode. A Kelvin-Voigt penalty F = k_c d + c_c d' on the penetration d = max(-l, 0)
-smoothed by a quadratic blend over |l| < eps (C1, exactly zero above eps), calibrated on the tip's effective mass m_eff = 1/sum(1/m_i) so that
-an isolated impact has restitution exp(-zeta pi / sqrt(1 - zeta^2)) = r and lasts
-``contact_time`` (the damped half-period). Smoothing length ``SMOOTH_EPS`` [nm].
+smoothed by a quadratic blend over |l| < eps (C1, exactly zero above eps), calibrated on the
+tip's effective mass m_eff = 1/sum(1/m_i) so that an isolated impact has restitution
+exp(-zeta pi / sqrt(1 - zeta^2)) = r and lasts ``contact_time`` (the damped half-period).
+Smoothing length ``SMOOTH_EPS`` [nm].
 """
 
 from __future__ import annotations

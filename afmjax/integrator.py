@@ -7,11 +7,11 @@ State vector ``y`` (one array, so reverse-mode scans stay cheap on CPU; jax issu
 
 z_i are modal deflections [nm], v_i the modal velocities [nm/us] at the half step before the
 current time (kick-drift form: v_{n+1/2} = v_{n-1/2} + dt a(z_n), z_{n+1} = z_n + dt v_{n+1/2};
-the positions are those of Stormer-Verlet, second order). Sums that add a small increment to a
-large value each step carry a Kahan compensation: in float32 a 1 ns step adds ~1e-4 of z per step, and uncompensated rounding then
-drifts the phase measurably over 1e5 steps (the same holds for v and the phasor). Damping uses the mean of the old and
+the positions are those of Stormer-Verlet, second order). Damping uses the mean of the old and
 new velocity, solved in closed form. The drive phase th_k = w_k t + psi_k is a phasor rotated by
-a fixed angle each step and renormalised, which removes per-step sin/cos.
+a fixed angle each step and renormalised, which removes per-step sin/cos. Sums that add a small
+increment to a large value every step carry a Kahan compensation: in float32 a 1 ns step adds
+~1e-4 of z, and uncompensated rounding stops the impact times converging below ~1 ns.
 """
 
 from __future__ import annotations
@@ -130,9 +130,16 @@ def _unpack(y, layout: Layout) -> _State:
     N, K = layout.n_modes, layout.n_tones
     at = lambda o, n: [y[o + i] for i in range(n)]  # noqa: E731
     return _State(
-        at(0, N), at(N, N), at(2 * N, N), at(3 * N, N),
-        at(4 * N, K), at(4 * N + K, K), at(4 * N + 2 * K, K), at(4 * N + 3 * K, K),
-        y[layout.sigma], y[layout.sigma_rate],
+        at(0, N),
+        at(N, N),
+        at(2 * N, N),
+        at(3 * N, N),
+        at(4 * N, K),
+        at(4 * N + K, K),
+        at(4 * N + 2 * K, K),
+        at(4 * N + 3 * K, K),
+        y[layout.sigma],
+        y[layout.sigma_rate],
     )
 
 
@@ -194,8 +201,9 @@ def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str,
     impact record is not returned: any output derived from the impact test next to the state
     splits the loop body into many kernels (~15x slower on CPU); `impact_record` recomputes it.
     """
-    st, acc, l, rate_mid = _advance(model, surface, _unpack(y, layout), n, mode=mode, impact=impact,
-                                    force_model=force_model)
+    st, acc, l, rate_mid = _advance(
+        model, surface, _unpack(y, layout), n, mode=mode, impact=impact, force_model=force_model
+    )
     if impact == "reset" and mode == "exact":
         z, v, _ = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma)
         st = st._replace(z=z, v=v)
@@ -210,8 +218,9 @@ def impact_record(model: Model, surface, y, n, *, layout: Layout, mode: str, imp
     zero = jnp.zeros((), model.dt.dtype)
     if not (impact == "reset" and mode == "exact"):
         return zero, zero, zero, jnp.zeros(layout.n_modes, model.dt.dtype)
-    st, acc, l, rate_mid = _advance(model, surface, _unpack(y, layout), n, mode=mode, impact=impact,
-                                    force_model=force_model)
+    st, acc, l, rate_mid = _advance(
+        model, surface, _unpack(y, layout), n, mode=mode, impact=impact, force_model=force_model
+    )
     _, v_after, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma)
     return hit, theta, speed, jnp.stack([va - vb for va, vb in zip(v_after, st.v, strict=True)])
 

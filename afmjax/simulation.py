@@ -62,7 +62,6 @@ class Run:
         return jnp.float64 if self.x64 else jnp.float32
 
 
-
 class Acc(NamedTuple):
     """Layout of the running reductions for N modes and K tones.
 
@@ -103,7 +102,7 @@ class Acc(NamedTuple):
 
     def block(self, name):
         o = len(self.SUMS)
-        for key, size in zip(self.BLOCKS, self._sizes()):
+        for key, size in zip(self.BLOCKS, self._sizes(), strict=True):
             if key == name:
                 return slice(o, o + size)
             o += size
@@ -120,9 +119,10 @@ class Result(NamedTuple):
     """Raw simulation output (internal units; see `afmjax.observables` for SI).
 
     ``state`` final packed state; ``acc`` window reductions (layout `Acc`); ``impacts`` (M, 3)
-    first M impacts as (step index, crossing fraction of that step, approach speed [nm/us]); ``counters`` int32 (steps done,
-    total impacts, first diverged step or -1); ``trace`` (records, 3): tip deflection [nm] and
-    sample height [nm] at each record's end, impacts during the record;
+    first M impacts as (step index, crossing fraction of that step, approach speed [nm/us]);
+    ``counters`` int32 (steps done, total impacts, first diverged step or -1); ``trace``
+    (records, 3): tip deflection [nm] and sample height [nm] at each record's end, impacts
+    during the record;
     ``model`` the internal-unit constants used.
     """
 
@@ -212,8 +212,9 @@ def _step_terms(model: Model, surface, y0, y1, record, n, run: Run, layout: Layo
     (`impact_record`): the sum terms (unweighted, order of `Acc.SUMS` and `Acc.BLOCKS`) and the
     extrema."""
     dt = model.dt
-    force, drive, l = interaction(model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact,
-                                  force_model=force_model)
+    force, drive, l = interaction(
+        model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact, force_model=force_model
+    )
     z = y0[layout.z]
     z_tip = jnp.sum(z)
     v_prev = y0[layout.v]
@@ -302,11 +303,23 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
         # is a separately dispatched task). Impacts and window observables are then recomputed
         # vectorised over the chunk, the observables only for chunks inside the window.
         y, (sums, extrema), ibuf, counters = carry
-        n0 = counters[0]
+        # the step counter has the scan's own index type (int64 under jax_enable_x64), so that XLA
+        # merges the two increments: a second, independent one makes the CPU runtime dispatch
+        # the loop body's kernels concurrently, ~15x slower
+        n0 = counters[0].astype(jax.dtypes.canonicalize_dtype(np.int64))  # int32 unless x64
         (y_end, _), ys = jax.lax.scan(one_step, (y, n0), None, length=length, unroll=min(run.unroll, length))
-        n = n0 + jnp.arange(length, dtype=jnp.int32)
+        n = (counters[0] + jnp.arange(length, dtype=jnp.int32)).astype(jnp.int32)
         prev = jnp.concatenate([y[None], ys[:-1]])
-        records = jax.vmap(lambda a, k: impact_record(model, surface, a, k, **opts))(prev, n)
+        all_records = jax.vmap(lambda a, k: impact_record(model, surface, a, k, **opts))
+        if observe or run.mode != "exact" or run.impact != "reset":
+            records = all_records(prev, n)
+        else:
+            # a chunk whose tip stays further from the sample than it can move in one step cannot
+            # hold an impact: skip recomputing its records (most chunks of a tapping run)
+            gap = model.base + jnp.sum(prev[:, layout.z], axis=1) - prev[:, layout.sigma]
+            reach = jnp.max(jnp.abs(jnp.sum(ys[:, layout.v], axis=1) - ys[:, layout.sigma_rate])) * model.dt
+            none = (jnp.zeros(length, dtype),) * 3 + (jnp.zeros((length, layout.n_modes), dtype),)
+            records = jax.lax.cond(jnp.min(gap) <= 4.0 * reach + 1e-3, all_records, lambda *_: none, prev, n)
         events = jnp.stack(records[:3], axis=1)
         if observe:
             sums, extrema = window_terms(sums, extrema, prev, ys, records, n)
@@ -320,7 +333,8 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
         bad = ~jnp.isfinite(z_tip) | (jnp.abs(z_tip) > _RUNAWAY_NM)
         first_bad = jnp.where(jnp.any(bad), n[jnp.argmax(bad)], -1)
         diverged = jnp.where(counters[2] < 0, first_bad, counters[2])
-        counters = jnp.stack([n0 + length, counters[1] + jnp.sum(hit, dtype=jnp.int32), diverged]).astype(jnp.int32)
+        counters = jnp.stack([counters[0] + length, counters[1] + jnp.sum(hit, dtype=jnp.int32), diverged])
+        counters = counters.astype(jnp.int32)
 
         k = run.record_every
         rec = length // k

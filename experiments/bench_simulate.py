@@ -33,14 +33,29 @@ def _timeit(fn, repeat=3):
 
 
 def _constants():
-    import afmjax as aj
     import reference as ref
+
+    import afmjax as aj
 
     p = aj.get_preset("thesis-single").params
     one = lambda x: float(np.asarray(x).ravel()[0])  # noqa: E731
-    c = ref.single_mode_constants(one(p.k), one(p.f), one(p.Q), one(p.drive_frequency), one(p.drive_amplitude),
-                                  one(p.drive_phase), p.H, p.R, p.a0, p.E_tip, p.nu_tip, p.E_sample, p.nu_sample,
-                                  p.restitution, p.base)
+    c = ref.single_mode_constants(
+        one(p.k),
+        one(p.f),
+        one(p.Q),
+        one(p.drive_frequency),
+        one(p.drive_amplitude),
+        one(p.drive_phase),
+        p.H,
+        p.R,
+        p.a0,
+        p.E_tip,
+        p.nu_tip,
+        p.E_sample,
+        p.nu_sample,
+        p.restitution,
+        p.base,
+    )
     c["base"] -= 6.0
     return p, c
 
@@ -95,55 +110,112 @@ def _numba_loop():
     return run
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--quick", action="store_true", help="smaller batch and fewer steps (smoke run)")
-    args = ap.parse_args(argv)
+def _impact_error(times_us, T_ref):
+    n = min(8, len(times_us))
+    return float(np.max(np.abs(np.asarray(times_us[:n]) - T_ref[:n])))
+
+
+def _afmjax_rows(x64, batch, quick, T_ref):
+    """afmjax timings in this process. float32 runs with jax_enable_x64 off: with it on, XLA's
+    CPU runtime splits the step loop into concurrently dispatched kernels (measured ~10x
+    slower), so each precision is measured in its own process."""
     import jax
 
-    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_enable_x64", x64)
     import dataclasses
 
     import jax.numpy as jnp
 
     import afmjax as aj
-    import reference as ref
 
-    p, c = _constants()
-    batch = 64 if args.quick else 1024
+    p, _ = _constants()
     periods = 10
-    T_ref, _, _ = ref.solve(c, 40.0, rtol=1e-12, atol=1e-12)
     rows = []
-
-    def impact_error(times_us):
-        n = min(8, len(times_us))
-        return float(np.max(np.abs(np.asarray(times_us[:n]) - T_ref[:n])))
-
-    for x64 in (False, True):
+    if True:
         run = aj.make_run(p, dt=1e-9, periods=periods, window=5, x64=x64)
         sim = jax.jit(lambda q, run=run: aj.simulate(q, aj.flat(6e-9), run))
         wall = _timeit(lambda: jax.block_until_ready(sim(p)))
         t_us, _ = aj.impact_list(sim(p), run)
-        rows.append(dict(method=f"afmjax single ({'f64' if x64 else 'f32'})", ns_per_step=wall / run.n_steps * 1e9,
-                         impact_time_error_us=impact_error(t_us * 1e6), wall_s=wall))
-        brun = aj.make_run(p, dt=1e-9, periods=2 if args.quick else periods, window=1, x64=x64)
+        rows.append(
+            dict(
+                method=f"afmjax single ({'f64' if x64 else 'f32'})",
+                ns_per_step=wall / run.n_steps * 1e9,
+                impact_time_error_us=_impact_error(t_us * 1e6, T_ref),
+                wall_s=wall,
+            )
+        )
+        brun = aj.make_run(p, dt=1e-9, periods=2 if quick else periods, window=1, x64=x64, chunk=64)
         bases = jnp.linspace(40e-9, 50e-9, batch)
-        bsim = jax.jit(jax.vmap(lambda b, brun=brun: aj.tone_lockin(
-            aj.simulate(dataclasses.replace(p, base=b), aj.flat(6e-9), brun), p)[0]))
+        bsim = jax.jit(
+            jax.vmap(
+                lambda b, brun=brun: aj.tone_lockin(
+                    aj.simulate(dataclasses.replace(p, base=b), aj.flat(6e-9), brun), p
+                )[0]
+            )
+        )
         bwall = _timeit(lambda: jax.block_until_ready(bsim(bases)), repeat=1)
-        rows.append(dict(method=f"afmjax vmap batch {batch} ({'f64' if x64 else 'f32'})",
-                         ns_per_step=bwall / brun.n_steps / batch * 1e9, impact_time_error_us=None, wall_s=bwall))
+        rows.append(
+            dict(
+                method=f"afmjax vmap batch {batch} ({'f64' if x64 else 'f32'})",
+                ns_per_step=bwall / brun.n_steps / batch * 1e9,
+                impact_time_error_us=None,
+                wall_s=bwall,
+            )
+        )
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="smaller batch and fewer steps (smoke run)")
+    ap.add_argument("--part", choices=["f32", "f64"], help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    import subprocess
+
+    import reference as ref
+
+    _, c = _constants()
+    batch = 64 if args.quick else 1024
+    T_ref, _, _ = ref.solve(c, 40.0, rtol=1e-12, atol=1e-12)
+    if args.part:
+        print(json.dumps(_afmjax_rows(args.part == "f64", batch, args.quick, T_ref)))
+        return
+    rows = []
+    for part in ("f32", "f64"):
+        cmd = [sys.executable, __file__, "--part", part] + (["--quick"] if args.quick else [])
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        rows += json.loads(out.strip().splitlines()[-1])
+    impact_error = lambda t: _impact_error(t, T_ref)  # noqa: E731
 
     try:
         loop = _numba_loop()
         m = c["m"]
         out_t = np.zeros(16)
-        args_nb = (100_000, 1e-3, c["w"] ** 2, c["g"], m, c["F_d"], c["wd"], c["hr6"], c["a0"], c["c_rep"], c["r"],
-                   c["base"], out_t)
+        args_nb = (
+            100_000,
+            1e-3,
+            c["w"] ** 2,
+            c["g"],
+            m,
+            c["F_d"],
+            c["wd"],
+            c["hr6"],
+            c["a0"],
+            c["c_rep"],
+            c["r"],
+            c["base"],
+            out_t,
+        )
         wall = _timeit(lambda: loop(*args_nb))
         loop(*args_nb)
-        rows.append(dict(method="numba scalar loop (f64)", ns_per_step=wall / 1e5 * 1e9,
-                         impact_time_error_us=impact_error(out_t[:8]), wall_s=wall))
+        rows.append(
+            dict(
+                method="numba scalar loop (f64)",
+                ns_per_step=wall / 1e5 * 1e9,
+                impact_time_error_us=impact_error(out_t[:8]),
+                wall_s=wall,
+            )
+        )
     except ImportError:
         rows.append(dict(method="numba scalar loop", ns_per_step=None, impact_time_error_us=None, wall_s=None))
 
@@ -159,8 +231,14 @@ def main(argv=None):
     chosen = chosen or 1e-9
     wall = _timeit(lambda: ref.solve(c, 100.0, rtol=chosen, atol=chosen), repeat=2)
     T, _, _ = ref.solve(c, 100.0, rtol=chosen, atol=chosen)
-    rows.append(dict(method=f"SciPy DOP853 event-driven (rtol {chosen:g})", ns_per_step=wall / 1e5 * 1e9,
-                     impact_time_error_us=impact_error(T), wall_s=wall))
+    rows.append(
+        dict(
+            method=f"SciPy DOP853 event-driven (rtol {chosen:g})",
+            ns_per_step=wall / 1e5 * 1e9,
+            impact_time_error_us=impact_error(T),
+            wall_s=wall,
+        )
+    )
 
     print(f"{'method':44s} {'ns/step':>10s} {'impact t err [us]':>18s} {'wall [s]':>9s}")
     for r in rows:
@@ -171,13 +249,20 @@ def main(argv=None):
     scipy_ns = rows[-1]["ns_per_step"]
     batch_ns = rows[1]["ns_per_step"]
     print(f"batch (f32) vs looping SciPy at matched accuracy: {scipy_ns / batch_ns:.0f}x faster per trajectory")
+    import jax
     import numba  # noqa: F401
 
     meta = dict(
-        machine=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(),
-        python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
-        numba=sys.modules["numba"].__version__, scipy=__import__("scipy").__version__,
-        time=time.strftime("%Y-%m-%d %H:%M:%S"), quick=args.quick,
+        machine=platform.platform(),
+        processor=platform.processor(),
+        cpus=os.cpu_count(),
+        python=platform.python_version(),
+        jax=jax.__version__,
+        numpy=np.__version__,
+        numba=sys.modules["numba"].__version__,
+        scipy=__import__("scipy").__version__,
+        time=time.strftime("%Y-%m-%d %H:%M:%S"),
+        quick=args.quick,
     )
     os.makedirs("results", exist_ok=True)
     with open(os.path.join("results", "bench_simulate.json"), "w") as fh:

@@ -19,8 +19,17 @@ def single_mode_constants(k, f, Q, drive_hz, A_free, phase, H, R, a0, E_t, nu_t,
     F_d = m * (A_free * 1e9) * math.hypot(w**2 - wd**2, w * wd / Q)
     E_star = 1.0 / ((1 - nu_t**2) / E_t + (1 - nu_s**2) / E_s) / 1e9
     return dict(
-        w=w, g=w / Q, m=m, wd=wd, F_d=F_d, psi=phase, hr6=H / 1e-18 * (R * 1e9) / 6, a0=a0 * 1e9,
-        c_rep=4.0 / 3.0 * E_star * math.sqrt(R * 1e9), r=r, base=base * 1e9,
+        w=w,
+        g=w / Q,
+        m=m,
+        wd=wd,
+        F_d=F_d,
+        psi=phase,
+        hr6=H / 1e-18 * (R * 1e9) / 6,
+        a0=a0 * 1e9,
+        c_rep=4.0 / 3.0 * E_star * math.sqrt(R * 1e9),
+        r=r,
+        base=base * 1e9,
     )
 
 
@@ -36,7 +45,7 @@ def solve(c, t_end, z0=0.0, v0=0.0, sigma=0.0, rtol=1e-11, atol=1e-11, max_impac
     def rhs(t, y):
         z, v = y
         l = c["base"] + z - sigma
-        a = -c["w"] ** 2 * z - c["g"] * v + (c["F_d"] * math.sin(c["wd"] * t + c["psi"]) + dmt(l, c)) / c["m"]
+        a = -(c["w"] ** 2) * z - c["g"] * v + (c["F_d"] * math.sin(c["wd"] * t + c["psi"]) + dmt(l, c)) / c["m"]
         return [v, a]
 
     def hit(t, y):
@@ -51,8 +60,9 @@ def solve(c, t_end, z0=0.0, v0=0.0, sigma=0.0, rtol=1e-11, atol=1e-11, max_impac
     t, y = 0.0, np.array([z0, v0], float)
     times, speeds, pieces = [], [], []
     while t < t_end and len(times) < max_impacts:
-        sol = solve_ivp(rhs, (t, t_end), y, method="DOP853", rtol=rtol, atol=atol, events=(hit, kink),
-                        dense_output=True)
+        sol = solve_ivp(
+            rhs, (t, t_end), y, method="DOP853", rtol=rtol, atol=atol, events=(hit, kink), dense_output=True
+        )
         pieces.append((sol.t[0], sol.t[-1], sol.sol))
         t, y = sol.t[-1], sol.y[:, -1].copy()
         if sol.status == 1:

@@ -8,15 +8,29 @@ import pytest
 
 from afmjax.cli import main
 
-KEYS = {"preset", "mode", "dt_s", "steps", "wall_s", "amplitude_nm", "tones", "modes", "mean_deflection_nm",
-        "min_distance_nm", "peak_force_nN", "impacts_per_period", "impact_speed_mean_m_s",
-        "dissipated_energy_aJ_per_period"}
+KEYS = {
+    "preset",
+    "mode",
+    "dt_s",
+    "steps",
+    "wall_s",
+    "amplitude_nm",
+    "tones",
+    "modes",
+    "mean_deflection_nm",
+    "min_distance_nm",
+    "peak_force_nN",
+    "impacts_per_period",
+    "impact_speed_mean_m_s",
+    "dissipated_energy_aJ_per_period",
+}
 
 
 def test_simulate_json_contract(capsys, tmp_path):
     plot = tmp_path / "traj.png"
-    code = main(["simulate", "--preset", "thesis-single", "--periods", "3", "--window", "2", "--json",
-                 "--plot", str(plot)])
+    code = main(
+        ["simulate", "--preset", "thesis-single", "--periods", "3", "--window", "2", "--json", "--plot", str(plot)]
+    )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert KEYS <= set(out)
@@ -28,8 +42,22 @@ def test_simulate_json_contract(capsys, tmp_path):
 
 
 def test_bimodal_json_has_two_tones_and_modes(capsys):
-    code = main(["simulate", "--preset", "thesis-bimodal", "--periods", "2", "--window", "1", "--start", "free",
-                 "--json", "--set", "base=1e-6"])
+    code = main(
+        [
+            "simulate",
+            "--preset",
+            "thesis-bimodal",
+            "--periods",
+            "2",
+            "--window",
+            "1",
+            "--start",
+            "free",
+            "--json",
+            "--set",
+            "base=1e-6",
+        ]
+    )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert len(out["tones"]) == 2 and len(out["modes"]) == 2
@@ -70,10 +98,37 @@ def test_bad_input_exits_2_naming_the_parameter(argv, name, capsys):
 
 
 def test_console_script_exit_status_and_no_traceback():
-    proc = subprocess.run([sys.executable, "-m", "afmjax.cli", "simulate", "--set", "Q=-5"],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "afmjax.cli", "simulate", "--set", "Q=-5"], capture_output=True, text=True
+    )
     assert proc.returncode == 2
     assert "Q" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "afmjax.cli", "simulate", "--periods", "x"],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "afmjax.cli", "simulate", "--periods", "x"], capture_output=True, text=True
+    )
     assert proc.returncode == 2 and "--periods" in proc.stderr
+
+
+def test_divergence_is_reported_not_returned_as_nan(capsys):
+    # an absurdly stiff sample without the impact law: the explicit step goes unstable
+    argv = [
+        "simulate",
+        "--impact",
+        "none",
+        "--set",
+        "E_sample=1e18",
+        "--set",
+        "E_tip=1e18",
+        "--periods",
+        "3",
+        "--window",
+        "1",
+        "--start",
+        "free",
+        "--base-nm",
+        "45",
+        "--json",
+    ]
+    assert main(argv) == 3
+    captured = capsys.readouterr()
+    assert "diverged at step" in captured.err and captured.out == ""

@@ -20,8 +20,9 @@ def test_smooth_contact_has_the_calibrated_restitution(r, tol):
     # r = 0.6) costs ~2 % at 20 steps per contact; the cantilever's own spring and the smoothing
     # leave ~0.5 % at fine steps. Tolerances: that study, rounded up.
     p = aj.get_preset("tapping").params
-    q = dataclasses.replace(p, H=0.0, force_model="vdw", Q=np.array([1e12]), restitution=r,
-                            drive_phase=np.array([np.pi / 2]), base=25e-9)
+    q = dataclasses.replace(
+        p, H=0.0, force_model="vdw", Q=np.array([1e12]), restitution=r, drive_phase=np.array([np.pi / 2]), base=25e-9
+    )
     run = aj.make_run(q, dt=1e-9, periods=1.0, window=1.0, start="free", mode="smooth", x64=True)
     s = aj.summary(aj.simulate(q, aj.flat(0.0), run), q, run)  # one contact, at 0.58 periods
     lost = s["dissipated_energy_aJ_per_period"] * s["window_periods"]
@@ -50,8 +51,7 @@ def test_penalty_and_force_gradients_finite_everywhere():
 def test_tip_pressed_into_the_sample_rests_on_it():
     # base 5 nm below the surface, no drive: the spring holds the tip on the sample (l = 0); the
     # resting rule must neither bounce nor let the tip sink, and counts no impacts
-    p = dataclasses.replace(aj.get_preset("tapping").params, drive_amplitude=np.array([0.0]), base=-5e-9,
-                            H=0.0)
+    p = dataclasses.replace(aj.get_preset("tapping").params, drive_amplitude=np.array([0.0]), base=-5e-9, H=0.0)
     run = aj.make_run(p, dt=1e-9, periods=5, window=5, start="rest")
     s = aj.summary(aj.simulate(p, aj.flat(0.0), run), p, run)
     assert s["min_distance_nm"] > -1e-4

@@ -12,8 +12,9 @@ def _impact_oscillator(r, dt, *, periods=6):
     """A bare impact oscillator: no interaction force (vdW with H = 0), no damping to speak of
     (Q = 1e12), started by the cosine-drive free state z = A sin(w t), wall at z = -A/2."""
     p = aj.get_preset("tapping").params
-    q = dataclasses.replace(p, H=0.0, force_model="vdw", Q=np.array([1e12]), restitution=r,
-                            drive_phase=np.array([np.pi / 2]), base=25e-9)
+    q = dataclasses.replace(
+        p, H=0.0, force_model="vdw", Q=np.array([1e12]), restitution=r, drive_phase=np.array([np.pi / 2]), base=25e-9
+    )
     run = aj.make_run(q, dt=dt, periods=periods, window=periods, start="free", x64=True)
     res = aj.simulate(q, aj.flat(0.0), run)
     return q, run, res

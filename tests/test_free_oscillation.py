@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from helpers import linear_response, run_summary
 
 import afmjax as aj
-from helpers import linear_response, run_summary
 
 FAR = 1e-6  # base 1 um above the sample: interaction force ~1e-8 nN, response ~1e-9 nm
 

@@ -5,9 +5,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import pytest
+from helpers import run_summary
 
 import afmjax as aj
-from helpers import run_summary
 
 B = 45e-9  # 0.9 A_f above a flat sample at 0
 

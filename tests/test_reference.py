@@ -8,18 +8,32 @@ import dataclasses
 
 import numpy as np
 import pytest
+import reference as ref
 
 import afmjax as aj
-import reference as ref
 
 DTS = (4e-9, 2e-9, 1e-9, 0.5e-9)
 
 
 def _constants(p, sigma):
     one = lambda x: float(np.asarray(x).ravel()[0])  # noqa: E731
-    c = ref.single_mode_constants(one(p.k), one(p.f), one(p.Q), one(p.drive_frequency), one(p.drive_amplitude),
-                                  one(p.drive_phase), p.H, p.R, p.a0, p.E_tip, p.nu_tip, p.E_sample, p.nu_sample,
-                                  p.restitution, p.base)
+    c = ref.single_mode_constants(
+        one(p.k),
+        one(p.f),
+        one(p.Q),
+        one(p.drive_frequency),
+        one(p.drive_amplitude),
+        one(p.drive_phase),
+        p.H,
+        p.R,
+        p.a0,
+        p.E_tip,
+        p.nu_tip,
+        p.E_sample,
+        p.nu_sample,
+        p.restitution,
+        p.base,
+    )
     c["base"] -= sigma * 1e9
     return c
 

@@ -65,8 +65,9 @@ def test_validation_names_the_field():
 
 
 def test_any_number_of_modes_runs():
-    p = aj.apply_overrides(aj.get_preset("tapping").params, ["k=42,1600,12000", "f=2.85e5,1.79e6,5e6",
-                                                              "Q=100,300,500", "base=1e-6"])
+    p = aj.apply_overrides(
+        aj.get_preset("tapping").params, ["k=42,1600,12000", "f=2.85e5,1.79e6,5e6", "Q=100,300,500", "base=1e-6"]
+    )
     run = aj.make_run(p, dt=2e-9, periods=10, window=8, start="free")
     s = aj.summary(aj.simulate(p, aj.flat(0.0), run), p, run)
     assert len(s["modes"]) == 3 and s["modes"][0]["amplitude_nm"] == pytest.approx(50.0, rel=5e-3)
