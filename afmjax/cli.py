@@ -11,7 +11,6 @@ import json
 import math
 import os
 import sys
-import time
 
 import numpy as np
 
@@ -117,7 +116,7 @@ def _simulate(args) -> int:
     from . import surfaces
     from .observables import summary
     from .params import apply_overrides, replace
-    from .simulation import make_run, simulate
+    from .simulation import make_run, simulate_timed
 
     preset = get_preset(args.preset)
     mode = _choice("--mode", args.mode, MODES)
@@ -151,13 +150,11 @@ def _simulate(args) -> int:
         x64=args.x64,
         records=records,
     )
-    t0 = time.perf_counter()
-    result = simulate(params, surface, run)
-    jax.block_until_ready(result)
-    wall = time.perf_counter() - t0
+    result, compile_s, wall = simulate_timed(params, surface, run)
     out = {"preset": preset.name, "mode": mode, "impact": impact, "start": start, "precision": run.dtype.__name__}
     out.update(summary(result, params, run))
-    out["wall_s"] = wall
+    out["wall_s"] = wall  # the run itself; compiling it is reported apart
+    out["compile_s"] = compile_s
     out["base_nm"] = params.base * 1e9
     if args.json:
         print(json.dumps(out))
@@ -176,7 +173,10 @@ def _simulate(args) -> int:
 
 def _print_summary(o):
     print(f"afmjax simulate: preset {o['preset']}, {o['mode']} mode, impact {o['impact']}, start {o['start']}")
-    print(f"  {o['steps']} steps of {o['dt_s'] * 1e9:.3g} ns ({o['precision']}) in {o['wall_s']:.2f} s")
+    print(
+        f"  {o['steps']} steps of {o['dt_s'] * 1e9:.3g} ns ({o['precision']}) in {o['wall_s']:.2f} s "
+        f"(+ {o['compile_s']:.1f} s compiling)"
+    )
     print(f"  base b = {o['base_nm']:.3f} nm; window {o['window_periods']:.1f} periods")
     print(
         f"  amplitude (half peak-to-peak) {o['amplitude_nm']:.4f} nm, mean deflection {o['mean_deflection_nm']:.4f} nm"

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from typing import NamedTuple
 
 import jax
@@ -25,7 +26,7 @@ from .integrator import Layout, impact_record, initial_state, interaction, proje
 from .model import Model, build_model
 from .params import Params
 
-__all__ = ["Run", "Result", "Acc", "make_run", "simulate", "MODES", "IMPACTS", "STARTS"]
+__all__ = ["Run", "Result", "Acc", "make_run", "simulate", "simulate_timed", "MODES", "IMPACTS", "STARTS"]
 
 MODES = ("exact", "smooth")
 IMPACTS = ("reset", "none")
@@ -369,6 +370,17 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
 
 
 _simulate_jit = jax.jit(_simulate, static_argnames=("run",))
+
+
+def simulate_timed(params: Params, surface: surf.Surface, run: Run, *, initial=None):
+    """`simulate`, compiled ahead of time: returns (result, compile seconds, run seconds)."""
+    if run.x64 and not jax.config.read("jax_enable_x64"):
+        raise ParameterError("x64", True, 'needs jax.config.update("jax_enable_x64", True) first')
+    t0 = time.perf_counter()
+    compiled = _simulate_jit.lower(params, surface, run, initial).compile()
+    t1 = time.perf_counter()
+    result = jax.block_until_ready(compiled(params, surface, initial))
+    return result, t1 - t0, time.perf_counter() - t1
 
 
 def simulate(params: Params, surface: surf.Surface, run: Run, *, initial=None) -> Result:
