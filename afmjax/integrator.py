@@ -127,20 +127,14 @@ class _State(NamedTuple):
 
 
 def _unpack(y, layout: Layout) -> _State:
+    items = lambda sl: [y[i] for i in range(sl.start, sl.stop)]  # noqa: E731
     N, K = layout.n_modes, layout.n_tones
-    at = lambda o, n: [y[o + i] for i in range(n)]  # noqa: E731
+    comp, pcomp = items(layout.comp), items(layout.phasor_comp)
     return _State(
-        at(0, N),
-        at(N, N),
-        at(2 * N, N),
-        at(3 * N, N),
-        at(4 * N, K),
-        at(4 * N + K, K),
-        at(4 * N + 2 * K, K),
-        at(4 * N + 3 * K, K),
-        y[layout.sigma],
-        y[layout.sigma_rate],
-    )
+        items(layout.z), items(layout.v), comp[:N], comp[N:],
+        items(layout.cos), items(layout.sin), pcomp[:K], pcomp[K:],
+        y[layout.sigma], y[layout.sigma_rate],
+    )  # fmt: skip
 
 
 def _pack(st: _State):

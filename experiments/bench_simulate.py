@@ -38,26 +38,7 @@ def _constants():
     import afmjax as aj
 
     p = aj.get_preset("thesis-single").params
-    one = lambda x: float(np.asarray(x).ravel()[0])  # noqa: E731
-    c = ref.single_mode_constants(
-        one(p.k),
-        one(p.f),
-        one(p.Q),
-        one(p.drive_frequency),
-        one(p.drive_amplitude),
-        one(p.drive_phase),
-        p.H,
-        p.R,
-        p.a0,
-        p.E_tip,
-        p.nu_tip,
-        p.E_sample,
-        p.nu_sample,
-        p.restitution,
-        p.base,
-    )
-    c["base"] -= 6.0
-    return p, c
+    return p, ref.constants_from(p, 6e-9)
 
 
 def _numba_loop():

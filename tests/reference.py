@@ -33,6 +33,31 @@ def single_mode_constants(k, f, Q, drive_hz, A_free, phase, H, R, a0, E_t, nu_t,
     )
 
 
+def constants_from(p, sigma):
+    """`single_mode_constants` read off a one-mode parameter set with fields named as afmjax's
+    `Params` (only its numbers are used), for a flat sample at height ``sigma`` [m]."""
+    one = lambda x: float(np.asarray(x).ravel()[0])  # noqa: E731
+    c = single_mode_constants(
+        one(p.k),
+        one(p.f),
+        one(p.Q),
+        one(p.drive_frequency),
+        one(p.drive_amplitude),
+        one(p.drive_phase),
+        p.H,
+        p.R,
+        p.a0,
+        p.E_tip,
+        p.nu_tip,
+        p.E_sample,
+        p.nu_sample,
+        p.restitution,
+        p.base,
+    )
+    c["base"] -= sigma * 1e9
+    return c
+
+
 def dmt(l, c):
     if l > c["a0"]:
         return -c["hr6"] / l**2

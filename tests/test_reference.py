@@ -15,34 +15,11 @@ import afmjax as aj
 DTS = (4e-9, 2e-9, 1e-9, 0.5e-9)
 
 
-def _constants(p, sigma):
-    one = lambda x: float(np.asarray(x).ravel()[0])  # noqa: E731
-    c = ref.single_mode_constants(
-        one(p.k),
-        one(p.f),
-        one(p.Q),
-        one(p.drive_frequency),
-        one(p.drive_amplitude),
-        one(p.drive_phase),
-        p.H,
-        p.R,
-        p.a0,
-        p.E_tip,
-        p.nu_tip,
-        p.E_sample,
-        p.nu_sample,
-        p.restitution,
-        p.base,
-    )
-    c["base"] -= sigma * 1e9
-    return c
-
-
 @pytest.fixture(scope="module")
 def thesis_impacts():
     """First 8 impacts of thesis-single from rest (clean impacts at ~0.03-0.05 m/s)."""
     p = aj.get_preset("thesis-single").params
-    T, V, _ = ref.solve(_constants(p, 6e-9), 40.0)
+    T, V, _ = ref.solve(ref.constants_from(p, 6e-9), 40.0)
     out = {}
     for x64 in (True, False):
         for dt in DTS:
@@ -72,7 +49,7 @@ def test_first_impacts_converge_with_measured_order(thesis_impacts, x64):
 def test_window_averages_match_reference_on_tapping():
     # from rest, 300 periods (~9 amplitude time constants), last 20 periods, b = 0.9 A_f
     p = dataclasses.replace(aj.get_preset("tapping").params, base=45e-9)
-    c = _constants(p, 0.0)
+    c = ref.constants_from(p, 0.0)
     period = 1e6 / float(p.f[0])
     per, win = 300, 20
     _, _, pieces = ref.solve(c, per * period)
