@@ -42,7 +42,8 @@ class Run:
 
     ``dt`` [s]; ``n_steps``; ``window_start``: first step of the observation window (whole
     periods of the lowest tone); ``tone_window_start``: per tone, the first step of the longest
-    whole number of that tone's periods inside the window; ``record_every``: steps per trace row.
+    whole number of that tone's periods inside the window; ``record_every``: steps per trace row;
+    ``chunk``: steps per checkpointed chunk (a multiple of ``record_every``).
     """
 
     dt: float
@@ -56,7 +57,7 @@ class Run:
     x64: bool = False
     max_impacts: int = 256
     unroll: int = 1
-    chunk: int = 512
+    chunk: int = 256
 
     @property
     def dtype(self):
@@ -148,12 +149,15 @@ def make_run(
     records: int = 4000,
     max_impacts: int = 256,
     unroll: int = 1,
-    chunk: int = 512,
+    chunk: int = 256,
 ) -> Run:
     """Validate the run settings against ``params`` and build a `Run`.
 
     ``dt`` [s]; ``periods`` run length and ``window`` observation window, both in periods of the
-    lowest drive tone; ``records``: about how many trace rows to keep.
+    lowest drive tone; ``records``: about how many trace rows to keep (at least one per chunk);
+    ``max_impacts``: how many first impacts to keep; ``chunk``: steps per checkpointed chunk
+    (256 measured best on 2 cores, single and batched); ``unroll``: of the step loop (1: more
+    splits the loop body into separately dispatched kernels, slower on CPU).
     """
     for name, val, allowed in (("mode", mode, MODES), ("impact", impact, IMPACTS), ("start", start, STARTS)):
         if val not in allowed:
