@@ -72,3 +72,24 @@ def test_sharp_step_edge_carries_the_tip():
     trace = np.asarray(res.trace)
     assert trace[-1, 1] == pytest.approx(36.0)
     assert np.all(p.base * 1e9 + trace[:, 0] - trace[:, 1] > -1e-3)
+
+
+def test_force_laws_match_their_formulas():
+    # Table 4.1 values in internal units (nm, nN): H R / 6 and (4/3) E* sqrt(R) written out here
+    H, R, a0 = 1.4e-19 / 1e-18, 2.0, 0.42
+    E_star = 1.0 / (2 * (1 - 0.27**2) / 165.0)  # GPa, tip and sample alike
+    assert float(aj.effective_modulus(165.0, 0.27, 165.0, 0.27)) == pytest.approx(E_star, rel=1e-12)
+    kw = dict(hr6=H * R / 6, a0=a0, hertz=4.0 / 3.0 * E_star * np.sqrt(R))
+    for l in (5.0, 1.0, 0.5):
+        assert float(aj.interaction_force(l, model="dmt", **kw)) == pytest.approx(-H * R / (6 * l**2), rel=1e-12)
+        assert float(aj.interaction_force(l, model="hertz", **kw)) == 0.0
+    for l in (0.42, 0.2, -0.3):
+        rep = 4.0 / 3.0 * E_star * np.sqrt(R) * (a0 - l) ** 1.5
+        adh = -H * R / (6 * a0**2)
+        assert float(aj.interaction_force(l, model="dmt", **kw)) == pytest.approx(adh + rep, rel=1e-12)
+        assert float(aj.interaction_force(l, model="hertz", **kw)) == pytest.approx(rep, rel=1e-12, abs=1e-15)
+        assert float(aj.interaction_force(l, model="vdw", **kw)) == pytest.approx(adh, rel=1e-12)
+    # continuous at a0 (eq. 3.4): both branches give -H R / (6 a0^2) there
+    below = float(aj.interaction_force(a0 - 1e-9, model="dmt", **kw))
+    above = float(aj.interaction_force(a0 + 1e-9, model="dmt", **kw))
+    assert below == pytest.approx(above, rel=1e-6)
