@@ -16,7 +16,7 @@ import numpy as np
 from . import units
 from .errors import SimulationDiverged
 from .params import Params
-from .simulation import Acc, Result, Run, _own_tones
+from .simulation import Acc, Result, Run
 
 __all__ = [
     "tone_lockin",
@@ -48,7 +48,7 @@ def tone_lockin(result: Result, params: Params):
 def mode_lockin(result: Result, params: Params):
     """First harmonic of each modal coordinate at its own tone: (amplitude [nm], phase [rad]), (N,)."""
     A, a = _acc(result, params)
-    count = a[A.block("tone_count")][_own_tones(A)]
+    count = a[A.block("tone_count")][A.own_tones()]
     return _harmonic(a[A.block("mode_sin")], a[A.block("mode_cos")], count)
 
 

@@ -110,6 +110,10 @@ class Acc(NamedTuple):
             o += size
         raise KeyError(name)
 
+    def own_tones(self):
+        """Mode i is read at tone i (tone k is calibrated on mode k); modes beyond K at the last."""
+        return np.minimum(np.arange(self.n_modes), self.n_tones - 1)
+
     def init(self, dtype):
         return jnp.zeros(self.n_sums, dtype), jnp.full(len(self.EXTREMA), -_BIG, dtype)
 
@@ -230,7 +234,7 @@ def _step_terms(model: Model, surface, y0, y1, record, n, run: Run, layout: Layo
     v_cross = v_pre + kick * (theta - 0.5) * dt
     mode_work = force * v_mid * dt + model.m * dv * (v_cross + 0.5 * dv)  # work of the sample on each mode
     energy = 0.5 * jnp.sum(model.m * (v_mid**2 + model.w2 * z**2))
-    own = _own_tones(A)
+    own = A.own_tones()
     sn, cs = y0[layout.sin], y0[layout.cos]
     scalars = jnp.stack(
         [
@@ -259,7 +263,7 @@ def _weights(n, run: Run, A: Acc, dtype):
     length = run.n_steps - start
     u = (n - start + 0.5).astype(dtype) / length.astype(dtype)
     wk = jnp.where((u > 0) & (u < 1), (4.0 * u * (1.0 - u)) ** 2, 0.0)
-    own = _own_tones(A)
+    own = A.own_tones()
     n_s = len(A.SUMS)
     return jnp.concatenate(
         [
@@ -273,11 +277,6 @@ def _weights(n, run: Run, A: Acc, dtype):
             wk,
         ]
     )
-
-
-def _own_tones(A: Acc):
-    """Mode i is read at tone i (tone k is calibrated on mode k); modes beyond K at the last."""
-    return np.minimum(np.arange(A.n_modes), A.n_tones - 1)
 
 
 def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> Result:
