@@ -151,7 +151,15 @@ def _simulate(args) -> int:
         records=records,
     )
     result, compile_s, wall = simulate_timed(params, surface, run)
-    out = {"preset": preset.name, "mode": mode, "impact": impact, "start": start, "precision": run.dtype.__name__}
+    out = {
+        "preset": preset.name,
+        "mode": mode,
+        "impact": impact,
+        "start": start,
+        "surface": args.surface or preset.surface,
+        "periods": periods,
+        "precision": run.dtype.__name__,
+    }
     out.update(summary(result, params, run))
     out["wall_s"] = wall  # the run itself; compiling it is reported apart
     out["compile_s"] = compile_s

@@ -132,3 +132,27 @@ def test_divergence_is_reported_not_returned_as_nan(capsys):
     assert main(argv) == 3
     captured = capsys.readouterr()
     assert "diverged at step" in captured.err and captured.out == ""
+
+
+def test_profile_surface_from_csv(tmp_path, capsys):
+    csv = tmp_path / "steps.csv"
+    csv.write_text("0,6e-9\n5e-7,6e-9\n5.01e-7,12e-9\n1e-6,12e-9\n")
+    argv = [
+        "simulate",
+        "--preset",
+        "thesis-single",
+        "--periods",
+        "3",
+        "--window",
+        "1",
+        "--surface",
+        f"profile:{csv}",
+        "--scan-speed-um-s",
+        "20000",
+        "--json",
+    ]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["min_distance_nm"] > -1e-3 and out["impacts_per_period"] > 0
+    assert main(["simulate", "--surface", f"profile:{tmp_path / 'missing.csv'}"]) == 2
+    assert "profile" in capsys.readouterr().err
