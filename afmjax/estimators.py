@@ -1,0 +1,105 @@
+"""Amplitude estimators of the Z loop (DESIGN.md section 2, "Control"), as pure init/update pairs.
+
+Each estimator is a NamedTuple of two pure functions, ``init(dtype) -> state`` and
+``update(state, inputs) -> (state, (amplitude, phase))``, in the style of optax, so that a scan
+can carry its state. They work in any consistent units. Not yet wired into `afmjax.simulate`
+(the closed-loop issue).
+
+- `ideal`: A = b - sigma (eq. 3.8): reads the true sample height, so a loop built on it never
+  sees the cantilever; kept to reproduce the dissertation.
+- `lockin`: I/Q demodulation of the tip deflection at a drive tone, each channel through a
+  cascade of ``order`` identical first-order low-pass filters of corner ``bandwidth``
+  (discretised exactly for a held input: alpha = 1 - exp(-2 pi f_c dt)). A sin(theta + phi) mixes
+  to X = A/2 cos(phi), Y = A/2 sin(phi) plus 2-theta terms that the filter removes.
+- `peak`: half the peak-to-peak deflection over each drive period, held until the next period
+  ends (a period ends when the drive phase wraps through 0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .errors import ParameterError
+
+__all__ = ["Estimator", "EstimatorInputs", "ideal", "lockin", "peak", "ESTIMATORS"]
+
+ESTIMATORS = ("ideal", "peak", "lockin")
+
+
+class EstimatorInputs(NamedTuple):
+    """What an estimator sees at one step: tip deflection ``z``, base ``b``, sample height
+    ``sigma`` and the drive phasor (``cos``, ``sin``) of the tone it demodulates."""
+
+    z: jnp.ndarray
+    b: jnp.ndarray
+    sigma: jnp.ndarray
+    cos: jnp.ndarray
+    sin: jnp.ndarray
+
+
+class Estimator(NamedTuple):
+    init: Callable
+    update: Callable
+
+
+def ideal() -> Estimator:
+    """A = b - sigma (eq. 3.8); phase 0."""
+
+    def init(dtype):
+        return jnp.zeros(0, dtype)
+
+    def update(state, x: EstimatorInputs):
+        return state, (x.b - x.sigma, jnp.zeros_like(x.z))
+
+    return Estimator(init, update)
+
+
+def lockin(*, bandwidth: float, dt: float, order: int = 2) -> Estimator:
+    """Lock-in amplifier: ``bandwidth`` corner of each low-pass stage [1/time unit of ``dt``],
+    ``order`` stages (static). Amplitude 2 hypot(X, Y), phase atan2(Y, X) relative to the tone's
+    own waveform (DESIGN convention: -90 deg at resonance, free)."""
+    if not (math.isfinite(bandwidth) and bandwidth > 0):
+        raise ParameterError("lockin bandwidth", bandwidth, "a frequency > 0")
+    if not (isinstance(order, int) and 1 <= order <= 8):
+        raise ParameterError("lockin order", order, "an integer from 1 to 8")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ParameterError("dt", dt, "a time step > 0")
+    alpha = -math.expm1(-2.0 * math.pi * bandwidth * dt)
+
+    def init(dtype):
+        return jnp.zeros((order, 2), dtype)  # stage k holds (X_k, Y_k)
+
+    def update(state, x: EstimatorInputs):
+        signal = jnp.stack([x.z * x.sin, x.z * x.cos])
+        stages = []
+        for k in range(order):
+            signal = state[k] + alpha * (signal - state[k])
+            stages.append(signal)
+        X, Y = signal[0], signal[1]
+        return jnp.stack(stages), (2.0 * jnp.hypot(X, Y), jnp.arctan2(Y, X))
+
+    return Estimator(init, update)
+
+
+def peak() -> Estimator:
+    """Half peak-to-peak of ``z`` over each drive period, held; phase 0."""
+
+    def init(dtype):
+        big = jnp.asarray(1e30, dtype)
+        # running max, running min, held amplitude, previous sin of the drive phase
+        return jnp.stack([-big, big, jnp.zeros((), dtype), jnp.zeros((), dtype)])
+
+    def update(state, x: EstimatorInputs):
+        hi = jnp.maximum(state[0], x.z)
+        lo = jnp.minimum(state[1], x.z)
+        wrapped = (state[3] < 0) & (x.sin >= 0) & (x.cos > 0)  # the phase passed through 0
+        held = jnp.where(wrapped & (hi > lo), 0.5 * (hi - lo), state[2])
+        hi = jnp.where(wrapped, x.z, hi)
+        lo = jnp.where(wrapped, x.z, lo)
+        return jnp.stack([hi, lo, held, x.sin]), (held, jnp.zeros_like(x.z))
+
+    return Estimator(init, update)
