@@ -81,7 +81,8 @@ def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, a
     def update(state, gains: Gains, measurement, dt):
         i1, i2, filtered, _ = state[0], state[1], state[2], state[3]
         e = setpoint - measurement
-        keep = jnp.exp(-dt / derivative_tau) if derivative_tau > 0 else 0.0
+        tau = jnp.asarray(derivative_tau)
+        keep = jnp.where(tau > 0, jnp.exp(-dt / jnp.where(tau > 0, tau, 1.0)), 0.0)
         new_filtered = measurement + (filtered - measurement) * keep
         rate = (new_filtered - filtered) / dt
         i1_new = i1 + e * dt

@@ -62,13 +62,13 @@ def lockin(*, bandwidth: float, dt: float, order: int = 2) -> Estimator:
     """Lock-in amplifier: ``bandwidth`` corner of each low-pass stage [1/time unit of ``dt``],
     ``order`` stages (static). Amplitude 2 hypot(X, Y), phase atan2(Y, X) relative to the tone's
     own waveform (DESIGN convention: -90 deg at resonance, free)."""
-    if not (math.isfinite(bandwidth) and bandwidth > 0):
+    if isinstance(bandwidth, (int, float)) and not (math.isfinite(bandwidth) and bandwidth > 0):
         raise ParameterError("lockin bandwidth", bandwidth, "a frequency > 0")
     if not (isinstance(order, int) and 1 <= order <= 8):
         raise ParameterError("lockin order", order, "an integer from 1 to 8")
-    if not (math.isfinite(dt) and dt > 0):
+    if isinstance(dt, (int, float)) and not (math.isfinite(dt) and dt > 0):
         raise ParameterError("dt", dt, "a time step > 0")
-    alpha = -math.expm1(-2.0 * math.pi * bandwidth * dt)
+    alpha = -jnp.expm1(-2.0 * jnp.pi * bandwidth * dt)  # bandwidth may be traced (tuned)
 
     def init(dtype):
         return jnp.zeros((order, 2), dtype)  # stage k holds (X_k, Y_k)

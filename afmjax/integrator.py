@@ -24,16 +24,28 @@ import jax.numpy as jnp
 from . import surfaces as surf
 from .contact import penalty_force
 from .forces import interaction_force
+from .loop import loop_step
 from .model import Model, free_response
 
-__all__ = ["Layout", "impact_record", "initial_state", "interaction", "project_onto_surface", "step", "tip_distance"]
+__all__ = [
+    "Layout",
+    "base_height",
+    "impact_record",
+    "initial_state",
+    "interaction",
+    "project_onto_surface",
+    "step",
+    "tip_distance",
+]
 
 
 class Layout(NamedTuple):
-    """Slices of the packed state vector for N modes and K tones."""
+    """Slices of the packed state vector for N modes, K tones and ``n_loop`` feedback-loop slots
+    (0 for a fixed base; see `afmjax.loop`)."""
 
     n_modes: int
     n_tones: int
+    n_loop: int = 0
 
     @property
     def z(self):
@@ -71,12 +83,21 @@ class Layout(NamedTuple):
         return self.sigma + 1
 
     @property
+    def loop(self):  # [b, int e, int int e, filtered A, estimator state...]
+        return slice(self.sigma + 2, self.sigma + 2 + self.n_loop)
+
+    @property
     def size(self):
-        return self.sigma + 2
+        return self.sigma + 2 + self.n_loop
 
 
-def tip_distance(model: Model, z_tip, sigma):
-    return model.base + z_tip - sigma
+def base_height(model: Model, y, layout: Layout):
+    """The base height b in state ``y``: the loop's output, or the fixed ``model.base``."""
+    return y[layout.loop.start] if layout.n_loop else model.base
+
+
+def tip_distance(b, z_tip, sigma):
+    return b + z_tip - sigma
 
 
 def initial_state(model: Model, surface, layout: Layout, start: str):
@@ -124,9 +145,11 @@ class _State(NamedTuple):
     cs: list
     sigma: jnp.ndarray
     rate: jnp.ndarray
+    b: jnp.ndarray  # base height during the step
+    loop: jnp.ndarray | None  # feedback-loop slots, None for a fixed base
 
 
-def _unpack(y, layout: Layout) -> _State:
+def _unpack(y, layout: Layout, model: Model) -> _State:
     items = lambda sl: [y[i] for i in range(sl.start, sl.stop)]  # noqa: E731
     N, K = layout.n_modes, layout.n_tones
     comp, pcomp = items(layout.comp), items(layout.phasor_comp)
@@ -134,16 +157,18 @@ def _unpack(y, layout: Layout) -> _State:
         items(layout.z), items(layout.v), comp[:N], comp[N:],
         items(layout.cos), items(layout.sin), pcomp[:K], pcomp[K:],
         y[layout.sigma], y[layout.sigma_rate],
+        base_height(model, y, layout), y[layout.loop] if layout.n_loop else None,
     )  # fmt: skip
 
 
 def _pack(st: _State):
-    return jnp.stack([*st.z, *st.v, *st.cz, *st.cv, *st.c, *st.s, *st.cc, *st.cs, st.sigma, st.rate])
+    core = jnp.stack([*st.z, *st.v, *st.cz, *st.cv, *st.c, *st.s, *st.cc, *st.cs, st.sigma, st.rate])
+    return core if st.loop is None else jnp.concatenate([core, st.loop])
 
 
 def _forces(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str):
     t = n.astype(model.dt.dtype) * model.dt
-    l = tip_distance(model, sum(st.z), st.sigma)
+    l = tip_distance(st.b, sum(st.z), st.sigma)
     hertz = _hertz_here(model, surface, surf.position(surface, t))
     force = interaction_force(l, hr6=model.hr6, a0=model.a0, hertz=hertz, model=force_model)
     if impact == "reset" and mode == "smooth":
@@ -156,7 +181,7 @@ def interaction(model: Model, surface, y, n, *, layout: Layout, mode: str, impac
     """Tip-sample force (with the smooth penalty where it applies), drive force and distance
     at t_n for state ``y``: (force [nN], drive [nN], l [nm]). Shared by the step and the
     observables, so both see the same force."""
-    return _forces(model, surface, _unpack(y, layout), n, mode=mode, impact=impact, force_model=force_model)
+    return _forces(model, surface, _unpack(y, layout, model), n, mode=mode, impact=impact, force_model=force_model)
 
 
 def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str):
@@ -184,23 +209,29 @@ def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, fo
     # the sample's mean velocity over the step, analytic: a difference of heights would lose
     # ~3e-4 of the approach speed to float32 cancellation at 1 ns steps
     rate_mid = 0.5 * (st.rate + rate)
-    return _State(z, v, cz, cv, c, s, cc, cs, sigma, rate), acc, l, rate_mid
+    return _State(z, v, cz, cv, c, s, cc, cs, sigma, rate, st.b, st.loop), acc, l, rate_mid
 
 
-def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
+def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str, loop=None):
     """Advance ``y`` from t_n = n dt to t_{n+1}; returns the new packed state.
 
     ``mode``: 'exact' (reset law with located crossing) or 'smooth' (penalty contact);
     ``impact``: 'reset' (the mode's impact law) or 'none' (interaction forces only). The step's
     impact record is not returned: any output derived from the impact test next to the state
     splits the loop body into many kernels (~15x slower on CPU); `impact_record` recomputes it.
+    ``loop``: None (fixed base) or (`LoopSpec`, `LoopConsts`): the feedback loop then reads the
+    deflection at t_{n+1} and sets the base for the next step.
     """
     st, acc, l, rate_mid = _advance(
-        model, surface, _unpack(y, layout), n, mode=mode, impact=impact, force_model=force_model
+        model, surface, _unpack(y, layout, model), n, mode=mode, impact=impact, force_model=force_model
     )
     if impact == "reset" and mode == "exact":
-        z, v, _ = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma)
+        z, v, _ = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
         st = st._replace(z=z, v=v)
+    if loop is not None:
+        spec, consts = loop
+        new = loop_step(spec, consts, st.loop, n + 1, sum(st.z), st.sigma, st.c[0], st.s[0], model.dt)
+        st = st._replace(loop=new, b=new[0])
     return _pack(st)
 
 
@@ -213,9 +244,9 @@ def impact_record(model: Model, surface, y, n, *, layout: Layout, mode: str, imp
     if not (impact == "reset" and mode == "exact"):
         return zero, zero, zero, jnp.zeros(layout.n_modes, model.dt.dtype)
     st, acc, l, rate_mid = _advance(
-        model, surface, _unpack(y, layout), n, mode=mode, impact=impact, force_model=force_model
+        model, surface, _unpack(y, layout, model), n, mode=mode, impact=impact, force_model=force_model
     )
-    _, v_after, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma)
+    _, v_after, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
     return hit, theta, speed, jnp.stack([va - vb for va, vb in zip(v_after, st.v, strict=True)])
 
 
@@ -229,7 +260,7 @@ def _kahan_add(x, dx, comp):
 def project_onto_surface(model: Model, y, layout: Layout):
     """Move a tip that starts inside the sample onto its surface (mass-weighted, as `_reset`)."""
     z = y[layout.z]
-    l = tip_distance(model, jnp.sum(z), y[layout.sigma])
+    l = tip_distance(base_height(model, y, layout), jnp.sum(z), y[layout.sigma])
     shift = jnp.where(l < 0, -l, 0.0) * model.invm * model.m_eff
     return y.at[layout.z].add(shift)
 
@@ -239,13 +270,13 @@ def _sample(surface, t):
     return jax.jvp(lambda tt: surf.height(surface, surf.position(surface, tt)), (t,), (jnp.ones_like(t),))
 
 
-def _reset(model: Model, l, z_new, v_new, acc, sigma_rate, sigma_new):
+def _reset(model: Model, l, z_new, v_new, acc, sigma_rate, sigma_new, b):
     """Exact impact law inside the step (see `afmjax.contact`) and projection onto the surface.
 
     Works on lists of modal scalars; returns (z, v, (hit, theta, speed))."""
     dt = model.dt
     N = len(z_new)
-    l_new = tip_distance(model, sum(z_new), sigma_new)
+    l_new = tip_distance(b, sum(z_new), sigma_new)
     cross = (l >= 0) & (l_new < 0)
     gap = jnp.where(cross, l - l_new, 1.0)
     theta = jnp.where(cross, l / gap, 0.0)
@@ -260,7 +291,7 @@ def _reset(model: Model, l, z_new, v_new, acc, sigma_rate, sigma_new):
     z_new = [z_new[i] + (1.0 - theta) * dt * J * model.invm[i] for i in range(N)]
 
     # still inside (surface rising faster than the tip, or resting): carry the tip on the surface
-    l_end = tip_distance(model, sum(z_new), sigma_new)
+    l_end = tip_distance(b, sum(z_new), sigma_new)
     lift = jnp.where(l_end < 0, -l_end, 0.0)
     z_new = [z_new[i] + lift * share[i] for i in range(N)]
     rel = sum(v_new) - sigma_rate

@@ -15,7 +15,7 @@ from .contact import penalty_coefficients
 from .forces import effective_modulus, hertz_coefficient
 from .params import Params
 
-__all__ = ["Model", "build_model", "free_response"]
+__all__ = ["Model", "build_model", "free_response", "free_lockin"]
 
 
 class Model(NamedTuple):
@@ -115,3 +115,14 @@ def free_response(model: Model, t):
     z = jnp.sum(amp * (G_re * sn + G_im * cs), axis=1)
     v = jnp.sum(amp * wd * (G_re * cs - G_im * sn), axis=1)
     return z, v
+
+
+def free_lockin(model: Model, k: int):
+    """Lock-in values (X, Y) = (A/2 cos phi, A/2 sin phi) of the linear free tip response to tone
+    ``k`` (the steady state a 'free' start begins in)."""
+    wd = model.drive_omega[k]
+    re = (model.omega - wd) * (model.omega + wd)
+    im = model.g * wd
+    amp = model.drive_force[k] * model.invm / (re**2 + im**2)
+    X, Y = jnp.sum(amp * re), jnp.sum(-amp * im)  # sum_i F/m_i G_i, G = (re - i im)/(re^2 + im^2)
+    return 0.5 * X, 0.5 * Y

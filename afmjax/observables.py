@@ -30,7 +30,10 @@ __all__ = [
 
 
 def _acc(result: Result, params: Params) -> tuple[Acc, jnp.ndarray]:
-    return Acc(params.n_modes, params.n_tones), result.acc
+    A = Acc(params.n_modes, params.n_tones)
+    if result.acc.shape[0] != A.n_sums + len(A.EXTREMA):  # a closed-loop run carries loop metrics
+        A = Acc(params.n_modes, params.n_tones, True)
+    return A, result.acc
 
 
 def _harmonic(s, c, count):
@@ -104,7 +107,8 @@ def summary(result: Result, params: Params, run: Run) -> dict:
     w2 = np.asarray(result.model.w2, dtype=float)
     energy_end = 0.5 * float(np.sum(m * (y[N : 2 * N] ** 2 + w2 * y[:N] ** 2)))
     times, speeds = impact_list(result, run)
-    return {
+    loop = _loop_summary(A, a, y, result, params, run, window_us, count) if A.controlled else {}
+    return loop | {
         "dt_s": run.dt,
         "steps": run.n_steps,
         "window_periods": periods,
@@ -131,4 +135,27 @@ def summary(result: Result, params: Params, run: Run) -> dict:
         "energy_change_aJ": energy_end - g("energy_start"),
         "impacts_total": int(np.asarray(result.counters)[1]),
         "first_impacts": {"time_s": times.tolist(), "speed_m_s": speeds.tolist()},
+    }
+
+
+def _loop_summary(A: Acc, a, y, result: Result, params: Params, run: Run, window_us, count) -> dict:
+    """Closed-loop metrics over the window, SI-named (ISE in nm^2 s, IAE in nm s, ITAE in nm s^2
+    with t from the start of the run)."""
+    from .integrator import Layout
+    from .loop import loop_amplitude
+
+    fixed = Layout(params.n_modes, params.n_tones)
+    layout = Layout(params.n_modes, params.n_tones, y.shape[0] - fixed.size)
+    m = dict(zip(A.LOOP, a[A.block("loop")], strict=True))
+    ctrl = y[layout.loop]
+    amplitude = float(loop_amplitude(run.loop, jnp.asarray(ctrl), jnp.asarray(y[layout.sigma])))
+    return {
+        "base_final_nm": float(ctrl[0]),
+        "amplitude_estimate_final_nm": amplitude,
+        "amplitude_error_ise_nm2_s": float(m["ise"]) * units.TIME,
+        "amplitude_error_iae_nm_s": float(m["iae"]) * units.TIME,
+        "amplitude_error_itae_nm_s2": float(m["itae"]) * units.TIME**2,
+        "topography_rmse_nm": math.sqrt(float(m["topo_sq"]) / count),
+        "topography_mean_error_nm": float(m["topo_sum"]) / count,
+        "probe_loss_fraction": float(m["probe_lost"]) / count,
     }

@@ -23,7 +23,8 @@ from . import surfaces as surf
 from .contact import MIN_CONTACT_STEPS
 from .errors import ParameterError
 from .integrator import Layout, impact_record, initial_state, interaction, project_onto_surface, step
-from .model import Model, build_model
+from .loop import LoopSpec, loop_amplitude, loop_consts, loop_init, loop_size
+from .model import Model, build_model, free_lockin
 from .params import Params
 
 __all__ = ["Run", "Result", "Acc", "make_run", "simulate", "simulate_timed", "MODES", "IMPACTS", "STARTS"]
@@ -58,6 +59,7 @@ class Run:
     max_impacts: int = 256
     unroll: int = 1
     chunk: int = 256
+    loop: LoopSpec | None = None
 
     @property
     def dtype(self):
@@ -75,6 +77,7 @@ class Acc(NamedTuple):
 
     n_modes: int
     n_tones: int
+    controlled: bool = False
     SUMS = (
         "count",
         "sum_z",
@@ -86,11 +89,15 @@ class Acc(NamedTuple):
         "damping_loss",
         "energy_start",
     )
-    BLOCKS = ("transfer", "mode_sin", "mode_cos", "tone_count", "tone_sin", "tone_cos")
+    BLOCKS = ("transfer", "mode_sin", "mode_cos", "tone_count", "tone_sin", "tone_cos", "loop")
     EXTREMA = ("max_z", "neg_min_z", "neg_min_l", "max_force")
+    # closed-loop metrics in the "loop" block: ISE, IAE, ITAE of e = A_r - A, sums of the
+    # topography error (b - A_r - sigma) squared and plain, steps with the probe lost
+    LOOP = ("ise", "iae", "itae", "topo_sq", "topo_sum", "probe_lost")
 
     def _sizes(self):
-        return [self.n_tones if key.startswith("tone") else self.n_modes for key in self.BLOCKS]
+        sizes = {"tone": self.n_tones, "loop": len(self.LOOP) if self.controlled else 0}
+        return [sizes.get(key.split("_")[0], self.n_modes) for key in self.BLOCKS]
 
     @property
     def n_sums(self):
@@ -154,6 +161,7 @@ def make_run(
     max_impacts: int = 256,
     unroll: int = 1,
     chunk: int = 256,
+    loop: LoopSpec | None = None,
 ) -> Run:
     """Validate the run settings against ``params`` and build a `Run`.
 
@@ -161,7 +169,8 @@ def make_run(
     lowest drive tone; ``records``: about how many trace rows to keep (at least one per chunk);
     ``max_impacts``: how many first impacts to keep; ``chunk``: steps per checkpointed chunk
     (256 measured best on 2 cores, single and batched); ``unroll``: of the step loop (1: more
-    splits the loop body into separately dispatched kernels, slower on CPU).
+    splits the loop body into separately dispatched kernels, slower on CPU); ``loop``: the
+    feedback loop's static choices (`afmjax.loop.LoopSpec`), None for a fixed base.
     """
     for name, val, allowed in (("mode", mode, MODES), ("impact", impact, IMPACTS), ("start", start, STARTS)):
         if val not in allowed:
@@ -213,10 +222,13 @@ def make_run(
         max_impacts=int(max_impacts),
         unroll=int(unroll),
         chunk=chunk,
+        loop=loop,
     )
 
 
-def _step_terms(model: Model, surface, y0, y1, record, n, run: Run, layout: Layout, force_model: str, A: Acc):
+def _step_terms(
+    model: Model, surface, y0, y1, record, n, run: Run, layout: Layout, force_model: str, A: Acc, consts=None
+):
     """Observables of the step from state ``y0`` (time t_n) to ``y1`` with impact ``record``
     (`impact_record`): the sum terms (unweighted, order of `Acc.SUMS` and `Acc.BLOCKS`) and the
     extrema."""
@@ -250,6 +262,15 @@ def _step_terms(model: Model, surface, y0, y1, record, n, run: Run, layout: Layo
         ]
     )
     blocks = [-mode_work, z * sn[own], z * cs[own], jnp.ones_like(sn), z_tip * sn, z_tip * cs]
+    if A.controlled:
+        sigma = y0[layout.sigma]
+        b = y0[layout.loop.start]
+        amplitude = loop_amplitude(run.loop, y0[layout.loop], sigma)
+        e = consts.setpoint - amplitude
+        topo = b - consts.setpoint - sigma
+        lost = amplitude > 0.5 * (consts.setpoint + consts.free_amplitude)
+        t = n.astype(dt.dtype) * dt
+        blocks.append(jnp.stack([e * e * dt, jnp.abs(e) * dt, t * jnp.abs(e) * dt, topo * topo, topo, lost]))
     extrema = jnp.stack([z_tip, -z_tip, -l, force])
     return jnp.concatenate([scalars] + blocks), extrema
 
@@ -275,26 +296,32 @@ def _weights(n, run: Run, A: Acc, dtype):
             wk,
             wk,
             wk,
+            jnp.broadcast_to(w, (len(A.LOOP) if A.controlled else 0,)),
         ]
     )
 
 
-def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> Result:
+def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, control=None) -> Result:
     dtype = run.dtype
     model = build_model(params, run.dt, dtype)
     surface = surf.to_internal(surface, dtype)
-    layout = Layout(params.n_modes, params.n_tones)
-    A = Acc(params.n_modes, params.n_tones)
+    controlled = run.loop is not None
+    if controlled and control is None:
+        raise ParameterError("control", None, "a Control when the run has a feedback loop (Run.loop)")
+    layout = Layout(params.n_modes, params.n_tones, loop_size(run.loop) if controlled else 0)
+    A = Acc(params.n_modes, params.n_tones, controlled)
     opts = dict(layout=layout, mode=run.mode, impact=run.impact, force_model=params.force_model)
+    consts = loop_consts(control, params, dtype) if controlled else None
+    step_opts = dict(opts, loop=(run.loop, consts) if controlled else None)
 
     def one_step(carry, _):
         y, n = carry
-        y = step(model, surface, y, n, **opts)
+        y = step(model, surface, y, n, **step_opts)
         return (y, n + 1), y
 
     def window_terms(sums, extrema, prev, ys, records, n):
         q, ext = jax.vmap(
-            lambda a, b, e, k: _step_terms(model, surface, a, b, e, k, run, layout, params.force_model, A)
+            lambda a, b, e, k: _step_terms(model, surface, a, b, e, k, run, layout, params.force_model, A, consts)
         )(prev, ys, records, n)
         weights = jax.vmap(lambda k: _weights(k, run, A, dtype))(n)
         sums = sums + jnp.sum(weights * q, axis=0)
@@ -320,7 +347,8 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
         else:
             # a chunk whose tip stays further from the sample than it can move in one step cannot
             # hold an impact: skip recomputing its records (most chunks of a tapping run)
-            gap = model.base + jnp.sum(prev[:, layout.z], axis=1) - prev[:, layout.sigma]
+            b = prev[:, layout.loop.start] if layout.n_loop else model.base
+            gap = b + jnp.sum(prev[:, layout.z], axis=1) - prev[:, layout.sigma]
             reach = jnp.max(jnp.abs(jnp.sum(ys[:, layout.v], axis=1) - ys[:, layout.sigma_rate])) * model.dt
             none = (jnp.zeros(length, dtype),) * 3 + (jnp.zeros((length, layout.n_modes), dtype),)
             records = jax.lax.cond(jnp.min(gap) <= 4.0 * reach + 1e-3, all_records, lambda *_: none, prev, n)
@@ -349,7 +377,13 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
         trace = jnp.stack([jnp.sum(sub[:, layout.z], axis=1), sub[:, layout.sigma], hits], axis=1)
         return (y_end, (sums, extrema), ibuf, counters), trace
 
-    y0 = initial_state(model, surface, layout, run.start) if initial is None else jnp.asarray(initial, dtype)
+    if initial is not None:
+        y0 = jnp.asarray(initial, dtype)
+    else:
+        y0 = initial_state(model, surface, layout, run.start)
+        if controlled:
+            free = free_lockin(model, 0) if run.start == "free" else None
+            y0 = jnp.concatenate([y0, loop_init(run.loop, consts, model.dt, dtype, free_response=free)])
     if run.mode == "exact" and run.impact == "reset":
         y0 = project_onto_surface(model, y0, layout)  # a start inside the sample is carried onto it
     carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
@@ -375,25 +409,27 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None) -> 
 _simulate_jit = jax.jit(_simulate, static_argnames=("run",))
 
 
-def simulate_timed(params: Params, surface: surf.Surface, run: Run, *, initial=None):
+def simulate_timed(params: Params, surface: surf.Surface, run: Run, *, initial=None, control=None):
     """`simulate`, compiled ahead of time: returns (result, compile seconds, run seconds)."""
     if run.x64 and not jax.config.read("jax_enable_x64"):
         raise ParameterError("x64", True, 'needs jax.config.update("jax_enable_x64", True) first')
     t0 = time.perf_counter()
-    compiled = _simulate_jit.lower(params, surface, run, initial).compile()
+    compiled = _simulate_jit.lower(params, surface, run, initial, control).compile()
     t1 = time.perf_counter()
-    result = jax.block_until_ready(compiled(params, surface, initial))
+    result = jax.block_until_ready(compiled(params, surface, initial, control))
     return result, t1 - t0, time.perf_counter() - t1
 
 
-def simulate(params: Params, surface: surf.Surface, run: Run, *, initial=None) -> Result:
+def simulate(params: Params, surface: surf.Surface, run: Run, *, initial=None, control=None) -> Result:
     """Integrate ``params`` over ``surface`` with the static settings ``run``.
 
     ``initial``: optional packed state to start from (``Result.state`` of an earlier run, e.g.
-    an engaged steady state); otherwise ``run.start`` decides. Pure and jit-compiled; `vmap` and
+    an engaged steady state); otherwise ``run.start`` decides. ``control``: the feedback loop's
+    numeric settings (`afmjax.loop.Control`) when ``run.loop`` is set; the base then starts at
+    ``params.base`` and follows the controller. Pure and jit-compiled; `vmap` and
     `grad` apply to the numeric leaves of ``params``, ``surface`` and ``initial``. Returns a
     `Result` in internal units.
     """
     if run.x64 and not jax.config.read("jax_enable_x64"):
         raise ParameterError("x64", True, 'needs jax.config.update("jax_enable_x64", True) first')
-    return _simulate_jit(params, surface, run, initial)
+    return _simulate_jit(params, surface, run, initial, control)

@@ -1,0 +1,184 @@
+"""The Z feedback loop inside the scan: estimator -> controller -> base height b.
+
+`Control` holds the numeric loop settings (SI, a pytree: gains can be traced, vmapped and
+differentiated); `LoopSpec` the static choices. Each step the estimator reads the tip deflection
+at the end of the step and the controller (every ``every`` steps, zero-order hold between)
+sets the base for the next step. The loop's state rides at the end of the packed state vector:
+[b, int e, int int e, filtered A, estimator state...].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import units
+from .controllers import Gains, gains_for, pid
+from .errors import ParameterError
+from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak
+from .params import Params
+
+__all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "loop_consts", "loop_size", "loop_init", "loop_step",
+           "loop_amplitude"]  # fmt: skip
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Control:
+    """Numeric loop settings, SI: ``kp`` [-], ``ki`` [1/s], ``kii`` [1/s^2], ``kd`` [s];
+    ``setpoint`` A_r / A_f [-]; ``lockin_bandwidth`` [Hz]; ``derivative_tau`` [s];
+    ``b_min``, ``b_max`` actuator range [m]."""
+
+    kp: float
+    ki: float
+    kii: float
+    kd: float
+    setpoint: float
+    lockin_bandwidth: float
+    derivative_tau: float
+    b_min: float
+    b_max: float
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSpec:
+    """Static loop choices: controller ``form`` (`controllers.FORMS`), ``estimator``
+    (`estimators.ESTIMATORS`), ``lockin_order``, ``anti_windup``, controller sample period
+    ``every`` [steps]."""
+
+    form: str = "pi"
+    estimator: str = "lockin"
+    lockin_order: int = 2
+    anti_windup: bool = True
+    every: int = 1
+
+
+def make_control(
+    form: str = "pi",
+    *,
+    kp: float = 0.0,
+    ki: float = 0.0,
+    kii: float = 0.0,
+    kd: float = 0.0,
+    setpoint: float = 0.9,
+    estimator: str = "lockin",
+    lockin_bandwidth: float = 20e3,
+    lockin_order: int = 2,
+    derivative_tau: float = 1e-6,
+    b_min: float = -1e-6,
+    b_max: float = 1e-6,
+    anti_windup: bool = True,
+    every: int = 1,
+) -> tuple[Control, LoopSpec]:
+    """Validated (`Control`, `LoopSpec`); `ParameterError` names the offending setting."""
+    gains_for(form, kp=kp, ki=ki, kii=kii, kd=kd)
+    if estimator not in ESTIMATORS:
+        raise ParameterError("estimator", estimator, f"one of {', '.join(ESTIMATORS)}")
+    if not (math.isfinite(setpoint) and 0 < setpoint < 1):
+        raise ParameterError("setpoint", setpoint, "a ratio A_r / A_f in (0, 1)")
+    for name, value in (("lockin_bandwidth", lockin_bandwidth), ("derivative_tau", derivative_tau)):
+        if not (math.isfinite(value) and value > 0):
+            raise ParameterError(name, value, "a finite value > 0")
+    if not (math.isfinite(b_min) and math.isfinite(b_max) and b_min < b_max):
+        raise ParameterError("b_min/b_max", (b_min, b_max), "a finite range with b_min < b_max")
+    if not (isinstance(every, int) and every >= 1):
+        raise ParameterError("every", every, "a whole number of steps >= 1")
+    if not (isinstance(lockin_order, int) and 1 <= lockin_order <= 8):
+        raise ParameterError("lockin_order", lockin_order, "an integer from 1 to 8")
+    control = Control(kp, ki, kii, kd, setpoint, lockin_bandwidth, derivative_tau, b_min, b_max)
+    return control, LoopSpec(form, estimator, lockin_order, bool(anti_windup), int(every))
+
+
+class LoopConsts(NamedTuple):
+    """The loop in internal units (nm, us)."""
+
+    gains: Gains
+    setpoint: jnp.ndarray  # A_r [nm]
+    bandwidth: jnp.ndarray  # [1/us]
+    tau: jnp.ndarray  # [us]
+    b_min: jnp.ndarray
+    b_max: jnp.ndarray
+    b0: jnp.ndarray
+    free_amplitude: jnp.ndarray  # A_f [nm]
+
+
+def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
+    T, L = units.TIME, units.LENGTH
+    c = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+    gains = Gains(c(control.kp), c(control.ki * T), c(control.kii * T**2), c(control.kd / T))
+    a_free = jnp.asarray(params.drive_amplitude)[0] / L
+    return LoopConsts(
+        gains,
+        c(control.setpoint * a_free),
+        c(control.lockin_bandwidth * T),
+        c(control.derivative_tau / T),
+        c(control.b_min / L),
+        c(control.b_max / L),
+        c(params.base / L),
+        c(a_free),
+    )
+
+
+def _estimator(spec: LoopSpec, consts: LoopConsts, dt):
+    if spec.estimator == "ideal":
+        return ideal()
+    if spec.estimator == "peak":
+        return peak()
+    return lockin(bandwidth=consts.bandwidth, dt=dt, order=spec.lockin_order)
+
+
+def _estimator_size(spec: LoopSpec) -> int:
+    return {"ideal": 0, "peak": 4, "lockin": 2 * spec.lockin_order}[spec.estimator]
+
+
+def loop_size(spec: LoopSpec) -> int:
+    """Slots of the loop state in the packed vector: b, int e, int int e, filtered A, estimator."""
+    return 4 + _estimator_size(spec)
+
+
+def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, free_response=None):
+    """Loop state at t = 0: b = b0, integrators 0, estimator at the starting oscillation
+    (``free_response`` = (X, Y) lock-in values of the starting free state, or None for rest)."""
+    est = _estimator(spec, consts, dt)
+    est_state = est.init(dtype)
+    if spec.estimator == "lockin" and free_response is not None:
+        est_state = jnp.broadcast_to(jnp.stack(free_response), est_state.shape).astype(dtype)
+    ctl = pid(setpoint=consts.setpoint, offset=consts.b0, limits=(consts.b_min, consts.b_max),
+              derivative_tau=consts.tau, anti_windup=spec.anti_windup)
+    a0 = _amplitude_of(spec, est_state, consts.b0, jnp.zeros((), dtype))
+    return jnp.concatenate([ctl.init(a0, dtype)[jnp.array([3, 0, 1, 2])], est_state.reshape(-1)])
+
+
+def _amplitude_of(spec: LoopSpec, est_state, b, sigma):
+    if spec.estimator == "ideal":
+        return b - sigma
+    if spec.estimator == "peak":
+        return est_state.reshape(-1)[2]
+    last = est_state.reshape(spec.lockin_order, 2)[-1]
+    return 2.0 * jnp.hypot(last[0], last[1])
+
+
+def loop_amplitude(spec: LoopSpec, ctrl, sigma):
+    """The estimated amplitude held in a loop state ``ctrl`` (the slots `loop_size` describes)."""
+    return _amplitude_of(spec, ctrl[4:], ctrl[0], sigma)
+
+
+def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, cos0, sin0, dt):
+    """Advance the loop state ``ctrl`` with the deflection at t_{n+1}; returns the new state
+    (its first slot is the base for the next step)."""
+    b = ctrl[0]
+    est = _estimator(spec, consts, dt)
+    shape = (spec.lockin_order, 2) if spec.estimator == "lockin" else (-1,)
+    est_state, (amplitude, _) = est.update(ctrl[4:].reshape(shape), EstimatorInputs(z_tip, b, sigma, cos0, sin0))
+    ctl = pid(setpoint=consts.setpoint, offset=consts.b0, limits=(consts.b_min, consts.b_max),
+              derivative_tau=consts.tau, anti_windup=spec.anti_windup)
+    pid_state = jnp.stack([ctrl[1], ctrl[2], ctrl[3], b])
+    new_pid, _ = ctl.update(pid_state, consts.gains, amplitude, dt * spec.every)
+    tick = (n_next % spec.every) == 0
+    new_pid = jnp.where(tick, new_pid, pid_state)
+    return jnp.concatenate([new_pid[jnp.array([3, 0, 1, 2])], est_state.reshape(-1)])
+
