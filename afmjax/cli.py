@@ -44,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--surface-length-um", type=float, default=DEFAULT_SURFACE_LENGTH_UM, help="surface extent [um]")
     sim.add_argument("--scan-speed-um-s", type=float, help="scan speed [um/s] (default: the surface spans the run)")
     sim.add_argument("--periods", type=float, help="run length in periods of the lowest drive tone")
+    sim.add_argument("--duration-us", type=float, help="run length [us] (instead of --periods)")
     sim.add_argument("--window", type=float, help="periods at the end used for observables (default 20)")
     sim.add_argument("--dt-ns", type=float, help="time step [ns] (default: the preset's)")
     sim.add_argument("--mode", default="exact", help="exact (impact reset) or smooth (penalty contact)")
@@ -52,6 +53,18 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--x64", action="store_true", help="integrate in float64 (default float32)")
     sim.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field (SI)")
     sim.add_argument("--plot", metavar="FILE", help="save the trajectory plot (PNG)")
+    loop = sim.add_argument_group("feedback loop (the base follows the controller; --base-nm is its start)")
+    loop.add_argument("--controller", default="off", help="off, p, pi, pid, pii or piid (eq. 2.3)")
+    loop.add_argument("--kp", type=float, default=0.0, help="proportional gain [-]")
+    loop.add_argument("--ki", type=float, default=0.0, help="integral gain [1/s]")
+    loop.add_argument("--kii", type=float, default=0.0, help="double-integral gain [1/s^2]")
+    loop.add_argument("--kd", type=float, default=0.0, help="derivative gain [s]")
+    loop.add_argument("--setpoint", type=float, default=0.9, help="A_r / A_f, in (0, 1) (default 0.9)")
+    loop.add_argument("--estimator", help="ideal (b - sigma, eq. 3.8), peak or lockin (default: the preset's)")
+    loop.add_argument("--lockin-bandwidth-hz", type=float, default=20e3, help="lock-in low-pass corner [Hz]")
+    loop.add_argument("--lockin-order", type=int, default=2, help="lock-in low-pass order (stages)")
+    loop.add_argument("--base-range-nm", default="-1000,1000", help="actuator range MIN,MAX [nm]")
+    loop.add_argument("--no-anti-windup", action="store_true", help="let the integrators wind up at the limits")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
 
     pre = sub.add_parser("presets", help="list the presets and their parameters")
@@ -100,6 +113,35 @@ def _surface(args, name, duration_s):
     return surfaces.named_surface(name, length, scan_speed=speed)
 
 
+def _loop(args, preset):
+    """(Control, LoopSpec) from the loop flags, or (None, None) with --controller off."""
+    from .loop import make_control
+
+    if args.controller == "off":
+        for flag in ("kp", "ki", "kii", "kd"):
+            if getattr(args, flag) != 0.0:
+                raise ParameterError(f"--{flag}", getattr(args, flag), "needs --controller p|pi|pid|pii|piid")
+        return None, None
+    try:
+        lo, hi = (float(v) * 1e-9 for v in args.base_range_nm.split(","))
+    except ValueError:
+        raise ParameterError("--base-range-nm", args.base_range_nm, "MIN,MAX in nm") from None
+    return make_control(
+        args.controller,
+        kp=args.kp,
+        ki=args.ki,
+        kii=args.kii,
+        kd=args.kd,
+        setpoint=args.setpoint,
+        estimator=args.estimator or preset.estimator,
+        lockin_bandwidth=args.lockin_bandwidth_hz,
+        lockin_order=args.lockin_order,
+        b_min=lo,
+        b_max=hi,
+        anti_windup=not args.no_anti_windup,
+    )
+
+
 def _check_plot_path(path):
     if path is None:
         return
@@ -126,9 +168,13 @@ def _simulate(args) -> int:
     params = apply_overrides(preset.params, args.set)
     dt = _positive("--dt-ns", args.dt_ns)
     dt = preset.dt if dt is None else dt * 1e-9
-    periods = _positive("--periods", args.periods) or preset.periods
+    f_low = float(np.min(params.drive_frequency))
+    if args.periods is not None and args.duration_us is not None:
+        raise ParameterError("--duration-us", args.duration_us, "not together with --periods")
+    duration_us = _positive("--duration-us", args.duration_us)
+    periods = duration_us * 1e-6 * f_low if duration_us else (_positive("--periods", args.periods) or preset.periods)
     window = _positive("--window", args.window) or min(20.0, periods)
-    duration = periods / float(np.min(params.drive_frequency))
+    duration = periods / f_low
     surface = _surface(args, args.surface or preset.surface, duration)
     if args.base_nm is not None:
         if not math.isfinite(args.base_nm):
@@ -137,6 +183,7 @@ def _simulate(args) -> int:
     elif preset.base_above_surface:
         sigma0 = float(surfaces.height(surface, surface.x_start))
         params = replace(params, base=params.base + sigma0)
+    control, spec = _loop(args, preset)
     n_est = int(round(duration / dt))
     records = int(min(max(n_est, 1), max(4000, 40 * periods), 20000))
     run = make_run(
@@ -149,8 +196,9 @@ def _simulate(args) -> int:
         start=start,
         x64=args.x64,
         records=records,
+        loop=spec,
     )
-    result, compile_s, wall = simulate_timed(params, surface, run)
+    result, compile_s, wall = simulate_timed(params, surface, run, control=control)
     out = {
         "preset": preset.name,
         "mode": mode,
@@ -158,6 +206,7 @@ def _simulate(args) -> int:
         "start": start,
         "surface": args.surface or preset.surface,
         "periods": periods,
+        "controller": args.controller,
         "precision": run.dtype.__name__,
     }
     out.update(summary(result, params, run))
@@ -171,9 +220,11 @@ def _simulate(args) -> int:
     if args.plot:
         from .plotting import plot_trajectory
 
-        plot_trajectory(
-            result, params, run, args.plot, title=f"{preset.name}, {mode} mode, b = {out['base_nm']:.2f} nm"
-        )
+        title = f"{preset.name}, {mode} mode, b = {out['base_nm']:.2f} nm"
+        if spec is not None:
+            title = f"{preset.name}, {mode} mode, {args.controller.upper()} loop, {spec.estimator} estimator"
+        setpoint = args.setpoint * float(params.drive_amplitude[0]) * 1e9
+        plot_trajectory(result, params, run, args.plot, title=title, setpoint_nm=setpoint)
         if not args.json:
             print(f"plot written to {args.plot}")
     return 0
@@ -201,6 +252,13 @@ def _print_summary(o):
         f"  impacts {o['impacts_per_period']:.3f} per period, mean speed {o['impact_speed_mean_m_s']:.4g} m/s; "
         f"dissipated {o['dissipated_energy_aJ_per_period']:.4g} aJ per period"
     )
+    if "base_final_nm" in o:
+        print(
+            f"  loop: base {o['base_final_nm']:.3f} nm at the end, amplitude estimate "
+            f"{o['amplitude_estimate_final_nm']:.4f} nm; ISE {o['amplitude_error_ise_nm2_s']:.4g} nm^2 s, "
+            f"IAE {o['amplitude_error_iae_nm_s']:.4g} nm s, topography RMSE {o['topography_rmse_nm']:.4f} nm, "
+            f"probe loss {o['probe_loss_fraction']:.3f}"
+        )
 
 
 def _presets(args) -> int:

@@ -147,8 +147,13 @@ def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, free_response=No
     est_state = est.init(dtype)
     if spec.estimator == "lockin" and free_response is not None:
         est_state = jnp.broadcast_to(jnp.stack(free_response), est_state.shape).astype(dtype)
-    ctl = pid(setpoint=consts.setpoint, offset=consts.b0, limits=(consts.b_min, consts.b_max),
-              derivative_tau=consts.tau, anti_windup=spec.anti_windup)
+    ctl = pid(
+        setpoint=consts.setpoint,
+        offset=consts.b0,
+        limits=(consts.b_min, consts.b_max),
+        derivative_tau=consts.tau,
+        anti_windup=spec.anti_windup,
+    )
     a0 = _amplitude_of(spec, est_state, consts.b0, jnp.zeros((), dtype))
     return jnp.concatenate([ctl.init(a0, dtype)[jnp.array([3, 0, 1, 2])], est_state.reshape(-1)])
 
@@ -174,11 +179,15 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, co
     est = _estimator(spec, consts, dt)
     shape = (spec.lockin_order, 2) if spec.estimator == "lockin" else (-1,)
     est_state, (amplitude, _) = est.update(ctrl[4:].reshape(shape), EstimatorInputs(z_tip, b, sigma, cos0, sin0))
-    ctl = pid(setpoint=consts.setpoint, offset=consts.b0, limits=(consts.b_min, consts.b_max),
-              derivative_tau=consts.tau, anti_windup=spec.anti_windup)
+    ctl = pid(
+        setpoint=consts.setpoint,
+        offset=consts.b0,
+        limits=(consts.b_min, consts.b_max),
+        derivative_tau=consts.tau,
+        anti_windup=spec.anti_windup,
+    )
     pid_state = jnp.stack([ctrl[1], ctrl[2], ctrl[3], b])
     new_pid, _ = ctl.update(pid_state, consts.gains, amplitude, dt * spec.every)
     tick = (n_next % spec.every) == 0
     new_pid = jnp.where(tick, new_pid, pid_state)
     return jnp.concatenate([new_pid[jnp.array([3, 0, 1, 2])], est_state.reshape(-1)])
-

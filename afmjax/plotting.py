@@ -12,8 +12,12 @@ from .simulation import Result, Run
 __all__ = ["plot_trajectory"]
 
 
-def plot_trajectory(result: Result, params: Params, run: Run, path: str, *, title: str = "") -> None:
-    """Tip position b + z and sample height sigma against time, impacts marked (cf. Fig. 4.1c)."""
+def plot_trajectory(
+    result: Result, params: Params, run: Run, path: str, *, title: str = "", setpoint_nm: float = 0.0
+) -> None:
+    """Tip position b + z and sample height sigma against time, impacts marked (cf. Fig. 4.1c);
+    with a feedback loop also the base and, below, the amplitude error A_r - A of the loop's
+    estimator (cf. Fig. 4.4), ``setpoint_nm`` being A_r."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -21,10 +25,21 @@ def plot_trajectory(result: Result, params: Params, run: Run, path: str, *, titl
 
     trace = np.asarray(result.trace, dtype=float)
     t_us = (np.arange(1, trace.shape[0] + 1) * run.record_every) * run.dt / units.TIME
-    base_nm = params.base / units.LENGTH
-    fig, ax = plt.subplots(figsize=(9, 4.2), constrained_layout=True)
-    ax.plot(t_us, base_nm + trace[:, 0], lw=0.6, color="tab:blue", label="tip position b + z")
+    loop = run.loop is not None
+    if loop:
+        fig, (ax, ax_e) = plt.subplots(
+            2, 1, figsize=(9, 6.4), sharex=True, constrained_layout=True, gridspec_kw=dict(height_ratios=(2, 1))
+        )
+    else:
+        fig, ax = plt.subplots(figsize=(9, 4.2), constrained_layout=True)
+    ax.plot(t_us, trace[:, 3] + trace[:, 0], lw=0.6, color="tab:blue", label="tip position b + z")
     ax.plot(t_us, trace[:, 1], lw=1.2, color="k", label="sample height sigma")
+    if loop:
+        ax.plot(t_us, trace[:, 3], lw=1.0, color="tab:green", label="base b")
+        ax_e.plot(t_us, setpoint_nm - trace[:, 4], lw=0.8, color="tab:purple")
+        ax_e.axhline(0.0, color="0.5", lw=0.6)
+        ax_e.set_ylabel("amplitude error A_r - A [nm]")
+        ax_e.set_xlabel("time [us]")
     times, _ = impact_list(result, run)
     if times.size:
         ti = times / units.TIME
@@ -36,7 +51,8 @@ def plot_trajectory(result: Result, params: Params, run: Run, path: str, *, titl
         zorder=-1,
         label="observation window",
     )
-    ax.set_xlabel("time [us]")
+    if not loop:
+        ax.set_xlabel("time [us]")
     ax.set_ylabel("height [nm]")
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)

@@ -19,7 +19,8 @@ class Preset(NamedTuple):
     ``dt`` [s] time step; ``periods`` run length in periods of the lowest drive tone;
     ``surface`` default named surface; ``impact`` 'reset' or 'none'; ``base_above_surface``:
     if True the default base is ``params.base`` above the surface's starting height (the
-    cantilever engaged at the set-point), else ``params.base`` is absolute (as the dissertation).
+    cantilever engaged at the set-point), else ``params.base`` is absolute (as the dissertation);
+    ``estimator`` the amplitude estimator a feedback loop uses by default.
     """
 
     name: str
@@ -30,6 +31,7 @@ class Preset(NamedTuple):
     surface: str
     impact: str
     base_above_surface: bool
+    estimator: str = "lockin"
 
 
 # Table 4.1: m, c, k given; w1 = sqrt(k/m), Q = m w1 / c (= 100.0; the table's "k/w^2" is a misprint).
@@ -88,6 +90,7 @@ PRESETS = {
             "flat",
             "reset",
             False,
+            "ideal",
         ),
         Preset(
             "tapping",

@@ -34,6 +34,7 @@ IMPACTS = ("reset", "none")
 STARTS = ("rest", "free")
 MAX_OMEGA_DT = 0.1  # >= 63 steps per period of the fastest mode or tone
 _BIG = 1e30
+_TRACE = 5  # trace columns: deflection, sample height, impacts, base, loop's amplitude estimate
 _RUNAWAY_NM = 1e6  # |deflection| beyond 1 mm means the integration blew up
 
 
@@ -134,8 +135,8 @@ class Result(NamedTuple):
     ``state`` final packed state; ``acc`` window reductions (layout `Acc`); ``impacts`` (M, 3)
     first M impacts as (step index, crossing fraction of that step, approach speed [nm/us]);
     ``counters`` int32 (steps done, total impacts, first diverged step or -1); ``trace``
-    (records, 3): tip deflection [nm] and sample height [nm] at each record's end, impacts
-    during the record;
+    (records, 5): tip deflection [nm], sample height [nm], impacts during the record, base
+    height [nm] and the loop's amplitude estimate [nm] (0 without a loop) at each record's end;
     ``model`` the internal-unit constants used.
     """
 
@@ -371,10 +372,17 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         k = run.record_every
         rec = length // k
         if rec == 0:  # a tail shorter than one record leaves no trace row
-            return (y_end, (sums, extrema), ibuf, counters), jnp.zeros((0, 3), dtype)
+            return (y_end, (sums, extrema), ibuf, counters), jnp.zeros((0, _TRACE), dtype)
         sub = ys[k - 1 : rec * k : k]
         hits = jnp.sum(events[: rec * k, 0].reshape(rec, k), axis=1)
-        trace = jnp.stack([jnp.sum(sub[:, layout.z], axis=1), sub[:, layout.sigma], hits], axis=1)
+        if controlled:
+            base = sub[:, layout.loop.start]
+            estimate = jax.vmap(lambda r: loop_amplitude(run.loop, r[layout.loop], r[layout.sigma]))(sub)
+        else:
+            base = jnp.broadcast_to(model.base, hits.shape)
+            estimate = jnp.zeros_like(hits)
+        columns = [jnp.sum(sub[:, layout.z], axis=1), sub[:, layout.sigma], hits, base, estimate]
+        trace = jnp.stack(columns, axis=1)
         return (y_end, (sums, extrema), ibuf, counters), trace
 
     if initial is not None:
@@ -396,8 +404,8 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         if count:
             body = jax.checkpoint(lambda c, _, observe=observe: chunk(c, run.chunk, observe))
             carry, tr = jax.lax.scan(body, carry, None, length=count)
-            traces.append(tr.reshape(-1, 3))
-    trace = jnp.concatenate(traces) if traces else jnp.zeros((0, 3), dtype)
+            traces.append(tr.reshape(-1, _TRACE))
+    trace = jnp.concatenate(traces) if traces else jnp.zeros((0, _TRACE), dtype)
     tail = run.n_steps - n_chunks * run.chunk
     if tail:
         carry, tail_trace = chunk(carry, tail)

@@ -156,3 +156,52 @@ def test_profile_surface_from_csv(tmp_path, capsys):
     assert out["min_distance_nm"] > -1e-3 and out["impacts_per_period"] > 0
     assert main(["simulate", "--surface", f"profile:{tmp_path / 'missing.csv'}"]) == 2
     assert "profile" in capsys.readouterr().err
+
+
+def test_closed_loop_json_and_plot(capsys, tmp_path):
+    plot = tmp_path / "loop.png"
+    argv = [
+        "simulate",
+        "--controller",
+        "pi",
+        "--ki",
+        "2e4",
+        "--start",
+        "free",
+        "--periods",
+        "60",
+        "--window",
+        "20",
+        "--json",
+        "--plot",
+        str(plot),
+    ]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in (
+        "base_final_nm",
+        "amplitude_error_ise_nm2_s",
+        "amplitude_error_iae_nm_s",
+        "topography_rmse_nm",
+        "probe_loss_fraction",
+        "peak_force_nN",
+    ):
+        assert key in out
+    assert out["controller"] == "pi" and plot.stat().st_size > 10000
+
+
+@pytest.mark.parametrize(
+    "argv, name",
+    [
+        (["--controller", "pi", "--ki", "1e4", "--setpoint", "1.2"], "setpoint"),
+        (["--controller", "pi", "--kd", "1e-6"], "kd"),
+        (["--controller", "pidd"], "controller"),
+        (["--controller", "pi", "--estimator", "psychic"], "estimator"),
+        (["--ki", "1e4"], "--ki"),
+        (["--periods", "10", "--duration-us", "30"], "--duration-us"),
+    ],
+)
+def test_bad_loop_input_exits_2(argv, name, capsys):
+    assert main(["simulate", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and name in err
