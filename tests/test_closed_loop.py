@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import afmjax as aj
-from afmjax.loop import make_control
+from afmjax.loop import loop_size, make_control
 
 B0 = 45e-9  # the loop starts at b = A_r above the flat sample at 0
 
@@ -40,6 +40,9 @@ def test_settled_base_matches_the_fixed_base_amplitude_curve(settled):
         run = aj.make_run(q, dt=1e-9, periods=300, window=50, start="rest")
         amps.append(aj.summary(aj.simulate(q, aj.flat(0.0), run), q, run)["tones"][0]["amplitude_nm"])
     assert amps[0] < 45.0 < amps[1]
+    # at grazing the amplitude follows b - sigma (DESIGN.md section 2): static plant gain 1
+    slope = (amps[1] - amps[0]) / ((bases[1] - bases[0]) * 1e9)
+    assert slope == pytest.approx(1.0, abs=0.05)
     b_star = np.interp(45.0, amps, np.array(bases) * 1e9)
     # the interpolation error over 0.3 nm and the lock-in ripple are both ~0.01 nm
     assert s["base_final_nm"] == pytest.approx(b_star, abs=0.05)
@@ -52,3 +55,54 @@ def test_loop_settings_are_validated():
         make_control("pi", ki=1.0, estimator="magic")
     with pytest.raises(aj.ParameterError, match="kd"):
         make_control("pi", ki=1.0, kd=1e-6)
+
+
+def _warm_state(p):
+    control, spec = make_control(
+        "pi", ki=2e4, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3, b_min=0.0, b_max=500e-9
+    )
+    run = aj.make_run(p, dt=1e-9, periods=300, window=20, start="free", loop=spec)
+    state = aj.simulate(p, aj.flat(0.0), run, control=control).state
+    return state, float(state[-loop_size(spec)])  # the base [nm]: the loop's first slot
+
+
+def _base_error(p, warm, surface, periods, form, **gains):
+    """Mean over the last sixth of (b_warm - (b - sigma)): the amplitude error the base shows.
+
+    At grazing the amplitude follows b - sigma with gain 1, so this is e = A_r - A without the
+    lock-in's 2w ripple, which record-end samples would alias into a bias."""
+    y0, b_warm = warm
+    control, spec = make_control(
+        form, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3, b_min=0.0, b_max=500e-9, **gains
+    )
+    run = aj.make_run(p, dt=1e-9, periods=periods, window=periods / 6, loop=spec)
+    trace = np.asarray(aj.simulate(p, surface, run, control=control, initial=y0).trace)
+    last = trace[-len(trace) // 6 :]
+    return float(np.mean(b_warm - (last[:, 3] - last[:, 1])))
+
+
+def test_pi_lags_a_ramp_by_rate_over_ki_and_pii_removes_the_lag(settled):
+    # a type-1 loop with static plant gain 1 follows a ramp sigma = rho t with e = rho / Ki; the
+    # double integrator makes it type 2. 10 nm over 600 periods (2.1 ms): rho = 4.75 um/s.
+    p, _ = settled
+    warm = _warm_state(p)
+    periods = 600
+    duration = periods / float(p.f[0])
+    ramp = aj.ramp(0.0, 10e-9, 0.0, 1e-6, scan_speed=1e-6 / duration)
+    rho_nm_s = 10.0 / duration
+    e_pi = _base_error(p, warm, ramp, periods, "pi", ki=2e4)
+    assert e_pi == pytest.approx(rho_nm_s / 2e4, rel=0.05)  # measured 0.2385 nm, predicted 0.2375
+    e_pii = _base_error(p, warm, ramp, periods, "pii", ki=2e4, kii=1e8)
+    assert abs(e_pii) < 0.1 * e_pi  # measured -0.001 nm
+
+
+def test_pi_tracks_a_height_step_without_steady_error(settled):
+    # a sharp 5 nm step a ninth into the run. The tip is carried onto the step, the amplitude
+    # collapses, the base overshoots into probe loss and comes back (measured: ~2 ms); after that
+    # the measured topography b - A_r has risen by the step height.
+    p, _ = settled
+    warm = _warm_state(p)
+    periods = 900
+    duration = periods / float(p.f[0])
+    step = aj.step(0.0, 5e-9, 1e-6 / 9, 0.0, scan_speed=1e-6 / duration)
+    assert abs(_base_error(p, warm, step, periods, "pi", ki=2e4)) < 0.02  # nm; measured 0.002
