@@ -3,16 +3,16 @@ pair (optax style). P, PI, PID, PII and PIID are gain patterns of the one form (
 
 The controller acts on the amplitude error e = A_r - A and sets the base height
 
-    b = b0 + Kp e + Ki int e + Kii int int e - Kd dA_f/dt,
+    b = b0 + Kp e + int Ki e + int int Kii e - Kd dA_f/dt,
 
-so that a too small amplitude (tip pressed on the sample) raises the base. The derivative acts on
-the measurement A, low-pass filtered with time constant ``derivative_tau`` (no kick when the
-set-point changes); b is clipped to the actuator range ``limits``; with ``anti_windup`` the
-integrators hold while the output is saturated and the error would push it further (conditional
-integration). ``b0 = A_r`` with zero initial integrals reproduces the dissertation's
-b = PID(e_A) started from b = A_r (eq. 3.10). Units are any consistent set: gains in SI are Kp
-dimensionless, Ki in 1/s, Kii in 1/s^2, Kd in s. Not yet wired into `afmjax.simulate` (the
-closed-loop issue).
+so that a too small amplitude (tip pressed on the sample) raises the base. The gains sit inside
+the integrals, so that a change of gains mid-run (the hybrid PID) moves the output without a
+jump. The derivative acts on the measurement A, low-pass filtered with time constant
+``derivative_tau`` (no kick when the set-point changes). b is clipped to the actuator range
+``limits``; with ``anti_windup`` the integrators hold while the output is saturated and the
+error would push it further (conditional integration). ``b0 = A_r`` with zero initial integrals
+reproduces the dissertation's b = PID(e_A) started from b = A_r (eq. 3.10). Units are any
+consistent set: gains in SI are Kp dimensionless, Ki in 1/s, Kii in 1/s^2, Kd in s.
 """
 
 from __future__ import annotations
@@ -25,7 +25,9 @@ import jax.numpy as jnp
 
 from .errors import ParameterError
 
-__all__ = ["Gains", "Controller", "pid", "FORMS", "gains_for"]
+__all__ = ["Gains", "Controller", "pid", "FORMS", "STATE", "gains_for"]
+
+STATE = 8  # slots of a controller state
 
 FORMS = {
     "p": ("kp",),
@@ -33,6 +35,7 @@ FORMS = {
     "pid": ("kp", "ki", "kd"),
     "pii": ("kp", "ki", "kii"),
     "piid": ("kp", "ki", "kii", "kd"),
+    "hybrid": ("kp", "ki", "kii", "kd"),  # two gain sets of the full form, see afmjax.loop
 }
 
 
@@ -70,29 +73,35 @@ def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, a
 
     ``init(measurement, dtype)`` -> state; ``update(state, gains, measurement, dt)`` ->
     (state, b): one controller sample of period ``dt`` (hold b between samples for a zero-order
-    hold). State: (int e, int int e, filtered measurement, b).
+    hold). State (`STATE` slots): int Ki e, int Kii e, int int Kii e, filtered measurement, b,
+    then the Kahan compensations of the three integrals: at 1 ns samples an integral grows by
+    ~1e-7 of itself per step, below float32 resolution without them.
     """
     lo, hi = limits
 
     def init(measurement, dtype):
-        m = jnp.asarray(measurement, dtype)
-        return jnp.stack([jnp.zeros((), dtype), jnp.zeros((), dtype), m, jnp.asarray(offset, dtype)])
+        zero = jnp.zeros((), dtype)
+        m, b0 = jnp.asarray(measurement, dtype), jnp.asarray(offset, dtype)
+        return jnp.stack([zero, zero, zero, m, b0, zero, zero, zero])
 
     def update(state, gains: Gains, measurement, dt):
-        i1, i2, filtered, _ = state[0], state[1], state[2], state[3]
+        ints, filtered, comp = state[0:3], state[3], state[5:8]
         e = setpoint - measurement
         tau = jnp.asarray(derivative_tau)
         keep = jnp.where(tau > 0, jnp.exp(-dt / jnp.where(tau > 0, tau, 1.0)), 0.0)
         new_filtered = measurement + (filtered - measurement) * keep
         rate = (new_filtered - filtered) / dt
-        i1_new = i1 + e * dt
-        i2_new = i2 + i1_new * dt
-        raw = offset + gains.kp * e + gains.ki * i1_new + gains.kii * i2_new - gains.kd * rate
+        r_inc = gains.kii * e * dt
+        increments = jnp.stack([gains.ki * e * dt, r_inc, (ints[1] + r_inc) * dt])
+        d = increments - comp
+        new_ints = ints + d
+        new_comp = (new_ints - ints) - d
+        raw = offset + gains.kp * e + new_ints[0] + new_ints[2] - gains.kd * rate
         b = jnp.clip(raw, lo, hi)
         if anti_windup:
             pushing = ((raw > hi) & (e > 0)) | ((raw < lo) & (e < 0))
-            i1_new = jnp.where(pushing, i1, i1_new)
-            i2_new = jnp.where(pushing, i2, i2_new)
-        return jnp.stack([i1_new, i2_new, new_filtered, b]), b
+            new_ints = jnp.where(pushing, ints, new_ints)
+            new_comp = jnp.where(pushing, comp, new_comp)
+        return jnp.concatenate([new_ints, jnp.stack([new_filtered, b]), new_comp]), b
 
     return Controller(init, update)

@@ -4,7 +4,14 @@
 differentiated); `LoopSpec` the static choices. Each step the estimator reads the tip deflection
 at the end of the step and the controller (every ``every`` steps, zero-order hold between)
 sets the base for the next step. The loop's state rides at the end of the packed state vector:
-[b, int e, int int e, filtered A, estimator state...].
+[b, int Ki e, int Kii e, int int Kii e, filtered A, 3 integral compensations, probe lost,
+estimator state...].
+
+Hybrid PID (after Coraggio et al. 2018, the seed's ref. [4]): a two-state machine. The probe is
+declared lost when the estimated amplitude rises above A_r + loss_ratio (A_f - A_r) (the tip no
+longer reaches the sample: the amplitude heads for the free one) and found again below
+A_r + loss_ratio (A_f - A_r) / 2 (hysteresis); while lost, the second gain set acts. The gains sit
+inside the integrals (`afmjax.controllers`), so the switch moves the base without a jump.
 """
 
 from __future__ import annotations
@@ -31,7 +38,8 @@ __all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "loop_consts", "
 class Control:
     """Numeric loop settings, SI: ``kp`` [-], ``ki`` [1/s], ``kii`` [1/s^2], ``kd`` [s];
     ``setpoint`` A_r / A_f [-]; ``lockin_bandwidth`` [Hz]; ``derivative_tau`` [s];
-    ``b_min``, ``b_max`` actuator range [m]."""
+    ``b_min``, ``b_max`` actuator range [m]; hybrid PID only: ``kp2``, ``ki2``, ``kii2``, ``kd2``
+    the gains while the probe is lost, ``loss_ratio`` the loss threshold [-]."""
 
     kp: float
     ki: float
@@ -42,6 +50,11 @@ class Control:
     derivative_tau: float
     b_min: float
     b_max: float
+    kp2: float = 0.0
+    ki2: float = 0.0
+    kii2: float = 0.0
+    kd2: float = 0.0
+    loss_ratio: float = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,9 +86,22 @@ def make_control(
     b_max: float = 1e-6,
     anti_windup: bool = True,
     every: int = 1,
+    kp2: float = 0.0,
+    ki2: float = 0.0,
+    kii2: float = 0.0,
+    kd2: float = 0.0,
+    loss_ratio: float = 0.5,
 ) -> tuple[Control, LoopSpec]:
-    """Validated (`Control`, `LoopSpec`); `ParameterError` names the offending setting."""
+    """Validated (`Control`, `LoopSpec`); `ParameterError` names the offending setting.
+
+    ``form``: p, pi, pid, pii, piid or hybrid (PIID gains plus a second set ``kp2``..``kd2``)."""
     gains_for(form, kp=kp, ki=ki, kii=kii, kd=kd)
+    if form == "hybrid":
+        gains_for("piid", kp=kp2, ki=ki2, kii=kii2, kd=kd2)
+        if not (math.isfinite(loss_ratio) and 0 < loss_ratio < 1):
+            raise ParameterError("loss_ratio", loss_ratio, "a fraction of A_f - A_r in (0, 1)")
+    elif any(g != 0 for g in (kp2, ki2, kii2, kd2)):
+        raise ParameterError("second gain set", (kp2, ki2, kii2, kd2), "only for the hybrid controller")
     if estimator not in ESTIMATORS:
         raise ParameterError("estimator", estimator, f"one of {', '.join(ESTIMATORS)}")
     if not (math.isfinite(setpoint) and 0 < setpoint < 1):
@@ -89,7 +115,8 @@ def make_control(
         raise ParameterError("every", every, "a whole number of steps >= 1")
     if not (isinstance(lockin_order, int) and 1 <= lockin_order <= 8):
         raise ParameterError("lockin_order", lockin_order, "an integer from 1 to 8")
-    control = Control(kp, ki, kii, kd, setpoint, lockin_bandwidth, derivative_tau, b_min, b_max)
+    control = Control(kp, ki, kii, kd, setpoint, lockin_bandwidth, derivative_tau, b_min, b_max, kp2, ki2, kii2, kd2,
+                      loss_ratio)  # fmt: skip
     return control, LoopSpec(form, estimator, lockin_order, bool(anti_windup), int(every))
 
 
@@ -97,6 +124,8 @@ class LoopConsts(NamedTuple):
     """The loop in internal units (nm, us)."""
 
     gains: Gains
+    gains_lost: Gains  # hybrid PID: the gains while the probe is lost
+    loss_ratio: jnp.ndarray
     setpoint: jnp.ndarray  # A_r [nm]
     bandwidth: jnp.ndarray  # [1/us]
     tau: jnp.ndarray  # [us]
@@ -110,9 +139,12 @@ def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
     T, L = units.TIME, units.LENGTH
     c = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     gains = Gains(c(control.kp), c(control.ki * T), c(control.kii * T**2), c(control.kd / T))
+    lost = Gains(c(control.kp2), c(control.ki2 * T), c(control.kii2 * T**2), c(control.kd2 / T))
     a_free = jnp.asarray(params.drive_amplitude)[0] / L
     return LoopConsts(
         gains,
+        lost,
+        c(control.loss_ratio),
         c(control.setpoint * a_free),
         c(control.lockin_bandwidth * T),
         c(control.derivative_tau / T),
@@ -135,9 +167,12 @@ def _estimator_size(spec: LoopSpec) -> int:
     return {"ideal": 0, "peak": 4, "lockin": 2 * spec.lockin_order}[spec.estimator]
 
 
+_HEAD = 9  # b, three integrals, filtered A, three compensations, probe lost
+
+
 def loop_size(spec: LoopSpec) -> int:
-    """Slots of the loop state in the packed vector: b, int e, int int e, filtered A, estimator."""
-    return 4 + _estimator_size(spec)
+    """Slots of the loop state in the packed vector (see the module docstring)."""
+    return _HEAD + _estimator_size(spec)
 
 
 def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, free_response=None):
@@ -155,7 +190,8 @@ def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, free_response=No
         anti_windup=spec.anti_windup,
     )
     a0 = _amplitude_of(spec, est_state, consts.b0, jnp.zeros((), dtype))
-    return jnp.concatenate([ctl.init(a0, dtype)[jnp.array([3, 0, 1, 2])], est_state.reshape(-1)])
+    head = jnp.concatenate([_to_loop(ctl.init(a0, dtype)), jnp.zeros(1, dtype)])
+    return jnp.concatenate([head, est_state.reshape(-1)])
 
 
 def _amplitude_of(spec: LoopSpec, est_state, b, sigma):
@@ -169,7 +205,7 @@ def _amplitude_of(spec: LoopSpec, est_state, b, sigma):
 
 def loop_amplitude(spec: LoopSpec, ctrl, sigma):
     """The estimated amplitude held in a loop state ``ctrl`` (the slots `loop_size` describes)."""
-    return _amplitude_of(spec, ctrl[4:], ctrl[0], sigma)
+    return _amplitude_of(spec, ctrl[_HEAD:], ctrl[0], sigma)
 
 
 def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, cos0, sin0, dt):
@@ -178,7 +214,7 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, co
     b = ctrl[0]
     est = _estimator(spec, consts, dt)
     shape = (spec.lockin_order, 2) if spec.estimator == "lockin" else (-1,)
-    est_state, (amplitude, _) = est.update(ctrl[4:].reshape(shape), EstimatorInputs(z_tip, b, sigma, cos0, sin0))
+    est_state, (amplitude, _) = est.update(ctrl[_HEAD:].reshape(shape), EstimatorInputs(z_tip, b, sigma, cos0, sin0))
     ctl = pid(
         setpoint=consts.setpoint,
         offset=consts.b0,
@@ -186,8 +222,28 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, co
         derivative_tau=consts.tau,
         anti_windup=spec.anti_windup,
     )
-    pid_state = jnp.stack([ctrl[1], ctrl[2], ctrl[3], b])
-    new_pid, _ = ctl.update(pid_state, consts.gains, amplitude, dt * spec.every)
+    pid_state = _to_pid(ctrl[: _HEAD - 1])
+    lost = ctrl[_HEAD - 1]
+    gains = consts.gains
+    if spec.form == "hybrid":
+        gap = consts.free_amplitude - consts.setpoint
+        lose, regain = consts.setpoint + consts.loss_ratio * gap, consts.setpoint + 0.5 * consts.loss_ratio * gap
+        lost = jnp.where(lost > 0, amplitude > regain, amplitude > lose).astype(ctrl.dtype)
+        gains = Gains(*(jnp.where(lost > 0, g2, g1) for g1, g2 in zip(consts.gains, consts.gains_lost, strict=True)))
+    new_pid, _ = ctl.update(pid_state, gains, amplitude, dt * spec.every)
     tick = (n_next % spec.every) == 0
     new_pid = jnp.where(tick, new_pid, pid_state)
-    return jnp.concatenate([new_pid[jnp.array([3, 0, 1, 2])], est_state.reshape(-1)])
+    head = jnp.concatenate([_to_loop(new_pid), lost[None]])
+    return jnp.concatenate([head, est_state.reshape(-1)])
+
+
+# the controller keeps b at slot 4 of its state; the loop keeps it first, where the step reads it
+_PID_TO_LOOP = (4, 0, 1, 2, 3, 5, 6, 7)
+
+
+def _to_loop(pid_state):
+    return pid_state[jnp.array(_PID_TO_LOOP)]
+
+
+def _to_pid(loop_head):
+    return loop_head[jnp.array(tuple(_PID_TO_LOOP.index(i) for i in range(len(_PID_TO_LOOP))))]

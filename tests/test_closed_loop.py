@@ -61,7 +61,9 @@ def _warm_state(p):
     control, spec = make_control(
         "pi", ki=2e4, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3, b_min=0.0, b_max=500e-9
     )
-    run = aj.make_run(p, dt=1e-9, periods=300, window=20, start="free", loop=spec)
+    # 600 periods: the loop's slowest mode (the 1/Ki = 50 us integrator behind the 112 us
+    # amplitude lag) is then settled to ~1e-4 nm in float32 and float64 alike
+    run = aj.make_run(p, dt=1e-9, periods=600, window=20, start="free", loop=spec)
     state = aj.simulate(p, aj.flat(0.0), run, control=control).state
     return state, float(state[-loop_size(spec)])  # the base [nm]: the loop's first slot
 
@@ -91,9 +93,9 @@ def test_pi_lags_a_ramp_by_rate_over_ki_and_pii_removes_the_lag(settled):
     ramp = aj.ramp(0.0, 10e-9, 0.0, 1e-6, scan_speed=1e-6 / duration)
     rho_nm_s = 10.0 / duration
     e_pi = _base_error(p, warm, ramp, periods, "pi", ki=2e4)
-    assert e_pi == pytest.approx(rho_nm_s / 2e4, rel=0.05)  # measured 0.2385 nm, predicted 0.2375
+    assert e_pi == pytest.approx(rho_nm_s / 2e4, rel=0.05)  # measured 0.2366 nm, predicted 0.2375
     e_pii = _base_error(p, warm, ramp, periods, "pii", ki=2e4, kii=1e8)
-    assert abs(e_pii) < 0.1 * e_pi  # measured -0.001 nm
+    assert abs(e_pii) < 0.1 * e_pi  # measured 0.0003 nm
 
 
 def test_pi_tracks_a_height_step_without_steady_error(settled):
@@ -105,4 +107,4 @@ def test_pi_tracks_a_height_step_without_steady_error(settled):
     periods = 900
     duration = periods / float(p.f[0])
     step = aj.step(0.0, 5e-9, 1e-6 / 9, 0.0, scan_speed=1e-6 / duration)
-    assert abs(_base_error(p, warm, step, periods, "pi", ki=2e4)) < 0.02  # nm; measured 0.002
+    assert abs(_base_error(p, warm, step, periods, "pi", ki=2e4)) < 0.02  # nm; measured 0.0005
