@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field (SI)")
     sim.add_argument("--plot", metavar="FILE", help="save the trajectory plot (PNG)")
     loop = sim.add_argument_group("feedback loop (the base follows the controller; --base-nm is its start)")
-    loop.add_argument("--controller", default="off", help="off, p, pi, pid, pii or piid (eq. 2.3)")
+    loop.add_argument("--controller", default="off", help="off, p, pi, pid, pii, piid (eq. 2.3) or hybrid")
     loop.add_argument("--kp", type=float, default=0.0, help="proportional gain [-]")
     loop.add_argument("--ki", type=float, default=0.0, help="integral gain [1/s]")
     loop.add_argument("--kii", type=float, default=0.0, help="double-integral gain [1/s^2]")
@@ -65,6 +65,16 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--lockin-order", type=int, default=2, help="lock-in low-pass order (stages)")
     loop.add_argument("--base-range-nm", default="-1000,1000", help="actuator range MIN,MAX [nm]")
     loop.add_argument("--no-anti-windup", action="store_true", help="let the integrators wind up at the limits")
+    for name, unit in (("kp2", "-"), ("ki2", "1/s"), ("kii2", "1/s^2"), ("kd2", "s")):
+        loop.add_argument(
+            f"--{name}", type=float, default=0.0, help=f"hybrid PID: gain while the probe is lost [{unit}]"
+        )
+    loop.add_argument(
+        "--loss-ratio",
+        type=float,
+        default=0.5,
+        help="hybrid PID: probe lost above A_r + ratio (A_f - A_r) (default 0.5)",
+    )
     sim.add_argument("--json", action="store_true", help="print one JSON object")
 
     pre = sub.add_parser("presets", help="list the presets and their parameters")
@@ -118,7 +128,7 @@ def _loop(args, preset):
     from .loop import make_control
 
     if args.controller == "off":
-        for flag in ("kp", "ki", "kii", "kd"):
+        for flag in ("kp", "ki", "kii", "kd", "kp2", "ki2", "kii2", "kd2"):
             if getattr(args, flag) != 0.0:
                 raise ParameterError(f"--{flag}", getattr(args, flag), "needs --controller p|pi|pid|pii|piid")
         return None, None
@@ -139,6 +149,11 @@ def _loop(args, preset):
         b_min=lo,
         b_max=hi,
         anti_windup=not args.no_anti_windup,
+        kp2=args.kp2,
+        ki2=args.ki2,
+        kii2=args.kii2,
+        kd2=args.kd2,
+        loss_ratio=args.loss_ratio,
     )
 
 

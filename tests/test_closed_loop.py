@@ -108,3 +108,29 @@ def test_pi_tracks_a_height_step_without_steady_error(settled):
     duration = periods / float(p.f[0])
     step = aj.step(0.0, 5e-9, 1e-6 / 9, 0.0, scan_speed=1e-6 / duration)
     assert abs(_base_error(p, warm, step, periods, "pi", ki=2e4)) < 0.02  # nm; measured 0.0005
+
+
+def _contact_regained_after(p, warm, surface, periods, t_step_us, form, **gains):
+    control, spec = make_control(
+        form, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3, b_min=-500e-9, b_max=500e-9, **gains
+    )
+    run = aj.make_run(p, dt=1e-9, periods=periods, window=periods / 6, loop=spec)
+    trace = np.asarray(aj.simulate(p, surface, run, control=control, initial=warm[0]).trace)
+    t_us = np.arange(1, len(trace) + 1) * run.record_every * run.dt * 1e6
+    hits = t_us[(t_us > t_step_us) & (trace[:, 2] > 0)]
+    return hits[0] - t_step_us
+
+
+def test_hybrid_pid_regains_contact_faster_after_a_downward_step(settled):
+    # the sample drops 20 nm: the tip swings free (probe loss) until the base comes down. The
+    # hybrid loop switches to a 10x integral gain while the amplitude is near the free one.
+    p, _ = settled
+    warm = _warm_state(p)
+    periods = 300
+    duration_us = periods / float(p.f[0]) * 1e6
+    down = aj.step(0.0, -20e-9, 1e-6 / 6, 0.0, scan_speed=1e-6 / (duration_us * 1e-6))
+    plain = _contact_regained_after(p, warm, down, periods, duration_us / 6, "pi", ki=2e4)
+    hybrid = _contact_regained_after(p, warm, down, periods, duration_us / 6, "hybrid", ki=2e4, ki2=2e5)
+    # measured: 326 us (PI) and 176 us (hybrid); the rest is the amplitude's own rise time
+    # (2Q/w = 112 us) before the loss is seen
+    assert hybrid < 0.7 * plain
