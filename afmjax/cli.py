@@ -314,6 +314,9 @@ def main(argv=None) -> int:
     except SimulationDiverged as exc:
         print(f"afmjax: {exc}", file=sys.stderr)
         return 3
+    except BrokenPipeError:  # output piped into `head` and closed: not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":
