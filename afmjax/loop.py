@@ -175,6 +175,16 @@ def loop_size(spec: LoopSpec) -> int:
     return _HEAD + _estimator_size(spec)
 
 
+def _controller(spec: LoopSpec, consts: LoopConsts):
+    return pid(
+        setpoint=consts.setpoint,
+        offset=consts.b0,
+        limits=(consts.b_min, consts.b_max),
+        derivative_tau=consts.tau,
+        anti_windup=spec.anti_windup,
+    )
+
+
 def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, free_response=None):
     """Loop state at t = 0: b = b0, integrators 0, estimator at the starting oscillation
     (``free_response`` = (X, Y) lock-in values of the starting free state, or None for rest)."""
@@ -182,13 +192,7 @@ def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, free_response=No
     est_state = est.init(dtype)
     if spec.estimator == "lockin" and free_response is not None:
         est_state = jnp.broadcast_to(jnp.stack(free_response), est_state.shape).astype(dtype)
-    ctl = pid(
-        setpoint=consts.setpoint,
-        offset=consts.b0,
-        limits=(consts.b_min, consts.b_max),
-        derivative_tau=consts.tau,
-        anti_windup=spec.anti_windup,
-    )
+    ctl = _controller(spec, consts)
     a0 = _amplitude_of(spec, est_state, consts.b0, jnp.zeros((), dtype))
     head = jnp.concatenate([_to_loop(ctl.init(a0, dtype)), jnp.zeros(1, dtype)])
     return jnp.concatenate([head, est_state.reshape(-1)])
@@ -215,13 +219,7 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, co
     est = _estimator(spec, consts, dt)
     shape = (spec.lockin_order, 2) if spec.estimator == "lockin" else (-1,)
     est_state, (amplitude, _) = est.update(ctrl[_HEAD:].reshape(shape), EstimatorInputs(z_tip, b, sigma, cos0, sin0))
-    ctl = pid(
-        setpoint=consts.setpoint,
-        offset=consts.b0,
-        limits=(consts.b_min, consts.b_max),
-        derivative_tau=consts.tau,
-        anti_windup=spec.anti_windup,
-    )
+    ctl = _controller(spec, consts)
     pid_state = _to_pid(ctrl[: _HEAD - 1])
     lost = ctrl[_HEAD - 1]
     gains = consts.gains
