@@ -65,6 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--lockin-order", type=int, default=2, help="lock-in low-pass order (stages)")
     loop.add_argument("--base-range-nm", default="-1000,1000", help="actuator range MIN,MAX [nm]")
     loop.add_argument("--no-anti-windup", action="store_true", help="let the integrators wind up at the limits")
+    loop.add_argument(
+        "--control-every",
+        type=int,
+        default=1,
+        help="controller sample period in steps, zero-order hold between (default 1)",
+    )
     for name, unit in (("kp2", "-"), ("ki2", "1/s"), ("kii2", "1/s^2"), ("kd2", "s")):
         loop.add_argument(
             f"--{name}", type=float, default=0.0, help=f"hybrid PID: gain while the probe is lost [{unit}]"
@@ -149,6 +155,7 @@ def _loop(args, preset):
         b_min=lo,
         b_max=hi,
         anti_windup=not args.no_anti_windup,
+        every=args.control_every,
         kp2=args.kp2,
         ki2=args.ki2,
         kii2=args.kii2,

@@ -134,3 +134,13 @@ def test_hybrid_pid_regains_contact_faster_after_a_downward_step(settled):
     # measured: 326 us (PI) and 176 us (hybrid); the rest is the amplitude's own rise time
     # (2Q/w = 112 us) before the loss is seen
     assert hybrid < 0.7 * plain
+
+
+def test_controller_sample_period_holds_the_base_between_samples():
+    p = aj.replace(aj.get_preset("tapping").params, base=B0)
+    control, spec = make_control("pi", ki=2e4, setpoint=0.9, estimator="lockin", every=10)
+    run = aj.make_run(p, dt=1e-9, periods=0.1, window=0.1, start="free", loop=spec, records=10**6)
+    base = np.asarray(aj.simulate(p, aj.flat(0.0), run, control=control).trace)[:, 3]
+    assert run.record_every == 1
+    changes = np.nonzero(np.diff(base))[0] + 1  # trace row i holds the base after step i + 1
+    assert len(changes) > 10 and np.all((changes + 1) % 10 == 0)
