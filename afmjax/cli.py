@@ -231,7 +231,7 @@ def _simulate(args) -> int:
         "controller": args.controller,
         "precision": run.dtype.__name__,
     }
-    out.update(summary(result, params, run))
+    out.update(summary(result, params, run, control=control))
     out["wall_s"] = wall  # the run itself; compiling it is reported apart
     out["compile_s"] = compile_s
     out["base_nm"] = params.base * 1e9

@@ -81,13 +81,14 @@ def impact_list(result: Result, run: Run):
     return (ib[:, 0] + ib[:, 1]) * run.dt, ib[:, 2] * units.VELOCITY
 
 
-def summary(result: Result, params: Params, run: Run) -> dict:
+def summary(result: Result, params: Params, run: Run, *, control=None) -> dict:
     """Every window observable in SI-named units (plain floats and lists).
 
     Energies are per period of the lowest drive tone; ``dissipated_energy_aJ_per_period`` is the
     work done by the tip-sample interaction (forces and impact impulses) on the cantilever,
     negated; ``mode_energy_transfer_aJ_per_period`` is eq. 2.5 per mode (positive: energy
-    leaving the mode); ``virial_aJ`` the time average of F_ts z.
+    leaving the mode); ``virial_aJ`` the time average of F_ts z. With a feedback loop, its
+    metrics follow; pass its ``control`` to get ``settling_time_s`` too.
     """
     check_finite(result, run)
     A, acc = _acc(result, params)
@@ -107,7 +108,7 @@ def summary(result: Result, params: Params, run: Run) -> dict:
     w2 = np.asarray(result.model.w2, dtype=float)
     energy_end = 0.5 * float(np.sum(m * (y[N : 2 * N] ** 2 + w2 * y[:N] ** 2)))
     times, speeds = impact_list(result, run)
-    loop = _loop_summary(A, a, y, result, params, run, window_us, count) if A.controlled else {}
+    loop = _loop_summary(A, a, y, result, params, run, count, control) if A.controlled else {}
     return loop | {
         "dt_s": run.dt,
         "steps": run.n_steps,
@@ -138,7 +139,7 @@ def summary(result: Result, params: Params, run: Run) -> dict:
     }
 
 
-def _loop_summary(A: Acc, a, y, result: Result, params: Params, run: Run, window_us, count) -> dict:
+def _loop_summary(A: Acc, a, y, result: Result, params: Params, run: Run, count, control) -> dict:
     """Closed-loop metrics over the window, SI-named (ISE in nm^2 s, IAE in nm s, ITAE in nm s^2
     with t from the start of the run)."""
     from .integrator import Layout
@@ -149,7 +150,14 @@ def _loop_summary(A: Acc, a, y, result: Result, params: Params, run: Run, window
     m = dict(zip(A.LOOP, a[A.block("loop")], strict=True))
     ctrl = y[layout.loop]
     amplitude = float(loop_amplitude(run.loop, jnp.asarray(ctrl), jnp.asarray(y[layout.sigma])))
-    return {
+    out = {}
+    if control is not None:
+        # last trace record at which the estimate was more than 2 % of A_r off the set-point
+        setpoint = float(control.setpoint) * float(np.asarray(params.drive_amplitude)[0]) / units.LENGTH
+        off = np.abs(np.asarray(result.trace, dtype=float)[:, 4] - setpoint) > 0.02 * setpoint
+        last = np.nonzero(off)[0]
+        out["settling_time_s"] = float((last[-1] + 1) * run.record_every * run.dt) if last.size else 0.0
+    return out | {
         "base_final_nm": float(ctrl[0]),
         "amplitude_estimate_final_nm": amplitude,
         "amplitude_error_ise_nm2_s": float(m["ise"]) * units.TIME,

@@ -18,7 +18,7 @@ def settled():
         "pi", ki=2e4, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3, b_min=0.0, b_max=200e-9
     )
     run = aj.make_run(p, dt=1e-9, periods=300, window=50, start="free", loop=spec)
-    return p, aj.summary(aj.simulate(p, aj.flat(0.0), run, control=control), p, run)
+    return p, aj.summary(aj.simulate(p, aj.flat(0.0), run, control=control), p, run, control=control)
 
 
 def test_lockin_pi_loop_holds_the_setpoint(settled):
@@ -27,6 +27,9 @@ def test_lockin_pi_loop_holds_the_setpoint(settled):
     assert s["amplitude_estimate_final_nm"] == pytest.approx(45.0, rel=1e-2)
     assert s["tones"][0]["amplitude_nm"] == pytest.approx(45.0, rel=1e-2)
     assert s["probe_loss_fraction"] == 0.0
+    # the free start begins inside the sample (b < A_f): a transient, settled (2 % band) well
+    # before the 50-period window (measured 0.62 ms of the 1.05 ms run)
+    assert 0.0 < s["settling_time_s"] < 250 / 284998.3
 
 
 def test_settled_base_matches_the_fixed_base_amplitude_curve(settled):
