@@ -66,6 +66,13 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--base-range-nm", default="-1000,1000", help="actuator range MIN,MAX [nm]")
     loop.add_argument("--no-anti-windup", action="store_true", help="let the integrators wind up at the limits")
     loop.add_argument(
+        "--piezo-frequency-hz",
+        type=float,
+        default=0.0,
+        help="Z piezo resonance [Hz]: second-order actuator (default 0: ideal actuator)",
+    )
+    loop.add_argument("--piezo-damping", type=float, default=0.7, help="Z piezo damping ratio (default 0.7)")
+    loop.add_argument(
         "--control-every",
         type=int,
         default=1,
@@ -156,6 +163,8 @@ def _loop(args, preset):
         b_max=hi,
         anti_windup=not args.no_anti_windup,
         every=args.control_every,
+        piezo_frequency=args.piezo_frequency_hz,
+        piezo_damping=args.piezo_damping,
         kp2=args.kp2,
         ki2=args.ki2,
         kii2=args.kii2,

@@ -7,6 +7,10 @@ sets the base for the next step. The loop's state rides at the end of the packed
 [b, int Ki e, int Kii e, int int Kii e, filtered A, 3 integral compensations, probe lost,
 estimator state...].
 
+Z actuator: with ``piezo_frequency`` > 0 the base follows the controller's command through a
+second-order piezo, b'' = w_p^2 (b_cmd - b) - 2 zeta w_p b' (two more slots: command, rate),
+stepped like the cantilever (damping at the mid-step rate, closed form); otherwise b = b_cmd.
+
 Hybrid PID (after Coraggio et al. 2018, the seed's ref. [4]): a two-state machine. The probe is
 declared lost when the estimated amplitude rises above A_r + loss_ratio (A_f - A_r) (the tip no
 longer reaches the sample: the amplitude heads for the free one) and found again below
@@ -30,7 +34,7 @@ from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak
 from .params import Params
 
 __all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "loop_consts", "loop_size", "loop_init", "loop_step",
-           "loop_amplitude"]  # fmt: skip
+           "loop_amplitude", "piezo_step"]  # fmt: skip
 
 
 @jax.tree_util.register_dataclass
@@ -39,7 +43,8 @@ class Control:
     """Numeric loop settings, SI: ``kp`` [-], ``ki`` [1/s], ``kii`` [1/s^2], ``kd`` [s];
     ``setpoint`` A_r / A_f [-]; ``lockin_bandwidth`` [Hz]; ``derivative_tau`` [s];
     ``b_min``, ``b_max`` actuator range [m]; hybrid PID only: ``kp2``, ``ki2``, ``kii2``, ``kd2``
-    the gains while the probe is lost, ``loss_ratio`` the loss threshold [-]."""
+    the gains while the probe is lost, ``loss_ratio`` the loss threshold [-]; piezo actuator:
+    ``piezo_frequency`` [Hz] and ``piezo_damping`` zeta [-] (used when `LoopSpec.piezo`)."""
 
     kp: float
     ki: float
@@ -55,19 +60,22 @@ class Control:
     kii2: float = 0.0
     kd2: float = 0.0
     loss_ratio: float = 0.5
+    piezo_frequency: float = 0.0
+    piezo_damping: float = 0.7
 
 
 @dataclasses.dataclass(frozen=True)
 class LoopSpec:
     """Static loop choices: controller ``form`` (`controllers.FORMS`), ``estimator``
     (`estimators.ESTIMATORS`), ``lockin_order``, ``anti_windup``, controller sample period
-    ``every`` [steps]."""
+    ``every`` [steps], ``piezo``: second-order actuator dynamics on or off."""
 
     form: str = "pi"
     estimator: str = "lockin"
     lockin_order: int = 2
     anti_windup: bool = True
     every: int = 1
+    piezo: bool = False
 
 
 def make_control(
@@ -91,6 +99,8 @@ def make_control(
     kii2: float = 0.0,
     kd2: float = 0.0,
     loss_ratio: float = 0.5,
+    piezo_frequency: float = 0.0,
+    piezo_damping: float = 0.7,
 ) -> tuple[Control, LoopSpec]:
     """Validated (`Control`, `LoopSpec`); `ParameterError` names the offending setting.
 
@@ -115,9 +125,14 @@ def make_control(
         raise ParameterError("every", every, "a whole number of steps >= 1")
     if not (isinstance(lockin_order, int) and 1 <= lockin_order <= 8):
         raise ParameterError("lockin_order", lockin_order, "an integer from 1 to 8")
+    if not (math.isfinite(piezo_frequency) and piezo_frequency >= 0):
+        raise ParameterError("piezo_frequency", piezo_frequency, "0 (no actuator dynamics) or a frequency > 0 Hz")
+    if not (math.isfinite(piezo_damping) and 0 < piezo_damping <= 2):
+        raise ParameterError("piezo_damping", piezo_damping, "a damping ratio in (0, 2]")
     control = Control(kp, ki, kii, kd, setpoint, lockin_bandwidth, derivative_tau, b_min, b_max, kp2, ki2, kii2, kd2,
-                      loss_ratio)  # fmt: skip
-    return control, LoopSpec(form, estimator, lockin_order, bool(anti_windup), int(every))
+                      loss_ratio, piezo_frequency, piezo_damping)  # fmt: skip
+    spec = LoopSpec(form, estimator, lockin_order, bool(anti_windup), int(every), piezo_frequency > 0)
+    return control, spec
 
 
 class LoopConsts(NamedTuple):
@@ -133,6 +148,8 @@ class LoopConsts(NamedTuple):
     b_max: jnp.ndarray
     b0: jnp.ndarray
     free_amplitude: jnp.ndarray  # A_f [nm]
+    piezo_omega: jnp.ndarray  # [rad/us]
+    piezo_damping: jnp.ndarray
 
 
 def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
@@ -152,6 +169,8 @@ def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
         c(control.b_max / L),
         c(params.base / L),
         c(a_free),
+        c(2.0 * jnp.pi * control.piezo_frequency * T),
+        c(control.piezo_damping),
     )
 
 
@@ -170,9 +189,20 @@ def _estimator_size(spec: LoopSpec) -> int:
 _HEAD = 9  # b, three integrals, filtered A, three compensations, probe lost
 
 
+def _est_start(spec: LoopSpec) -> int:
+    return _HEAD + (2 if spec.piezo else 0)  # the piezo's command and rate follow the head
+
+
 def loop_size(spec: LoopSpec) -> int:
     """Slots of the loop state in the packed vector (see the module docstring)."""
-    return _HEAD + _estimator_size(spec)
+    return _est_start(spec) + _estimator_size(spec)
+
+
+def piezo_step(b, rate, command, omega, damping, dt):
+    """One step of b'' = w^2 (command - b) - 2 zeta w b' (kick-drift, damping at the mid-step
+    rate in closed form, as the cantilever): returns (b, rate)."""
+    rate = rate + dt * (omega**2 * (command - b) - 2.0 * damping * omega * rate) / (1.0 + damping * omega * dt)
+    return b + dt * rate, rate
 
 
 def _controller(spec: LoopSpec, consts: LoopConsts):
@@ -195,7 +225,8 @@ def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, free_response=No
     ctl = _controller(spec, consts)
     a0 = _amplitude_of(spec, est_state, consts.b0, jnp.zeros((), dtype))
     head = jnp.concatenate([_to_loop(ctl.init(a0, dtype)), jnp.zeros(1, dtype)])
-    return jnp.concatenate([head, est_state.reshape(-1)])
+    piezo = jnp.stack([consts.b0, jnp.zeros((), dtype)]).astype(dtype) if spec.piezo else jnp.zeros(0, dtype)
+    return jnp.concatenate([head, piezo, est_state.reshape(-1)])
 
 
 def _amplitude_of(spec: LoopSpec, est_state, b, sigma):
@@ -209,7 +240,7 @@ def _amplitude_of(spec: LoopSpec, est_state, b, sigma):
 
 def loop_amplitude(spec: LoopSpec, ctrl, sigma):
     """The estimated amplitude held in a loop state ``ctrl`` (the slots `loop_size` describes)."""
-    return _amplitude_of(spec, ctrl[_HEAD:], ctrl[0], sigma)
+    return _amplitude_of(spec, ctrl[_est_start(spec) :], ctrl[0], sigma)
 
 
 def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, cos0, sin0, dt):
@@ -218,9 +249,12 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, co
     b = ctrl[0]
     est = _estimator(spec, consts, dt)
     shape = (spec.lockin_order, 2) if spec.estimator == "lockin" else (-1,)
-    est_state, (amplitude, _) = est.update(ctrl[_HEAD:].reshape(shape), EstimatorInputs(z_tip, b, sigma, cos0, sin0))
+    start = _est_start(spec)
+    est_state, (amplitude, _) = est.update(ctrl[start:].reshape(shape), EstimatorInputs(z_tip, b, sigma, cos0, sin0))
     ctl = _controller(spec, consts)
     pid_state = _to_pid(ctrl[: _HEAD - 1])
+    if spec.piezo:  # the controller's held output is the piezo command, not the base itself
+        pid_state = pid_state.at[4].set(ctrl[_HEAD])
     lost = ctrl[_HEAD - 1]
     gains = consts.gains
     if spec.form == "hybrid":
@@ -232,6 +266,10 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, co
     tick = (n_next % spec.every) == 0
     new_pid = jnp.where(tick, new_pid, pid_state)
     head = jnp.concatenate([_to_loop(new_pid), lost[None]])
+    if spec.piezo:
+        command = new_pid[4]
+        b_new, rate = piezo_step(b, ctrl[_HEAD + 1], command, consts.piezo_omega, consts.piezo_damping, dt)
+        head = jnp.concatenate([b_new[None], head[1:], jnp.stack([command, rate])])
     return jnp.concatenate([head, est_state.reshape(-1)])
 
 

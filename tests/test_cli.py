@@ -200,6 +200,7 @@ def test_closed_loop_json_and_plot(capsys, tmp_path):
         (["--ki", "1e4"], "--ki"),
         (["--periods", "10", "--duration-us", "30"], "--duration-us"),
         (["--controller", "pi", "--ki", "1e4", "--control-every", "0"], "every"),
+        (["--controller", "pi", "--ki", "1e4", "--piezo-frequency-hz", "-5"], "piezo_frequency"),
     ],
 )
 def test_bad_loop_input_exits_2(argv, name, capsys):

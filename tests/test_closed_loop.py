@@ -147,3 +147,37 @@ def test_controller_sample_period_holds_the_base_between_samples():
     assert run.record_every == 1
     changes = np.nonzero(np.diff(base))[0] + 1  # trace row i holds the base after step i + 1
     assert len(changes) > 10 and np.all((changes + 1) % 10 == 0)
+
+
+def test_piezo_step_response_is_the_second_order_one():
+    from afmjax.loop import piezo_step
+
+    w, zeta, dt = 1.0, 0.5, 1e-3
+    b, rate, out = 0.0, 0.0, []
+    for _ in range(10_000):
+        b, rate = piezo_step(b, rate, 1.0, w, zeta, dt)
+        out.append(float(b))
+    t = np.arange(1, 10_001) * dt
+    wd = w * np.sqrt(1 - zeta**2)
+    exact = 1 - np.exp(-zeta * w * t) * (np.cos(wd * t) + zeta / np.sqrt(1 - zeta**2) * np.sin(wd * t))
+    # kick-drift with the mid-step damping: O(w dt) = 1e-3 at worst here (the start)
+    np.testing.assert_allclose(out, exact, atol=1e-3)
+
+
+def test_loop_through_a_piezo_holds_the_setpoint():
+    p = aj.replace(aj.get_preset("tapping").params, base=B0)
+    control, spec = make_control(
+        "pi",
+        ki=2e4,
+        setpoint=0.9,
+        estimator="lockin",
+        piezo_frequency=100e3,
+        piezo_damping=0.7,
+        b_min=0.0,
+        b_max=200e-9,
+    )
+    assert spec.piezo
+    run = aj.make_run(p, dt=1e-9, periods=300, window=50, start="free", loop=spec)
+    s = aj.summary(aj.simulate(p, aj.flat(0.0), run, control=control), p, run, control=control)
+    assert s["amplitude_estimate_final_nm"] == pytest.approx(45.0, rel=1e-2)
+    assert s["tones"][0]["amplitude_nm"] == pytest.approx(45.0, rel=1e-2)
