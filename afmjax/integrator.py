@@ -190,7 +190,7 @@ def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, fo
     dt = model.dt
     t = n.astype(dt.dtype) * dt
     force, drive, l = _forces(model, surface, st, n, mode=mode, impact=impact, force_model=force_model)
-    f_tip = drive + force
+    f_tip = drive + force - model.q_control * sum(st.v)  # Q-control on the (mid-step) tip velocity
     z, v, cz, cv, acc = [], [], [], [], []
     for i in range(len(st.z)):
         # kick (damping at the mid-step velocity, closed form) then drift

@@ -44,6 +44,7 @@ class Model(NamedTuple):
     k_c: jnp.ndarray  # smooth penalty spring
     c_c: jnp.ndarray  # smooth penalty damper
     base: jnp.ndarray
+    q_control: jnp.ndarray  # Q-control force per unit tip velocity, G m_1 w_1
 
 
 def build_model(params: Params, dt_s, dtype) -> Model:
@@ -95,6 +96,7 @@ def build_model(params: Params, dt_s, dtype) -> Model:
         k_c=c(k_c),
         c_c=c(c_c),
         base=c(params.base / L),
+        q_control=c(params.q_gain * m[0] * w[0]),
     )
 
 

@@ -54,6 +54,8 @@ class Params:
     ``contact_time`` duration of one smooth-mode penalty contact [s].
 
     ``base`` is the fixed base height b [m] (z and b point away from the sample).
+    ``q_gain`` G [-]: Q-control, an extra drive force -G m_1 w_1 z' on the tip velocity, which
+    sets mode 1's effective quality factor to Q_1 / (1 + G Q_1) (0: off; no delay line).
     ``force_model`` (static) is one of ``FORCE_MODELS``.
     """
 
@@ -73,6 +75,7 @@ class Params:
     restitution: float
     contact_time: float
     base: float
+    q_gain: float = 0.0
     force_model: str = dataclasses.field(default="dmt", metadata=dict(static=True))
 
     @property
@@ -97,6 +100,7 @@ SCALAR_FIELDS = (
     "restitution",
     "contact_time",
     "base",
+    "q_gain",
 )
 NUMERIC_FIELDS = MODE_FIELDS + TONE_FIELDS + SCALAR_FIELDS
 
@@ -173,6 +177,8 @@ def validate_params(params: Params) -> Params:
             raise ParameterError(name, out[name], "a Poisson ratio in (-1, 0.5]")
     if not 0.0 <= out["restitution"] <= 1.0:
         raise ParameterError("restitution", out["restitution"], "must lie in [0, 1]")
+    if not 1.0 + out["q_gain"] * out["Q"][0] > 0:
+        raise ParameterError("q_gain", out["q_gain"], f"> -1/Q_1 = {-1 / out['Q'][0]:.4g} (a positive effective Q)")
     return Params(**out, force_model=params.force_model)
 
 

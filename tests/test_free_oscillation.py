@@ -51,3 +51,16 @@ def test_bimodal_modes_each_answer_their_own_tone():
         total = sum(linear_response(p.k[i], p.f[i], p.Q[i], p.drive_frequency[k], F) for i in range(2))
         assert s["tones"][k]["amplitude_nm"] * 1e-9 == pytest.approx(abs(total), rel=5e-3)
         assert s["tones"][k]["phase_deg"] == pytest.approx(np.degrees(np.angle(total)), abs=1.0)
+
+
+@pytest.mark.parametrize("gain", [0.01, -0.005])
+def test_q_control_sets_the_effective_quality_factor(gain):
+    # velocity feedback -G m w z' adds G to 1/Q: at resonance the drive (calibrated for Q) then
+    # gives A_f Q_eff / Q = A_f / (1 + G Q); G = -0.005 doubles Q, G = 0.01 halves it
+    p = aj.replace(aj.get_preset("tapping").params, base=FAR, q_gain=gain)
+    s, *_ = run_summary("tapping", params=p, periods=600, start="rest")
+    Q = float(p.Q[0])
+    assert s["tones"][0]["amplitude_nm"] == pytest.approx(50.0 / (1 + gain * Q), rel=5e-3)
+    assert s["tones"][0]["phase_deg"] == pytest.approx(-90.0, abs=1.0)
+    with pytest.raises(aj.ParameterError, match="q_gain"):
+        aj.apply_overrides(p, ["q_gain=-0.02"])
