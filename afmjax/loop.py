@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from . import units
-from .controllers import Gains, gains_for, pid
+from .controllers import STATE, Gains, gains_for, pid
 from .errors import ParameterError
 from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak
 from .params import Params
@@ -186,7 +186,7 @@ def _estimator_size(spec: LoopSpec) -> int:
     return {"ideal": 0, "peak": 4, "lockin": 2 * spec.lockin_order}[spec.estimator]
 
 
-_HEAD = 9  # b, three integrals, filtered A, three compensations, probe lost
+_HEAD = STATE + 1  # the controller's state (b first), then the probe-lost flag
 
 
 def _est_start(spec: LoopSpec) -> int:
@@ -215,15 +215,16 @@ def _controller(spec: LoopSpec, consts: LoopConsts):
     )
 
 
-def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, free_response=None):
+def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, sigma0=0.0, free_response=None):
     """Loop state at t = 0: b = b0, integrators 0, estimator at the starting oscillation
-    (``free_response`` = (X, Y) lock-in values of the starting free state, or None for rest)."""
+    (``free_response`` = (X, Y) lock-in values of the starting free state, or None for rest),
+    ``sigma0`` the sample height under the tip at t = 0."""
     est = _estimator(spec, consts, dt)
     est_state = est.init(dtype)
     if spec.estimator == "lockin" and free_response is not None:
         est_state = jnp.broadcast_to(jnp.stack(free_response), est_state.shape).astype(dtype)
     ctl = _controller(spec, consts)
-    a0 = _amplitude_of(spec, est_state, consts.b0, jnp.zeros((), dtype))
+    a0 = _amplitude_of(spec, est_state, consts.b0, jnp.asarray(sigma0, dtype))
     head = jnp.concatenate([_to_loop(ctl.init(a0, dtype)), jnp.zeros(1, dtype)])
     piezo = jnp.stack([consts.b0, jnp.zeros((), dtype)]).astype(dtype) if spec.piezo else jnp.zeros(0, dtype)
     return jnp.concatenate([head, piezo, est_state.reshape(-1)])
@@ -274,7 +275,7 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, co
 
 
 # the controller keeps b at slot 4 of its state; the loop keeps it first, where the step reads it
-_PID_TO_LOOP = (4, 0, 1, 2, 3, 5, 6, 7)
+_PID_TO_LOOP = (4, 0, 1, 2, 3, *range(5, STATE))
 
 
 def _to_loop(pid_state):

@@ -391,7 +391,8 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         y0 = initial_state(model, surface, layout, run.start)
         if controlled:
             free = free_lockin(model, 0) if run.start == "free" else None
-            y0 = jnp.concatenate([y0, loop_init(run.loop, consts, model.dt, dtype, free_response=free)])
+            start = loop_init(run.loop, consts, model.dt, dtype, sigma0=y0[layout.sigma], free_response=free)
+            y0 = jnp.concatenate([y0, start])
     if run.mode == "exact" and run.impact == "reset":
         y0 = project_onto_surface(model, y0, layout)  # a start inside the sample is carried onto it
     carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))

@@ -22,14 +22,14 @@ def settled():
 
 
 def test_lockin_pi_loop_holds_the_setpoint(settled):
-    _, s = settled
+    p, s = settled
     # the loop's own estimate and the window's first harmonic both sit at A_r = 45 nm
     assert s["amplitude_estimate_final_nm"] == pytest.approx(45.0, rel=1e-2)
     assert s["tones"][0]["amplitude_nm"] == pytest.approx(45.0, rel=1e-2)
     assert s["probe_loss_fraction"] == 0.0
     # the free start begins inside the sample (b < A_f): a transient, settled (2 % band) well
     # before the 50-period window (measured 0.62 ms of the 1.05 ms run)
-    assert 0.0 < s["settling_time_s"] < 250 / 284998.3
+    assert 0.0 < s["settling_time_s"] < 250 / float(p.f[0])
 
 
 def test_settled_base_matches_the_fixed_base_amplitude_curve(settled):
