@@ -24,10 +24,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from .errors import ParameterError
+from .kahan import kahan_add
 
-__all__ = ["Gains", "Controller", "pid", "FORMS", "STATE", "gains_for"]
-
-STATE = 8  # slots of a controller state
+__all__ = ["Gains", "Controller", "PIDState", "pid", "FORMS", "STATE", "gains_for"]
 
 FORMS = {
     "p": ("kp",),
@@ -67,41 +66,57 @@ def gains_for(form: str, **given) -> Gains:
     return Gains(**given)
 
 
+class PIDState(NamedTuple):
+    """Controller state: the output ``b``, the integrals int Ki e (``i1``), int Kii e (``i2``) and
+    int int Kii e (``i3``), the ``filtered`` measurement, and the Kahan compensations ``c1``..``c3``
+    of the three integrals (at 1 ns samples an integral grows by ~1e-7 of itself per step, below
+    float32 resolution without them). Scalars, so that the scan's step stays one fused kernel."""
+
+    b: jnp.ndarray
+    i1: jnp.ndarray
+    i2: jnp.ndarray
+    i3: jnp.ndarray
+    filtered: jnp.ndarray
+    c1: jnp.ndarray
+    c2: jnp.ndarray
+    c3: jnp.ndarray
+
+
+STATE = len(PIDState._fields)  # slots of a controller state
+
+
 def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, anti_windup=True) -> Controller:
     """The eq. 2.3 controller. ``setpoint`` A_r, ``offset`` b0, ``limits`` (b_min, b_max),
     ``derivative_tau`` filter time constant of the measured amplitude (0: unfiltered).
 
-    ``init(measurement, dtype)`` -> state; ``update(state, gains, measurement, dt)`` ->
+    ``init(measurement, dtype)`` -> `PIDState`; ``update(state, gains, measurement, dt)`` ->
     (state, b): one controller sample of period ``dt`` (hold b between samples for a zero-order
-    hold). State (`STATE` slots): int Ki e, int Kii e, int int Kii e, filtered measurement, b,
-    then the Kahan compensations of the three integrals: at 1 ns samples an integral grows by
-    ~1e-7 of itself per step, below float32 resolution without them.
+    hold).
     """
     lo, hi = limits
 
     def init(measurement, dtype):
         zero = jnp.zeros((), dtype)
         m, b0 = jnp.asarray(measurement, dtype), jnp.asarray(offset, dtype)
-        return jnp.stack([zero, zero, zero, m, b0, zero, zero, zero])
+        return PIDState(b0, zero, zero, zero, m, zero, zero, zero)
 
-    def update(state, gains: Gains, measurement, dt):
-        ints, filtered, comp = state[0:3], state[3], state[5:8]
+    def update(state: PIDState, gains: Gains, measurement, dt):
         e = setpoint - measurement
         tau = jnp.asarray(derivative_tau)
         keep = jnp.where(tau > 0, jnp.exp(-dt / jnp.where(tau > 0, tau, 1.0)), 0.0)
-        new_filtered = measurement + (filtered - measurement) * keep
-        rate = (new_filtered - filtered) / dt
+        filtered = measurement + (state.filtered - measurement) * keep
+        rate = (filtered - state.filtered) / dt
         r_inc = gains.kii * e * dt
-        increments = jnp.stack([gains.ki * e * dt, r_inc, (ints[1] + r_inc) * dt])
-        d = increments - comp
-        new_ints = ints + d
-        new_comp = (new_ints - ints) - d
-        raw = offset + gains.kp * e + new_ints[0] + new_ints[2] - gains.kd * rate
+        i1, c1 = kahan_add(state.i1, gains.ki * e * dt, state.c1)
+        i2, c2 = kahan_add(state.i2, r_inc, state.c2)
+        i3, c3 = kahan_add(state.i3, (state.i2 + r_inc) * dt, state.c3)
+        raw = offset + gains.kp * e + i1 + i3 - gains.kd * rate
         b = jnp.clip(raw, lo, hi)
         if anti_windup:
             pushing = ((raw > hi) & (e > 0)) | ((raw < lo) & (e < 0))
-            new_ints = jnp.where(pushing, ints, new_ints)
-            new_comp = jnp.where(pushing, comp, new_comp)
-        return jnp.concatenate([new_ints, jnp.stack([new_filtered, b]), new_comp]), b
+            hold = lambda new, old: jnp.where(pushing, old, new)  # noqa: E731
+            i1, i2, i3 = hold(i1, state.i1), hold(i2, state.i2), hold(i3, state.i3)
+            c1, c2, c3 = hold(c1, state.c1), hold(c2, state.c2), hold(c3, state.c3)
+        return PIDState(b, i1, i2, i3, filtered, c1, c2, c3), b
 
     return Controller(init, update)

@@ -2,8 +2,8 @@
 
 Each estimator is a NamedTuple of two pure functions, ``init(dtype) -> state`` and
 ``update(state, inputs) -> (state, (amplitude, phase))``, in the style of optax, so that a scan
-can carry its state. They work in any consistent units. Not yet wired into `afmjax.simulate`
-(the closed-loop issue).
+can carry its state. States are tuples of scalars: inside the scan's step, arrays of mixed shapes
+split the fused step kernel. They work in any consistent units.
 
 - `ideal`: A = b - sigma (eq. 3.8): reads the true sample height, so a loop built on it never
   sees the cantilever; kept to reproduce the dissertation.
@@ -50,7 +50,7 @@ def ideal() -> Estimator:
     """A = b - sigma (eq. 3.8); phase 0."""
 
     def init(dtype):
-        return jnp.zeros(0, dtype)
+        return ()
 
     def update(state, x: EstimatorInputs):
         return state, (x.b - x.sigma, jnp.zeros_like(x.z))
@@ -71,16 +71,16 @@ def lockin(*, bandwidth: float, dt: float, order: int = 2) -> Estimator:
     alpha = -jnp.expm1(-2.0 * jnp.pi * bandwidth * dt)  # bandwidth may be traced (tuned)
 
     def init(dtype):
-        return jnp.zeros((order, 2), dtype)  # stage k holds (X_k, Y_k)
+        return (jnp.zeros((), dtype),) * (2 * order)  # stage k holds (X_k, Y_k) at 2k, 2k + 1
 
     def update(state, x: EstimatorInputs):
-        signal = jnp.stack([x.z * x.sin, x.z * x.cos])
+        X, Y = x.z * x.sin, x.z * x.cos
         stages = []
         for k in range(order):
-            signal = state[k] + alpha * (signal - state[k])
-            stages.append(signal)
-        X, Y = signal[0], signal[1]
-        return jnp.stack(stages), (2.0 * jnp.hypot(X, Y), jnp.arctan2(Y, X))
+            X = state[2 * k] + alpha * (X - state[2 * k])
+            Y = state[2 * k + 1] + alpha * (Y - state[2 * k + 1])
+            stages += [X, Y]
+        return tuple(stages), (2.0 * jnp.sqrt(X * X + Y * Y), jnp.arctan2(Y, X))
 
     return Estimator(init, update)
 
@@ -91,7 +91,7 @@ def peak() -> Estimator:
     def init(dtype):
         big = jnp.asarray(1e30, dtype)
         # running max, running min, held amplitude, previous sin of the drive phase
-        return jnp.stack([-big, big, jnp.zeros((), dtype), jnp.zeros((), dtype)])
+        return (-big, big, jnp.zeros((), dtype), jnp.zeros((), dtype))
 
     def update(state, x: EstimatorInputs):
         hi = jnp.maximum(state[0], x.z)
@@ -100,6 +100,6 @@ def peak() -> Estimator:
         held = jnp.where(wrapped & (hi > lo), 0.5 * (hi - lo), state[2])
         hi = jnp.where(wrapped, x.z, hi)
         lo = jnp.where(wrapped, x.z, lo)
-        return jnp.stack([hi, lo, held, x.sin]), (held, jnp.zeros_like(x.z))
+        return (hi, lo, held, x.sin), (held, jnp.zeros_like(x.z))
 
     return Estimator(init, update)

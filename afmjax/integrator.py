@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from . import surfaces as surf
 from .contact import penalty_force
 from .forces import interaction_force
+from .kahan import kahan_add
 from .loop import loop_step
 from .model import Model, free_response
 
@@ -146,7 +147,7 @@ class _State(NamedTuple):
     sigma: jnp.ndarray
     rate: jnp.ndarray
     b: jnp.ndarray  # base height during the step
-    loop: jnp.ndarray | None  # feedback-loop slots, None for a fixed base
+    loop: list | None  # feedback-loop slots, None for a fixed base
 
 
 def _unpack(y, layout: Layout, model: Model) -> _State:
@@ -157,13 +158,12 @@ def _unpack(y, layout: Layout, model: Model) -> _State:
         items(layout.z), items(layout.v), comp[:N], comp[N:],
         items(layout.cos), items(layout.sin), pcomp[:K], pcomp[K:],
         y[layout.sigma], y[layout.sigma_rate],
-        base_height(model, y, layout), y[layout.loop] if layout.n_loop else None,
+        base_height(model, y, layout), items(layout.loop) if layout.n_loop else None,
     )  # fmt: skip
 
 
 def _pack(st: _State):
-    core = jnp.stack([*st.z, *st.v, *st.cz, *st.cv, *st.c, *st.s, *st.cc, *st.cs, st.sigma, st.rate])
-    return core if st.loop is None else jnp.concatenate([core, st.loop])
+    return jnp.stack([*st.z, *st.v, *st.cz, *st.cv, *st.c, *st.s, *st.cc, *st.cs, st.sigma, st.rate, *(st.loop or [])])
 
 
 def _forces(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str):
@@ -195,14 +195,14 @@ def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, fo
     for i in range(len(st.z)):
         # kick (damping at the mid-step velocity, closed form) then drift
         a = (-model.w2[i] * st.z[i] + f_tip * model.invm[i] - model.g[i] * st.v[i]) * model.kick_den[i]
-        vi, cvi = _kahan_add(st.v[i], dt * a, st.cv[i])
-        zi, czi = _kahan_add(st.z[i], dt * (st.v[i] + dt * a), st.cz[i])
+        vi, cvi = kahan_add(st.v[i], dt * a, st.cv[i])
+        zi, czi = kahan_add(st.z[i], dt * (st.v[i] + dt * a), st.cz[i])
         z.append(zi), v.append(vi), cz.append(czi), cv.append(cvi), acc.append(a)
     c, s, cc, cs = [], [], [], []
     for k in range(len(st.c)):
         # drive phasor: rotate by w dt, then a first-order renormalisation
-        ck, cck = _kahan_add(st.c[k], -(st.c[k] * model.rot_omc[k] + st.s[k] * model.rot_sin[k]), st.cc[k])
-        sk, csk = _kahan_add(st.s[k], -(st.s[k] * model.rot_omc[k] - st.c[k] * model.rot_sin[k]), st.cs[k])
+        ck, cck = kahan_add(st.c[k], -(st.c[k] * model.rot_omc[k] + st.s[k] * model.rot_sin[k]), st.cc[k])
+        sk, csk = kahan_add(st.s[k], -(st.s[k] * model.rot_omc[k] - st.c[k] * model.rot_sin[k]), st.cs[k])
         norm = 1.5 - 0.5 * (ck * ck + sk * sk)
         c.append(ck * norm), s.append(sk * norm), cc.append(cck), cs.append(csk)
     sigma, rate = _sample(surface, t + dt)
@@ -219,19 +219,21 @@ def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str,
     ``impact``: 'reset' (the mode's impact law) or 'none' (interaction forces only). The step's
     impact record is not returned: any output derived from the impact test next to the state
     splits the loop body into many kernels (~15x slower on CPU); `impact_record` recomputes it.
-    ``loop``: None (fixed base) or (`LoopSpec`, `LoopConsts`): the feedback loop then reads the
-    deflection at t_{n+1} and sets the base for the next step.
+    ``loop``: None (fixed base) or (`LoopSpec`, `LoopConsts`): the feedback loop reads the
+    deflection at t_n and sets the base for the next step (one sample of delay, as a digital
+    controller's conversion). Reading the step's input, not its result, keeps the loop's update
+    and the cantilever's in separate small kernels: fused with the end-of-step deflection, XLA
+    recomputes the whole step inside each loop slot's kernel (~10x slower).
     """
-    st, acc, l, rate_mid = _advance(
-        model, surface, _unpack(y, layout, model), n, mode=mode, impact=impact, force_model=force_model
-    )
+    st0 = _unpack(y, layout, model)
+    st, acc, l, rate_mid = _advance(model, surface, st0, n, mode=mode, impact=impact, force_model=force_model)
     if impact == "reset" and mode == "exact":
         z, v, _ = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
         st = st._replace(z=z, v=v)
     if loop is not None:
         spec, consts = loop
-        new = loop_step(spec, consts, st.loop, n + 1, sum(st.z), st.sigma, st.c[0], st.s[0], model.dt)
-        st = st._replace(loop=new, b=new[0])
+        new = loop_step(spec, consts, st0.loop, n, sum(st0.z), st0.sigma, st0.c[0], st0.s[0], model.dt)
+        st = st._replace(loop=new)
     return _pack(st)
 
 
@@ -248,13 +250,6 @@ def impact_record(model: Model, surface, y, n, *, layout: Layout, mode: str, imp
     )
     _, v_after, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
     return hit, theta, speed, jnp.stack([va - vb for va, vb in zip(v_after, st.v, strict=True)])
-
-
-def _kahan_add(x, dx, comp):
-    """x + dx with Kahan compensation ``comp``; returns (sum, new compensation)."""
-    d = dx - comp
-    total = x + d
-    return total, (total - x) - d
 
 
 def project_onto_surface(model: Model, y, layout: Layout):

@@ -2,8 +2,9 @@
 
 `Control` holds the numeric loop settings (SI, a pytree: gains can be traced, vmapped and
 differentiated); `LoopSpec` the static choices. Each step the estimator reads the tip deflection
-at the end of the step and the controller (every ``every`` steps, zero-order hold between)
-sets the base for the next step. The loop's state rides at the end of the packed state vector:
+at the start of the step and the controller (every ``every`` steps, zero-order hold between)
+sets the base for the next step: one sample of delay, as in a digital controller. The loop's
+state rides at the end of the packed state vector:
 [b, int Ki e, int Kii e, int int Kii e, filtered A, 3 integral compensations, probe lost,
 estimator state...].
 
@@ -28,7 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from . import units
-from .controllers import STATE, Gains, gains_for, pid
+from .controllers import STATE, Gains, PIDState, gains_for, pid
 from .errors import ParameterError
 from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak
 from .params import Params
@@ -216,71 +217,57 @@ def _controller(spec: LoopSpec, consts: LoopConsts):
 
 
 def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, sigma0=0.0, free_response=None):
-    """Loop state at t = 0: b = b0, integrators 0, estimator at the starting oscillation
-    (``free_response`` = (X, Y) lock-in values of the starting free state, or None for rest),
-    ``sigma0`` the sample height under the tip at t = 0."""
-    est = _estimator(spec, consts, dt)
-    est_state = est.init(dtype)
+    """Loop state at t = 0 as a vector of `loop_size` slots: b = b0, integrators 0, estimator at
+    the starting oscillation (``free_response`` = (X, Y) lock-in values of the starting free
+    state, or None for rest), ``sigma0`` the sample height under the tip at t = 0."""
+    est_state = list(_estimator(spec, consts, dt).init(dtype))
     if spec.estimator == "lockin" and free_response is not None:
-        est_state = jnp.broadcast_to(jnp.stack(free_response), est_state.shape).astype(dtype)
-    ctl = _controller(spec, consts)
+        est_state = [jnp.asarray(free_response[i % 2], dtype) for i in range(len(est_state))]
     a0 = _amplitude_of(spec, est_state, consts.b0, jnp.asarray(sigma0, dtype))
-    head = jnp.concatenate([_to_loop(ctl.init(a0, dtype)), jnp.zeros(1, dtype)])
-    piezo = jnp.stack([consts.b0, jnp.zeros((), dtype)]).astype(dtype) if spec.piezo else jnp.zeros(0, dtype)
-    return jnp.concatenate([head, piezo, est_state.reshape(-1)])
+    head = [*_controller(spec, consts).init(a0, dtype), jnp.zeros((), dtype)]
+    piezo = [consts.b0, jnp.zeros((), dtype)] if spec.piezo else []
+    return jnp.stack([jnp.asarray(x, dtype) for x in head + piezo + est_state])
 
 
 def _amplitude_of(spec: LoopSpec, est_state, b, sigma):
     if spec.estimator == "ideal":
         return b - sigma
     if spec.estimator == "peak":
-        return est_state.reshape(-1)[2]
-    last = est_state.reshape(spec.lockin_order, 2)[-1]
-    return 2.0 * jnp.hypot(last[0], last[1])
+        return est_state[2]
+    return 2.0 * jnp.hypot(est_state[-2], est_state[-1])
 
 
 def loop_amplitude(spec: LoopSpec, ctrl, sigma):
-    """The estimated amplitude held in a loop state ``ctrl`` (the slots `loop_size` describes)."""
-    return _amplitude_of(spec, ctrl[_est_start(spec) :], ctrl[0], sigma)
-
-
-def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n_next, z_tip, sigma, cos0, sin0, dt):
-    """Advance the loop state ``ctrl`` with the deflection at t_{n+1}; returns the new state
-    (its first slot is the base for the next step)."""
-    b = ctrl[0]
-    est = _estimator(spec, consts, dt)
-    shape = (spec.lockin_order, 2) if spec.estimator == "lockin" else (-1,)
+    """The estimated amplitude held in a loop state vector ``ctrl`` (the slots `loop_size` describes)."""
     start = _est_start(spec)
-    est_state, (amplitude, _) = est.update(ctrl[start:].reshape(shape), EstimatorInputs(z_tip, b, sigma, cos0, sin0))
-    ctl = _controller(spec, consts)
-    pid_state = _to_pid(ctrl[: _HEAD - 1])
+    return _amplitude_of(spec, [ctrl[i] for i in range(start, ctrl.shape[-1])], ctrl[0], sigma)
+
+
+def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, sin0, dt):
+    """Advance the loop state ``ctrl`` (a list of `loop_size` scalars: the step is written on
+    scalars so that it fuses into one kernel) with the deflection at t_n (sample index ``n``); returns the new
+    list (its first slot is the base for the next step)."""
+    b = ctrl[0]
+    start = _est_start(spec)
+    est = _estimator(spec, consts, dt)
+    est_state, (amplitude, _) = est.update(tuple(ctrl[start:]), EstimatorInputs(z_tip, b, sigma, cos0, sin0))
+    pid_state = PIDState(*ctrl[:STATE])
     if spec.piezo:  # the controller's held output is the piezo command, not the base itself
-        pid_state = pid_state.at[4].set(ctrl[_HEAD])
-    lost = ctrl[_HEAD - 1]
+        pid_state = pid_state._replace(b=ctrl[_HEAD])
+    lost = ctrl[STATE]
     gains = consts.gains
     if spec.form == "hybrid":
         gap = consts.free_amplitude - consts.setpoint
         lose, regain = consts.setpoint + consts.loss_ratio * gap, consts.setpoint + 0.5 * consts.loss_ratio * gap
-        lost = jnp.where(lost > 0, amplitude > regain, amplitude > lose).astype(ctrl.dtype)
+        lost = jnp.where(lost > 0, amplitude > regain, amplitude > lose).astype(b.dtype)
         gains = Gains(*(jnp.where(lost > 0, g2, g1) for g1, g2 in zip(consts.gains, consts.gains_lost, strict=True)))
-    new_pid, _ = ctl.update(pid_state, gains, amplitude, dt * spec.every)
-    tick = (n_next % spec.every) == 0
-    new_pid = jnp.where(tick, new_pid, pid_state)
-    head = jnp.concatenate([_to_loop(new_pid), lost[None]])
+    new_pid, _ = _controller(spec, consts).update(pid_state, gains, amplitude, dt * spec.every)
+    if spec.every > 1:  # zero-order hold: the controller acts on every `every`-th step only
+        tick = (n % spec.every) == 0
+        new_pid = PIDState(*(jnp.where(tick, a, o) for a, o in zip(new_pid, pid_state, strict=True)))
+    head = [*new_pid, lost]
     if spec.piezo:
-        command = new_pid[4]
+        command = new_pid.b
         b_new, rate = piezo_step(b, ctrl[_HEAD + 1], command, consts.piezo_omega, consts.piezo_damping, dt)
-        head = jnp.concatenate([b_new[None], head[1:], jnp.stack([command, rate])])
-    return jnp.concatenate([head, est_state.reshape(-1)])
-
-
-# the controller keeps b at slot 4 of its state; the loop keeps it first, where the step reads it
-_PID_TO_LOOP = (4, 0, 1, 2, 3, *range(5, STATE))
-
-
-def _to_loop(pid_state):
-    return pid_state[jnp.array(_PID_TO_LOOP)]
-
-
-def _to_pid(loop_head):
-    return loop_head[jnp.array(tuple(_PID_TO_LOOP.index(i) for i in range(len(_PID_TO_LOOP))))]
+        head = [b_new, *head[1:], command, rate]
+    return head + list(est_state)

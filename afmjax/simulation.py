@@ -302,6 +302,27 @@ def _weights(n, run: Run, A: Acc, dtype):
     )
 
 
+_SMALL_BUFFER = 512  # bytes: XLA's CPU runtime runs a loop body inline when all its buffers are this small
+
+
+def _steps(one_step, carry, length, unroll, state_bytes, blocked):
+    """``length`` steps emitting every state, as a scan over blocks of k steps: a k-step block of
+    emitted states fits XLA's small-buffer limit, so the CPU runtime runs the step's kernels
+    inline instead of dispatching each as a task (measured ~8x faster for a closed-loop step;
+    batched runs have large buffers anyway and lose nothing). Only with a loop: the fixed-base
+    step is one kernel already and measured ~25 % slower blocked."""
+    k_max = max(1, _SMALL_BUFFER // state_bytes) if blocked else 1
+    k = max(d for d in range(1, min(k_max, length) + 1) if length % d == 0)
+    if k == 1:
+        return jax.lax.scan(one_step, carry, None, length=length, unroll=min(unroll, length))
+
+    def block(c, _):
+        return jax.lax.scan(one_step, c, None, length=k, unroll=min(unroll, k))
+
+    carry, ys = jax.lax.scan(block, carry, None, length=length // k)
+    return carry, ys.reshape(length, *ys.shape[2:])
+
+
 def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, control=None) -> Result:
     dtype = run.dtype
     model = build_model(params, run.dt, dtype)
@@ -339,7 +360,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         # merges the two increments: a second, independent one makes the CPU runtime dispatch
         # the loop body's kernels concurrently, ~15x slower
         n0 = counters[0].astype(jax.dtypes.canonicalize_dtype(np.int64))  # int32 unless x64
-        (y_end, _), ys = jax.lax.scan(one_step, (y, n0), None, length=length, unroll=min(run.unroll, length))
+        (y_end, _), ys = _steps(one_step, (y, n0), length, run.unroll, y.size * y.dtype.itemsize, controlled)
         n = (counters[0] + jnp.arange(length, dtype=jnp.int32)).astype(jnp.int32)
         prev = jnp.concatenate([y[None], ys[:-1]])
         all_records = jax.vmap(lambda a, k: impact_record(model, surface, a, k, **opts))

@@ -145,8 +145,10 @@ def test_controller_sample_period_holds_the_base_between_samples():
     run = aj.make_run(p, dt=1e-9, periods=0.1, window=0.1, start="free", loop=spec, records=10**6)
     base = np.asarray(aj.simulate(p, aj.flat(0.0), run, control=control).trace)[:, 3]
     assert run.record_every == 1
-    changes = np.nonzero(np.diff(base))[0] + 1  # trace row i holds the base after step i + 1
-    assert len(changes) > 10 and np.all((changes + 1) % 10 == 0)
+    # trace row i holds the base after step i + 1, which the loop set from the sample at t_i:
+    # the base moves only after samples at t_n with n a multiple of 10
+    changes = np.nonzero(np.diff(base))[0] + 1
+    assert len(changes) > 10 and np.all(changes % 10 == 0)
 
 
 def test_piezo_step_response_is_the_second_order_one():
