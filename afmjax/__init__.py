@@ -14,6 +14,7 @@ from .observables import (
     impact_list,
     mean_deflection,
     mode_lockin,
+    record_tones,
     summary,
     tone_lockin,
 )
@@ -50,6 +51,7 @@ __all__ = [
     "impact_list",
     "mean_deflection",
     "mode_lockin",
+    "record_tones",
     "summary",
     "tone_lockin",
     "Params",

@@ -35,7 +35,7 @@ from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak
 from .params import Params
 
 __all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "loop_consts", "loop_size", "loop_init", "loop_step",
-           "loop_amplitude", "piezo_step"]  # fmt: skip
+           "loop_amplitude", "loop_shifted_slots", "piezo_step"]  # fmt: skip
 
 
 @jax.tree_util.register_dataclass
@@ -197,6 +197,12 @@ def _est_start(spec: LoopSpec) -> int:
 def loop_size(spec: LoopSpec) -> int:
     """Slots of the loop state in the packed vector (see the module docstring)."""
     return _est_start(spec) + _estimator_size(spec)
+
+
+def loop_shifted_slots(spec: LoopSpec) -> tuple:
+    """Slots that move with the sample when an engaged state is translated vertically: the base,
+    the first integral (the controller's output follows it) and the piezo command."""
+    return (0, 1) + ((_HEAD,) if spec.piezo else ())
 
 
 def piezo_step(b, rate, command, omega, damping, dt):

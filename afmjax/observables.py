@@ -21,6 +21,7 @@ from .simulation import Acc, Result, Run
 __all__ = [
     "tone_lockin",
     "mode_lockin",
+    "record_tones",
     "half_peak_to_peak",
     "mean_deflection",
     "summary",
@@ -55,6 +56,14 @@ def mode_lockin(result: Result, params: Params):
     return _harmonic(a[A.block("mode_sin")], a[A.block("mode_cos")], count)
 
 
+def record_tones(result: Result, params: Params):
+    """Per trace record, the deflection's first harmonic at each tone (a lock-in whose window is
+    the record): (amplitude [nm], phase [rad]), each (records, K). Bimodal imaging reads mode 2's
+    amplitude and phase here as its material channels."""
+    h = jnp.asarray(result.trace)[:, 5 : 5 + 2 * params.n_tones].reshape(-1, params.n_tones, 2)
+    return jnp.hypot(h[..., 0], h[..., 1]), jnp.arctan2(h[..., 1], h[..., 0])
+
+
 def half_peak_to_peak(result: Result, params: Params):
     """Half the peak-to-peak tip deflection in the window [nm]."""
     A, a = _acc(result, params)
@@ -68,9 +77,10 @@ def mean_deflection(result: Result, params: Params):
 
 
 def check_finite(result: Result, run: Run) -> None:
-    """Raise `SimulationDiverged` if the run left the finite range."""
-    step = int(np.asarray(result.counters)[2])
-    if step >= 0:
+    """Raise `SimulationDiverged` if the run (or any run of a vmapped batch) left the finite range."""
+    steps = np.asarray(result.counters).reshape(-1, 3)[:, 2]
+    if np.any(steps >= 0):
+        step = int(steps[steps >= 0].min())
         raise SimulationDiverged(step, step * run.dt)
 
 

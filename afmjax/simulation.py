@@ -23,18 +23,30 @@ from . import surfaces as surf
 from .contact import MIN_CONTACT_STEPS
 from .errors import ParameterError
 from .integrator import Layout, impact_record, initial_state, interaction, project_onto_surface, step
-from .loop import LoopSpec, loop_amplitude, loop_consts, loop_init, loop_size
+from .loop import LoopSpec, loop_amplitude, loop_consts, loop_init, loop_shifted_slots, loop_size
 from .model import Model, build_model, free_lockin
 from .params import Params
 
-__all__ = ["Run", "Result", "Acc", "make_run", "simulate", "simulate_timed", "MODES", "IMPACTS", "STARTS"]
+__all__ = [
+    "Run",
+    "Result",
+    "Acc",
+    "make_run",
+    "simulate",
+    "simulate_timed",
+    "translate_state",
+    "MODES",
+    "IMPACTS",
+    "STARTS",
+]
 
 MODES = ("exact", "smooth")
 IMPACTS = ("reset", "none")
 STARTS = ("rest", "free")
 MAX_OMEGA_DT = 0.1  # >= 63 steps per period of the fastest mode or tone
 _BIG = 1e30
-_TRACE = 5  # trace columns: deflection, sample height, impacts, base, loop's amplitude estimate
+_TRACE = 5  # trace columns: deflection, sample height, impacts, base, loop's amplitude estimate,
+# then per tone the record's first harmonic (A cos phi, A sin phi): 5 + 2 K columns in all
 _RUNAWAY_NM = 1e6  # |deflection| beyond 1 mm means the integration blew up
 
 
@@ -135,9 +147,10 @@ class Result(NamedTuple):
     ``state`` final packed state; ``acc`` window reductions (layout `Acc`); ``impacts`` (M, 3)
     first M impacts as (step index, crossing fraction of that step, approach speed [nm/us]);
     ``counters`` int32 (steps done, total impacts, first diverged step or -1); ``trace``
-    (records, 5): tip deflection [nm], sample height [nm], impacts during the record, base
-    height [nm] and the loop's amplitude estimate [nm] (0 without a loop) at each record's end;
-    ``model`` the internal-unit constants used.
+    (records, 5 + 2K): tip deflection [nm], sample height [nm], impacts during the record, base
+    height [nm] and the loop's amplitude estimate [nm] (0 without a loop) at each record's end,
+    then per tone the record's tapered first harmonic (A cos phi, A sin phi) [nm] (read it with
+    `afmjax.observables.record_tones`); ``model`` the internal-unit constants used.
     """
 
     state: jnp.ndarray
@@ -323,6 +336,20 @@ def _steps(one_step, carry, length, unroll, state_bytes, blocked):
     return carry, ys.reshape(length, *ys.shape[2:])
 
 
+def _record_harmonics(ys, z_tip, layout: Layout, k):
+    """First harmonic of the deflection at each tone over each trace record of ``k`` steps,
+    Hann-tapered (so that a strong tone does not leak into a weak one): (records, 2 K) as
+    (A cos phi, A sin phi) per tone, the phase convention of `afmjax.observables`. Meaningful
+    when a record spans several periods of the tone: these are an image's material channels."""
+    rec = ys.shape[0] // k
+    w = jnp.sin(jnp.pi * (jnp.arange(k, dtype=z_tip.dtype) + 0.5) / k) ** 2
+    wz = (w * z_tip.reshape(rec, k))[:, :, None]
+    sn = jnp.sum(wz * ys[:, layout.sin].reshape(rec, k, -1), axis=1)
+    cs = jnp.sum(wz * ys[:, layout.cos].reshape(rec, k, -1), axis=1)
+    scale = 2.0 / jnp.sum(w)
+    return jnp.stack([scale * sn, scale * cs], axis=2).reshape(rec, -1)
+
+
 def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, control=None) -> Result:
     dtype = run.dtype
     model = build_model(params, run.dt, dtype)
@@ -335,6 +362,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     opts = dict(layout=layout, mode=run.mode, impact=run.impact, force_model=params.force_model)
     consts = loop_consts(control, params, dtype) if controlled else None
     step_opts = dict(opts, loop=(run.loop, consts) if controlled else None)
+    n_trace = _TRACE + 2 * params.n_tones
 
     def one_step(carry, _):
         y, n = carry
@@ -393,7 +421,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         k = run.record_every
         rec = length // k
         if rec == 0:  # a tail shorter than one record leaves no trace row
-            return (y_end, (sums, extrema), ibuf, counters), jnp.zeros((0, _TRACE), dtype)
+            return (y_end, (sums, extrema), ibuf, counters), jnp.zeros((0, n_trace), dtype)
         sub = ys[k - 1 : rec * k : k]
         hits = jnp.sum(events[: rec * k, 0].reshape(rec, k), axis=1)
         if controlled:
@@ -403,7 +431,9 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
             base = jnp.broadcast_to(model.base, hits.shape)
             estimate = jnp.zeros_like(hits)
         columns = [jnp.sum(sub[:, layout.z], axis=1), sub[:, layout.sigma], hits, base, estimate]
-        trace = jnp.stack(columns, axis=1)
+        trace = jnp.concatenate(
+            [jnp.stack(columns, axis=1), _record_harmonics(ys[: rec * k], z_tip[: rec * k], layout, k)], axis=1
+        )
         return (y_end, (sums, extrema), ibuf, counters), trace
 
     if initial is not None:
@@ -426,8 +456,8 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         if count:
             body = jax.checkpoint(lambda c, _, observe=observe: chunk(c, run.chunk, observe))
             carry, tr = jax.lax.scan(body, carry, None, length=count)
-            traces.append(tr.reshape(-1, _TRACE))
-    trace = jnp.concatenate(traces) if traces else jnp.zeros((0, _TRACE), dtype)
+            traces.append(tr.reshape(-1, n_trace))
+    trace = jnp.concatenate(traces) if traces else jnp.zeros((0, n_trace), dtype)
     tail = run.n_steps - n_chunks * run.chunk
     if tail:
         carry, tail_trace = chunk(carry, tail)
@@ -437,6 +467,20 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
 
 
 _simulate_jit = jax.jit(_simulate, static_argnames=("run",))
+
+
+def translate_state(state, params: Params, run: Run, dh):
+    """An engaged state moved up by ``dh`` [nm, internal] with its sample: base, the controller's
+    integral (its output follows) and the piezo command shift together, the sample height slot
+    becomes the old one + dh; deflections and the loop's other memory are unchanged. Starts a
+    closed-loop run engaged over a sample of another height (`afmjax.imaging`)."""
+    layout = Layout(params.n_modes, params.n_tones, loop_size(run.loop) if run.loop is not None else 0)
+    state = jnp.asarray(state)
+    dh = jnp.asarray(dh, state.dtype)
+    state = state.at[layout.sigma].add(dh)
+    if run.loop is None:
+        return state
+    return state.at[layout.loop.start + jnp.asarray(loop_shifted_slots(run.loop))].add(dh)
 
 
 def simulate_timed(params: Params, surface: surf.Surface, run: Run, *, initial=None, control=None):

@@ -1,0 +1,240 @@
+"""Raster imaging of 2-D samples: every line a closed-loop scan, all lines at once under vmap.
+
+A `Sample` is a square of side ``size`` [m] with a height map h(x, y) [m] and optionally a
+Young's modulus map E(x, y) [Pa]. `scan_image` engages the loop once over a flat at height 0
+(``warm_periods``), moves that engaged state onto each line's starting height, and scans each
+line in +x at ``scan_speed`` after a ``lead`` at its first height (the loop settles there). Each
+trace record is binned into its pixel; the images are then
+
+- topography b - A_r [nm] (the base the loop holds, less the set-point: what an AFM reports),
+- amplitude error A_r - A [nm] of the loop's estimate,
+- per drive tone, the deflection's first harmonic (amplitude [nm], phase [deg]): with two tones,
+  mode 2's phase is bimodal AFM's material channel.
+
+The topography error is reported with the image's mean offset removed (an AFM image's height
+origin is arbitrary): ``topography_rmse_nm`` = RMS of (topography - offset - true height), the
+true height being the sample's height under the tip averaged over the same records.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from . import surfaces as surf
+from . import units
+from .errors import ParameterError
+from .loop import Control, LoopSpec
+from .observables import check_finite
+from .params import Params
+from .simulation import make_run, simulate, translate_state
+
+__all__ = ["Sample", "SAMPLES", "sample", "sample_names", "line_surfaces", "Image", "scan_image"]
+
+NM = 1e-9
+
+
+@dataclasses.dataclass(frozen=True)
+class Sample:
+    """A square 2-D sample: ``height(x, y)`` [m] and optional ``modulus(x, y, E_base)`` [Pa]
+    (``E_base`` the parameter set's sample modulus), both vectorised over numpy arrays [m]."""
+
+    name: str
+    size: float
+    height: Callable
+    modulus: Callable | None = None
+    description: str = ""
+
+
+def _ramp(u):
+    return np.clip(u, 0.0, 1.0)
+
+
+def _steps(size):
+    def h(x, y):  # four terraces 2 nm apart, edges at a slant (x + y/4), 2 % of the size wide
+        u = (x + 0.25 * y) / size * 4.0
+        return 2 * NM * np.clip(np.floor(u) + _ramp((u - np.floor(u) - 0.98) / 0.02), 0, 3)
+
+    return Sample("steps", size, h, description="4 terraces, 2 nm steps at a slant")
+
+
+def _pits(size):
+    centres = [(size * a, size * b) for a in (0.3, 0.7) for b in (0.3, 0.7)]
+    radius, wall = size / 8, size / 80
+
+    def h(x, y):  # 2 x 2 round pits 4 nm deep with walls sloping over 1/10 of the radius
+        r = np.min([np.hypot(x - cx, y - cy) for cx, cy in centres], axis=0)
+        return -4 * NM * (1.0 - _ramp((r - radius) / wall))
+
+    return Sample("pits", size, h, description="2 x 2 round pits, 4 nm deep")
+
+
+def _grating(size):
+    period = size / 4
+
+    def h(x, y):  # lines along y, 5 nm high, half a period wide, edges 2 % of a period
+        u = np.mod(x, period) / period
+        return 5 * NM * (_ramp(u / 0.02) - _ramp((u - 0.5) / 0.02)) + 0.0 * y
+
+    return Sample("grating", size, h, description="4 lines per size, 5 nm high, duty 0.5")
+
+
+def _spheres(size):
+    centres = [(0.25, 0.3), (0.7, 0.35), (0.45, 0.75)]
+    cap_r, cap_h = size / 8, 8 * NM
+    radius = (cap_r**2 + cap_h**2) / (2 * cap_h)  # sphere through the cap's rim and top
+
+    def h(x, y):  # three spherical caps 8 nm high, base radius size/8, on a flat at 0
+        out = np.zeros(np.broadcast(x, y).shape)
+        for a, b in centres:
+            rho2 = (x - a * size) ** 2 + (y - b * size) ** 2
+            out = np.maximum(out, np.sqrt(np.maximum(radius**2 - rho2, 0.0)) - (radius - cap_h))
+        return out
+
+    return Sample("spheres", size, h, description="3 spherical caps, 8 nm high, on a flat")
+
+
+def _material(size):
+    centres = [(0.3, 0.3), (0.7, 0.7), (0.3, 0.7), (0.7, 0.3)]
+    radius = size / 6
+
+    def h(x, y):
+        return 0.0 * x + 0.0 * y
+
+    def modulus(x, y, e_base):  # soft (3 GPa, a polymer) round patches in a stiff flat
+        r = np.min([np.hypot(x - a * size, y - b * size) for a, b in centres], axis=0)
+        soft = 1.0 - _ramp((r - radius) / (0.05 * radius))
+        return e_base + (3e9 - e_base) * soft
+
+    return Sample("material", size, h, modulus, "flat, 4 soft (3 GPa) round patches in the preset's modulus")
+
+
+SAMPLES = {"steps": _steps, "pits": _pits, "grating": _grating, "spheres": _spheres, "material": _material}
+
+
+def sample_names() -> tuple[str, ...]:
+    return tuple(SAMPLES)
+
+
+def sample(name: str, size: float = 1e-6) -> Sample:
+    """The shipped sample ``name`` (`SAMPLES`) over a square of side ``size`` [m]."""
+    if name not in SAMPLES:
+        raise ParameterError("sample", name, f"one of {', '.join(SAMPLES)}")
+    if not (np.isfinite(size) and size > 0):
+        raise ParameterError("size", size, "a finite side > 0 m")
+    return SAMPLES[name](float(size))
+
+
+def line_surfaces(smp: Sample, ys, *, scan_speed: float, lead: float, e_base: float, points: int = 1024):
+    """One `Surface` per line at heights ``ys`` [m], stacked into one pytree (leading axis: line):
+    the line's profile sampled at ``points`` positions, constant ``lead`` [m] before x = 0."""
+    x = np.linspace(0.0, smp.size, points)
+    lines = []
+    for y in np.asarray(ys, dtype=float):
+        s = surf.profile(x, smp.height(x, np.full_like(x, y)), scan_speed=scan_speed, x_start=-lead)
+        if smp.modulus is not None:
+            s = surf.with_material(s, x, smp.modulus(x, np.full_like(x, y), e_base))
+        lines.append(s)
+    return jax.tree.map(lambda *leaves: np.stack(leaves), *lines)
+
+
+class Image(NamedTuple):
+    """Images (lines, pixels), nm unless named: ``topography`` b - A_r, ``truth`` the sample's
+    height, ``error`` A_r - A, ``tone_amplitude`` and ``tone_phase_deg`` (lines, pixels, K);
+    ``x_nm``, ``y_nm`` pixel centres; ``topography_rmse_nm`` and ``offset_nm`` (see the module);
+    ``probe_loss_fraction`` of records with the estimate above (A_r + A_f)/2."""
+
+    topography: np.ndarray
+    truth: np.ndarray
+    error: np.ndarray
+    tone_amplitude: np.ndarray
+    tone_phase_deg: np.ndarray
+    x_nm: np.ndarray
+    y_nm: np.ndarray
+    topography_rmse_nm: float
+    offset_nm: float
+    probe_loss_fraction: float
+
+
+def scan_image(
+    params: Params,
+    smp: Sample,
+    control: Control,
+    spec: LoopSpec,
+    *,
+    dt: float,
+    scan_speed: float,
+    lines: int = 16,
+    pixels: int = 32,
+    warm_periods: float = 600.0,
+    lead_periods: float = 100.0,
+    mode: str = "exact",
+    impact: str = "reset",
+) -> Image:
+    """Raster-scan ``smp`` with the loop (``control``, ``spec``): ``lines`` x ``pixels`` image,
+    ``scan_speed`` [m/s], ``dt`` [s]; ``params.base`` is the engaged base above a flat at 0."""
+    for name, value in (("lines", lines), ("pixels", pixels)):
+        if not (isinstance(value, int) and 1 <= value <= 4096):
+            raise ParameterError(name, value, "a whole number from 1 to 4096")
+    if not (np.isfinite(scan_speed) and scan_speed > 0):
+        raise ParameterError("scan_speed", scan_speed, "a finite speed > 0 m/s")
+    for name, value in (("warm_periods", warm_periods), ("lead_periods", lead_periods)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ParameterError(name, value, "a number of periods >= 0")
+    f_low = float(np.min(params.drive_frequency))
+    warm_run = make_run(params, dt=dt, periods=max(warm_periods, 1.0), window=1.0, mode=mode, impact=impact,
+                        start="free", loop=spec, records=1)  # fmt: skip
+    warm = simulate(params, surf.flat(0.0), warm_run, control=control)
+    check_finite(warm, warm_run)
+
+    lead = scan_speed * lead_periods / f_low
+    line_time = (lead + smp.size) / scan_speed
+    steps_per_pixel = smp.size / pixels / scan_speed / dt
+    record = max(1, int(steps_per_pixel // 4))  # four records per pixel: a pixel averages them
+    n_steps = int(round(line_time / dt))
+    run = make_run(params, dt=dt, periods=line_time * f_low, window=1.0, mode=mode, impact=impact, loop=spec,
+                   records=max(1, n_steps // record), chunk=record)  # fmt: skip
+    ys = (np.arange(lines) + 0.5) * smp.size / lines
+    stacked = line_surfaces(smp, ys, scan_speed=scan_speed, lead=lead, e_base=float(params.E_sample))
+    first = np.array([smp.height(np.zeros(1), np.full(1, y))[0] for y in ys])
+    initial = jax.vmap(lambda h: translate_state(warm.state, params, warm_run, h / units.LENGTH))(first)
+    result = jax.vmap(lambda s, y0: simulate(params, s, run, initial=y0, control=control))(stacked, initial)
+
+    check_finite(result, run)
+    trace = np.asarray(result.trace, dtype=float)  # (lines, records, columns)
+    t = (np.arange(1, trace.shape[1] + 1) * run.record_every) * dt
+    x = -lead + scan_speed * t
+    inside = (x >= 0) & (x < smp.size)
+    pix = np.clip((x[inside] / smp.size * pixels).astype(int), 0, pixels - 1)
+    count = np.maximum(np.bincount(pix, minlength=pixels), 1)
+
+    def binned(values):  # (lines, records, ...) -> (lines, pixels, ...) pixel means
+        v = values[:, inside]
+        out = np.zeros((v.shape[0], pixels) + v.shape[2:])
+        np.add.at(out, (slice(None), pix), v)
+        return out / count.reshape((1, pixels) + (1,) * (v.ndim - 2))
+
+    setpoint_nm = float(control.setpoint) * float(np.asarray(params.drive_amplitude)[0]) / units.LENGTH
+    free_nm = float(np.asarray(params.drive_amplitude)[0]) / units.LENGTH
+    topo = binned(trace[:, :, 3]) - setpoint_nm
+    truth = binned(trace[:, :, 1])
+    # pixels average the records' (A cos phi, A sin phi) before taking amplitude and phase
+    harmonics = binned(trace[:, :, 5 : 5 + 2 * params.n_tones].reshape(lines, trace.shape[1], -1, 2))
+    offset = float(np.mean(topo - truth))
+    lost = np.mean(trace[:, inside, 4] > 0.5 * (setpoint_nm + free_nm))
+    return Image(
+        topography=topo,
+        truth=truth,
+        error=setpoint_nm - binned(trace[:, :, 4]),
+        tone_amplitude=np.hypot(harmonics[..., 0], harmonics[..., 1]),
+        tone_phase_deg=np.degrees(np.arctan2(harmonics[..., 1], harmonics[..., 0])),
+        x_nm=(np.arange(pixels) + 0.5) * smp.size / pixels / NM,
+        y_nm=ys / NM,
+        topography_rmse_nm=float(np.sqrt(np.mean((topo - offset - truth) ** 2))),
+        offset_nm=offset,
+        probe_loss_fraction=float(lost),
+    )
