@@ -1,4 +1,4 @@
-"""Command line: ``afmjax simulate``, ``afmjax presets``.
+"""Command line: ``afmjax simulate``, ``afmjax image``, ``afmjax presets``.
 
 Bad input prints one line ``afmjax: error: ...`` naming the parameter and exits with status 2;
 a run that diverges prints why and exits with status 3. Flags are in the units their names say.
@@ -53,7 +53,33 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--x64", action="store_true", help="integrate in float64 (default float32)")
     sim.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field (SI)")
     sim.add_argument("--plot", metavar="FILE", help="save the trajectory plot (PNG)")
-    loop = sim.add_argument_group("feedback loop (the base follows the controller; --base-nm is its start)")
+    _add_loop_flags(sim.add_argument_group("feedback loop (the base follows the controller; --base-nm is its start)"))
+    sim.add_argument("--json", action="store_true", help="print one JSON object")
+
+    img = sub.add_parser("image", help="raster-scan a 2-D sample with the feedback loop and save the images")
+    img.add_argument("--preset", default="tapping", help=f"parameter set: {', '.join(PRESETS)} (default tapping)")
+    img.add_argument("--sample", default="grating", help="steps, pits, grating, spheres or material (default grating)")
+    img.add_argument("--size-um", type=float, default=1.0, help="side of the square sample [um] (default 1)")
+    img.add_argument("--lines", type=int, default=16, help="scan lines, run in parallel (default 16)")
+    img.add_argument("--pixels", type=int, default=32, help="pixels per line (default 32)")
+    img.add_argument("--scan-speed-um-s", type=float, default=10.0, help="tip speed along a line [um/s] (default 10)")
+    img.add_argument("--dt-ns", type=float, help="time step [ns] (default: the preset's)")
+    img.add_argument("--warm-periods", type=float, default=800.0, help="engaging run over a flat [periods]")
+    img.add_argument("--lead-periods", type=float, default=100.0, help="settling before each line [periods]")
+    img.add_argument("--mode", default="exact", help="exact (impact reset) or smooth (penalty contact)")
+    img.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field (SI)")
+    img.add_argument("--plot", metavar="FILE", help="save the images (PNG)")
+    img.add_argument("--npz", metavar="FILE", help="save the image arrays (NumPy .npz)")
+    img.add_argument("--json", action="store_true", help="print one JSON object, images included")
+    _add_loop_flags(img.add_argument_group("feedback loop"))
+    img.set_defaults(controller="pi", ki=5e3)
+
+    pre = sub.add_parser("presets", help="list the presets and their parameters")
+    pre.add_argument("--json", action="store_true", help="every field of every preset, SI, as JSON")
+    return parser
+
+
+def _add_loop_flags(loop):
     loop.add_argument("--controller", default="off", help="off, p, pi, pid, pii, piid (eq. 2.3) or hybrid")
     loop.add_argument("--kp", type=float, default=0.0, help="proportional gain [-]")
     loop.add_argument("--ki", type=float, default=0.0, help="integral gain [1/s]")
@@ -88,11 +114,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.5,
         help="hybrid PID: probe lost above A_r + ratio (A_f - A_r) (default 0.5)",
     )
-    sim.add_argument("--json", action="store_true", help="print one JSON object")
-
-    pre = sub.add_parser("presets", help="list the presets and their parameters")
-    pre.add_argument("--json", action="store_true", help="every field of every preset, SI, as JSON")
-    return parser
 
 
 def _choice(name, value, allowed):
@@ -261,6 +282,70 @@ def _simulate(args) -> int:
     return 0
 
 
+def _image(args) -> int:
+    import time
+
+    from .imaging import sample, scan_image
+    from .params import apply_overrides
+
+    preset = get_preset(args.preset)
+    mode = _choice("--mode", args.mode, MODES)
+    if args.controller == "off":
+        raise ParameterError("--controller", "off", "a controller: an image needs the feedback loop")
+    smp = sample(args.sample, _positive("--size-um", args.size_um) * 1e-6)
+    _check_plot_path(args.plot)
+    _check_plot_path(args.npz)
+    params = apply_overrides(preset.params, args.set)
+    dt = _positive("--dt-ns", args.dt_ns)
+    dt = preset.dt if dt is None else dt * 1e-9
+    speed = _positive("--scan-speed-um-s", args.scan_speed_um_s) * 1e-6
+    control, spec = _loop(args, preset)
+    t0 = time.perf_counter()
+    im = scan_image(params, smp, control, spec, dt=dt, scan_speed=speed, lines=args.lines, pixels=args.pixels,
+                    warm_periods=args.warm_periods, lead_periods=args.lead_periods, mode=mode,
+                    impact=preset.impact)  # fmt: skip
+    wall = time.perf_counter() - t0
+    out = {
+        "preset": preset.name,
+        "sample": smp.name,
+        "size_um": smp.size * 1e6,
+        "lines": args.lines,
+        "pixels": args.pixels,
+        "scan_speed_um_s": args.scan_speed_um_s,
+        "controller": args.controller,
+        "estimator": spec.estimator,
+        "topography_rmse_nm": im.topography_rmse_nm,
+        "topography_offset_nm": im.offset_nm,
+        "amplitude_error_mean_abs_nm": float(np.mean(np.abs(im.error))),
+        "probe_loss_fraction": im.probe_loss_fraction,
+        "wall_s": wall,
+    }
+    if args.npz:
+        np.savez(args.npz, **{k: np.asarray(v) for k, v in im._asdict().items()})
+    if args.plot:
+        from .plotting import plot_image
+
+        plot_image(im, args.plot, title=f"{preset.name}, {smp.name}, {args.scan_speed_um_s:g} um/s")
+    if args.json:
+        images = {"topography_nm": im.topography, "truth_nm": im.truth, "amplitude_error_nm": im.error,
+                  "tone_phase_deg": im.tone_phase_deg, "tone_amplitude_nm": im.tone_amplitude}  # fmt: skip
+        print(json.dumps(out | {k: np.round(v, 5).tolist() for k, v in images.items()}))
+    else:
+        print(
+            f"afmjax image: {smp.name} ({out['size_um']:g} um, {args.lines} x {args.pixels}) at "
+            f"{args.scan_speed_um_s:g} um/s, {preset.name}, {args.controller.upper()} loop, {spec.estimator}"
+        )
+        print(
+            f"  topography RMSE {im.topography_rmse_nm:.3f} nm (offset {im.offset_nm:.3f} nm removed), "
+            f"mean |amplitude error| {out['amplitude_error_mean_abs_nm']:.3f} nm, "
+            f"probe loss {im.probe_loss_fraction:.3f}; {wall:.1f} s"
+        )
+        for path in (args.plot, args.npz):
+            if path:
+                print(f"written: {path}")
+    return 0
+
+
 def _print_summary(o):
     print(f"afmjax simulate: preset {o['preset']}, {o['mode']} mode, impact {o['impact']}, start {o['start']}")
     print(
@@ -323,6 +408,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "simulate":
             return _simulate(args)
+        if args.command == "image":
+            return _image(args)
         return _presets(args)
     except ParameterError as exc:
         print(f"afmjax: error: {exc}", file=sys.stderr)

@@ -190,7 +190,8 @@ def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, fo
     dt = model.dt
     t = n.astype(dt.dtype) * dt
     force, drive, l = _forces(model, surface, st, n, mode=mode, impact=impact, force_model=force_model)
-    f_tip = drive + force - model.q_control * sum(st.v)  # Q-control on the (mid-step) tip velocity
+    # Q-control on the delayed tip velocity, the delay as a phase shift at the drive (see Params)
+    f_tip = drive + force - model.q_control * sum(st.v) - model.q_control_z * sum(st.z)
     z, v, cz, cv, acc = [], [], [], [], []
     for i in range(len(st.z)):
         # kick (damping at the mid-step velocity, closed form) then drift

@@ -44,7 +44,8 @@ class Model(NamedTuple):
     k_c: jnp.ndarray  # smooth penalty spring
     c_c: jnp.ndarray  # smooth penalty damper
     base: jnp.ndarray
-    q_control: jnp.ndarray  # Q-control force per unit tip velocity, G m_1 w_1
+    q_control: jnp.ndarray  # Q-control force per unit tip velocity, G m_1 w_1 cos(w_d tau)
+    q_control_z: jnp.ndarray  # ... per unit tip deflection, G m_1 w_1 w_d sin(w_d tau) (the delay's phase shift)
 
 
 def build_model(params: Params, dt_s, dtype) -> Model:
@@ -96,7 +97,8 @@ def build_model(params: Params, dt_s, dtype) -> Model:
         k_c=c(k_c),
         c_c=c(c_c),
         base=c(params.base / L),
-        q_control=c(params.q_gain * m[0] * w[0]),
+        q_control=c(params.q_gain * m[0] * w[0] * jnp.cos(wd[0] * params.q_delay / T)),
+        q_control_z=c(params.q_gain * m[0] * w[0] * wd[0] * jnp.sin(wd[0] * params.q_delay / T)),
     )
 
 

@@ -54,8 +54,11 @@ class Params:
     ``contact_time`` duration of one smooth-mode penalty contact [s].
 
     ``base`` is the fixed base height b [m] (z and b point away from the sample).
-    ``q_gain`` G [-]: Q-control, an extra drive force -G m_1 w_1 z' on the tip velocity, which
-    sets mode 1's effective quality factor to Q_1 / (1 + G Q_1) (0: off; no delay line).
+    ``q_gain`` G [-]: Q-control, an extra drive force -G m_1 w_1 z'(t - ``q_delay``) on the
+    delayed tip velocity; without delay it sets mode 1's effective quality factor to
+    Q_1 / (1 + G Q_1) (0: off). ``q_delay`` tau [s]: the feedback's delay line, realised as Q-control
+    electronics do, as a phase shift at the first drive tone w_d: z'(t - tau) = z' cos(w_d tau)
+    + w_d z sin(w_d tau), exact for the oscillation at that tone.
     ``force_model`` (static) is one of ``FORCE_MODELS``.
     """
 
@@ -76,6 +79,7 @@ class Params:
     contact_time: float
     base: float
     q_gain: float = 0.0
+    q_delay: float = 0.0
     force_model: str = dataclasses.field(default="dmt", metadata=dict(static=True))
 
     @property
@@ -101,6 +105,7 @@ SCALAR_FIELDS = (
     "contact_time",
     "base",
     "q_gain",
+    "q_delay",
 )
 NUMERIC_FIELDS = MODE_FIELDS + TONE_FIELDS + SCALAR_FIELDS
 
@@ -177,6 +182,8 @@ def validate_params(params: Params) -> Params:
             raise ParameterError(name, out[name], "a Poisson ratio in (-1, 0.5]")
     if not 0.0 <= out["restitution"] <= 1.0:
         raise ParameterError("restitution", out["restitution"], "must lie in [0, 1]")
+    if not out["q_delay"] >= 0:
+        raise ParameterError("q_delay", out["q_delay"], "a delay >= 0 s")
     if not 1.0 + out["q_gain"] * out["Q"][0] > 0:
         raise ParameterError("q_gain", out["q_gain"], f"> -1/Q_1 = {-1 / out['Q'][0]:.4g} (a positive effective Q)")
     return Params(**out, force_model=params.force_model)

@@ -9,7 +9,7 @@ from .observables import impact_list
 from .params import Params
 from .simulation import Result, Run
 
-__all__ = ["plot_trajectory"]
+__all__ = ["plot_trajectory", "plot_image"]
 
 
 def plot_trajectory(
@@ -57,4 +57,33 @@ def plot_trajectory(
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
     fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_image(image, path: str, *, title: str = "") -> None:
+    """An `afmjax.imaging.Image` as panels: measured topography, true height, amplitude error and,
+    with two or more tones, the last tone's phase (bimodal AFM's material channel)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x, y = image.x_nm, image.y_nm
+    panels = [
+        (image.topography - image.offset_nm, "topography b - A_r [nm]", "viridis"),
+        (image.truth, "true height [nm]", "viridis"),
+        (image.error, "amplitude error A_r - A [nm]", "coolwarm"),
+    ]
+    if image.tone_phase_deg.shape[-1] > 1:
+        panels.append((image.tone_phase_deg[..., -1], "mode 2 phase [deg]", "magma"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4), constrained_layout=True)
+    extent = (0, x[-1] + x[0], 0, y[-1] + y[0])
+    for ax, (data, label, cmap) in zip(np.atleast_1d(axes), panels, strict=True):
+        im = ax.imshow(data, origin="lower", extent=extent, cmap=cmap, aspect="equal")
+        ax.set_title(label)
+        ax.set_xlabel("x [nm]")
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    np.atleast_1d(axes)[0].set_ylabel("y [nm]")
+    fig.suptitle(f"{title}  (topography RMSE {image.topography_rmse_nm:.2f} nm)")
+    fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -207,3 +207,32 @@ def test_bad_loop_input_exits_2(argv, name, capsys):
     assert main(["simulate", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and name in err
+
+
+def test_image_json_and_files(capsys, tmp_path):
+    plot, arrays = tmp_path / "img.png", tmp_path / "img.npz"
+    args = ["image", "--sample", "steps", "--size-um", "0.05", "--lines", "2", "--pixels", "4", "--dt-ns", "8",
+            "--warm-periods", "50", "--lead-periods", "10", "--scan-speed-um-s", "50", "--json",
+            "--plot", str(plot), "--npz", str(arrays)]  # fmt: skip
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert {"topography_rmse_nm", "probe_loss_fraction", "topography_nm", "tone_phase_deg"} <= set(out)
+    assert len(out["topography_nm"]) == 2 and len(out["topography_nm"][0]) == 4
+    assert plot.stat().st_size > 0 and arrays.stat().st_size > 0
+
+
+@pytest.mark.parametrize(
+    "args, name",
+    [
+        (["--sample", "moon"], "sample"),
+        (["--lines", "0"], "lines"),
+        (["--setpoint", "1.5"], "setpoint"),
+        (["--controller", "off"], "controller"),
+        (["--estimator", "magic"], "estimator"),
+        (["--ki", "nan"], "ki"),
+    ],
+)
+def test_image_bad_input_exits_2(capsys, args, name):
+    assert main(["image", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("afmjax: error:") and name in err and err.count("\n") == 1

@@ -183,3 +183,40 @@ def test_loop_through_a_piezo_holds_the_setpoint():
     s = aj.summary(aj.simulate(p, aj.flat(0.0), run, control=control), p, run, control=control)
     assert s["amplitude_estimate_final_nm"] == pytest.approx(45.0, rel=1e-2)
     assert s["tones"][0]["amplitude_nm"] == pytest.approx(45.0, rel=1e-2)
+
+
+def _after_tall_feature(anti_windup):
+    """Tapping at 8 ns steps (amplitude within 1e-5 of 1 ns), lock-in PI with the actuator's
+    retract limit at 55 nm: a 20 nm feature for 1 ms needs b = 65 nm, so the loop saturates
+    with the tip pressed (e > 0 winds the integrator up). Returns (t [ms], base, estimate)
+    after the feature ends at 1.2 ms."""
+    p = aj.get_preset("tapping").params
+    nm, um, dt = 1e-9, 1e-6, 8e-9
+    control, spec = make_control("pi", ki=5e3, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3,
+                                 b_min=-100 * nm, b_max=55 * nm, anti_windup=anti_windup)  # fmt: skip
+    warm_run = aj.make_run(p, dt=dt, periods=800, window=1, start="free", loop=spec, records=1)
+    warm = aj.simulate(p, aj.flat(0.0), warm_run, control=control)
+    x = np.array([0, 0.2, 0.2001, 1.2, 1.2001, 4.0]) * um
+    feature = aj.profile(x, np.array([0, 0, 20, 20, 0, 0]) * nm, scan_speed=1e-3)  # 1 um per ms
+    run = aj.make_run(p, dt=dt, periods=4e-3 * float(p.f[0]), window=1, loop=spec, records=2000)
+    trace = np.asarray(aj.simulate(p, feature, run, control=control, initial=warm.state).trace, dtype=float)
+    t_ms = np.arange(1, len(trace) + 1) * run.record_every * dt * 1e3
+    assert trace[t_ms < 1.2, 3].max() == pytest.approx(55.0)  # saturated during the feature
+    after = t_ms > 1.2
+    return t_ms[after] - 1.2, trace[after, 3], trace[after, 4]
+
+
+def test_anti_windup_on_the_afm_recovers_after_a_saturated_retract():
+    def recovered(t, estimate):  # time until the estimate stays within 2 % of A_r = 45 nm
+        off = np.nonzero(np.abs(estimate - 45.0) > 0.9)[0]
+        return t[off[-1]] if off.size else 0.0
+
+    t, b_aw, a_aw = _after_tall_feature(True)
+    _, b_no, a_no = _after_tall_feature(False)
+    # with anti-windup the base leaves the limit as soon as the sample drops: measured 0.86 ms
+    # to recover (the amplitude's own rise, 2Q/w = 0.11 ms, plus the PI's ~1/Ki)
+    assert recovered(t, a_aw) < 1.2
+    # without, the wound-up integrator (~Ki x 10 nm x 1 ms = 50 nm) pins the base at the retract
+    # limit with the tip off the sample (A at A_f = 50 nm) for the rest of the run: the overshoot
+    assert np.all(b_no == pytest.approx(55.0)) and np.mean(a_no > 47.5) > 0.8
+    assert recovered(t, a_no) > 2.5

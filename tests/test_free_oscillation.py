@@ -64,3 +64,20 @@ def test_q_control_sets_the_effective_quality_factor(gain):
     assert s["tones"][0]["phase_deg"] == pytest.approx(-90.0, abs=1.0)
     with pytest.raises(aj.ParameterError, match="q_gain"):
         aj.apply_overrides(p, ["q_gain=-0.02"])
+
+
+@pytest.mark.parametrize("delay_fraction", [0.25, 0.125])
+def test_delayed_q_control_matches_the_linear_response(delay_fraction):
+    # delayed velocity feedback at the drive w = w_1: -G m w (z' cos(w tau) + w z sin(w tau)) adds
+    # G w cos(w tau) to the damping rate and G w^2 sin(w tau) to the stiffness, so the linear
+    # steady amplitude is A_f / hypot(1 + G Q cos(w tau), G Q sin(w tau)); a quarter-period delay
+    # is a pure stiffness change (the Q is untouched)
+    gain = 0.01
+    p0 = aj.get_preset("tapping").params
+    tau = delay_fraction / float(p0.drive_frequency[0])
+    p = aj.replace(p0, base=FAR, q_gain=gain, q_delay=tau)
+    s, *_ = run_summary("tapping", params=p, periods=600, start="rest")
+    Q, phase = float(p.Q[0]), 2 * np.pi * delay_fraction
+    expected = 50.0 / np.hypot(1 + gain * Q * np.cos(phase), gain * Q * np.sin(phase))
+    # 600 periods = 5.4 of the slowest amplitude time constant 2 Q_eff / w: transient < 5e-3
+    assert s["tones"][0]["amplitude_nm"] == pytest.approx(expected, rel=5e-3)
