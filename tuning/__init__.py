@@ -1,5 +1,30 @@
 """Automatic Z-feedback gain tuning for afmjax (imports afmjax; afmjax never imports it)."""
 
+from .objective import METRICS, combine, objective, surface_metrics, with_gains
+from .problem import CALIBRATION, Prepared, Problem, calibration_surface, loop_metrics, make_problem, prepare
+from .sweep import REGIMES, log_grid, regimes, sweep
 from .zn import Ultimate, decay_ratio, oscillation_period, ultimate_gain, zn_rules
 
-__all__ = ["Ultimate", "decay_ratio", "oscillation_period", "ultimate_gain", "zn_rules"]
+__all__ = [
+    "METRICS",
+    "combine",
+    "objective",
+    "surface_metrics",
+    "with_gains",
+    "CALIBRATION",
+    "Prepared",
+    "Problem",
+    "calibration_surface",
+    "loop_metrics",
+    "make_problem",
+    "prepare",
+    "REGIMES",
+    "log_grid",
+    "regimes",
+    "sweep",
+    "Ultimate",
+    "decay_ratio",
+    "oscillation_period",
+    "ultimate_gain",
+    "zn_rules",
+]

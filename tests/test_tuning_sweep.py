@@ -1,0 +1,77 @@
+"""Sweeps: chunked, resumable without recomputing, the same on 2 host devices as on one."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import afmjax as aj
+import tuning
+
+# a short problem: 2 surfaces, runs of 40 periods after a 150-period engagement
+SMALL = dict(surfaces=("flat", "step"), periods=40.0, warm_periods=150.0)
+
+
+@pytest.fixture(scope="module")
+def prep():
+    return tuning.prepare(tuning.make_problem(**SMALL))
+
+
+def test_log_grid_and_bad_axes():
+    names, values = tuning.log_grid(kp=(0.1, 1.0, 2), ki=(1e3, 1e5, 3))
+    assert names == ("kp", "ki") and values.shape == (6, 2)
+    assert np.allclose(values[:3, 0], 0.1) and np.allclose(values[:3, 1], [1e3, 1e4, 1e5])
+    with pytest.raises(aj.ParameterError, match="ki"):
+        tuning.log_grid(ki=(1e4, 1e3, 3))
+
+
+def test_interrupted_sweep_resumes_without_recomputing(prep, tmp_path):
+    names, values = tuning.log_grid(ki=(2e3, 2e4, 5))
+    whole, stats = tuning.sweep(prep, names, values, chunk=2, progress=False)
+    assert stats == {"computed": 3, "loaded": 0} and np.all(np.isfinite(whole))
+    out = str(tmp_path / "sweep")
+    part, stats = tuning.sweep(prep, names, values, chunk=2, out=out, max_chunks=2, progress=False)
+    assert stats["computed"] == 2 and np.all(np.isnan(part[4:]))  # "killed" after two chunks
+    assert sorted(os.listdir(out)) == ["chunk_00000.npz", "chunk_00001.npz", "meta.json"]
+    meta = json.load(open(os.path.join(out, "meta.json")))
+    assert meta["names"] == ["ki"] and meta["problem"]["surfaces"] == ["flat", "step"]
+    resumed, stats = tuning.sweep(prep, names, values, chunk=2, out=out, progress=False)
+    assert stats == {"computed": 1, "loaded": 2}
+    assert np.array_equal(resumed, whole)  # same compiled function, same numbers
+    with pytest.raises(Exception, match="out"):  # another grid into the same folder is refused
+        tuning.sweep(prep, names, values * 2, chunk=2, out=out, progress=False)
+
+
+def test_regimes_label_each_point(prep):
+    setpoint = 45.0
+    m = np.zeros((4, 2, len(tuning.METRICS)))
+    m[1, 1, 4] = 1.0  # late spread 1 nm > 1 % of A_r
+    m[2, 0, 2] = 0.2  # probe lost 20 % of the run
+    m[3, 1, 0] = np.nan
+    assert tuning.regimes(m, setpoint).tolist() == [0, 1, 2, 3]
+
+
+_TWO_DEVICES = """
+import os, sys, numpy as np
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import jax
+assert len(jax.devices()) == 2
+import tuning
+prep = tuning.prepare(tuning.make_problem(**{small}))
+names, values = tuning.log_grid(ki=(2e3, 2e4, 5))
+one, _ = tuning.sweep(prep, names, values, chunk=2, progress=False, devices=jax.devices()[:1])
+two, _ = tuning.sweep(prep, names, values, chunk=2, progress=False)
+np.savez(sys.argv[1], one=one, two=two)
+"""
+
+
+def test_two_host_devices_give_the_same_sweep(tmp_path):
+    target = str(tmp_path / "sweeps.npz")
+    subprocess.run([sys.executable, "-c", _TWO_DEVICES.format(small=SMALL), target], check=True)
+    data = np.load(target)
+    assert np.all(np.isfinite(data["one"]))
+    # each point runs the same arithmetic wherever it is placed
+    np.testing.assert_allclose(data["two"], data["one"], rtol=1e-6, atol=1e-12)

@@ -1,0 +1,152 @@
+"""A tuning problem: a cantilever, a loop and calibration surfaces, each run from the engaged state.
+
+`make_problem` validates the choices; `prepare` engages the loop once over a flat at 0 (the
+cantilever oscillating at the set-point), moves that state onto each surface's starting height
+and stacks the surfaces, so that an objective runs every surface at once under `vmap` and
+measures tracking, not start-up. `loop_metrics` reads a run's closed-loop sums (differentiable).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import afmjax as aj
+from afmjax.loop import Control, LoopSpec, make_control
+from afmjax.simulation import Acc, translate_state
+
+__all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "loop_metrics", "calibration_surface"]
+
+NM = 1e-9
+CALIBRATION = ("flat", "ramp", "square", "step")
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """``preset``; calibration ``surfaces`` (`CALIBRATION`); controller ``form`` and ``estimator``;
+    ``setpoint`` A_r / A_f; ``lockin_bandwidth`` [Hz]; ``dt`` [s]; ``periods`` of each tracking run
+    and ``warm_periods`` of the engaging run; ``scan_speed`` [m/s]."""
+
+    preset: str = "tapping"
+    surfaces: tuple = ("flat", "ramp", "square")
+    form: str = "pi"
+    estimator: str = "lockin"
+    setpoint: float = 0.9
+    lockin_bandwidth: float = 20e3
+    dt: float = 8e-9
+    periods: float = 300.0
+    warm_periods: float = 800.0
+    scan_speed: float = 1e-6 / 1e-3
+
+
+def make_problem(**kw) -> Problem:
+    """A validated `Problem` (`afmjax.ParameterError` names a bad field)."""
+    problem = Problem(**kw)
+    aj.get_preset(problem.preset)
+    for name in problem.surfaces:
+        if name not in CALIBRATION:
+            raise aj.ParameterError("surfaces", name, f"from {', '.join(CALIBRATION)}")
+    if not problem.surfaces:
+        raise aj.ParameterError("surfaces", "", "at least one surface")
+    make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
+                 lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
+    for name in ("dt", "periods", "warm_periods", "scan_speed"):
+        value = getattr(problem, name)
+        if not (np.isfinite(value) and value > 0):
+            raise aj.ParameterError(name, value, "a finite value > 0")
+    return problem
+
+
+def calibration_surface(name: str, length: float, scan_speed: float) -> aj.Surface:
+    """The tracking tests over a scan of ``length`` [m], as piecewise-linear profiles (one surface
+    kind, so that they stack under vmap): flat at 0; a 10 nm ramp over the middle 60 %; a 5 nm
+    square wave of two periods from 10 % in (edges 1 % of a period); a 5 nm step at a quarter."""
+    L, h = length, 5 * NM
+    if name == "flat":
+        x, z = [0.0, L], [0.0, 0.0]
+    elif name == "ramp":
+        x, z = [0.0, 0.2 * L, 0.8 * L, L], [0.0, 0.0, 2 * h, 2 * h]
+    elif name == "square":
+        p, e = L / 2, 0.01 * L / 2
+        x, z = [0.0], [0.0]
+        for k in range(2):
+            x0 = 0.1 * L + k * p
+            x += [x0, x0 + e, x0 + p / 2, x0 + p / 2 + e]
+            z += [0.0, h, h, 0.0]
+        x, z = x + [L], z + [0.0]
+    elif name == "step":
+        x, z = [0.0, 0.25 * L, 0.25 * L + 1e-3 * L, L], [0.0, 0.0, h, h]
+    else:
+        raise aj.ParameterError("surface", name, f"one of {', '.join(CALIBRATION)}")
+    pad = _TABLE - len(x)  # equal table sizes: constant continuation past the end
+    x = np.concatenate([x, L * (1.0 + np.arange(1, pad + 1) / pad)])
+    z = np.concatenate([z, np.full(pad, z[-1])])
+    return aj.profile(x, z, scan_speed=scan_speed)
+
+
+_TABLE = 16
+
+
+class Prepared(NamedTuple):
+    problem: Problem
+    params: aj.Params
+    run: aj.Run
+    spec: LoopSpec
+    control: Control  # the template: gains are replaced per evaluation
+    surfaces: aj.Surface  # stacked, leading axis = surface
+    initial: jnp.ndarray  # (surfaces, state) engaged states
+    mode: str
+
+
+def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
+    """Engage once and build the stacked tracking runs (``mode`` 'exact' or 'smooth')."""
+    preset = aj.get_preset(problem.preset)
+    params = preset.params
+    control, spec = make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
+                                 lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
+    # the engaging run uses a gentle integral loop whatever is being tuned: it only has to settle
+    warm_control, warm_spec = make_control("pi", ki=5e3, setpoint=problem.setpoint, estimator=problem.estimator,
+                                           lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
+    impact = preset.impact
+    warm_run = aj.make_run(params, dt=problem.dt, periods=problem.warm_periods, window=1.0, mode=mode,
+                           impact=impact, start="free", loop=warm_spec, records=1)  # fmt: skip
+    warm = aj.simulate(params, aj.flat(0.0), warm_run, control=warm_control)
+    aj.check_finite(warm, warm_run)
+    state = warm.state
+    if warm_spec != spec:  # another controller or estimator layout: start its loop afresh at the base
+        state = _relayout(state, params, warm_run, spec, control, problem.dt)
+    f_low = float(np.min(params.drive_frequency))
+    duration = problem.periods / f_low
+    length = problem.scan_speed * duration
+    surfaces = [calibration_surface(n, length, problem.scan_speed) for n in problem.surfaces]
+    run = aj.make_run(params, dt=problem.dt, periods=problem.periods, window=problem.periods, mode=mode,
+                      impact=impact, loop=spec, records=200)  # fmt: skip
+    heights = [float(aj.surfaces.height(s, jnp.asarray(s.x_start))) / NM for s in surfaces]
+    initial = jnp.stack([translate_state(state, params, run, h) for h in heights])
+    stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)
+    return Prepared(problem, params, run, spec, control, stacked, initial, mode)
+
+
+def _relayout(state, params, warm_run, spec, control, dt):
+    from afmjax.loop import loop_consts, loop_init, loop_size
+
+    n_fixed = state.shape[0] - loop_size(warm_run.loop)
+    consts = loop_consts(dataclasses.replace(control, b_min=-1e-6, b_max=1e-6), params, state.dtype)
+    consts = consts._replace(b0=state[n_fixed])  # the engaged base
+    return jnp.concatenate([state[:n_fixed], loop_init(spec, consts, dt / 1e-6, state.dtype)])
+
+
+def loop_metrics(result: aj.Result, params: aj.Params):
+    """(ISE [nm^2 s], topography RMSE [nm], probe-loss fraction, peak force [nN]) of one run's
+    window, as jax scalars (differentiable where the run is)."""
+    A = Acc(params.n_modes, params.n_tones, True)
+    acc = result.acc
+    block = acc[A.block("loop")]
+    count = acc[A.index("count")]
+    ise = block[A.LOOP.index("ise")] * aj.units.TIME
+    rmse = jnp.sqrt(block[A.LOOP.index("topo_sq")] / count)
+    return ise, rmse, block[A.LOOP.index("probe_lost")] / count, acc[A.index("max_force")]

@@ -1,0 +1,144 @@
+"""Batch gain sweeps: any grid over controller parameters, vmapped in chunks, resumable.
+
+`log_grid` builds the default log-spaced grid. `sweep` evaluates `surface_metrics` for every grid
+point in chunks of ``chunk`` points (one compiled function serves every chunk: the last is padded),
+sharding each chunk across all `jax.devices()`. With ``out`` it writes ``meta.json`` (problem,
+grid, versions) first and each chunk as ``chunk_NNNNN.npz`` atomically (temporary file, then
+rename): an interrupted sweep rerun with the same ``out`` loads the finished chunks and computes
+only the rest; a folder holding another sweep is refused. A progress bar goes to stderr.
+`regimes` labels each point settled, oscillating, probe loss or diverged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import afmjax as aj
+
+from .objective import METRICS, surface_metrics, with_gains
+from .problem import Prepared
+
+__all__ = ["log_grid", "sweep", "regimes", "REGIMES"]
+
+REGIMES = ("settled", "oscillating", "probe loss", "diverged")
+
+
+def log_grid(**axes) -> tuple[tuple, np.ndarray]:
+    """``name=(low, high, n)`` per axis -> (names, (points, axes) values), log-spaced, the first
+    axis slowest."""
+    names = tuple(axes)
+    for name, (lo, hi, n) in axes.items():
+        if not (0 < lo < hi and int(n) >= 1):
+            raise aj.ParameterError(name, (lo, hi, n), "0 < low < high and n >= 1")
+    mesh = np.meshgrid(*(np.geomspace(lo, hi, int(n)) for lo, hi, n in axes.values()), indexing="ij")
+    return names, np.stack([m.ravel() for m in mesh], axis=1)
+
+
+def _meta(prep: Prepared, names, values):
+    return {
+        "problem": dataclasses.asdict(prep.problem),
+        "mode": prep.mode,
+        "names": list(names),
+        "grid": np.asarray(values).tolist(),
+        "metrics": list(METRICS),
+        "versions": {"afmjax": aj.__version__, "jax": jax.__version__, "python": platform.python_version()},
+    }
+
+
+def _progress(done, total, t0, stream):
+    width = 30
+    fill = int(width * done / total)
+    stream.write(f"\rsweep: chunk {done}/{total} [{'#' * fill}{'.' * (width - fill)}] {time.perf_counter() - t0:.1f} s")
+    if done == total:
+        stream.write("\n")
+    stream.flush()
+
+
+def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = None, progress: bool = True,
+          max_chunks: int | None = None, devices=None):  # fmt: skip
+    """Metrics (points, surfaces, METRICS) for the grid ``values`` (points, len(names)) of the
+    control fields ``names``. Returns (metrics, stats) with stats = {'computed': chunks computed
+    now, 'loaded': chunks read from ``out``}; points of chunks not done (``max_chunks`` stops
+    early, as an interruption would) are NaN. ``devices``: where the chunks are sharded (default
+    all `jax.devices()`)."""
+    values = np.asarray(values, dtype=float)
+    if values.ndim != 2 or values.shape[1] != len(names):
+        raise aj.ParameterError("values", values.shape, f"(points, {len(names)})")
+    devices = list(jax.devices() if devices is None else devices)
+    chunk = max(len(devices), int(chunk) // len(devices) * len(devices))  # whole shards per device
+    n_chunks = -(-values.shape[0] // chunk)
+    meta = json.loads(json.dumps(_meta(prep, names, values)))  # as it reads back
+    if out is not None:
+        os.makedirs(out, exist_ok=True)
+        path = os.path.join(out, "meta.json")
+        if os.path.exists(path):
+            with open(path) as fh:
+                if json.load(fh) | {"versions": None} != meta | {"versions": None}:
+                    raise aj.ParameterError("out", out, "an empty folder or one holding this same sweep")
+        else:
+            _atomic_write(path, json.dumps(meta).encode())
+
+    evaluate = jax.jit(jax.vmap(lambda v: surface_metrics(prep, with_gains(prep.control, names, v))))
+    if len(devices) > 1:
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("points",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("points"))
+    results = np.full((values.shape[0], prep.initial.shape[0], len(METRICS)), np.nan)
+    stats = {"computed": 0, "loaded": 0}
+    t0 = time.perf_counter()
+    for i in range(n_chunks):
+        rows = slice(i * chunk, min((i + 1) * chunk, values.shape[0]))
+        file = os.path.join(out, f"chunk_{i:05d}.npz") if out is not None else None
+        if file is not None and os.path.exists(file):
+            results[rows] = np.load(file)["metrics"]
+            stats["loaded"] += 1
+        else:
+            if max_chunks is not None and stats["computed"] >= max_chunks:
+                break
+            block = np.zeros((chunk, len(names)))
+            block[: rows.stop - rows.start] = values[rows]
+            block[rows.stop - rows.start :] = values[rows.start]  # padding: a valid point, dropped
+            x = jnp.asarray(block, dtype=prep.initial.dtype)
+            if len(devices) > 1:
+                x = jax.device_put(x, sharding)
+            metrics = np.asarray(evaluate(x), dtype=float)[: rows.stop - rows.start]
+            results[rows] = metrics
+            stats["computed"] += 1
+            if file is not None:
+                import io
+
+                buf = io.BytesIO()
+                np.savez(buf, metrics=metrics, values=values[rows])
+                _atomic_write(file, buf.getvalue())
+        if progress:
+            _progress(i + 1, n_chunks, t0, sys.stderr)
+    return results, stats
+
+
+def _atomic_write(path, data: bytes):
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def regimes(metrics, setpoint_nm: float) -> np.ndarray:
+    """Per point, the worst regime over its surfaces, as an index into `REGIMES`: diverged (not
+    finite), probe loss (> 5 % of the run), oscillating (the estimate's late spread > 1 % of A_r),
+    else settled."""
+    m = np.asarray(metrics)
+    bad = ~np.all(np.isfinite(m), axis=-1)
+    lost = m[..., 2] > 0.05
+    osc = m[..., 4] > 0.01 * setpoint_nm
+    per = np.where(bad, 3, np.where(lost, 2, np.where(osc, 1, 0)))
+    return per.max(axis=-1)
