@@ -41,6 +41,7 @@ class Problem:
     periods: float = 300.0
     warm_periods: float = 800.0
     scan_speed: float = 1e-6 / 1e-3
+    smooth_contact_time: float | None = None
 
 
 def make_problem(**kw) -> Problem:
@@ -106,6 +107,11 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     """Engage once and build the stacked tracking runs (``mode`` 'exact' or 'smooth')."""
     preset = aj.get_preset(problem.preset)
     params = preset.params
+    if mode == "smooth":
+        from afmjax.contact import MIN_CONTACT_STEPS
+
+        contact = problem.smooth_contact_time or MIN_CONTACT_STEPS * problem.dt
+        params = aj.replace(params, contact_time=contact)
     control, spec = make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
                                  lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
     # the engaging run uses a gentle integral loop whatever is being tuned: it only has to settle
@@ -129,6 +135,11 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     initial = jnp.stack([translate_state(state, params, run, h) for h in heights])
     stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)
     return Prepared(problem, params, run, spec, control, stacked, initial, mode)
+
+
+def smooth_twin(prep: Prepared) -> Prepared:
+    """The same problem prepared in smooth mode (its own engaged states)."""
+    return prepare(prep.problem, mode="smooth")
 
 
 def _relayout(state, params, warm_run, spec, control, dt):
