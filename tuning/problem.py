@@ -41,7 +41,8 @@ class Problem:
     periods: float = 300.0
     warm_periods: float = 800.0
     scan_speed: float = 1e-6 / 1e-3
-    smooth_contact_time: float | None = None
+    smooth_contact_time: float | None = 200e-9
+    smooth_restitution: float | None = 0.3
 
 
 def make_problem(**kw) -> Problem:
@@ -112,6 +113,8 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
 
         contact = problem.smooth_contact_time or MIN_CONTACT_STEPS * problem.dt
         params = aj.replace(params, contact_time=contact)
+        if problem.smooth_restitution is not None:
+            params = aj.replace(params, restitution=problem.smooth_restitution)
     control, spec = make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
                                  lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
     # the engaging run uses a gentle integral loop whatever is being tuned: it only has to settle

@@ -34,10 +34,11 @@ def _peaks(e):
     return np.asarray(out, dtype=int)
 
 
-def decay_ratio(e, *, min_peaks: int = 6) -> float:
+def decay_ratio(e, *, min_peaks: int = 6, min_amplitude: float = 0.0) -> float:
     """Late-to-early peak size of the oscillation in ``e`` (first and last third of its peaks,
     about the mean of the trace's last half); 0 if it has fewer than ``min_peaks`` half cycles
-    (no oscillation), inf if it blew up. Sustained: ~1; growing: > 1; decaying: < 1."""
+    (no oscillation) or its late peaks are below ``min_amplitude`` (noise, not a loop
+    oscillation), inf if it blew up. Sustained: ~1; growing: > 1; decaying: < 1."""
     e = np.asarray(e, dtype=float)
     if not np.all(np.isfinite(e)) or np.max(np.abs(e)) > 1e150:
         return float("inf")  # blew up: growing
@@ -47,6 +48,8 @@ def decay_ratio(e, *, min_peaks: int = 6) -> float:
         return 0.0
     third = max(1, pk.size // 3)
     early, late = np.abs(e[pk[:third]]).mean(), np.abs(e[pk[-third:]]).mean()
+    if late < min_amplitude:
+        return 0.0
     return float(late / early) if early > 0 else 0.0
 
 
@@ -67,7 +70,13 @@ class Ultimate(NamedTuple):
 
 
 def ultimate_gain(
-    error_trace: Callable, kp_low: float, kp_high: float, *, rel_tol: float = 0.01, max_evaluations: int = 40
+    error_trace: Callable,
+    kp_low: float,
+    kp_high: float,
+    *,
+    rel_tol: float = 0.01,
+    max_evaluations: int = 40,
+    min_amplitude: float = 0.0,
 ) -> Ultimate:
     """Bisect Kp in [``kp_low``, ``kp_high``] (geometric midpoints) for the gain at which the error
     oscillation stops decaying. ``error_trace(kp)`` -> (t [s], e): the P-only loop's error after a
@@ -79,13 +88,13 @@ def ultimate_gain(
     for kp, want in ((lo, False), (hi, True)):
         _, e = error_trace(kp)
         n += 1
-        if (decay_ratio(e) >= 1.0) != want:
+        if (decay_ratio(e, min_amplitude=min_amplitude) >= 1.0) != want:
             raise ValueError(f"kp = {kp:g} {'does not' if want else 'already'} sustain an oscillation")
     while hi / lo > 1.0 + rel_tol and n < max_evaluations:
         mid = np.sqrt(lo * hi)
         _, e = error_trace(mid)
         n += 1
-        if decay_ratio(e) >= 1.0:
+        if decay_ratio(e, min_amplitude=min_amplitude) >= 1.0:
             hi = mid
         else:
             lo = mid

@@ -1,0 +1,122 @@
+"""The gradient autotuner: Adam on log-gains through the smooth-mode scan, judged in exact mode.
+
+Gains are parameterised as log values (positive, scale-free steps). Each iteration takes
+`jax.value_and_grad` of the smooth-mode robust objective (reverse mode through the checkpointed
+scan: memory grows with the number of chunks, not of steps), clips the gradient's global norm,
+and skips any step whose objective or gradient is not finite (the step is retried with half the
+learning rate). Every ``eval_every`` iterations the current gains are evaluated on the exact
+hybrid model, and the best exact-mode gains seen are kept; the tuner stops after ``steps``
+iterations or when ``patience`` exact evaluations in a row brought no improvement.
+
+Also runnable as ``python -m tuning.autotune`` (the ``afmjax tune`` command).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import afmjax as aj
+
+from .objective import combine, surface_metrics, with_gains
+from .problem import Prepared
+
+__all__ = ["TuneResult", "autotune", "main"]
+
+
+class TuneResult(NamedTuple):
+    """``gains`` {name: SI value} (best in exact mode); ``objective`` its exact robust objective;
+    ``history`` one dict per iteration (smooth objective, exact objective where evaluated, gains);
+    ``evaluations`` (smooth gradients, exact runs); ``wall_s``."""
+
+    gains: dict
+    objective: float
+    history: list
+    evaluations: dict
+    wall_s: float
+
+
+def autotune(
+    smooth: Prepared,
+    exact: Prepared,
+    start: dict,
+    *,
+    steps: int = 30,
+    learning_rate: float = 0.15,
+    clip: float = 1.0,
+    eval_every: int = 3,
+    patience: int = 4,
+    robust: str = "mean",
+    weights=(0.0, 0.0, 0.0),
+    progress: bool = True,
+) -> TuneResult:
+    """Tune the gains named in ``start`` ({name: positive SI value}) on ``smooth`` (the surrogate,
+    `prepare(..., mode='smooth')`), keeping the best in ``exact``."""
+    names = tuple(start)
+    for name, value in start.items():
+        if not (np.isfinite(value) and value > 0):
+            raise aj.ParameterError(name, value, "a positive starting gain (the tuner works on log gains)")
+    t0 = time.perf_counter()
+
+    def loss(values, prep):
+        return combine(surface_metrics(prep, with_gains(prep.control, names, values)), robust=robust, weights=weights)
+
+    # the objective is normalised by its starting value: Adam is scale-free, but clipping is not
+    value_and_grad = jax.jit(jax.value_and_grad(lambda lg: loss(jnp.exp(lg), smooth)))
+    exact_loss = jax.jit(lambda values: loss(values, exact))
+    log_g = jnp.log(jnp.asarray([start[n] for n in names], dtype=smooth.initial.dtype))
+    v0, _ = value_and_grad(log_g)
+    scale = float(v0) if np.isfinite(float(v0)) and float(v0) > 0 else 1.0
+    optimiser = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
+    state = optimiser.init(log_g)
+    best = (float("inf"), None)
+    history, n_grad, n_exact, stale = [], 1, 0, 0
+    for it in range(steps):
+        value, grad = value_and_grad(log_g)
+        n_grad += 1
+        gains = dict(zip(names, np.exp(np.asarray(log_g, dtype=float)).tolist(), strict=True))
+        row = {"iteration": it, "smooth_objective": float(value), "gains": gains, "exact_objective": None}
+        if it % eval_every == 0 or it == steps - 1:
+            exact_value = float(exact_loss(jnp.exp(log_g)))
+            n_exact += 1
+            row["exact_objective"] = exact_value
+            if np.isfinite(exact_value) and exact_value < best[0]:
+                best, stale = (exact_value, gains), 0
+            else:
+                stale += 1
+        history.append(row)
+        if progress:
+            exact_txt = f"exact {row['exact_objective']:.4g}" if row["exact_objective"] is not None else ""
+            sys.stderr.write(f"\rautotune: iteration {it + 1}/{steps} smooth {float(value):.4g} {exact_txt}   ")
+            sys.stderr.flush()
+        if stale >= patience:
+            break
+        if not (np.isfinite(float(value)) and bool(jnp.all(jnp.isfinite(grad)))):
+            # a non-finite step: go back halfway towards the best gains and shrink the moments
+            if best[1] is not None:
+                log_g = 0.5 * (log_g + jnp.log(jnp.asarray([best[1][n] for n in names], dtype=log_g.dtype)))
+            state = optimiser.init(log_g)
+            continue
+        updates, state = optimiser.update(grad / scale, state, log_g)
+        log_g = optax.apply_updates(log_g, updates)
+    if progress:
+        sys.stderr.write("\n")
+    if best[1] is None:
+        raise aj.ParameterError("start", start, "gains whose exact-mode runs stay finite")
+    return TuneResult(best[1], best[0], history, {"gradients": n_grad, "exact": n_exact}, time.perf_counter() - t0)
+
+
+def main(argv=None) -> int:
+    from .cli import main as cli_main
+
+    return cli_main(["tune", *(sys.argv[1:] if argv is None else argv)])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,178 @@
+"""Baseline tuners on the exact model: Ziegler-Nichols, the dissertation's manual variant, SIMC
+and the best grid point.
+
+All work on a prepared exact-mode problem. The test disturbance is the calibration step (5 nm at
+a quarter of the run) whatever surfaces are tuned for. Loop traces are sampled once per drive
+period (records at the same drive phase), so that the lock-in's 2w ripple does not pose as an
+oscillation.
+
+- `zn`: Ku, Tu by `tuning.zn.ultimate_gain` on the P-only loop (the bracket found by doubling
+  Kp), then Ziegler and Nichols' PI or PID rule.
+- `zn_thesis`: section 4.1 of the seed, steps 1-5: Kp to the sustained oscillation, halve it,
+  raise Ki (doubling) until the offset is corrected within the run, raise Kd (PID forms) while
+  the error improves.
+- `simc`: a first-order-plus-dead-time model identified from the open-loop amplitude response to
+  the edge (gain, and the 28 % / 63 % times: tau = 1.5 (t63 - t28), theta = t63 - tau), then
+  Skogestad's SIMC PI rule with tau_c = theta: Kc = tau / (K (tau_c + theta)),
+  tau_I = min(tau, 4 (tau_c + theta)).
+- `grid_best`: the lowest robust objective of a log-spaced sweep.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+import afmjax as aj
+
+from .objective import combine
+from .problem import Prepared, calibration_surface
+from .sweep import log_grid, sweep
+from .zn import decay_ratio, ultimate_gain, zn_rules
+
+__all__ = ["zn", "zn_thesis", "simc", "grid_best", "disturbance_trace"]
+
+STEP_NM = 5.0  # the calibration step's height
+
+
+def _step_surface(prep: Prepared):
+    f_drive = float(np.asarray(prep.params.drive_frequency)[0])
+    length = prep.problem.scan_speed * prep.problem.periods / f_drive
+    return calibration_surface("step", length, prep.problem.scan_speed), 0.25 * length / prep.problem.scan_speed
+
+
+def disturbance_trace(prep: Prepared):
+    """``trace(kp, ki=0, kd=0) -> (t [s], e [nm])``: the loop's error A_r - A once per drive period
+    over the calibration step from the engaged state; and A_r [nm]."""
+    params, problem = prep.params, prep.problem
+    f_drive = float(np.asarray(params.drive_frequency)[0])
+    per_period = max(1, int(round(1.0 / (f_drive * problem.dt))))
+    run = aj.make_run(params, dt=problem.dt, periods=problem.periods, window=problem.periods, mode=prep.mode,
+                      impact=prep.run.impact, loop=prep.spec, records=int(problem.periods),
+                      chunk=per_period)  # fmt: skip
+    surface, _ = _step_surface(prep)
+    setpoint = float(prep.control.setpoint) * float(np.asarray(params.drive_amplitude)[0]) / aj.units.LENGTH
+
+    @jax.jit
+    def estimate(kp, ki, kd):
+        control = dataclasses.replace(prep.control, kp=kp, ki=ki, kd=kd)
+        return aj.simulate(params, surface, run, initial=prep.initial[0], control=control).trace[:, 4]
+
+    n = run.n_steps // run.record_every
+    t = np.arange(1, n + 1) * run.record_every * problem.dt
+
+    def trace(kp, ki=0.0, kd=0.0):
+        return t, setpoint - np.asarray(estimate(kp, ki, kd), dtype=float)
+
+    return trace, setpoint
+
+
+def _p_only(prep):
+    trace, setpoint = disturbance_trace(prep)
+    _, t_step = _step_surface(prep)
+
+    def error(kp):
+        t, e = trace(kp)
+        keep = t > t_step  # the response to the step
+        return t[keep], e[keep]
+
+    return error, trace, setpoint
+
+
+def _bracket(error, min_amplitude):
+    hi = 1.0
+    while hi < 1e4:
+        if decay_ratio(error(hi)[1], min_amplitude=min_amplitude) >= 1.0:
+            return hi / 2.0, hi
+        hi *= 2.0
+    raise aj.ParameterError("kp", hi, "a P-only loop that oscillates below Kp = 1e4 (none found)")
+
+
+def _ultimate(prep):
+    error, trace, setpoint = _p_only(prep)
+    floor = 0.01 * setpoint  # oscillations below 1 % of A_r are the impacts' noise, not the loop's
+    lo, hi = _bracket(error, floor)
+    ult = ultimate_gain(lambda kp: error(kp), lo, hi, rel_tol=0.05, min_amplitude=floor)
+    return ult, trace, setpoint
+
+
+def zn(prep: Prepared, form: str = "pi") -> dict:
+    """Ziegler-Nichols ultimate-gain tuning, automated: {'gains', 'ku', 'tu_s', 'evaluations'}."""
+    ult, _, _ = _ultimate(prep)
+    rules = zn_rules(ult.ku, ult.tu)
+    gains = rules["pid" if form in ("pid", "piid") else "pi"]
+    return {"gains": gains, "ku": ult.ku, "tu_s": ult.tu, "evaluations": ult.evaluations + 1}
+
+
+def zn_thesis(prep: Prepared, form: str = "pi") -> dict:
+    """The dissertation's manual variant (seed section 4.1, steps 1-5), automated."""
+    ult, trace, setpoint = _ultimate(prep)
+    n = ult.evaluations
+    kp = 0.5 * ult.ku  # step 3: about half the sustained-oscillation gain
+    # step 4: raise Ki until the offset is corrected within the run: the last fifth's mean error
+    # below a tenth of the P-only loop's offset, without a sustained oscillation
+    t, e = trace(kp)
+    offset = abs(e[int(0.8 * len(e)) :].mean())
+    ki = 1.0
+    while ki < 1e7:
+        t, e = trace(kp, ki)
+        n += 1
+        late = e[int(0.8 * len(e)) :]
+        if abs(late.mean()) < 0.1 * offset and decay_ratio(e, min_amplitude=0.01 * setpoint) < 1.0:
+            break
+        ki *= 2.0
+    kd = 0.0
+    if form in ("pid", "piid"):  # step 5: raise Kd while the error keeps improving
+        best = float(np.sum(trace(kp, ki)[1] ** 2))
+        candidate = 1e-8
+        while candidate < 1e-3:
+            err = float(np.sum(trace(kp, ki, candidate)[1] ** 2))
+            n += 1
+            if not err < best:
+                break
+            best, kd, candidate = err, candidate, candidate * 2.0
+    gains = {"kp": kp, "ki": ki} | ({"kd": kd} if form in ("pid", "piid") else {})
+    return {"gains": gains, "ku": ult.ku, "tu_s": ult.tu, "evaluations": n}
+
+
+def simc(prep: Prepared, form: str = "pi") -> dict:
+    """SIMC PI from a first-order-plus-dead-time fit of the open-loop response to the edge."""
+    trace, setpoint = disturbance_trace(prep)
+    t, e = trace(0.0)  # no feedback: the base stays at the engaged height
+    _, step_at = _step_surface(prep)
+    dh = STEP_NM
+    amplitude = setpoint - e
+    before = amplitude[t < step_at]
+    a0 = before[-max(1, len(before) // 5) :].mean() if before.size else amplitude[0]
+    after_t, after_a = t[t >= step_at] - step_at, amplitude[t >= step_at]
+    a_end = after_a[-max(1, len(after_a) // 10) :].mean()
+    gain = (a_end - a0) / (-dh)  # amplitude per nm of base (a sample rise is a base drop)
+    frac = (after_a - a0) / (a_end - a0)
+    t28 = after_t[np.argmax(frac >= 0.283)]
+    t63 = after_t[np.argmax(frac >= 0.632)]
+    tau = max(1.5 * (t63 - t28), prep.problem.dt)
+    theta = max(t63 - tau, prep.problem.dt)
+    tau_c = theta
+    kc = tau / (gain * (tau_c + theta))
+    tau_i = min(tau, 4.0 * (tau_c + theta))
+    return {
+        "gains": {"kp": float(kc), "ki": float(kc / tau_i)},
+        "model": {"gain": float(gain), "tau_s": float(tau), "theta_s": float(theta)},
+        "evaluations": 1,
+    }
+
+
+def grid_best(prep: Prepared, *, kp=(0.1, 30.0), ki=(1e3, 1e6), n: int = 16, chunk: int = 64, out=None,
+              progress: bool = True, robust: str = "mean") -> dict:  # fmt: skip
+    """The best point of an n x n log grid over (kp, ki) by the robust exact objective."""
+    names, values = log_grid(kp=(*kp, n), ki=(*ki, n))
+    metrics, stats = sweep(prep, names, values, chunk=chunk, out=out, progress=progress)
+    objective = np.array([float(combine(m, robust=robust)) if np.all(np.isfinite(m)) else np.inf for m in metrics])
+    best = int(np.argmin(objective))
+    return {
+        "gains": dict(zip(names, values[best].tolist(), strict=True)),
+        "evaluations": int(values.shape[0]),
+        "grid": {"names": list(names), "values": values, "objective": objective, "metrics": metrics},
+    }

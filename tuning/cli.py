@@ -1,0 +1,261 @@
+"""The ``afmjax`` command with the tuning commands: ``afmjax tune`` and ``afmjax sweep``.
+
+Every other command goes to `afmjax.cli` (the simulator's own command line, which knows nothing
+of tuning). Bad input: one line naming the parameter, exit 2; results already computed (sweep
+chunks, the tune's per-method results printed so far) are kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+import afmjax as aj
+from afmjax import cli as sim_cli
+
+__all__ = ["main", "METHODS"]
+
+METHODS = ("zn", "zn-thesis", "simc", "grid", "grad")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.exit(2, f"afmjax: error: {message}\n")
+
+
+def _problem_flags(p):
+    p.add_argument("--preset", default="tapping", help="parameter set (default tapping)")
+    p.add_argument("--surfaces", default="flat,ramp,square", help="calibration surfaces: flat, ramp, square, step")
+    p.add_argument("--controller", default="pi", help="pi (default) or pid")
+    p.add_argument("--estimator", default="lockin", help="ideal, peak or lockin (default)")
+    p.add_argument("--periods", type=float, default=600.0, help="tracking run length [drive periods] (default 600)")
+    p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8)")
+    p.add_argument("--robust", default="mean", help="mean or worst over the surfaces (default mean)")
+
+
+def build_parser():
+    parser = _Parser(prog="afmjax tune|sweep", description="Z-feedback gain tuning")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    tune = sub.add_parser("tune", help="tune the gains with every method and compare them in exact mode")
+    _problem_flags(tune)
+    tune.add_argument("--methods", default=",".join(METHODS), help=f"comma separated: {', '.join(METHODS)}")
+    tune.add_argument("--grid", type=int, default=16, help="grid points per axis for 'grid' (default 16)")
+    tune.add_argument("--kp-range", default="0.1,30", help="Kp range of the grid MIN,MAX (default 0.1,30)")
+    tune.add_argument("--ki-range", default="1e3,1e6", help="Ki range of the grid MIN,MAX [1/s] (default 1e3,1e6)")
+    tune.add_argument("--steps", type=int, default=30, help="gradient iterations at most (default 30)")
+    tune.add_argument("--learning-rate", type=float, default=0.15, help="Adam step on log gains (default 0.15)")
+    tune.add_argument("--start", default="1,1e4", help="gradient start KP,KI (default 1,1e4)")
+    tune.add_argument("--out", help="folder for the plots and results.json")
+    tune.add_argument("--json", action="store_true", help="print one JSON object")
+    sw = sub.add_parser("sweep", help="run (or resume) a Kp x Ki sweep into a folder")
+    _problem_flags(sw)
+    sw.add_argument("--grid", type=int, default=16, help="points per axis (default 16)")
+    sw.add_argument("--kp-range", default="0.1,30", help="MIN,MAX (default 0.1,30)")
+    sw.add_argument("--ki-range", default="1e3,1e6", help="MIN,MAX [1/s] (default 1e3,1e6)")
+    sw.add_argument("--chunk", type=int, default=64, help="points per chunk (default 64)")
+    sw.add_argument("--out", required=True, help="folder: meta.json and one file per finished chunk")
+    sw.add_argument("--plot", help="heat maps of the objective and the regimes (PNG)")
+    sw.add_argument("--json", action="store_true", help="print one JSON object")
+    return parser
+
+
+def _range(flag, text):
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise aj.ParameterError(flag, text, "MIN,MAX") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+        raise aj.ParameterError(flag, text, "0 < MIN < MAX")
+    return lo, hi
+
+
+def _problem(args):
+    from .problem import make_problem
+
+    surfaces = tuple(s for s in args.surfaces.split(",") if s)
+    if args.controller not in ("pi", "pid"):
+        raise aj.ParameterError("--controller", args.controller, "pi or pid")
+    if args.robust not in ("mean", "worst"):
+        raise aj.ParameterError("--robust", args.robust, "mean or worst")
+    for flag, value in (("--periods", args.periods), ("--dt-ns", args.dt_ns)):
+        if not (np.isfinite(value) and value > 0):
+            raise aj.ParameterError(flag, value, "a finite value > 0")
+    return make_problem(preset=args.preset, surfaces=surfaces, form=args.controller, estimator=args.estimator,
+                        periods=args.periods, dt=args.dt_ns * 1e-9)  # fmt: skip
+
+
+def _evaluate(prep, gains, *, traces=False):
+    """Exact-mode metrics (surfaces, METRICS) of ``gains`` and, optionally, the error traces."""
+    import jax
+
+    from .objective import surface_metrics, with_gains
+
+    names = tuple(gains)
+    control = with_gains(prep.control, names, [float(gains[n]) for n in names])
+    metrics = np.asarray(surface_metrics(prep, control), dtype=float)
+    if not traces:
+        return metrics, None
+
+    def one(surface, y0):
+        return aj.simulate(prep.params, surface, prep.run, initial=y0, control=control).trace[:, 4]
+
+    est = np.asarray(jax.vmap(one)(prep.surfaces, prep.initial), dtype=float)
+    return metrics, est
+
+
+def _tune(args) -> int:
+    from .autotune import autotune
+    from .baselines import grid_best, simc, zn, zn_thesis
+    from .objective import combine
+    from .problem import prepare
+
+    methods = [m for m in args.methods.split(",") if m]
+    for m in methods:
+        if m not in METHODS:
+            raise aj.ParameterError("--methods", m, f"from {', '.join(METHODS)}")
+    problem = _problem(args)
+    kp_range, ki_range = _range("--kp-range", args.kp_range), _range("--ki-range", args.ki_range)
+    start = _range("--start", args.start)
+    if not (isinstance(args.grid, int) and 2 <= args.grid <= 256):
+        raise aj.ParameterError("--grid", args.grid, "2 to 256 points per axis")
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+    t0 = time.perf_counter()
+    exact = prepare(problem)
+    results, extra = [], {}
+    for method in methods:
+        t1 = time.perf_counter()
+        if method == "zn":
+            r = zn(exact, problem.form)
+        elif method == "zn-thesis":
+            r = zn_thesis(exact, problem.form)
+        elif method == "simc":
+            r = simc(exact, problem.form)
+        elif method == "grid":
+            r = grid_best(exact, kp=kp_range, ki=ki_range, n=args.grid, robust=args.robust, progress=not args.json,
+                          out=os.path.join(args.out, "grid") if args.out else None)  # fmt: skip
+            extra["grid"] = r.pop("grid")
+        else:
+            smooth = prepare(problem, mode="smooth")
+            tuned = autotune(smooth, exact, {"kp": start[0], "ki": start[1]}, steps=args.steps,
+                             learning_rate=args.learning_rate, robust=args.robust, progress=not args.json)  # fmt: skip
+            r = {"gains": tuned.gains, "evaluations": tuned.evaluations["gradients"] + tuned.evaluations["exact"]}
+            extra["history"] = tuned.history
+        gains = {k: float(v) for k, v in r["gains"].items()}
+        metrics, est = _evaluate(exact, gains, traces=bool(args.out))
+        entry = {
+            "method": method,
+            "gains": gains,
+            "objective": float(combine(metrics, robust=args.robust)),
+            "surfaces": {
+                name: {
+                    "ise_nm2_s": float(m[0]),
+                    "topography_rmse_nm": float(m[1]),
+                    "probe_loss_fraction": float(m[2]),
+                    "peak_force_nN": float(m[3]),
+                }
+                for name, m in zip(problem.surfaces, metrics, strict=True)
+            },
+            "evaluations": int(r["evaluations"]),
+            "wall_s": time.perf_counter() - t1,
+        }
+        entry |= {k: v for k, v in r.items() if k not in ("gains", "evaluations")}
+        results.append(entry)
+        if est is not None:
+            extra.setdefault("traces", {})[method] = est
+        if not args.json:
+            _print_row(entry, problem.surfaces)
+    out = {"problem": _problem_dict(problem, args), "results": results, "wall_s": time.perf_counter() - t0}
+    if args.out:
+        with open(os.path.join(args.out, "results.json"), "w") as fh:
+            json.dump(out, fh, indent=2, default=float)
+        from .plots import plot_tuning
+
+        plot_tuning(out, extra, exact, args.out)
+    if args.json:
+        print(json.dumps(out, default=float))
+    elif args.out:
+        print(f"written: {args.out}/results.json and plots")
+    return 0
+
+
+def _problem_dict(problem, args):
+    import dataclasses
+
+    return dataclasses.asdict(problem) | {"robust": args.robust}
+
+
+def _print_row(entry, surfaces):
+    if not hasattr(_print_row, "header"):
+        columns = " ".join(f"{s + ' ISE':>11}" for s in surfaces)
+        print(f"{'method':10} {'Kp':>9} {'Ki [1/s]':>10} {'objective':>11} {columns} {'evals':>6} {'wall s':>7}")
+        _print_row.header = True
+    g = entry["gains"]
+    ises = " ".join(f"{entry['surfaces'][s]['ise_nm2_s']:11.4g}" for s in surfaces)
+    print(f"{entry['method']:10} {g.get('kp', 0):9.4g} {g.get('ki', 0):10.4g} {entry['objective']:11.4g} {ises} "
+          f"{entry['evaluations']:6d} {entry['wall_s']:7.1f}")  # fmt: skip
+
+
+def _sweep(args) -> int:
+    from .objective import combine
+    from .problem import prepare
+    from .sweep import REGIMES, log_grid, regimes, sweep
+
+    problem = _problem(args)
+    kp, ki = _range("--kp-range", args.kp_range), _range("--ki-range", args.ki_range)
+    if not (isinstance(args.grid, int) and 1 <= args.grid <= 256):
+        raise aj.ParameterError("--grid", args.grid, "1 to 256 points per axis")
+    prep = prepare(problem)
+    names, values = log_grid(kp=(*kp, args.grid), ki=(*ki, args.grid))
+    metrics, stats = sweep(prep, names, values, chunk=args.chunk, out=args.out, progress=not args.json)
+    setpoint = problem.setpoint * float(np.asarray(prep.params.drive_amplitude)[0]) / aj.units.LENGTH
+    objective = np.array([float(combine(m, robust=args.robust)) for m in metrics])
+    labels = regimes(metrics, setpoint)
+    best = int(np.nanargmin(np.where(np.isfinite(objective), objective, np.nan)))
+    out = {
+        "problem": _problem_dict(problem, args),
+        "names": list(names),
+        "best": {"gains": dict(zip(names, values[best].tolist(), strict=True)), "objective": objective[best]},
+        "chunks": stats,
+        "regimes": {r: int(np.sum(labels == i)) for i, r in enumerate(REGIMES)},
+    }
+    if args.plot:
+        from .plots import plot_sweep
+
+        plot_sweep(values, objective, labels, args.grid, args.plot)
+    if args.json:
+        print(json.dumps(out, default=float))
+    else:
+        print(f"sweep: {values.shape[0]} points, {stats['computed']} chunks computed, {stats['loaded']} loaded")
+        print(
+            f"  best Kp = {values[best, 0]:.4g}, Ki = {values[best, 1]:.4g} /s: objective {objective[best]:.4g} nm^2 s"
+        )
+        print("  regimes: " + ", ".join(f"{k} {v}" for k, v in out["regimes"].items()))
+    return 0
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] not in ("tune", "sweep"):
+        return sim_cli.main(argv)
+    args = build_parser().parse_args(argv)
+    try:
+        return _tune(args) if args.command == "tune" else _sweep(args)
+    except aj.ParameterError as exc:
+        print(f"afmjax: error: {exc}", file=sys.stderr)
+        return 2
+    except aj.SimulationDiverged as exc:
+        print(f"afmjax: {exc}", file=sys.stderr)
+        return 3
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,95 @@
+"""Plots of a tuning comparison and of a sweep (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+import afmjax as aj
+
+__all__ = ["plot_tuning", "plot_sweep"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _heat(ax, values, z, n, title, **kw):
+    kp = values[:, 0].reshape(n, n)[:, 0]
+    ki = values[:, 1].reshape(n, n)[0]
+    im = ax.pcolormesh(ki, kp, z.reshape(n, n), shading="nearest", **kw)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("Ki [1/s]")
+    ax.set_ylabel("Kp [-]")
+    ax.set_title(title)
+    return im
+
+
+def plot_sweep(values, objective, labels, n, path):
+    """Heat maps over (Ki, Kp): log10 of the robust objective, and the motion regime."""
+    from matplotlib.colors import ListedColormap
+
+    from .sweep import REGIMES
+
+    plt = _plt()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    z = np.where(np.isfinite(objective), np.log10(np.maximum(objective, 1e-30)), np.nan)
+    fig.colorbar(_heat(a, values, z, n, "log10 objective [nm^2 s]", cmap="viridis"), ax=a)
+    cmap = ListedColormap(["tab:green", "tab:orange", "tab:red", "black"])
+    im = _heat(b, values, labels.astype(float), n, "regime", cmap=cmap, vmin=-0.5, vmax=3.5)
+    bar = fig.colorbar(im, ax=b, ticks=range(4))
+    bar.ax.set_yticklabels(REGIMES)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_tuning(out, extra, prep, folder):
+    """Writes history.png (the gradient tuner's smooth and exact objective per iteration),
+    responses.png (every method's error on every surface) and gains.png (the grid's heat map
+    with every method's gains)."""
+    plt = _plt()
+    if "history" in extra:
+        h = extra["history"]
+        fig, ax = plt.subplots(figsize=(5.5, 3.8), constrained_layout=True)
+        ax.semilogy([r["iteration"] for r in h], [r["smooth_objective"] for r in h], "o-", label="smooth (followed)")
+        ex = [(r["iteration"], r["exact_objective"]) for r in h if r["exact_objective"] is not None]
+        ax.semilogy(*zip(*ex, strict=True), "s-", label="exact (judged)")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("robust objective [nm^2 s]")
+        ax.legend()
+        fig.savefig(os.path.join(folder, "history.png"), dpi=110)
+        plt.close(fig)
+    if "traces" in extra:
+        surfaces = out["problem"]["surfaces"]
+        fig, axes = plt.subplots(len(surfaces), 1, figsize=(7, 2.4 * len(surfaces)), sharex=True,
+                                 constrained_layout=True, squeeze=False)  # fmt: skip
+        setpoint = prep.control.setpoint * float(np.asarray(prep.params.drive_amplitude)[0]) / aj.units.LENGTH
+        for method, est in extra["traces"].items():
+            t_ms = np.arange(1, est.shape[1] + 1) * prep.run.record_every * prep.run.dt * 1e3
+            for ax, row in zip(axes[:, 0], est, strict=True):
+                ax.plot(t_ms, setpoint - row, lw=0.8, label=method)
+        for ax, name in zip(axes[:, 0], surfaces, strict=True):
+            ax.set_ylabel(f"{name}: A_r - A [nm]")
+        axes[0, 0].legend(ncol=len(extra["traces"]), fontsize=8)
+        axes[-1, 0].set_xlabel("t [ms]")
+        fig.savefig(os.path.join(folder, "responses.png"), dpi=110)
+        plt.close(fig)
+    if "grid" in extra:
+        g = extra["grid"]
+        n = int(round(np.sqrt(len(g["objective"]))))
+        fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
+        obj = np.asarray(g["objective"])
+        z = np.where(np.isfinite(obj), np.log10(np.maximum(obj, 1e-30)), np.nan)
+        fig.colorbar(_heat(ax, np.asarray(g["values"]), z, n, "log10 objective, exact [nm^2 s]"), ax=ax)
+        for r in out["results"]:
+            ax.plot(r["gains"].get("ki", np.nan), r["gains"].get("kp", np.nan), "o", mec="w", label=r["method"])
+        ax.legend(fontsize=8)
+        fig.savefig(os.path.join(folder, "gains.png"), dpi=110)
+        plt.close(fig)
