@@ -1,0 +1,56 @@
+"""The tuning command line: `afmjax tune` and `afmjax sweep` (JSON contract, resume, bad input)."""
+
+import json
+
+import pytest
+
+from tuning.cli import main
+
+TINY = ["--surfaces", "flat,step", "--periods", "40"]
+
+
+def test_tune_json_contract(capsys, tmp_path):
+    args = ["tune", *TINY, "--methods", "simc,grid", "--grid", "2", "--json", "--out", str(tmp_path)]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["problem"]["preset"] == "tapping" and out["problem"]["surfaces"] == ["flat", "step"]
+    assert [r["method"] for r in out["results"]] == ["simc", "grid"]
+    for r in out["results"]:
+        assert {"method", "gains", "objective", "surfaces", "evaluations", "wall_s"} <= set(r)
+        assert set(r["surfaces"]) == {"flat", "step"}
+        assert set(r["surfaces"]["step"]) == {"ise_nm2_s", "topography_rmse_nm", "probe_loss_fraction", "peak_force_nN"}
+    assert (tmp_path / "results.json").exists() and (tmp_path / "responses.png").exists()
+    assert (tmp_path / "gains.png").exists()
+
+
+def test_sweep_resumes_from_its_folder(capsys, tmp_path):
+    args = ["sweep", *TINY, "--grid", "2", "--chunk", "2", "--out", str(tmp_path / "s"), "--json"]
+    assert main(args) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["chunks"] == {"computed": 2, "loaded": 0}
+    assert main(args) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["chunks"] == {"computed": 0, "loaded": 2} and again["best"] == first["best"]
+
+
+@pytest.mark.parametrize(
+    "args, name",
+    [
+        (["tune", "--methods", "magic"], "--methods"),
+        (["tune", "--surfaces", "moon"], "surfaces"),
+        (["tune", "--kp-range", "3,1"], "--kp-range"),
+        (["tune", "--controller", "pii"], "--controller"),
+        (["tune", "--periods", "-1"], "--periods"),
+        (["sweep", "--out", "x", "--grid", "0"], "--grid"),
+        (["tune", "--robust", "median"], "--robust"),
+    ],
+)
+def test_bad_tuning_input_exits_2(capsys, args, name):
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("afmjax: error:") and name in err and err.count("\n") == 1
+
+
+def test_other_commands_go_to_the_simulator(capsys):
+    assert main(["presets"]) == 0
+    assert "tapping" in capsys.readouterr().out
