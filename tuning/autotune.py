@@ -3,8 +3,8 @@
 Gains are parameterised as log values (positive, scale-free steps). Each iteration takes
 `jax.value_and_grad` of the smooth-mode robust objective (reverse mode through the checkpointed
 scan: memory grows with the number of chunks, not of steps), clips the gradient's global norm,
-and skips any step whose objective or gradient is not finite (the step is retried with half the
-learning rate). Every ``eval_every`` iterations the current gains are evaluated on the exact
+and backs off any step whose objective or gradient is not finite (halfway back to the last
+finite point, Adam's moments reset). Every ``eval_every`` iterations the current gains are evaluated on the exact
 hybrid model, and the best exact-mode gains seen are kept; the tuner stops after ``steps``
 iterations or when ``patience`` exact evaluations in a row brought no improvement.
 
@@ -77,12 +77,14 @@ def autotune(
     state = optimiser.init(log_g)
     best = (float("inf"), None)
     history, n_grad, n_exact, stale = [], 1, 0, 0
+    previous = None  # the last point whose gradient was finite, for backing off a bad step
     for it in range(steps):
         value, grad = value_and_grad(log_g)
         n_grad += 1
         gains = dict(zip(names, np.exp(np.asarray(log_g, dtype=float)).tolist(), strict=True))
+        finite = bool(np.isfinite(float(value)) and jnp.all(jnp.isfinite(grad)))
         row = {"iteration": it, "smooth_objective": float(value), "gains": gains, "exact_objective": None}
-        if it % eval_every == 0 or it == steps - 1:
+        if finite and (it % eval_every == 0 or it == steps - 1):
             exact_value = float(exact_loss(jnp.exp(log_g)))
             n_exact += 1
             row["exact_objective"] = exact_value
@@ -97,12 +99,14 @@ def autotune(
             sys.stderr.flush()
         if stale >= patience:
             break
-        if not (np.isfinite(float(value)) and bool(jnp.all(jnp.isfinite(grad)))):
-            # a non-finite step: go back halfway towards the best gains and shrink the moments
-            if best[1] is not None:
-                log_g = 0.5 * (log_g + jnp.log(jnp.asarray([best[1][n] for n in names], dtype=log_g.dtype)))
+        if not finite:
+            if previous is None:
+                break  # no finite point to back off to
+            # halve the step that led here, from the last finite point, with fresh moments
+            log_g = 0.5 * (previous + log_g)
             state = optimiser.init(log_g)
             continue
+        previous = log_g
         updates, state = optimiser.update(grad / scale, state, log_g)
         log_g = optax.apply_updates(log_g, updates)
     if progress:
