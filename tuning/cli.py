@@ -50,6 +50,13 @@ def build_parser():
     tune.add_argument("--steps", type=int, default=20, help="gradient iterations at most (default 20)")
     tune.add_argument("--learning-rate", type=float, default=0.3, help="Adam step on log gains (default 0.3)")
     tune.add_argument("--start", default="1,1e4", help="gradient start KP,KI (default 1,1e4)")
+    tune.add_argument(
+        "--replicas",
+        type=int,
+        default=8,
+        help="runs per surface, each slightly perturbed, for the judged (exact) objectives: mean and "
+        "standard error (default 8; the impacting loop makes a single run's ISE scatter by 20-50 %%)",
+    )
     tune.add_argument("--out", help="folder for the plots and results.json")
     tune.add_argument("--json", action="store_true", help="print one JSON object")
     sw = sub.add_parser("sweep", help="run (or resume) a Kp x Ki sweep into a folder")
@@ -58,6 +65,7 @@ def build_parser():
     sw.add_argument("--kp-range", default="0.1,30", help="MIN,MAX (default 0.1,30)")
     sw.add_argument("--ki-range", default="1e3,1e6", help="MIN,MAX [1/s] (default 1e3,1e6)")
     sw.add_argument("--chunk", type=int, default=64, help="points per chunk (default 64)")
+    sw.add_argument("--replicas", type=int, default=1, help="perturbed runs per surface, averaged (default 1)")
     sw.add_argument("--out", required=True, help="folder: meta.json and one file per finished chunk")
     sw.add_argument("--plot", help="heat maps of the objective and the regimes (PNG)")
     sw.add_argument("--json", action="store_true", help="print one JSON object")
@@ -90,29 +98,32 @@ def _problem(args):
 
 
 def _evaluate(prep, gains, *, traces=False):
-    """Exact-mode metrics (surfaces, METRICS) of ``gains`` and, optionally, the error traces."""
+    """Exact-mode metrics (surfaces, METRICS) of ``gains`` (replica means), their standard errors,
+    and optionally the first replica's error traces."""
     import jax
 
     from .objective import surface_metrics, with_gains
 
     names = tuple(gains)
     control = with_gains(prep.control, names, [float(gains[n]) for n in names])
-    metrics = np.asarray(surface_metrics(prep, control), dtype=float)
+    metrics, se = (np.asarray(a, dtype=float) for a in surface_metrics(prep, control, spread=True))
     if not traces:
-        return metrics, None
+        return metrics, se, None
 
     def one(surface, y0):
         return aj.simulate(prep.params, surface, prep.run, initial=y0, control=control).trace[:, 4]
 
-    est = np.asarray(jax.vmap(one)(prep.surfaces, prep.initial), dtype=float)
-    return metrics, est
+    first = slice(None, None, prep.replicas)
+    single = jax.tree.map(lambda a: a[first], prep.surfaces)
+    est = np.asarray(jax.vmap(one)(single, prep.initial[first]), dtype=float)
+    return metrics, se, est
 
 
 def _tune(args) -> int:
     from .autotune import autotune
     from .baselines import grid_best, simc, zn, zn_thesis
     from .objective import combine
-    from .problem import prepare
+    from .problem import prepare, replicate
 
     methods = [m for m in args.methods.split(",") if m]
     for m in methods:
@@ -125,8 +136,11 @@ def _tune(args) -> int:
         raise aj.ParameterError("--grid", args.grid, "2 to 256 points per axis")
     if args.out:
         os.makedirs(args.out, exist_ok=True)
+    if not (isinstance(args.replicas, int) and 1 <= args.replicas <= 64):
+        raise aj.ParameterError("--replicas", args.replicas, "1 to 64")
     t0 = time.perf_counter()
     exact = prepare(problem)
+    judge = replicate(exact, args.replicas)  # the exact objective every method is judged by
     results, extra = [], {}
     for method in methods:
         t1 = time.perf_counter()
@@ -142,24 +156,29 @@ def _tune(args) -> int:
             extra["grid"] = r.pop("grid")
         else:
             smooth = prepare(problem, mode="smooth")
-            tuned = autotune(smooth, exact, {"kp": start[0], "ki": start[1]}, steps=args.steps,
+            tuned = autotune(smooth, judge, {"kp": start[0], "ki": start[1]}, steps=args.steps,
                              learning_rate=args.learning_rate, robust=args.robust, progress=not args.json)  # fmt: skip
             r = {"gains": tuned.gains, "evaluations": tuned.evaluations["gradients"] + tuned.evaluations["exact"]}
             extra["history"] = tuned.history
         gains = {k: float(v) for k, v in r["gains"].items()}
-        metrics, est = _evaluate(exact, gains, traces=bool(args.out))
+        metrics, se, est = _evaluate(judge, gains, traces=bool(args.out))
+        # the standard error of the robust objective: of the mean over surfaces, or of the worst one
+        worst = int(np.argmax(metrics[:, 0]))
+        objective_se = se[worst, 0] if args.robust == "worst" else float(np.sqrt(np.sum(se[:, 0] ** 2))) / len(se)
         entry = {
             "method": method,
             "gains": gains,
             "objective": float(combine(metrics, robust=args.robust)),
+            "objective_se": float(objective_se),
             "surfaces": {
                 name: {
                     "ise_nm2_s": float(m[0]),
+                    "ise_se_nm2_s": float(e[0]),
                     "topography_rmse_nm": float(m[1]),
                     "probe_loss_fraction": float(m[2]),
                     "peak_force_nN": float(m[3]),
                 }
-                for name, m in zip(problem.surfaces, metrics, strict=True)
+                for name, m, e in zip(problem.surfaces, metrics, se, strict=True)
             },
             "evaluations": int(r["evaluations"]),
             "wall_s": time.perf_counter() - t1,
@@ -193,24 +212,27 @@ def _problem_dict(problem, args):
 def _print_row(entry, surfaces):
     if not hasattr(_print_row, "header"):
         columns = " ".join(f"{s + ' ISE':>11}" for s in surfaces)
-        print(f"{'method':10} {'Kp':>9} {'Ki [1/s]':>10} {'objective':>11} {columns} {'evals':>6} {'wall s':>7}")
+        print(f"{'method':10} {'Kp':>9} {'Ki [1/s]':>10} {'objective +- se':>21} {columns} {'evals':>6} {'wall s':>7}")
         _print_row.header = True
     g = entry["gains"]
     ises = " ".join(f"{entry['surfaces'][s]['ise_nm2_s']:11.4g}" for s in surfaces)
-    print(f"{entry['method']:10} {g.get('kp', 0):9.4g} {g.get('ki', 0):10.4g} {entry['objective']:11.4g} {ises} "
+    obj = f"{entry['objective']:10.4g} +- {entry['objective_se']:<7.2g}"
+    print(f"{entry['method']:10} {g.get('kp', 0):9.4g} {g.get('ki', 0):10.4g} {obj} {ises} "
           f"{entry['evaluations']:6d} {entry['wall_s']:7.1f}")  # fmt: skip
 
 
 def _sweep(args) -> int:
     from .objective import combine
-    from .problem import prepare
+    from .problem import prepare, replicate
     from .sweep import REGIMES, log_grid, regimes, sweep
 
     problem = _problem(args)
     kp, ki = _range("--kp-range", args.kp_range), _range("--ki-range", args.ki_range)
     if not (isinstance(args.grid, int) and 1 <= args.grid <= 256):
         raise aj.ParameterError("--grid", args.grid, "1 to 256 points per axis")
-    prep = prepare(problem)
+    if not (isinstance(args.replicas, int) and 1 <= args.replicas <= 64):
+        raise aj.ParameterError("--replicas", args.replicas, "1 to 64")
+    prep = replicate(prepare(problem), args.replicas)
     names, values = log_grid(kp=(*kp, args.grid), ki=(*ki, args.grid))
     metrics, stats = sweep(prep, names, values, chunk=args.chunk, out=args.out, progress=not args.json)
     setpoint = problem.setpoint * float(np.asarray(prep.params.drive_amplitude)[0]) / aj.units.LENGTH

@@ -27,10 +27,11 @@ def with_gains(control, names, values):
     return dataclasses.replace(control, **{n: values[i] for i, n in enumerate(names)})
 
 
-def surface_metrics(prep: Prepared, control) -> jnp.ndarray:
-    """(surfaces, len(METRICS)) metrics of ``control`` on every surface of ``prep``; the last,
-    the standard deviation of the loop's amplitude estimate over the last fifth of the run,
-    separates a settled loop from one that still oscillates."""
+def surface_metrics(prep: Prepared, control, *, spread: bool = False):
+    """(surfaces, len(METRICS)) metrics of ``control`` on every surface of ``prep`` (the mean over
+    its replicas, `tuning.problem.replicate`); the last, the standard deviation of the loop's
+    amplitude estimate over the last fifth of the run, separates a settled loop from one that
+    still oscillates. ``spread``: also return the replicas' standard error of each mean."""
 
     def one(surface, y0):
         result = aj.simulate(prep.params, surface, prep.run, initial=y0, control=control)
@@ -38,7 +39,12 @@ def surface_metrics(prep: Prepared, control) -> jnp.ndarray:
         late = estimate[-max(2, estimate.shape[0] // 5) :]
         return jnp.stack([*loop_metrics(result, prep.params), jnp.std(late)])
 
-    return jax.vmap(one)(prep.surfaces, prep.initial)
+    runs = jax.vmap(one)(prep.surfaces, prep.initial)
+    runs = runs.reshape(-1, prep.replicas, runs.shape[-1])
+    mean = jnp.mean(runs, axis=1)
+    if not spread:
+        return mean
+    return mean, jnp.std(runs, axis=1) / jnp.sqrt(max(prep.replicas - 1, 1))
 
 
 def combine(metrics, *, robust: str = "mean", weights=(0.0, 0.0, 0.0)):

@@ -19,7 +19,8 @@ import afmjax as aj
 from afmjax.loop import Control, LoopSpec, make_control
 from afmjax.simulation import Acc, translate_state
 
-__all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "loop_metrics", "calibration_surface"]
+__all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "replicate", "loop_metrics",
+           "calibration_surface", "REPLICA_DZ_NM"]  # fmt: skip
 
 NM = 1e-9
 CALIBRATION = ("flat", "ramp", "square", "step")
@@ -100,8 +101,9 @@ class Prepared(NamedTuple):
     spec: LoopSpec
     control: Control  # the template: gains are replaced per evaluation
     surfaces: aj.Surface  # stacked, leading axis = surface
-    initial: jnp.ndarray  # (surfaces, state) engaged states
+    initial: jnp.ndarray  # (surfaces x replicas, state) engaged states
     mode: str
+    replicas: int = 1  # runs per surface, the engaged state perturbed by REPLICA_DZ_NM each
 
 
 def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
@@ -138,6 +140,26 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     initial = jnp.stack([translate_state(state, params, run, h) for h in heights])
     stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)
     return Prepared(problem, params, run, spec, control, stacked, initial, mode)
+
+
+REPLICA_DZ_NM = 1e-3
+
+
+def replicate(prep: Prepared, replicas: int) -> Prepared:
+    """``prep`` with every surface run ``replicas`` times, replica k's engaged deflection moved by
+    k x `REPLICA_DZ_NM`: at aggressive gains the impacting loop amplifies such a perturbation
+    into a different error history (measured: an ISE spread of 20-50 % for 1e-4 changes of Kp),
+    so metrics are the replicas' mean, an estimate of the expected error, with a spread to quote."""
+    if not (isinstance(replicas, int) and replicas >= 1):
+        raise aj.ParameterError("replicas", replicas, "a whole number >= 1")
+    base = prep.initial.reshape(-1, prep.replicas, prep.initial.shape[-1])[:, 0]
+    k = jnp.arange(replicas, dtype=base.dtype) * REPLICA_DZ_NM
+    initial = (base[:, None, :].repeat(replicas, axis=1)).at[:, :, 0].add(k[None, :]).reshape(-1, base.shape[-1])
+    n_surfaces = base.shape[0]
+    single = jax.tree.map(lambda a: np.asarray(a).reshape(n_surfaces, prep.replicas, *np.shape(a)[1:])[:, 0],
+                          prep.surfaces)  # fmt: skip
+    surfaces = jax.tree.map(lambda a: np.repeat(a, replicas, axis=0), single)
+    return prep._replace(surfaces=surfaces, initial=initial, replicas=replicas)
 
 
 def smooth_twin(prep: Prepared) -> Prepared:
