@@ -10,7 +10,7 @@ TINY = ["--surfaces", "flat,step", "--periods", "40"]
 
 
 def test_tune_json_contract(capsys, tmp_path):
-    args = ["tune", *TINY, "--methods", "simc,grid", "--grid", "2", "--json", "--out", str(tmp_path)]
+    args = ["tune", *TINY, "--methods", "simc,grid", "--grid", "2", "--replicas", "2", "--json", "--out", str(tmp_path)]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["problem"]["preset"] == "tapping" and out["problem"]["surfaces"] == ["flat", "step"]
@@ -18,7 +18,8 @@ def test_tune_json_contract(capsys, tmp_path):
     for r in out["results"]:
         assert {"method", "gains", "objective", "surfaces", "evaluations", "wall_s"} <= set(r)
         assert set(r["surfaces"]) == {"flat", "step"}
-        assert set(r["surfaces"]["step"]) == {"ise_nm2_s", "topography_rmse_nm", "probe_loss_fraction", "peak_force_nN"}
+        keys = {"ise_nm2_s", "ise_se_nm2_s", "topography_rmse_nm", "probe_loss_fraction", "peak_force_nN"}
+        assert set(r["surfaces"]["step"]) == keys and r["objective_se"] >= 0
     assert (tmp_path / "results.json").exists() and (tmp_path / "responses.png").exists()
     assert (tmp_path / "gains.png").exists()
 
