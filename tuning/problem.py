@@ -119,8 +119,10 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
             params = aj.replace(params, restitution=problem.smooth_restitution)
     control, spec = make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
                                  lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
-    # the engaging run uses a gentle integral loop whatever is being tuned: it only has to settle
-    warm_control, warm_spec = make_control("pi", ki=5e3, setpoint=problem.setpoint, estimator=problem.estimator,
+    # the engaging run uses the tuned form with a gentle integral gain only: it just has to settle,
+    # and it leaves the loop's state (estimator included) in the layout the tuned runs continue
+    warm_control, warm_spec = make_control(problem.form, ki=5e3, setpoint=problem.setpoint,
+                                           estimator=problem.estimator,
                                            lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
     impact = preset.impact
     warm_run = aj.make_run(params, dt=problem.dt, periods=problem.warm_periods, window=1.0, mode=mode,
@@ -128,8 +130,6 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     warm = aj.simulate(params, aj.flat(0.0), warm_run, control=warm_control)
     aj.check_finite(warm, warm_run)
     state = warm.state
-    if warm_spec != spec:  # another controller or estimator layout: start its loop afresh at the base
-        state = _relayout(state, params, warm_run, spec, control, problem.dt)
     f_low = float(np.min(params.drive_frequency))
     duration = problem.periods / f_low
     length = problem.scan_speed * duration
@@ -165,15 +165,6 @@ def replicate(prep: Prepared, replicas: int) -> Prepared:
 def smooth_twin(prep: Prepared) -> Prepared:
     """The same problem prepared in smooth mode (its own engaged states)."""
     return prepare(prep.problem, mode="smooth")
-
-
-def _relayout(state, params, warm_run, spec, control, dt):
-    from afmjax.loop import loop_consts, loop_init, loop_size
-
-    n_fixed = state.shape[0] - loop_size(warm_run.loop)
-    consts = loop_consts(dataclasses.replace(control, b_min=-1e-6, b_max=1e-6), params, state.dtype)
-    consts = consts._replace(b0=state[n_fixed])  # the engaged base
-    return jnp.concatenate([state[:n_fixed], loop_init(spec, consts, dt / 1e-6, state.dtype)])
 
 
 def loop_metrics(result: aj.Result, params: aj.Params):

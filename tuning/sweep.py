@@ -47,6 +47,7 @@ def _meta(prep: Prepared, names, values):
     return {
         "problem": dataclasses.asdict(prep.problem),
         "mode": prep.mode,
+        "replicas": prep.replicas,
         "names": list(names),
         "grid": np.asarray(values).tolist(),
         "metrics": list(METRICS),
