@@ -13,7 +13,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import sys
 import time
 
@@ -230,21 +229,9 @@ def main(argv=None):
     scipy_ns = rows[-1]["ns_per_step"]
     batch_ns = rows[1]["ns_per_step"]
     print(f"batch (f32) vs looping SciPy at matched accuracy: {scipy_ns / batch_ns:.0f}x faster per trajectory")
-    import jax
-    import numba  # noqa: F401
+    from machine import machine_info
 
-    meta = dict(
-        machine=platform.platform(),
-        processor=platform.processor(),
-        cpus=os.cpu_count(),
-        python=platform.python_version(),
-        jax=jax.__version__,
-        numpy=np.__version__,
-        numba=sys.modules["numba"].__version__,
-        scipy=__import__("scipy").__version__,
-        time=time.strftime("%Y-%m-%d %H:%M:%S"),
-        quick=args.quick,
-    )
+    meta = machine_info("numba", "scipy") | {"quick": args.quick}
     os.makedirs("results", exist_ok=True)
     with open(os.path.join("results", "bench_simulate.json"), "w") as fh:
         json.dump(dict(meta=meta, rows=rows), fh, indent=2)

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -84,10 +83,6 @@ def main(argv=None):
     if args.child:
         _child(*args.child)
         return
-    import jax
-    import numpy as np
-
-    import afmjax as aj
 
     def run(part, arg=""):
         cmd = [sys.executable, __file__, "--child", part, arg or "-"]
@@ -109,9 +104,9 @@ def main(argv=None):
         r = run("tune")
         rows.append({"part": "afmjax tune (default)"} | r)
         print(f"{'afmjax tune (default)':24} {r['afmjax_tune_default_s']:8.1f}")
-    meta = dict(machine=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(),
-                python=platform.python_version(), jax=jax.__version__, numpy=np.__version__,
-                afmjax=aj.__version__)  # fmt: skip
+    from machine import machine_info
+
+    meta = machine_info()
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "bench_tuning.json"), "w") as fh:
         json.dump({"meta": meta, "rows": rows}, fh, indent=2)

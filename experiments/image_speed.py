@@ -12,10 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 
-import jax
 import numpy as np
 
 import afmjax as aj
@@ -52,15 +50,11 @@ def main(argv=None):
             f"{v:10.3g} {row['topography_rmse_nm']:8.3f} {row['offset_nm']:9.3f} "
             f"{row['amplitude_error_mean_abs_nm']:7.3f} {row['probe_loss_fraction']:5.2f} {row['wall_s']:7.1f}"
         )
-    meta = dict(
+    from machine import machine_info
+
+    meta = machine_info() | dict(
         problem="tapping, grating 0.25 um (5 nm lines, period 62.5 nm), 2 x 16 pixels, lock-in PI",
         ki_per_s=args.ki,
-        machine=platform.platform(),
-        processor=platform.processor(),
-        cpus=os.cpu_count(),
-        python=platform.python_version(),
-        jax=jax.__version__,
-        afmjax=aj.__version__,
     )
     with open(os.path.join(args.out, "image_speed.json"), "w") as fh:
         json.dump(dict(meta=meta, rows=rows), fh, indent=2)

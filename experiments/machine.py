@@ -1,0 +1,23 @@
+"""The machine and versions that every experiment records next to its numbers."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import platform
+import time
+
+
+def machine_info(*modules: str) -> dict:
+    """Platform, CPU count, Python, the time, and the version of each module named (jax, numpy,
+    afmjax by default; more by name, e.g. 'numba')."""
+    info = dict(
+        machine=platform.platform(),
+        processor=platform.processor(),
+        cpus=os.cpu_count(),
+        python=platform.python_version(),
+        time=time.strftime("%Y-%m-%d %H:%M:%S"),
+    )
+    for name in ("jax", "numpy", "afmjax", *modules):
+        info[name] = importlib.import_module(name).__version__
+    return info
