@@ -51,3 +51,17 @@ def test_autotuner_lowers_the_exact_objective():
     assert result.history[-1]["smooth_objective"] < result.history[0]["smooth_objective"]
     with pytest.raises(aj.ParameterError, match="kd"):
         autotune(smooth, exact, {"kd": 0.0}, steps=1, progress=False)
+
+
+def test_truncated_objective_keeps_the_forward_value():
+    # segments with the state handed on: the same run, so the same objective (float32 rounding
+    # of the segment sums; measured 2e-5 on the default problem at Kp = 3, Ki = 2e4)
+    problem = tuning.make_problem(periods=40.0, surfaces=("flat", "step"), warm_periods=300.0)
+    smooth = tuning.prepare(problem, mode="smooth")
+    lg = jnp.log(jnp.array([3.0, 2e4], jnp.float32))
+    whole = float(objective(smooth, NAMES, jnp.exp(lg)))
+    value, grad = jax.value_and_grad(lambda x: objective(smooth, NAMES, jnp.exp(x), truncate=10.0))(lg)
+    assert float(value) == pytest.approx(whole, rel=1e-3)
+    assert np.all(np.isfinite(np.asarray(grad)))
+    with pytest.raises(aj.ParameterError, match="truncate"):
+        objective(smooth, NAMES, jnp.exp(lg), truncate=15.0)

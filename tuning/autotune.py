@@ -54,21 +54,26 @@ def autotune(
     patience: int = 4,
     robust: str = "mean",
     weights=(0.0, 0.0, 0.0),
+    truncate: float | None = 20.0,
     progress: bool = True,
 ) -> TuneResult:
     """Tune the gains named in ``start`` ({name: positive SI value}) on ``smooth`` (the surrogate,
-    `prepare(..., mode='smooth')`), keeping the best in ``exact``."""
+    `prepare(..., mode='smooth')`), keeping the best in ``exact``. ``truncate``: backpropagate
+    through segments of that many periods only (None: the whole run). Measured on the default
+    problem at Kp = 9.8, Ki = 4e4: |dJ/dlog Kp| = 5e-5 (10 periods), 1.5e-3 (30), 850 (100),
+    1e15 (300), 6e33 (600, float32 overflow beyond); at Kp = 3, Ki = 2e4 every horizon agrees."""
     names = tuple(start)
     for name, value in start.items():
         if not (np.isfinite(value) and value > 0):
             raise aj.ParameterError(name, value, "a positive starting gain (the tuner works on log gains)")
     t0 = time.perf_counter()
 
-    def loss(values, prep):
-        return combine(surface_metrics(prep, with_gains(prep.control, names, values)), robust=robust, weights=weights)
+    def loss(values, prep, truncate=None):
+        metrics = surface_metrics(prep, with_gains(prep.control, names, values), truncate=truncate)
+        return combine(metrics, robust=robust, weights=weights)
 
     # the objective is normalised by its starting value: Adam is scale-free, but clipping is not
-    value_and_grad = jax.jit(jax.value_and_grad(lambda lg: loss(jnp.exp(lg), smooth)))
+    value_and_grad = jax.jit(jax.value_and_grad(lambda lg: loss(jnp.exp(lg), smooth, truncate)))
     exact_loss = jax.jit(lambda values: loss(values, exact))
     log_g = jnp.log(jnp.asarray([start[n] for n in names], dtype=smooth.initial.dtype))
     v0, _ = value_and_grad(log_g)

@@ -51,6 +51,12 @@ def build_parser():
     tune.add_argument("--learning-rate", type=float, default=0.3, help="Adam step on log gains (default 0.3)")
     tune.add_argument("--start", default="1,1e4", help="gradient start KP,KI (default 1,1e4)")
     tune.add_argument(
+        "--truncate-periods",
+        type=float,
+        default=20.0,
+        help="backpropagate through segments of this many periods (default 20; 0: the whole run)",
+    )
+    tune.add_argument(
         "--replicas",
         type=int,
         default=8,
@@ -157,7 +163,8 @@ def _tune(args) -> int:
         else:
             smooth = prepare(problem, mode="smooth")
             tuned = autotune(smooth, judge, {"kp": start[0], "ki": start[1]}, steps=args.steps,
-                             learning_rate=args.learning_rate, robust=args.robust, progress=not args.json)  # fmt: skip
+                             learning_rate=args.learning_rate, robust=args.robust, progress=not args.json,
+                             truncate=args.truncate_periods or None)  # fmt: skip
             r = {"gains": tuned.gains, "evaluations": tuned.evaluations["gradients"] + tuned.evaluations["exact"]}
             extra["history"] = tuned.history
         gains = {k: float(v) for k, v in r["gains"].items()}

@@ -27,11 +27,49 @@ def with_gains(control, names, values):
     return dataclasses.replace(control, **{n: values[i] for i, n in enumerate(names)})
 
 
-def surface_metrics(prep: Prepared, control, *, spread: bool = False):
+def _segment_sums(result, params):
+    """(ISE, sum of squared topography error, steps lost, steps, peak force) of one run's window."""
+    from afmjax.simulation import Acc
+
+    A = Acc(params.n_modes, params.n_tones, True)
+    block = result.acc[A.block("loop")]
+    return jnp.stack([block[A.LOOP.index("ise")] * aj.units.TIME, block[A.LOOP.index("topo_sq")],
+                      block[A.LOOP.index("probe_lost")], result.acc[A.index("count")],
+                      result.acc[A.index("max_force")]])  # fmt: skip
+
+
+def _truncated_run(prep: Prepared, control, surface, y0, truncate: float):
+    """The tracking run as segments of ``truncate`` periods, the state passed on between them with
+    its gradient stopped (truncated backpropagation: the forward values are the whole run's)."""
+    n_seg = int(round(prep.problem.periods / truncate))
+    if n_seg < 1 or abs(n_seg * truncate - prep.problem.periods) > 1e-6 * prep.problem.periods:
+        raise aj.ParameterError("truncate", truncate, f"a divisor of the run's {prep.problem.periods} periods")
+    run = aj.make_run(prep.params, dt=prep.run.dt, periods=truncate, window=truncate, mode=prep.mode,
+                      impact=prep.run.impact, loop=prep.spec, records=1)  # fmt: skip
+    seg_time = run.n_steps * run.dt
+
+    def segment(carry, k):
+        y, sums = carry
+        moved = dataclasses.replace(surface, x_start=surface.x_start + surface.scan_speed * seg_time * k)
+        result = aj.simulate(prep.params, moved, run, initial=jax.lax.stop_gradient(y), control=control)
+        s = _segment_sums(result, prep.params)
+        sums = jnp.concatenate([sums[:4] + s[:4], jnp.maximum(sums[4:], s[4:])])
+        return (result.state, sums), result.trace[-1, 4]
+
+    zero = jnp.zeros(5, y0.dtype)
+    (_, sums), estimate = jax.lax.scan(segment, (y0, zero), jnp.arange(n_seg, dtype=y0.dtype))
+    ise, topo_sq, lost, count, force = sums
+    late = estimate[-max(2, n_seg // 5) :]
+    return jnp.stack([ise, jnp.sqrt(topo_sq / count), lost / count, force, jnp.std(late)])
+
+
+def surface_metrics(prep: Prepared, control, *, spread: bool = False, truncate: float | None = None):
     """(surfaces, len(METRICS)) metrics of ``control`` on every surface of ``prep`` (the mean over
     its replicas, `tuning.problem.replicate`); the last, the standard deviation of the loop's
     amplitude estimate over the last fifth of the run, separates a settled loop from one that
-    still oscillates. ``spread``: also return the replicas' standard error of each mean."""
+    still oscillates. ``spread``: also return the replicas' standard error of each mean.
+    ``truncate``: run in segments of that many periods with the gradient stopped between them
+    (the late spread is then read once per segment)."""
 
     def one(surface, y0):
         result = aj.simulate(prep.params, surface, prep.run, initial=y0, control=control)
@@ -39,7 +77,10 @@ def surface_metrics(prep: Prepared, control, *, spread: bool = False):
         late = estimate[-max(2, estimate.shape[0] // 5) :]
         return jnp.stack([*loop_metrics(result, prep.params), jnp.std(late)])
 
-    runs = jax.vmap(one)(prep.surfaces, prep.initial)
+    if truncate is not None and truncate < prep.problem.periods:
+        runs = jax.vmap(lambda s, y0: _truncated_run(prep, control, s, y0, truncate))(prep.surfaces, prep.initial)
+    else:
+        runs = jax.vmap(one)(prep.surfaces, prep.initial)
     runs = runs.reshape(-1, prep.replicas, runs.shape[-1])
     mean = jnp.mean(runs, axis=1)
     if not spread:
@@ -58,6 +99,8 @@ def combine(metrics, *, robust: str = "mean", weights=(0.0, 0.0, 0.0)):
     raise aj.ParameterError("robust", robust, "mean or worst")
 
 
-def objective(prep: Prepared, names, values, *, robust: str = "mean", weights=(0.0, 0.0, 0.0)):
-    """The robust objective of the gains ``names`` = ``values`` (SI) on ``prep``."""
-    return combine(surface_metrics(prep, with_gains(prep.control, names, values)), robust=robust, weights=weights)
+def objective(prep: Prepared, names, values, *, robust: str = "mean", weights=(0.0, 0.0, 0.0), truncate=None):
+    """The robust objective of the gains ``names`` = ``values`` (SI) on ``prep`` (``truncate``: see
+    `surface_metrics`)."""
+    metrics = surface_metrics(prep, with_gains(prep.control, names, values), truncate=truncate)
+    return combine(metrics, robust=robust, weights=weights)
