@@ -3,8 +3,9 @@
 Gains are parameterised as log values (positive, scale-free steps). Each iteration takes
 `jax.value_and_grad` of the smooth-mode robust objective (reverse mode through the checkpointed
 scan: memory grows with the number of chunks, not of steps), clips the gradient's global norm,
-and backs off any step whose objective or gradient is not finite (halfway back to the last
-finite point, Adam's moments reset). Every ``eval_every`` iterations the current gains are evaluated on the exact
+and undoes any step that raised the smooth objective (its forward value is exact even when the
+gradient is truncated) or made it non-finite, halving the step size and resetting Adam's
+moments. Every ``eval_every`` iterations the current gains are evaluated on the exact
 hybrid model, and the best exact-mode gains seen are kept; the tuner stops after ``steps``
 iterations or when ``patience`` exact evaluations in a row brought no improvement.
 
@@ -82,7 +83,8 @@ def autotune(
     state = optimiser.init(log_g)
     best = (float("inf"), None)
     history, n_grad, n_exact, stale = [], 1, 0, 0
-    previous = None  # the last point whose gradient was finite, for backing off a bad step
+    previous = None  # the last accepted point, for backing off a bad step
+    best_smooth, step_scale = float("inf"), 1.0
     for it in range(steps):
         value, grad = value_and_grad(log_g)
         n_grad += 1
@@ -104,16 +106,17 @@ def autotune(
             sys.stderr.flush()
         if stale >= patience:
             break
-        if not finite:
+        # the forward value is the whole run's (only the gradient is truncated): a step that raised
+        # it (by more than its 2 % scatter) or left it non-finite is undone and the step size halved
+        if not finite or float(value) > 1.02 * best_smooth:
             if previous is None:
                 break  # no finite point to back off to
-            # halve the step that led here, from the last finite point, with fresh moments
-            log_g = 0.5 * (previous + log_g)
+            log_g, step_scale = previous, 0.5 * step_scale
             state = optimiser.init(log_g)
             continue
-        previous = log_g
+        best_smooth, previous = float(value), log_g
         updates, state = optimiser.update(grad / scale, state, log_g)
-        log_g = optax.apply_updates(log_g, updates)
+        log_g = optax.apply_updates(log_g, step_scale * updates)  # updates: one array, like log_g
     if progress:
         sys.stderr.write("\n")
     if best[1] is None:
