@@ -55,3 +55,9 @@ def test_bad_tuning_input_exits_2(capsys, args, name):
 def test_other_commands_go_to_the_simulator(capsys):
     assert main(["presets"]) == 0
     assert "tapping" in capsys.readouterr().out
+
+
+def test_top_level_help_lists_the_tuning_commands(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "simulate" in out and "tune" in out and "sweep" in out

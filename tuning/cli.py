@@ -270,7 +270,12 @@ def _sweep(args) -> int:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if not argv or argv[0] not in ("tune", "sweep"):
+    if argv in ([], ["-h"], ["--help"]):
+        sim_cli.build_parser().print_help()
+        print("\ntuning commands:\n  tune    tune the Z-loop gains with every method (afmjax tune --help)"
+              "\n  sweep   run or resume a Kp x Ki sweep (afmjax sweep --help)")  # fmt: skip
+        return 0 if argv else 2
+    if argv[0] not in ("tune", "sweep"):
         return sim_cli.main(argv)
     args = build_parser().parse_args(argv)
     try:
