@@ -98,18 +98,22 @@ def _ultimate(prep):
     return ult, trace, setpoint
 
 
-def zn(prep: Prepared, form: str = "pi") -> dict:
-    """Ziegler-Nichols ultimate-gain tuning, automated: {'gains', 'ku', 'tu_s', 'evaluations'}."""
-    ult, _, _ = _ultimate(prep)
+def zn(prep: Prepared, form: str = "pi", *, ultimate=None) -> dict:
+    """Ziegler-Nichols ultimate-gain tuning, automated: {'gains', 'ku', 'tu_s', 'evaluations'}.
+    ``ultimate``: a `tuning.zn.Ultimate` found before on the same problem (skips the search)."""
+    ult = ultimate or _ultimate(prep)[0]
     rules = zn_rules(ult.ku, ult.tu)
     gains = rules["pid" if form in ("pid", "piid") else "pi"]
-    return {"gains": gains, "ku": ult.ku, "tu_s": ult.tu, "evaluations": ult.evaluations + 1}
+    return {"gains": gains, "ku": ult.ku, "tu_s": ult.tu, "evaluations": 0 if ultimate else ult.evaluations,
+            "ultimate": ult}  # fmt: skip
 
 
-def zn_thesis(prep: Prepared, form: str = "pi") -> dict:
-    """The dissertation's manual variant (seed section 4.1, steps 1-5), automated."""
-    ult, trace, setpoint = _ultimate(prep)
-    n = ult.evaluations
+def zn_thesis(prep: Prepared, form: str = "pi", *, ultimate=None) -> dict:
+    """The dissertation's manual variant (seed section 4.1, steps 1-5), automated (``ultimate``:
+    as for `zn`; steps 1-2 are the same search)."""
+    trace, setpoint = disturbance_trace(prep)
+    ult = ultimate or _ultimate(prep)[0]
+    n = 0 if ultimate else ult.evaluations
     kp = 0.5 * ult.ku  # step 3: about half the sustained-oscillation gain
     # step 4: raise Ki until the offset is corrected within the run: the last fifth's mean error
     # below a tenth of the P-only loop's offset, without a sustained oscillation
@@ -134,7 +138,7 @@ def zn_thesis(prep: Prepared, form: str = "pi") -> dict:
                 break
             best, kd, candidate = err, candidate, candidate * 2.0
     gains = {"kp": kp, "ki": ki} | ({"kd": kd} if form in ("pid", "piid") else {})
-    return {"gains": gains, "ku": ult.ku, "tu_s": ult.tu, "evaluations": n}
+    return {"gains": gains, "ku": ult.ku, "tu_s": ult.tu, "evaluations": n, "ultimate": ult}
 
 
 def simc(prep: Prepared, form: str = "pi") -> dict:

@@ -47,7 +47,7 @@ def build_parser():
     tune.add_argument("--grid", type=int, default=12, help="grid points per axis for 'grid' (default 12)")
     tune.add_argument("--kp-range", default="0.1,30", help="Kp range of the grid MIN,MAX (default 0.1,30)")
     tune.add_argument("--ki-range", default="1e3,1e6", help="Ki range of the grid MIN,MAX [1/s] (default 1e3,1e6)")
-    tune.add_argument("--steps", type=int, default=20, help="gradient iterations at most (default 20)")
+    tune.add_argument("--steps", type=int, default=12, help="gradient iterations at most (default 12)")
     tune.add_argument("--learning-rate", type=float, default=0.3, help="Adam step on log gains (default 0.3)")
     tune.add_argument("--start", default="1,1e4", help="gradient start KP,KI (default 1,1e4)")
     tune.add_argument(
@@ -150,10 +150,13 @@ def _tune(args) -> int:
     results, extra = [], {}
     for method in methods:
         t1 = time.perf_counter()
+        # ZN and the dissertation's variant share the ultimate-gain search (steps 1-2 of the latter)
         if method == "zn":
-            r = zn(exact, problem.form)
+            r = zn(exact, problem.form, ultimate=extra.get("ultimate"))
+            extra["ultimate"] = r.pop("ultimate")
         elif method == "zn-thesis":
-            r = zn_thesis(exact, problem.form)
+            r = zn_thesis(exact, problem.form, ultimate=extra.get("ultimate"))
+            extra["ultimate"] = r.pop("ultimate")
         elif method == "simc":
             r = simc(exact, problem.form)
         elif method == "grid":
