@@ -40,7 +40,10 @@ def test_sweep_resumes_from_its_folder(capsys, tmp_path):
         (["tune", "--methods", "magic"], "--methods"),
         (["tune", "--surfaces", "moon"], "surfaces"),
         (["tune", "--kp-range", "3,1"], "--kp-range"),
-        (["tune", "--controller", "pii"], "--controller"),
+        (["tune", "--controller", "hybrid"], "--controller"),
+        (["tune", "--start", "kd=1e-7"], "--start"),
+        (["tune", "--start", "magic=3"], "--start"),
+        (["tune", "--start", "ki=-3"], "--start"),
         (["tune", "--periods", "-1"], "--periods"),
         (["sweep", "--out", "x", "--grid", "0"], "--grid"),
         (["tune", "--robust", "median"], "--robust"),
@@ -61,3 +64,11 @@ def test_top_level_help_lists_the_tuning_commands(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
     assert "simulate" in out and "tune" in out and "sweep" in out
+
+
+def test_tune_any_loop_setting_from_the_command_line(capsys):
+    args = ["tune", *TINY, "--controller", "pid", "--methods", "grad", "--start", "kp=1,ki=1e4,kd=1e-8",
+            "--steps", "1", "--replicas", "1", "--truncate-periods", "20", "--json"]  # fmt: skip
+    assert main(args) == 0
+    (result,) = json.loads(capsys.readouterr().out)["results"]
+    assert set(result["gains"]) == {"kp", "ki", "kd"} and result["gains"]["kd"] == pytest.approx(1e-8, rel=1e-5)

@@ -21,6 +21,7 @@ from afmjax import cli as sim_cli
 __all__ = ["main", "METHODS"]
 
 METHODS = ("zn", "zn-thesis", "simc", "grid", "grad")
+TUNABLE_FORMS = ("pi", "pid", "pii", "piid")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -31,7 +32,7 @@ class _Parser(argparse.ArgumentParser):
 def _problem_flags(p):
     p.add_argument("--preset", default="tapping", help="parameter set (default tapping)")
     p.add_argument("--surfaces", default="flat,ramp,square", help="calibration surfaces: flat, ramp, square, step")
-    p.add_argument("--controller", default="pi", help="pi (default) or pid")
+    p.add_argument("--controller", default="pi", help="pi (default), pid, pii or piid")
     p.add_argument("--estimator", default="lockin", help="ideal, peak or lockin (default)")
     p.add_argument("--periods", type=float, default=600.0, help="tracking run length [drive periods] (default 600)")
     p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8)")
@@ -49,7 +50,11 @@ def build_parser():
     tune.add_argument("--ki-range", default="1e3,1e6", help="Ki range of the grid MIN,MAX [1/s] (default 1e3,1e6)")
     tune.add_argument("--steps", type=int, default=12, help="gradient iterations at most (default 12)")
     tune.add_argument("--learning-rate", type=float, default=0.3, help="Adam step on log gains (default 0.3)")
-    tune.add_argument("--start", default="1,1e4", help="gradient start KP,KI (default 1,1e4)")
+    tune.add_argument(
+        "--start",
+        default="1,1e4",
+        help="gradient start: KP,KI or NAME=VALUE,... over any loop setting, e.g. kp=1,ki=1e4,kd=1e-7 (default 1,1e4)",
+    )
     tune.add_argument(
         "--truncate-periods",
         type=float,
@@ -88,12 +93,39 @@ def _range(flag, text):
     return lo, hi
 
 
+def _start(text):
+    """--start: 'KP,KI' or 'NAME=VALUE,...' over any numeric loop setting (kp, ki, kii, kd,
+    lockin_bandwidth, setpoint, ...), each tuned in log space from that positive value."""
+    import dataclasses
+
+    from afmjax.loop import Control
+
+    fields = {f.name for f in dataclasses.fields(Control)}
+    if "=" not in text:
+        kp, ki = _range("--start", text) if text.count(",") == 1 else (None, None)
+        if kp is None:
+            raise aj.ParameterError("--start", text, "KP,KI or NAME=VALUE,...")
+        return {"kp": kp, "ki": ki}
+    out = {}
+    for item in text.split(","):
+        name, _, value = item.partition("=")
+        if name not in fields:
+            raise aj.ParameterError("--start", name, f"a loop setting: one of {', '.join(sorted(fields))}")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise aj.ParameterError("--start", item, "NAME=VALUE with a number") from None
+        if not (np.isfinite(out[name]) and out[name] > 0):
+            raise aj.ParameterError("--start", item, "a positive starting value (tuned in log space)")
+    return out
+
+
 def _problem(args):
     from .problem import make_problem
 
     surfaces = tuple(s for s in args.surfaces.split(",") if s)
-    if args.controller not in ("pi", "pid"):
-        raise aj.ParameterError("--controller", args.controller, "pi or pid")
+    if args.controller not in TUNABLE_FORMS:
+        raise aj.ParameterError("--controller", args.controller, f"one of {', '.join(TUNABLE_FORMS)}")
     if args.robust not in ("mean", "worst"):
         raise aj.ParameterError("--robust", args.robust, "mean or worst")
     for flag, value in (("--periods", args.periods), ("--dt-ns", args.dt_ns)):
@@ -137,7 +169,13 @@ def _tune(args) -> int:
             raise aj.ParameterError("--methods", m, f"from {', '.join(METHODS)}")
     problem = _problem(args)
     kp_range, ki_range = _range("--kp-range", args.kp_range), _range("--ki-range", args.ki_range)
-    start = _range("--start", args.start)
+    start = _start(args.start)
+    from afmjax.controllers import FORMS, Gains
+
+    for name in start:
+        if name in Gains._fields and name not in FORMS[problem.form]:
+            raise aj.ParameterError("--start", name, f"a gain of the {problem.form.upper()} controller "
+                                    f"({', '.join(FORMS[problem.form])})")  # fmt: skip
     if not (isinstance(args.grid, int) and 2 <= args.grid <= 256):
         raise aj.ParameterError("--grid", args.grid, "2 to 256 points per axis")
     if args.out:
@@ -165,7 +203,7 @@ def _tune(args) -> int:
             extra["grid"] = r.pop("grid")
         else:
             smooth = prepare(problem, mode="smooth")
-            tuned = autotune(smooth, judge, {"kp": start[0], "ki": start[1]}, steps=args.steps,
+            tuned = autotune(smooth, judge, start, steps=args.steps,
                              learning_rate=args.learning_rate, robust=args.robust, progress=not args.json,
                              truncate=args.truncate_periods or None)  # fmt: skip
             r = {"gains": tuned.gains, "evaluations": tuned.evaluations["gradients"] + tuned.evaluations["exact"]}
