@@ -45,7 +45,7 @@ def test_interrupted_sweep_resumes_without_recomputing(prep, tmp_path):
         tuning.sweep(prep, names, values * 2, chunk=2, out=out, progress=False)
 
 
-def test_regimes_label_each_point(prep):
+def test_regimes_label_each_point():
     setpoint = 45.0
     m = np.zeros((4, 2, len(tuning.METRICS)))
     m[1, 1, 4] = 1.0  # late spread 1 nm > 1 % of A_r

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 import afmjax as aj
 
-from .problem import Prepared, loop_metrics
+from .problem import Prepared, loop_metrics, loop_sums
 
 __all__ = ["METRICS", "with_gains", "surface_metrics", "combine", "objective"]
 
@@ -25,17 +25,6 @@ METRICS = ("ise_nm2_s", "topography_rmse_nm", "probe_loss_fraction", "peak_force
 def with_gains(control, names, values):
     """``control`` with the fields ``names`` set to ``values`` (traced values welcome)."""
     return dataclasses.replace(control, **{n: values[i] for i, n in enumerate(names)})
-
-
-def _segment_sums(result, params):
-    """(ISE, sum of squared topography error, steps lost, steps, peak force) of one run's window."""
-    from afmjax.simulation import Acc
-
-    A = Acc(params.n_modes, params.n_tones, True)
-    block = result.acc[A.block("loop")]
-    return jnp.stack([block[A.LOOP.index("ise")] * aj.units.TIME, block[A.LOOP.index("topo_sq")],
-                      block[A.LOOP.index("probe_lost")], result.acc[A.index("count")],
-                      result.acc[A.index("max_force")]])  # fmt: skip
 
 
 def _truncated_run(prep: Prepared, control, surface, y0, truncate: float):
@@ -52,7 +41,7 @@ def _truncated_run(prep: Prepared, control, surface, y0, truncate: float):
         y, sums = carry
         moved = dataclasses.replace(surface, x_start=surface.x_start + surface.scan_speed * seg_time * k)
         result = aj.simulate(prep.params, moved, run, initial=jax.lax.stop_gradient(y), control=control)
-        s = _segment_sums(result, prep.params)
+        s = loop_sums(result, prep.params)
         sums = jnp.concatenate([sums[:4] + s[:4], jnp.maximum(sums[4:], s[4:])])
         return (result.state, sums), result.trace[-1, 4]
 

@@ -19,7 +19,7 @@ import afmjax as aj
 from afmjax.loop import Control, LoopSpec, make_control
 from afmjax.simulation import Acc, translate_state
 
-__all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "replicate", "loop_metrics",
+__all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "replicate", "loop_sums", "loop_metrics",
            "calibration_surface", "REPLICA_DZ_NM"]  # fmt: skip
 
 NM = 1e-9
@@ -162,18 +162,18 @@ def replicate(prep: Prepared, replicas: int) -> Prepared:
     return prep._replace(surfaces=surfaces, initial=initial, replicas=replicas)
 
 
-def smooth_twin(prep: Prepared) -> Prepared:
-    """The same problem prepared in smooth mode (its own engaged states)."""
-    return prepare(prep.problem, mode="smooth")
+def loop_sums(result: aj.Result, params: aj.Params):
+    """(ISE [nm^2 s], sum of squared topography error [nm^2], steps with the probe lost, steps,
+    peak force [nN]) of one run's window: sums, so that segments of a run add up."""
+    A = Acc(params.n_modes, params.n_tones, True)
+    block = result.acc[A.block("loop")]
+    return jnp.stack([block[A.LOOP.index("ise")] * aj.units.TIME, block[A.LOOP.index("topo_sq")],
+                      block[A.LOOP.index("probe_lost")], result.acc[A.index("count")],
+                      result.acc[A.index("max_force")]])  # fmt: skip
 
 
 def loop_metrics(result: aj.Result, params: aj.Params):
     """(ISE [nm^2 s], topography RMSE [nm], probe-loss fraction, peak force [nN]) of one run's
     window, as jax scalars (differentiable where the run is)."""
-    A = Acc(params.n_modes, params.n_tones, True)
-    acc = result.acc
-    block = acc[A.block("loop")]
-    count = acc[A.index("count")]
-    ise = block[A.LOOP.index("ise")] * aj.units.TIME
-    rmse = jnp.sqrt(block[A.LOOP.index("topo_sq")] / count)
-    return ise, rmse, block[A.LOOP.index("probe_lost")] / count, acc[A.index("max_force")]
+    ise, topo_sq, lost, count, force = loop_sums(result, params)
+    return ise, jnp.sqrt(topo_sq / count), lost / count, force
