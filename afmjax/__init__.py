@@ -4,7 +4,7 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 -> `observables`. See DESIGN notes in the README for units and conventions.
 """
 
-from . import controllers, estimators, units
+from . import controllers, dynamics, estimators, units
 from .errors import ParameterError, SimulationDiverged
 from .forces import effective_modulus, interaction_force
 from .model import Model, build_model, free_response
@@ -37,6 +37,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "controllers",
+    "dynamics",
     "estimators",
     "units",
     "ParameterError",

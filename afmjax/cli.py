@@ -1,4 +1,4 @@
-"""Command line: ``afmjax simulate``, ``afmjax image``, ``afmjax presets``.
+"""Command line: ``afmjax simulate``, ``afmjax image``, ``afmjax dynamics``, ``afmjax presets``.
 
 Bad input prints one line ``afmjax: error: ...`` naming the parameter and exits with status 2;
 a run that diverges prints why and exits with status 3. Flags are in the units their names say.
@@ -73,6 +73,35 @@ def build_parser() -> argparse.ArgumentParser:
     img.add_argument("--json", action="store_true", help="print one JSON object, images included")
     _add_loop_flags(img.add_argument_group("feedback loop"))
     img.set_defaults(controller="pi", ki=5e3)
+
+    dyn = sub.add_parser("dynamics", help="nonlinear dynamics: approach-retract curves, bifurcations, regime maps")
+    dsub = dyn.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    app = dsub.add_parser("approach", help="amplitude/phase vs base height, approaching then retracting")
+    app.add_argument("--from-nm", type=float, required=True, help="first base height b [nm] above the flat at 0")
+    app.add_argument("--to-nm", type=float, required=True, help="turning base height [nm]")
+    app.add_argument("--step-nm", type=float, required=True, help="base step [nm] (> 0)")
+    bif = dsub.add_parser("bifurcation", help="stroboscopic (Poincare) samples against one parameter")
+    bif.add_argument("--parameter", default="base", help="a Params field, or with a loop a Control field (kp, ki...)")
+    bif.add_argument("--values", required=True, help="START:STOP:COUNT (evenly spaced) or V1,V2,... in SI units")
+    bif.add_argument("--no-continuation", action="store_true", help="start every value from the free oscillation")
+    reg = dsub.add_parser("regimes", help="motion regime over a 2-D grid of two parameters")
+    reg.add_argument("--x", default="base", help="parameter on the x axis (default base)")
+    reg.add_argument("--x-values", required=True, help="START:STOP:COUNT or V1,V2,... (SI)")
+    reg.add_argument("--y", default="drive_frequency", help="parameter on the y axis (default drive_frequency)")
+    reg.add_argument("--y-values", required=True, help="START:STOP:COUNT or V1,V2,... (SI)")
+    for p, (periods, window) in ((app, (300, 50)), (bif, (400, 64)), (reg, (300, 64))):
+        p.add_argument("--preset", default="tapping", help=f"parameter set: {', '.join(PRESETS)} (default tapping)")
+        p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field (SI)")
+        p.add_argument("--periods", type=float, default=periods, help=f"drive periods per point (default {periods})")
+        p.add_argument("--window", type=float, default=window, help=f"observed periods at the end (default {window})")
+        p.add_argument("--dt-ns", type=float, help="time step [ns] (default: the preset's)")
+        p.add_argument("--mode", default="exact", help="exact (impact reset) or smooth (penalty contact)")
+        p.add_argument("--impact", default=None, help="reset or none (default: the preset's)")
+        p.add_argument("--x64", action="store_true", help="integrate in float64")
+        p.add_argument("--plot", metavar="FILE", help="save the plot (PNG)")
+        p.add_argument("--json", action="store_true", help="print one JSON object")
+        if p is not app:
+            _add_loop_flags(p.add_argument_group("feedback loop (for Control-field parameters such as kp, ki)"))
 
     pre = sub.add_parser("presets", help="list the presets and their parameters")
     pre.add_argument("--json", action="store_true", help="every field of every preset, SI, as JSON")
@@ -346,6 +375,113 @@ def _image(args) -> int:
     return 0
 
 
+def _values(flag, text):
+    """START:STOP:COUNT (evenly spaced, both ends included) or a comma list of numbers."""
+    try:
+        if ":" in text:
+            a, b, n = text.split(":")
+            n = int(n)
+            if n < 1:
+                raise ValueError
+            vals = np.linspace(float(a), float(b), n).tolist()
+        else:
+            vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ParameterError(flag, text, "START:STOP:COUNT (COUNT >= 1) or V1,V2,... numbers") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise ParameterError(flag, text, "finite numbers")
+    if len(vals) > 10000:
+        raise ParameterError(flag, text, "at most 10000 values")
+    return vals
+
+
+def _progress(total, quiet):
+    """A progress line on stderr (points done / total); silent with --json piped nowhere else."""
+    if quiet or not sys.stderr.isatty():
+        return None
+
+    def tick(i, st):
+        print(f"\r  point {i + 1}/{total}: {st.regime:<10s}", end="" if i + 1 < total else "\n", file=sys.stderr)
+
+    return tick
+
+
+def _dynamics(args) -> int:
+    import time
+
+    import jax
+
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
+    from . import dynamics as dyn
+    from .params import apply_overrides
+
+    preset = get_preset(args.preset)
+    mode = _choice("--mode", args.mode, MODES)
+    impact = _choice("--impact", args.impact or preset.impact, IMPACTS)
+    _check_plot_path(args.plot)
+    params = apply_overrides(preset.params, args.set)
+    dt = _positive("--dt-ns", args.dt_ns)
+    dt = preset.dt if dt is None else dt * 1e-9
+    periods = _positive("--periods", args.periods)
+    window = _positive("--window", args.window)
+    opts = dict(dt=dt, periods=periods, window=window, mode=mode, impact=impact, x64=args.x64)
+    head = {"preset": preset.name, "mode": mode, "impact": impact, "dt_s": dt, "periods": periods, "window": window}
+    t0 = time.perf_counter()
+    if args.what == "approach":
+        n = 2 * (int(abs(args.to_nm - args.from_nm) / args.step_nm) + 1) if args.step_nm and args.step_nm > 0 else 0
+        out = dyn.approach_retract(params, from_nm=args.from_nm, to_nm=args.to_nm, step_nm=args.step_nm,
+                                   progress=_progress(n, args.json), **opts)  # fmt: skip
+        title = f"{preset.name}, {mode} mode: approach and retract"
+        plot = lambda: plotting.plot_approach(out, args.plot, title=title)  # noqa: E731
+    else:
+        control, spec = _loop(args, preset)
+        if args.what == "bifurcation":
+            vals = _values("--values", args.values)
+            out = dyn.bifurcation(params, args.parameter, vals, continued=not args.no_continuation, control=control,
+                                  loop=spec, progress=_progress(len(vals), args.json), **opts)  # fmt: skip
+            title = f"{preset.name}, {mode} mode: bifurcation diagram"
+            plot = lambda: plotting.plot_bifurcation(out, args.plot, title=title)  # noqa: E731
+        else:
+            xs, ys = _values("--x-values", args.x_values), _values("--y-values", args.y_values)
+            out = dyn.regime_map(params, (args.x, xs), (args.y, ys), control=control, loop=spec,
+                                 progress=_progress(len(xs) * len(ys), args.json), **opts)  # fmt: skip
+            title = f"{preset.name}, {mode} mode: regimes"
+            plot = lambda: plotting.plot_regime_map(out, args.plot, title=title)  # noqa: E731
+    out = head | out | {"wall_s": time.perf_counter() - t0}
+    if args.plot:
+        from . import plotting
+
+        plot()
+    if args.json:
+        print(json.dumps(out))
+    else:
+        _print_dynamics(args.what, out)
+        if args.plot:
+            print(f"plot written to {args.plot}")
+    return 0
+
+
+def _print_dynamics(what, out):
+    print(f"afmjax dynamics {what}: preset {out['preset']}, {out['mode']} mode, {out['wall_s']:.1f} s")
+    if what == "approach":
+        print("  branch    b [nm]   A [nm]  phase [deg]  min l [nm]  F_peak [nN]  E_dis [aJ]  regime")
+        for branch in ("approach", "retract"):
+            for r in out[branch]:
+                print(f"  {branch:8s} {r['base_nm']:7.2f} {r['amplitude_nm']:8.3f} {r['phase_deg']:11.2f} "
+                      f"{r['min_distance_nm']:11.3f} {r['peak_force_nN']:12.3f} "
+                      f"{r['dissipated_energy_aJ_per_period']:11.4f}  {r['regime']}")  # fmt: skip
+    elif what == "bifurcation":
+        print(f"  {out['parameter']:>14s}  regime      distinct strobe values")
+        for v, reg, s in zip(out["values"], out["regimes"], out["strobe_nm"], strict=True):
+            print(f"  {v:14.6g}  {reg:10s}  {len(np.unique(np.round(s, 3)))}")
+    else:
+        print(f"  rows: {out['y']} (top to bottom), columns: {out['x']} = {out['x_values'][0]:.4g} .. "
+              f"{out['x_values'][-1]:.4g}")  # fmt: skip
+        for v, row in zip(out["y_values"], out["regimes"], strict=True):
+            print(f"  {v:12.6g}  " + " ".join(r[:5] for r in row))
+
+
 def _print_summary(o):
     print(f"afmjax simulate: preset {o['preset']}, {o['mode']} mode, impact {o['impact']}, start {o['start']}")
     print(
@@ -410,6 +546,8 @@ def main(argv=None) -> int:
             return _simulate(args)
         if args.command == "image":
             return _image(args)
+        if args.command == "dynamics":
+            return _dynamics(args)
         return _presets(args)
     except ParameterError as exc:
         print(f"afmjax: error: {exc}", file=sys.stderr)

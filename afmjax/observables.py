@@ -114,9 +114,6 @@ def summary(result: Result, params: Params, run: Run, *, control=None) -> dict:
     impacts = g("impacts")
     y = np.asarray(result.state, dtype=float)
     N = params.n_modes
-    m = np.asarray(result.model.m, dtype=float)
-    w2 = np.asarray(result.model.w2, dtype=float)
-    energy_end = 0.5 * float(np.sum(m * (y[N : 2 * N] ** 2 + w2 * y[:N] ** 2)))
     times, speeds = impact_list(result, run)
     loop = _loop_summary(A, a, y, result, params, run, count, control) if A.controlled else {}
     return loop | {
@@ -143,7 +140,7 @@ def summary(result: Result, params: Params, run: Run, *, control=None) -> dict:
         "virial_aJ": g("virial") / window_us,
         "drive_work_aJ_per_period": g("drive_work") / periods,
         "damping_loss_aJ_per_period": g("damping_loss") / periods,
-        "energy_change_aJ": energy_end - g("energy_start"),
+        "energy_change_aJ": g("energy_end") - g("energy_start"),
         "impacts_total": int(np.asarray(result.counters)[1]),
         "first_impacts": {"time_s": times.tolist(), "speed_m_s": speeds.tolist()},
     }

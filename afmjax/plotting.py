@@ -9,7 +9,7 @@ from .observables import impact_list
 from .params import Params
 from .simulation import Result, Run
 
-__all__ = ["plot_trajectory", "plot_image"]
+__all__ = ["plot_trajectory", "plot_image", "plot_approach", "plot_bifurcation", "plot_regime_map"]
 
 
 def plot_trajectory(
@@ -86,4 +86,76 @@ def plot_image(image, path: str, *, title: str = "") -> None:
     np.atleast_1d(axes)[0].set_ylabel("y [nm]")
     fig.suptitle(f"{title}  (topography RMSE {image.topography_rmse_nm:.2f} nm)")
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_approach(curves: dict, path: str, *, title: str = "") -> None:
+    """Amplitude, phase and dissipation against base height, approach and retract
+    (`afmjax.dynamics.approach_retract`): the bistable jump shows as two branches."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(6.5, 7.5), sharex=True)
+    keys = (("amplitude_nm", "amplitude A [nm]"), ("phase_deg", "phase [deg]"),
+            ("dissipated_energy_aJ_per_period", "dissipation [aJ/period]"))  # fmt: skip
+    for branch, style in (("approach", "o-"), ("retract", "s--")):
+        rows = curves[branch]
+        b = [r["base_nm"] for r in rows]
+        for ax, (key, label) in zip(axes, keys, strict=True):
+            ax.plot(b, [r[key] for r in rows], style, ms=3, label=branch)
+            ax.set_ylabel(label)
+    axes[1].axhline(-90.0, color="0.6", lw=0.8)
+    axes[0].legend()
+    axes[-1].set_xlabel("base height b [nm] (flat sample at 0)")
+    axes[0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_bifurcation(diagram: dict, path: str, *, title: str = "", scale: float = 1.0, unit: str = "") -> None:
+    """Stroboscopic deflection samples against the swept parameter
+    (`afmjax.dynamics.bifurcation`); ``scale`` converts the parameter for the axis."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for v, s in zip(diagram["values"], diagram["strobe_nm"], strict=True):
+        ax.plot(np.full(len(s), v * scale), s, ",k" if len(s) > 64 else ".k", ms=2)
+    ax.set_xlabel(f"{diagram['parameter']}{f' [{unit}]' if unit else ''}")
+    ax.set_ylabel("deflection at drive phase 0 [nm]")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+REGIME_COLOURS = {"free": "#9ecae1", "period-1": "#31a354", "period-n": "#fdae6b", "chaotic": "#de2d26",
+                  "aperiodic": "#756bb1", "probe-loss": "#636363", "diverged": "#000000"}  # fmt: skip
+
+
+def plot_regime_map(regimes: dict, path: str, *, title: str = "") -> None:
+    """Regime of the motion over a 2-D parameter grid (`afmjax.dynamics.regime_map`)."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    plt = _pyplot()
+    names = list(REGIME_COLOURS)
+    grid = np.array([[names.index(r) for r in row] for row in regimes["regimes"]])
+    fig, ax = plt.subplots(figsize=(6.5, 5))
+    x, y = np.asarray(regimes["x_values"]), np.asarray(regimes["y_values"])
+    ax.pcolormesh(x, y, grid, cmap=ListedColormap(list(REGIME_COLOURS.values())), vmin=-0.5,
+                  vmax=len(names) - 0.5, shading="nearest")  # fmt: skip
+    seen = sorted(set(grid.ravel().tolist()))
+    ax.legend(handles=[Patch(color=REGIME_COLOURS[names[i]], label=names[i]) for i in seen], fontsize=8, loc="best")
+    ax.set_xlabel(regimes["x"] + " (SI)")
+    ax.set_ylabel(regimes["y"] + " (SI)")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -101,6 +101,7 @@ class Acc(NamedTuple):
         "drive_work",
         "damping_loss",
         "energy_start",
+        "energy_end",
     )
     BLOCKS = ("transfer", "mode_sin", "mode_cos", "tone_count", "tone_sin", "tone_cos", "loop")
     EXTREMA = ("max_z", "neg_min_z", "neg_min_l", "max_force")
@@ -273,6 +274,7 @@ def _step_terms(
             drive * jnp.sum(v_mid) * dt,
             jnp.sum(model.m * model.g * v_mid**2) * dt,
             energy,
+            energy,
         ]
     )
     blocks = [-mode_work, z * sn[own], z * cs[own], jnp.ones_like(sn), z_tip * sn, z_tip * cs]
@@ -302,8 +304,10 @@ def _weights(n, run: Run, A: Acc, dtype):
     n_s = len(A.SUMS)
     return jnp.concatenate(
         [
-            jnp.broadcast_to(w, (n_s - 1,)),
+            jnp.broadcast_to(w, (n_s - 2,)),
+            # stored energy at the window's first and last step, both from the mid-step velocity
             (n == run.window_start).astype(dtype)[None],
+            (n == run.n_steps - 1).astype(dtype)[None],
             jnp.broadcast_to(w, (A.n_modes,)),
             wk[own],
             wk[own],

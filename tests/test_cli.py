@@ -236,3 +236,52 @@ def test_image_bad_input_exits_2(capsys, args, name):
     assert main(["image", *args]) == 2
     err = capsys.readouterr().err
     assert err.startswith("afmjax: error:") and name in err and err.count("\n") == 1
+
+
+APPROACH_ROW = {"base_nm", "amplitude_nm", "phase_deg", "min_distance_nm", "peak_force_nN", "mean_deflection_nm",
+                "dissipated_energy_aJ_per_period"}  # fmt: skip
+
+
+def test_dynamics_approach_json_contract(capsys, tmp_path):
+    plot = tmp_path / "approach.png"
+    argv = ["dynamics", "approach", "--preset", "tapping", "--set", "drive_amplitude=10e-9", "--from-nm", "12",
+            "--to-nm", "9", "--step-nm", "1", "--periods", "40", "--window", "10", "--dt-ns", "8", "--json",
+            "--plot", str(plot)]  # fmt: skip
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["base_nm"] for r in out["approach"]] == [12, 11, 10, 9]
+    assert [r["base_nm"] for r in out["retract"]] == [9, 10, 11, 12]
+    for row in out["approach"] + out["retract"]:
+        assert APPROACH_ROW <= set(row)
+    far = out["approach"][0]  # 2 nm above the free swing: free, -90 deg at resonance
+    assert far["amplitude_nm"] == pytest.approx(10.0, rel=2e-3) and far["phase_deg"] == pytest.approx(-90, abs=1)
+    assert out["approach"][-1]["amplitude_nm"] < 9.5  # the sample cuts the swing
+    assert plot.stat().st_size > 0
+
+
+def test_dynamics_bifurcation_json(capsys):
+    argv = ["dynamics", "bifurcation", "--preset", "thesis-single", "--set", "restitution=0.5", "--parameter",
+            "base", "--values", "40e-9,45e-9", "--periods", "120", "--window", "8", "--dt-ns", "4",
+            "--json"]  # fmt: skip
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["parameter"] == "base" and len(out["strobe_nm"]) == 2
+    assert out["regimes"][0] == "period-1" and out["periods"][1] == 2
+
+
+@pytest.mark.parametrize(
+    "argv, name",
+    [
+        (["dynamics", "approach", "--from-nm", "5", "--to-nm", "4", "--step-nm", "-1"], "step_nm"),
+        (["dynamics", "approach", "--from-nm", "5", "--to-nm", "4", "--step-nm", "1", "--mode", "x"], "--mode"),
+        (["dynamics", "bifurcation", "--values", "1:2"], "--values"),
+        (["dynamics", "bifurcation", "--parameter", "nope", "--values", "1,2"], "parameter"),
+        (["dynamics", "bifurcation", "--parameter", "ki", "--values", "1,2"], "parameter"),
+        (["dynamics", "regimes", "--x-values", "a:b:3", "--y-values", "1,2"], "--x-values"),
+        (["dynamics", "approach", "--from-nm", "5", "--to-nm", "4", "--step-nm", "1", "--window", "0"], "--window"),
+    ],
+)
+def test_dynamics_bad_input_exits_2(argv, name, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert name in err and "Traceback" not in err
