@@ -103,6 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
         if p is not app:
             _add_loop_flags(p.add_argument_group("feedback loop (for Control-field parameters such as kp, ki)"))
 
+    rep = sub.add_parser("reproduce", help="regenerate the dissertation's Figures 4.1-4.11 into a folder")
+    rep.add_argument("--out", required=True, help="output folder (created if missing)")
+    rep.add_argument("--figures", help="comma list of figure names (default all: fig4_1 .. fig4_11)")
+    rep.add_argument("--json", action="store_true", help="print the figures' numbers as one JSON object")
+
     pre = sub.add_parser("presets", help="list the presets and their parameters")
     pre.add_argument("--json", action="store_true", help="every field of every preset, SI, as JSON")
     return parser
@@ -462,6 +467,28 @@ def _dynamics(args) -> int:
     return 0
 
 
+def _reproduce(args) -> int:
+    import time
+
+    from .reproduce import FIGURES, reproduce
+
+    names = None if args.figures is None else [n.strip() for n in args.figures.split(",") if n.strip()]
+    if names is not None and (not names or any(n not in FIGURES for n in names)):
+        raise ParameterError("--figures", args.figures, f"comma list of {', '.join(FIGURES)}")
+    parent = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(parent):
+        raise ParameterError("--out", args.out, f"a folder inside an existing one ({parent} does not exist)")
+    t0 = time.perf_counter()
+    todo = names or list(FIGURES)
+    tick = None if args.json else (lambda n: print(f"  [{todo.index(n) + 1}/{len(todo)}] {n}", flush=True))
+    numbers = reproduce(args.out, figures=names, progress=tick)
+    if args.json:
+        print(json.dumps({"out": args.out, "figures": numbers, "wall_s": time.perf_counter() - t0}))
+    else:
+        print(f"afmjax reproduce: {len(numbers)} figures written to {args.out} ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
 def _print_dynamics(what, out):
     print(f"afmjax dynamics {what}: preset {out['preset']}, {out['mode']} mode, {out['wall_s']:.1f} s")
     if what == "approach":
@@ -548,6 +575,8 @@ def main(argv=None) -> int:
             return _image(args)
         if args.command == "dynamics":
             return _dynamics(args)
+        if args.command == "reproduce":
+            return _reproduce(args)
         return _presets(args)
     except ParameterError as exc:
         print(f"afmjax: error: {exc}", file=sys.stderr)
