@@ -505,8 +505,9 @@ def _print_dynamics(what, out):
     else:
         print(f"  rows: {out['y']} (top to bottom), columns: {out['x']} = {out['x_values'][0]:.4g} .. "
               f"{out['x_values'][-1]:.4g}")  # fmt: skip
-        for v, row in zip(out["y_values"], out["regimes"], strict=True):
-            print(f"  {v:12.6g}  " + " ".join(r[:5] for r in row))
+        short = {"free": "free", "chaotic": "chaos", "aperiodic": "aper", "probe-loss": "lost", "diverged": "div"}
+        for v, row, per in zip(out["y_values"], out["regimes"], out["periods"], strict=True):
+            print(f"  {v:12.6g}  " + " ".join(f"{short.get(r, f'P{n}'):>5s}" for r, n in zip(row, per, strict=True)))
 
 
 def _print_summary(o):
