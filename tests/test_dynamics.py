@@ -23,14 +23,13 @@ def test_dissipation_force_integral_matches_phase_formula():
     e_force, e_phase = r["dissipated_energy_aJ_per_period"], r["phase_dissipation_aJ_per_period"]
     assert e_force > 5.0  # aJ: a real loss, not round-off
     assert e_phase == pytest.approx(e_force, rel=0.02)  # measured 0.9 %
-    k, w0, Q = 42.0, 2 * math.pi * float(p.f[0]), float(p.Q[0])
+    k, Q = float(p.k[0]), float(p.Q[0])
     a = r["amplitude_nm"] * 1e-9
     first_harmonic_damping = math.pi * k * a * a / Q / 1e-18  # at w = w0
     higher = r["damping_loss_aJ_per_period"] - first_harmonic_damping
     assert higher > 0
     # measured: difference 0.096 aJ, higher harmonics 0.091 aJ, drive-work discretisation 0.005
     assert e_phase - e_force == pytest.approx(higher, abs=0.02)
-    assert w0 > 0
 
 
 def _jump(rows):
@@ -58,7 +57,8 @@ def test_approach_retract_stiff_small_amplitude_is_bistable():
     assert inside
     for a, r in inside:  # two coexisting states: attractive without contact, repulsive with it
         assert a["phase_deg"] < -90 < r["phase_deg"]
-        assert a["min_distance_nm"] > 0.42 > r["min_distance_nm"] - 0.0
+        a0_nm = p.a0 * 1e9
+        assert a["min_distance_nm"] > a0_nm > r["min_distance_nm"]
         assert r["amplitude_nm"] > a["amplitude_nm"]
 
 
