@@ -7,6 +7,7 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 from . import controllers, dynamics, estimators, units
 from .errors import ParameterError, SimulationDiverged
 from .forces import effective_modulus, interaction_force
+from .loop import Control, LoopSpec, make_control
 from .model import Model, build_model, free_response
 from .observables import (
     check_finite,
@@ -44,6 +45,9 @@ __all__ = [
     "SimulationDiverged",
     "effective_modulus",
     "interaction_force",
+    "Control",
+    "LoopSpec",
+    "make_control",
     "Model",
     "build_model",
     "free_response",

@@ -79,13 +79,15 @@ def classify(
     contact: bool,
     lyapunov_per_s: float | None = None,
     probe_loss_fraction: float = 0.0,
+    loop: bool = False,
     tol: float = PERIOD_TOL,
     max_period: int = MAX_PERIOD,
 ) -> tuple[str, int]:
     """Classify a motion from its stroboscopic samples: (regime, period).
 
-    ``diverged`` (non-finite); ``probe-loss`` (a loop whose probe is lost over half the window);
-    ``free`` (no repulsive contact and no impact in the window); ``period-1`` / ``period-n``
+    ``diverged`` (non-finite); ``probe-loss`` (a loop whose probe is lost over half the window,
+    or, with ``loop``, that never touches the sample in it); ``free`` (no repulsive contact and
+    no impact in the window); ``period-1`` / ``period-n``
     (the samples repeat after n <= ``max_period`` periods to ``tol`` of the amplitude);
     otherwise ``chaotic`` when ``lyapunov_per_s`` > 0 is given, else ``aperiodic``. The period
     is 0 where none was found.
@@ -93,7 +95,7 @@ def classify(
     s = np.asarray(strobe, dtype=float)
     if not np.all(np.isfinite(s)) or not math.isfinite(amplitude_nm):
         return "diverged", 0
-    if probe_loss_fraction > 0.5:
+    if probe_loss_fraction > 0.5 or (loop and not contact):
         return "probe-loss", 0
     if not contact:
         return "free", 1
@@ -169,7 +171,11 @@ def _observe(params, surface, runs: _Runs, initial, dt, control=None) -> Steady:
     strobe = _strobe(np.asarray(res.trace)[:, 0], y0, params, dt, runs.window)
     contact = s["impacts_per_period"] > 0 or s["min_distance_nm"] <= float(params.a0) / units.LENGTH
     regime, period = classify(
-        strobe, amplitude_nm=a_nm, contact=contact, probe_loss_fraction=row.get("probe_loss_fraction", 0.0)
+        strobe,
+        amplitude_nm=a_nm,
+        contact=contact,
+        probe_loss_fraction=row.get("probe_loss_fraction", 0.0),
+        loop=control is not None,
     )
     row["regime"], row["period"] = regime, period
     return Steady(row, strobe, res.state, regime, period)
@@ -222,23 +228,31 @@ def continuation(
     impact: str = "reset",
     x64: bool = False,
     initial=None,
+    continued: bool = True,
+    controls=None,
+    loop=None,
     progress=None,
 ) -> list[Steady]:
     """Steady states of a sequence of parameter sets, each started from the previous one's
-    final state (the first from ``initial`` or the free oscillation). The run settings come
-    from the first set, so every point shares one compiled run. ``progress``: optional callable
+    final state (the first from ``initial`` or the free oscillation; ``continued=False``: every
+    one from there). With a feedback loop (``loop`` and one `Control` per point in
+    ``controls``) every point starts engaging, as the loop does. The run settings come from the
+    first set, so every point shares one compiled run. ``progress``: optional callable
     (index, Steady) after each point."""
     params_list = list(params_list)
     if not params_list:
         raise ParameterError("values", [], "at least one point")
+    controls = [None] * len(params_list) if controls is None else list(controls)
     surface = surf.flat(0.0) if surface is None else surface
-    runs = _runs(params_list[0], dt=dt, periods=periods, window=window, mode=mode, impact=impact, x64=x64)
-    state = _free_state(params_list[0], surface, runs.settle) if initial is None else initial
-    out = []
-    for i, p in enumerate(params_list):
-        st = _observe(p, surface, runs, state, dt)
+    runs = _runs(params_list[0], dt=dt, periods=periods, window=window, mode=mode, impact=impact, x64=x64, loop=loop)
+    if loop is None and initial is None:
+        initial = _free_state(params_list[0], surface, runs.settle)
+    state, out = initial, []
+    for i, (p, c) in enumerate(zip(params_list, controls, strict=True)):
+        st = _observe(p, surface, runs, state, dt, control=c)
         out.append(st)
-        state = st.state
+        if continued and loop is None:
+            state = st.state
         if progress is not None:
             progress(i, st)
     return out
@@ -303,23 +317,11 @@ def _with_value(params: Params, control, name: str, value: float):
     return replace(params, **{name: arr}), control
 
 
-def _points(params, control, surface, name, values, *, continued, progress, **opts):
-    """Steady states at each value of ``name``; continued from point to point (fixed base) or
-    each from the free oscillation / the loop's engaging start."""
-    surface = surf.flat(0.0) if surface is None else surface
-    points = [_with_value(params, control, name, v) for v in values]
-    loop = opts.pop("loop", None)
-    runs = _runs(points[0][0], loop=loop, **opts)
-    state = None if loop is not None else _free_state(points[0][0], surface, runs.settle)
-    free = state
-    out = []
-    for i, (p, c) in enumerate(points):
-        st = _observe(p, surface, runs, state, opts["dt"], control=c)
-        out.append(st)
-        state = st.state if (continued and loop is None) else free
-        if progress is not None:
-            progress(i, st)
-    return out
+def _points(params, control, surface, name, values, *, continued, progress, loop=None, **opts):
+    """Steady states at each value of ``name`` (see `continuation`)."""
+    params_list, controls = zip(*(_with_value(params, control, name, v) for v in values), strict=True)
+    return continuation(params_list, surface, continued=continued, controls=controls, loop=loop,
+                        progress=progress, **opts)  # fmt: skip
 
 
 def bifurcation(

@@ -1,4 +1,6 @@
-"""Plots of a run (matplotlib, Agg backend so they work without a display)."""
+"""Plots of runs, images and dynamics (matplotlib). Each ``plot_*`` writes ``path`` and closes
+the figure, or without a path returns the figure (notebooks). The Agg backend is chosen unless
+pyplot was imported before (a notebook keeps its own)."""
 
 from __future__ import annotations
 
@@ -12,16 +14,36 @@ from .simulation import Result, Run
 __all__ = ["plot_trajectory", "plot_image", "plot_approach", "plot_bifurcation", "plot_regime_map"]
 
 
+def _pyplot():
+    import sys
+
+    import matplotlib
+
+    if "matplotlib.pyplot" not in sys.modules:  # a notebook that imported pyplot keeps its backend
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _finish(fig, path, dpi=120, *, tight=True):
+    """Save and close ``fig`` when a ``path`` is given; otherwise hand it back (notebooks)."""
+    if tight:
+        fig.tight_layout()
+    if path is None:
+        return fig
+    fig.savefig(path, dpi=dpi)
+    _pyplot().close(fig)
+    return None
+
+
 def plot_trajectory(
-    result: Result, params: Params, run: Run, path: str, *, title: str = "", setpoint_nm: float = 0.0
-) -> None:
+    result: Result, params: Params, run: Run, path: str | None = None, *, title: str = "", setpoint_nm: float = 0.0
+):
     """Tip position b + z and sample height sigma against time, impacts marked (cf. Fig. 4.1c);
     with a feedback loop also the base and, below, the amplitude error A_r - A of the loop's
     estimator (cf. Fig. 4.4), ``setpoint_nm`` being A_r."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     trace = np.asarray(result.trace, dtype=float)
     t_us = (np.arange(1, trace.shape[0] + 1) * run.record_every) * run.dt / units.TIME
@@ -56,17 +78,13 @@ def plot_trajectory(
     ax.set_ylabel("height [nm]")
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    return _finish(fig, path, dpi=130, tight=False)
 
 
-def plot_image(image, path: str, *, title: str = "") -> None:
+def plot_image(image, path: str | None = None, *, title: str = ""):
     """An `afmjax.imaging.Image` as panels: measured topography, true height, amplitude error and,
     with two or more tones, the last tone's phase (bimodal AFM's material channel)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     x, y = image.x_nm, image.y_nm
     panels = [
@@ -85,20 +103,10 @@ def plot_image(image, path: str, *, title: str = "") -> None:
         fig.colorbar(im, ax=ax, shrink=0.8)
     np.atleast_1d(axes)[0].set_ylabel("y [nm]")
     fig.suptitle(f"{title}  (topography RMSE {image.topography_rmse_nm:.2f} nm)")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _finish(fig, path, dpi=110, tight=False)
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plot_approach(curves: dict, path: str, *, title: str = "") -> None:
+def plot_approach(curves: dict, path: str | None = None, *, title: str = ""):
     """Amplitude, phase and dissipation against base height, approach and retract
     (`afmjax.dynamics.approach_retract`): the bistable jump shows as two branches."""
     plt = _pyplot()
@@ -115,12 +123,10 @@ def plot_approach(curves: dict, path: str, *, title: str = "") -> None:
     axes[0].legend()
     axes[-1].set_xlabel("base height b [nm] (flat sample at 0)")
     axes[0].set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return _finish(fig, path)
 
 
-def plot_bifurcation(diagram: dict, path: str, *, title: str = "", scale: float = 1.0, unit: str = "") -> None:
+def plot_bifurcation(diagram: dict, path: str | None = None, *, title: str = "", scale: float = 1.0, unit: str = ""):
     """Stroboscopic deflection samples against the swept parameter
     (`afmjax.dynamics.bifurcation`); ``scale`` converts the parameter for the axis."""
     plt = _pyplot()
@@ -130,16 +136,14 @@ def plot_bifurcation(diagram: dict, path: str, *, title: str = "", scale: float 
     ax.set_xlabel(f"{diagram['parameter']}{f' [{unit}]' if unit else ''}")
     ax.set_ylabel("deflection at drive phase 0 [nm]")
     ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return _finish(fig, path)
 
 
 REGIME_COLOURS = {"free": "#9ecae1", "period-1": "#31a354", "period-n": "#fdae6b", "chaotic": "#de2d26",
                   "aperiodic": "#756bb1", "probe-loss": "#636363", "diverged": "#000000"}  # fmt: skip
 
 
-def plot_regime_map(regimes: dict, path: str, *, title: str = "") -> None:
+def plot_regime_map(regimes: dict, path: str | None = None, *, title: str = ""):
     """Regime of the motion over a 2-D parameter grid (`afmjax.dynamics.regime_map`)."""
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
@@ -156,6 +160,4 @@ def plot_regime_map(regimes: dict, path: str, *, title: str = "") -> None:
     ax.set_xlabel(regimes["x"] + " (SI)")
     ax.set_ylabel(regimes["y"] + " (SI)")
     ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return _finish(fig, path)

@@ -137,3 +137,6 @@ def test_classifier_on_synthetic_sequences():
     assert dyn.classify(rng.standard_normal(60), amplitude_nm=10.0, contact=True)[0] == "aperiodic"
     assert dyn.classify(np.full(30, np.nan), amplitude_nm=10.0, contact=True)[0] == "diverged"
     assert dyn.classify(np.full(30, 2.0), amplitude_nm=10.0, contact=True, probe_loss_fraction=0.9)[0] == ("probe-loss")
+    # a loop whose tip never reaches the sample has lost it, whatever its estimator's flag says
+    assert dyn.classify(np.full(30, 2.0), amplitude_nm=10.0, contact=False, loop=True)[0] == "probe-loss"
+    assert dyn.classify(np.full(30, 2.0), amplitude_nm=10.0, contact=False)[0] == "free"

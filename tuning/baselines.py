@@ -2,7 +2,7 @@
 and the best grid point.
 
 All work on a prepared exact-mode problem. The test disturbance is the calibration step (5 nm at
-a quarter of the run) whatever surfaces are tuned for. Loop traces are sampled once per drive
+a quarter of a run of at least 600 periods) whatever surfaces are tuned for. Loop traces are sampled once per drive
 period (records at the same drive phase), so that the lock-in's 2w ripple does not pose as an
 oscillation.
 
@@ -30,16 +30,25 @@ import afmjax as aj
 from .objective import combine
 from .problem import Prepared, calibration_surface
 from .sweep import log_grid, sweep
-from .zn import decay_ratio, ultimate_gain, zn_rules
+from .zn import decay_ratio, half_cycles, ultimate_gain, zn_rules
 
 __all__ = ["zn", "zn_thesis", "simc", "grid_best", "disturbance_trace"]
 
 STEP_NM = 5.0  # the calibration step's height
+# The step experiments last at least this many drive periods, whatever the tracking horizon: the
+# P-only loop of `tapping` near Ku oscillates with Tu ~ 74 periods, and the detector needs three
+# cycles after the step (at 300 periods it saw two and bracketed Ku at 2000 instead of 31).
+MIN_STEP_PERIODS = 600.0
+_STEP_TEXT = "max(periods, 600)"
+
+
+def _step_periods(prep: Prepared) -> float:
+    return max(float(prep.problem.periods), MIN_STEP_PERIODS)
 
 
 def _step_surface(prep: Prepared):
     f_drive = float(np.asarray(prep.params.drive_frequency)[0])
-    length = prep.problem.scan_speed * prep.problem.periods / f_drive
+    length = prep.problem.scan_speed * _step_periods(prep) / f_drive
     return calibration_surface("step", length, prep.problem.scan_speed), 0.25 * length / prep.problem.scan_speed
 
 
@@ -49,9 +58,9 @@ def disturbance_trace(prep: Prepared):
     params, problem = prep.params, prep.problem
     f_drive = float(np.asarray(params.drive_frequency)[0])
     per_period = max(1, int(round(1.0 / (f_drive * problem.dt))))
-    run = aj.make_run(params, dt=problem.dt, periods=problem.periods, window=problem.periods, mode=prep.mode,
-                      impact=prep.run.impact, loop=prep.spec, records=int(problem.periods),
-                      chunk=per_period)  # fmt: skip
+    periods = _step_periods(prep)
+    run = aj.make_run(params, dt=problem.dt, periods=periods, window=periods, mode=prep.mode,
+                      impact=prep.run.impact, loop=prep.spec, records=int(periods), chunk=per_period)  # fmt: skip
     surface, _ = _step_surface(prep)
     setpoint = float(prep.control.setpoint) * float(np.asarray(params.drive_amplitude)[0]) / aj.units.LENGTH
 
@@ -84,8 +93,14 @@ def _p_only(prep):
 def _bracket(error, min_amplitude):
     hi = 1.0
     while hi < 1e4:
-        if decay_ratio(error(hi)[1], min_amplitude=min_amplitude) >= 1.0:
+        e = error(hi)[1]
+        if decay_ratio(e, min_amplitude=min_amplitude) >= 1.0:
             return hi / 2.0, hi
+        if half_cycles(e) < 6 and np.ptp(e[-len(e) // 3 :]) > 20 * min_amplitude:
+            # still swinging by > 20 % of A_r at the end, too slowly to count cycles: the step
+            # experiment is too short for this loop, and going on would bracket nonsense
+            raise aj.ParameterError("periods", _STEP_TEXT, "a step experiment long enough to see the "
+                                    f"P-only oscillation at Kp = {hi:g} (too few cycles)")  # fmt: skip
         hi *= 2.0
     raise aj.ParameterError("kp", hi, "a P-only loop that oscillates below Kp = 1e4 (none found)")
 

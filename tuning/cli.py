@@ -18,9 +18,10 @@ import numpy as np
 import afmjax as aj
 from afmjax import cli as sim_cli
 
+from .compare import METHODS
+
 __all__ = ["main", "METHODS"]
 
-METHODS = ("zn", "zn-thesis", "simc", "grid", "grad")
 TUNABLE_FORMS = ("pi", "pid", "pii", "piid")
 
 
@@ -135,33 +136,8 @@ def _problem(args):
                         periods=args.periods, dt=args.dt_ns * 1e-9)  # fmt: skip
 
 
-def _evaluate(prep, gains, *, traces=False):
-    """Exact-mode metrics (surfaces, METRICS) of ``gains`` (replica means), their standard errors,
-    and optionally the first replica's error traces."""
-    import jax
-
-    from .objective import surface_metrics, with_gains
-
-    names = tuple(gains)
-    control = with_gains(prep.control, names, [float(gains[n]) for n in names])
-    metrics, se = (np.asarray(a, dtype=float) for a in surface_metrics(prep, control, spread=True))
-    if not traces:
-        return metrics, se, None
-
-    def one(surface, y0):
-        return aj.simulate(prep.params, surface, prep.run, initial=y0, control=control).trace[:, 4]
-
-    first = slice(None, None, prep.replicas)
-    single = jax.tree.map(lambda a: a[first], prep.surfaces)
-    est = np.asarray(jax.vmap(one)(single, prep.initial[first]), dtype=float)
-    return metrics, se, est
-
-
 def _tune(args) -> int:
-    from .autotune import autotune
-    from .baselines import grid_best, simc, zn, zn_thesis
-    from .objective import combine
-    from .problem import prepare, replicate
+    from .compare import compare
 
     methods = [m for m in args.methods.split(",") if m]
     for m in methods:
@@ -183,67 +159,18 @@ def _tune(args) -> int:
     if not (isinstance(args.replicas, int) and 1 <= args.replicas <= 64):
         raise aj.ParameterError("--replicas", args.replicas, "1 to 64")
     t0 = time.perf_counter()
-    exact = prepare(problem)
-    judge = replicate(exact, args.replicas)  # the exact objective every method is judged by
-    results, extra = [], {}
-    for method in methods:
-        t1 = time.perf_counter()
-        # ZN and the dissertation's variant share the ultimate-gain search (steps 1-2 of the latter)
-        if method == "zn":
-            r = zn(exact, problem.form, ultimate=extra.get("ultimate"))
-            extra["ultimate"] = r.pop("ultimate")
-        elif method == "zn-thesis":
-            r = zn_thesis(exact, problem.form, ultimate=extra.get("ultimate"))
-            extra["ultimate"] = r.pop("ultimate")
-        elif method == "simc":
-            r = simc(exact, problem.form)
-        elif method == "grid":
-            r = grid_best(exact, kp=kp_range, ki=ki_range, n=args.grid, robust=args.robust, progress=not args.json,
-                          out=os.path.join(args.out, "grid") if args.out else None)  # fmt: skip
-            extra["grid"] = r.pop("grid")
-        else:
-            smooth = prepare(problem, mode="smooth")
-            tuned = autotune(smooth, judge, start, steps=args.steps,
-                             learning_rate=args.learning_rate, robust=args.robust, progress=not args.json,
-                             truncate=args.truncate_periods or None)  # fmt: skip
-            r = {"gains": tuned.gains, "evaluations": tuned.evaluations["gradients"] + tuned.evaluations["exact"]}
-            extra["history"] = tuned.history
-        gains = {k: float(v) for k, v in r["gains"].items()}
-        metrics, se, est = _evaluate(judge, gains, traces=bool(args.out))
-        # the standard error of the robust objective: of the mean over surfaces, or of the worst one
-        worst = int(np.argmax(metrics[:, 0]))
-        objective_se = se[worst, 0] if args.robust == "worst" else float(np.sqrt(np.sum(se[:, 0] ** 2))) / len(se)
-        entry = {
-            "method": method,
-            "gains": gains,
-            "objective": float(combine(metrics, robust=args.robust)),
-            "objective_se": float(objective_se),
-            "surfaces": {
-                name: {
-                    "ise_nm2_s": float(m[0]),
-                    "ise_se_nm2_s": float(e[0]),
-                    "topography_rmse_nm": float(m[1]),
-                    "probe_loss_fraction": float(m[2]),
-                    "peak_force_nN": float(m[3]),
-                }
-                for name, m, e in zip(problem.surfaces, metrics, se, strict=True)
-            },
-            "evaluations": int(r["evaluations"]),
-            "wall_s": time.perf_counter() - t1,
-        }
-        entry |= {k: v for k, v in r.items() if k not in ("gains", "evaluations")}
-        results.append(entry)
-        if est is not None:
-            extra.setdefault("traces", {})[method] = est
-        if not args.json:
-            _print_row(entry, problem.surfaces)
-    out = {"problem": _problem_dict(problem, args), "results": results, "wall_s": time.perf_counter() - t0}
+    comp = compare(problem, methods=methods, replicas=args.replicas, robust=args.robust, grid=args.grid,
+                   kp_range=kp_range, ki_range=ki_range, grid_out=os.path.join(args.out, "grid") if args.out else None,
+                   start=start, steps=args.steps, learning_rate=args.learning_rate,
+                   truncate=args.truncate_periods or None, traces=bool(args.out), progress=not args.json,
+                   on_result=None if args.json else (lambda e: _print_row(e, problem.surfaces)))  # fmt: skip
+    out = {"problem": _problem_dict(problem, args), "results": comp.results, "wall_s": time.perf_counter() - t0}
     if args.out:
         with open(os.path.join(args.out, "results.json"), "w") as fh:
             json.dump(out, fh, indent=2, default=float)
         from .plots import plot_tuning
 
-        plot_tuning(out, extra, exact, args.out)
+        plot_tuning(out, comp.extra, comp.judge, args.out)
     if args.json:
         print(json.dumps(out, default=float))
     elif args.out:

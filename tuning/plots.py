@@ -12,9 +12,12 @@ __all__ = ["plot_tuning", "plot_sweep"]
 
 
 def _plt():
+    import sys
+
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "matplotlib.pyplot" not in sys.modules:  # a notebook that imported pyplot keeps its backend
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
@@ -32,8 +35,9 @@ def _heat(ax, values, z, n, title, **kw):
     return im
 
 
-def plot_sweep(values, objective, labels, n, path):
-    """Heat maps over (Ki, Kp): log10 of the robust objective, and the motion regime."""
+def plot_sweep(values, objective, labels, n, path=None):
+    """Heat maps over (Ki, Kp): log10 of the robust objective, and the motion regime; written to
+    ``path``, or returned as (figure, (objective axes, regime axes)) without one."""
     from matplotlib.colors import ListedColormap
 
     from .sweep import REGIMES
@@ -46,8 +50,11 @@ def plot_sweep(values, objective, labels, n, path):
     im = _heat(b, values, labels.astype(float), n, "regime", cmap=cmap, vmin=-0.5, vmax=3.5)
     bar = fig.colorbar(im, ax=b, ticks=range(4))
     bar.ax.set_yticklabels(REGIMES)
+    if path is None:
+        return fig, (a, b)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return None
 
 
 def plot_tuning(out, extra, prep, folder):

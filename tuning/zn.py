@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["decay_ratio", "oscillation_period", "ultimate_gain", "zn_rules", "Ultimate"]
+__all__ = ["half_cycles", "decay_ratio", "oscillation_period", "ultimate_gain", "zn_rules", "Ultimate"]
 
 
 def _peaks(e):
@@ -32,6 +32,12 @@ def _peaks(e):
         if inside.size:
             out.append(inside[np.argmax(d[inside])])
     return np.asarray(out, dtype=int)
+
+
+def half_cycles(e) -> int:
+    """Number of half cycles of ``e``'s oscillation about its late mean (one peak each)."""
+    e = np.asarray(e, dtype=float)
+    return int(_peaks(e - np.mean(e[len(e) // 2 :])).size)
 
 
 def decay_ratio(e, *, min_peaks: int = 6, min_amplitude: float = 0.0) -> float:

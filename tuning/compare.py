@@ -1,0 +1,142 @@
+"""Every tuning method on one problem, each judged on the same replicated exact-mode runs.
+
+`compare` is what ``afmjax tune`` prints and the tuning notebook shows: one entry per method
+with its gains (SI), the robust exact objective and its standard error, per-surface metrics,
+evaluations and wall time, plus the data the plots need (the grid, the tuner's history, the
+error traces).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+import afmjax as aj
+
+from .objective import combine, surface_metrics, with_gains
+from .problem import Prepared, Problem, prepare, replicate
+
+__all__ = ["METHODS", "Comparison", "compare", "evaluate"]
+
+METHODS = ("zn", "zn-thesis", "simc", "grid", "grad")
+
+
+class Comparison(NamedTuple):
+    """``results``: one dict per method (see `compare`); ``extra``: the grid ({names, values,
+    objective, metrics}), the gradient tuner's ``history``, ``traces`` {method: (surfaces, records)
+    estimated amplitude [nm] of the first replica}, ZN's ``ultimate``; ``judge``: the replicated
+    exact-mode problem every method was judged on."""
+
+    results: list
+    extra: dict
+    judge: Prepared
+
+
+def evaluate(prep: Prepared, gains: dict, *, traces: bool = False):
+    """Exact-mode metrics (surfaces x `METRICS`, replica means) of ``gains`` {name: SI value},
+    their standard errors, and optionally the first replica's estimated amplitude per record."""
+    names = tuple(gains)
+    control = with_gains(prep.control, names, [float(gains[n]) for n in names])
+    metrics, se = (np.asarray(a, dtype=float) for a in surface_metrics(prep, control, spread=True))
+    if not traces:
+        return metrics, se, None
+
+    def one(surface, y0):
+        return aj.simulate(prep.params, surface, prep.run, initial=y0, control=control).trace[:, 4]
+
+    first = slice(None, None, prep.replicas)
+    single = jax.tree.map(lambda a: a[first], prep.surfaces)
+    est = np.asarray(jax.vmap(one)(single, prep.initial[first]), dtype=float)
+    return metrics, se, est
+
+
+def compare(
+    problem: Problem,
+    *,
+    methods=METHODS,
+    replicas: int = 8,
+    robust: str = "mean",
+    grid: int = 12,
+    kp_range=(0.1, 30.0),
+    ki_range=(1e3, 1e6),
+    grid_out: str | None = None,
+    start: dict | None = None,
+    steps: int = 12,
+    learning_rate: float = 0.3,
+    truncate: float | None = 20.0,
+    traces: bool = False,
+    progress: bool = True,
+    on_result: Callable[[dict], None] | None = None,
+) -> Comparison:
+    """Tune ``problem`` with each of ``methods`` (from `METHODS`) and judge every result on the
+    same exact-mode runs, ``replicas`` per surface (mean and standard error). ``grid``: points
+    per axis of the log grid over ``kp_range`` x ``ki_range`` [-, 1/s] (``grid_out``: a folder
+    to keep and resume its chunks); ``start``, ``steps``, ``learning_rate``, ``truncate``
+    [periods]: the gradient tuner's (start {name: SI value}, default Kp = 1, Ki = 1e4 /s).
+    ``on_result`` is called with each entry as soon as it is done (the CLI prints it)."""
+    from .autotune import autotune
+    from .baselines import grid_best, simc, zn, zn_thesis
+
+    for m in methods:
+        if m not in METHODS:
+            raise aj.ParameterError("methods", m, f"from {', '.join(METHODS)}")
+    if robust not in ("mean", "worst"):
+        raise aj.ParameterError("robust", robust, "mean or worst")
+    start = {"kp": 1.0, "ki": 1e4} if start is None else dict(start)
+    exact = prepare(problem)
+    judge = replicate(exact, replicas)
+    results, extra = [], {}
+    for method in methods:
+        t1 = time.perf_counter()
+        # ZN and the dissertation's variant share the ultimate-gain search (steps 1-2 of the latter)
+        if method == "zn":
+            r = zn(exact, problem.form, ultimate=extra.get("ultimate"))
+            extra["ultimate"] = r.pop("ultimate")
+        elif method == "zn-thesis":
+            r = zn_thesis(exact, problem.form, ultimate=extra.get("ultimate"))
+            extra["ultimate"] = r.pop("ultimate")
+        elif method == "simc":
+            r = simc(exact, problem.form)
+        elif method == "grid":
+            r = grid_best(exact, kp=kp_range, ki=ki_range, n=grid, robust=robust, progress=progress, out=grid_out)
+            extra["grid"] = r.pop("grid")
+        else:
+            smooth = prepare(problem, mode="smooth")
+            tuned = autotune(smooth, judge, start, steps=steps, learning_rate=learning_rate, robust=robust,
+                             progress=progress, truncate=truncate)  # fmt: skip
+            r = {"gains": tuned.gains, "evaluations": tuned.evaluations["gradients"] + tuned.evaluations["exact"]}
+            extra["history"] = tuned.history
+        gains = {k: float(v) for k, v in r["gains"].items()}
+        metrics, se, est = evaluate(judge, gains, traces=traces)
+        # the standard error of the robust objective: of the mean over surfaces, or of the worst one
+        worst = int(np.argmax(metrics[:, 0]))
+        objective_se = se[worst, 0] if robust == "worst" else float(np.sqrt(np.sum(se[:, 0] ** 2))) / len(se)
+        entry = {
+            "method": method,
+            "gains": gains,
+            "objective": float(combine(metrics, robust=robust)),
+            "objective_se": float(objective_se),
+            "surfaces": {
+                name: {
+                    "ise_nm2_s": float(m[0]),
+                    "ise_se_nm2_s": float(e[0]),
+                    "topography_rmse_nm": float(m[1]),
+                    "probe_loss_fraction": float(m[2]),
+                    "peak_force_nN": float(m[3]),
+                }
+                for name, m, e in zip(problem.surfaces, metrics, se, strict=True)
+            },
+            "evaluations": int(r["evaluations"]),
+            "wall_s": time.perf_counter() - t1,
+        }
+        entry |= {k: v for k, v in r.items() if k not in ("gains", "evaluations")}
+        results.append(entry)
+        if est is not None:
+            extra.setdefault("traces", {})[method] = est
+        if on_result is not None:
+            on_result(entry)
+    return Comparison(results, extra, judge)
