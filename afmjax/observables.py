@@ -97,7 +97,9 @@ def summary(result: Result, params: Params, run: Run, *, control=None) -> dict:
     Energies are per period of the lowest drive tone; ``dissipated_energy_aJ_per_period`` is the
     work done by the tip-sample interaction (forces and impact impulses) on the cantilever,
     negated; ``mode_energy_transfer_aJ_per_period`` is eq. 2.5 per mode (positive: energy
-    leaving the mode); ``virial_aJ`` the time average of F_ts z. With a feedback loop, its
+    leaving the mode), with each mode's own balance terms ``mode_drive_work_aJ_per_period``,
+    ``mode_damping_loss_aJ_per_period`` and ``mode_energy_change_aJ`` (over the window);
+    ``virial_aJ`` the time average of F_ts z. With a feedback loop, its
     metrics follow; pass its ``control`` to get ``settling_time_s`` too.
     """
     check_finite(result, run)
@@ -137,6 +139,9 @@ def summary(result: Result, params: Params, run: Run, *, control=None) -> dict:
         "impact_speed_mean_m_s": (g("sum_speed") / impacts * units.VELOCITY) if impacts else 0.0,
         "dissipated_energy_aJ_per_period": g("dissipated") / periods,
         "mode_energy_transfer_aJ_per_period": [float(x) / periods for x in a[A.block("transfer")]],
+        "mode_drive_work_aJ_per_period": [float(x) / periods for x in a[A.block("mode_drive")]],
+        "mode_damping_loss_aJ_per_period": [float(x) / periods for x in a[A.block("mode_damping")]],
+        "mode_energy_change_aJ": [float(x) for x in a[A.block("mode_energy")]],
         "virial_aJ": g("virial") / window_us,
         "drive_work_aJ_per_period": g("drive_work") / periods,
         "damping_loss_aJ_per_period": g("damping_loss") / periods,

@@ -103,7 +103,10 @@ class Acc(NamedTuple):
         "energy_start",
         "energy_end",
     )
-    BLOCKS = ("transfer", "mode_sin", "mode_cos", "tone_count", "tone_sin", "tone_cos", "loop")
+    # per mode: eq. 2.5's transfer, the lock-in sums at the mode's own tone, the drive's work, the
+    # damping loss and the stored energy's change over the window (each mode's energy balance)
+    BLOCKS = ("transfer", "mode_sin", "mode_cos", "mode_drive", "mode_damping", "mode_energy", "tone_count",
+              "tone_sin", "tone_cos", "loop")  # fmt: skip
     EXTREMA = ("max_z", "neg_min_z", "neg_min_l", "max_force")
     # closed-loop metrics in the "loop" block: ISE, IAE, ITAE of e = A_r - A, sums of the
     # topography error (b - A_r - sigma) squared and plain, steps with the probe lost
@@ -260,7 +263,8 @@ def _step_terms(
     kick = (v_pre - v_prev) / dt
     v_cross = v_pre + kick * (theta - 0.5) * dt
     mode_work = force * v_mid * dt + model.m * dv * (v_cross + 0.5 * dv)  # work of the sample on each mode
-    energy = 0.5 * jnp.sum(model.m * (v_mid**2 + model.w2 * z**2))
+    mode_energy = 0.5 * model.m * (v_mid**2 + model.w2 * z**2)
+    energy = jnp.sum(mode_energy)
     own = A.own_tones()
     sn, cs = y0[layout.sin], y0[layout.cos]
     scalars = jnp.stack(
@@ -277,7 +281,8 @@ def _step_terms(
             energy,
         ]
     )
-    blocks = [-mode_work, z * sn[own], z * cs[own], jnp.ones_like(sn), z_tip * sn, z_tip * cs]
+    blocks = [-mode_work, z * sn[own], z * cs[own], drive * v_mid * dt, model.m * model.g * v_mid**2 * dt, mode_energy,
+              jnp.ones_like(sn), z_tip * sn, z_tip * cs]  # fmt: skip
     if A.controlled:
         sigma = y0[layout.sigma]
         b = y0[layout.loop.start]
@@ -302,15 +307,19 @@ def _weights(n, run: Run, A: Acc, dtype):
     wk = jnp.where((u > 0) & (u < 1), (4.0 * u * (1.0 - u)) ** 2, 0.0)
     own = A.own_tones()
     n_s = len(A.SUMS)
+    # stored energy at the window's first and last step, both from the mid-step velocity
+    first, last = (n == run.window_start).astype(dtype), (n == run.n_steps - 1).astype(dtype)
     return jnp.concatenate(
         [
             jnp.broadcast_to(w, (n_s - 2,)),
-            # stored energy at the window's first and last step, both from the mid-step velocity
-            (n == run.window_start).astype(dtype)[None],
-            (n == run.n_steps - 1).astype(dtype)[None],
+            first[None],
+            last[None],
             jnp.broadcast_to(w, (A.n_modes,)),
             wk[own],
             wk[own],
+            jnp.broadcast_to(w, (A.n_modes,)),
+            jnp.broadcast_to(w, (A.n_modes,)),
+            jnp.broadcast_to(last - first, (A.n_modes,)),
             wk,
             wk,
             wk,

@@ -78,3 +78,27 @@ def test_drive_work_balances_losses_at_steady_state():
     losses = s["damping_loss_aJ_per_period"] + s["dissipated_energy_aJ_per_period"]
     residual = s["drive_work_aJ_per_period"] - losses - s["energy_change_aJ"] / s["window_periods"]
     assert abs(residual) < 1e-3 * s["drive_work_aJ_per_period"]
+
+
+def test_per_mode_energy_balance_and_intermodal_transfer_of_eq_2_5():
+    # thesis-bimodal over a flat at b = 8 nm, forces only (conservative DMT, no impact law).
+    # Each mode's own balance: drive work - damping - eq. 2.5 transfer = its stored-energy change.
+    # The scheme's per-step energy error leaves a residual, measured 3.6e-6 aJ/period (mode 1)
+    # and 1.6e-6 (mode 2) at 4 ns, 1.7e-6 and 4.5e-7 at 2 ns: it converges with dt; bound 1e-5.
+    p = aj.replace(aj.get_preset("thesis-bimodal").params, base=8e-9)
+    kw = dict(dt=4e-9, impact="none", x64=True, records=1)
+    settled = aj.simulate(p, aj.flat(0.0), aj.make_run(p, periods=300, window=1, start="free", **kw))
+    run = aj.make_run(p, periods=100, window=100, **kw)
+    s = aj.summary(aj.simulate(p, aj.flat(0.0), run, initial=settled.state), p, run)
+    keys = ("mode_energy_transfer_aJ_per_period", "mode_drive_work_aJ_per_period",
+            "mode_damping_loss_aJ_per_period", "mode_energy_change_aJ")  # fmt: skip
+    transfer, drive, damping, change = (np.array(s[k]) for k in keys)
+    assert np.all(np.abs(drive - damping - transfer - change / 100) < 1e-5)
+    assert np.sum(drive) == pytest.approx(s["drive_work_aJ_per_period"], rel=1e-9)
+    assert np.sum(damping) == pytest.approx(s["damping_loss_aJ_per_period"], rel=1e-9)
+    # a conservative force does no net work (up to its potential's change between the window's
+    # ends, and the scheme's error), yet moves energy between the modes (Santos' inter-modal
+    # transfer): mode 1 gives what mode 2 takes. Measured: E_T = -4.13e-3 / +4.13e-3 aJ/period,
+    # sum 2.9e-6 (7e-4 of either; 2e-4 at 2 ns)
+    assert abs(transfer[0]) > 1e-3
+    assert abs(np.sum(transfer)) < 1e-2 * abs(transfer[0])

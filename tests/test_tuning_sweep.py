@@ -45,6 +45,21 @@ def test_interrupted_sweep_resumes_without_recomputing(prep, tmp_path):
         tuning.sweep(prep, names, values * 2, chunk=2, out=out, progress=False)
 
 
+def test_replicated_sweep_gives_replica_means_per_surface(prep):
+    # replicas multiply the runs, not the surfaces: each point's metrics are the replicas' mean,
+    # the same numbers the judging evaluation gives for that point
+    names, values = tuning.log_grid(ki=(2e3, 2e4, 2))
+    rep = tuning.replicate(prep, 2)
+    metrics, _ = tuning.sweep(rep, names, values, chunk=2, progress=False)
+    assert metrics.shape == (2, 2, len(tuning.METRICS))
+    direct, _, _ = tuning.evaluate(rep, {"ki": values[1, 0]})
+    # two compilations (vmapped over points, or not) round float32 differently and the impacting
+    # loop amplifies that to ~1e-4 relative in 40 periods (measured); the two surfaces' ISEs are
+    # 5e4 apart, so 2e-3 still tells a mean per surface from a mix of surfaces or replicas
+    assert direct[1, 0] > 1e3 * direct[0, 0]
+    assert np.allclose(metrics[1], direct, rtol=2e-3, atol=1e-12)
+
+
 def test_regimes_label_each_point():
     setpoint = 45.0
     m = np.zeros((4, 2, len(tuning.METRICS)))

@@ -92,7 +92,8 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
     if len(devices) > 1:
         mesh = jax.sharding.Mesh(np.asarray(devices), ("points",))
         sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("points"))
-    results = np.full((values.shape[0], prep.initial.shape[0], len(METRICS)), np.nan)
+    n_surfaces = prep.initial.shape[0] // prep.replicas  # metrics are replica means per surface
+    results = np.full((values.shape[0], n_surfaces, len(METRICS)), np.nan)
     stats = {"computed": 0, "loaded": 0}
     t0 = time.perf_counter()
     for i in range(n_chunks):

@@ -3,7 +3,8 @@
 The notebooks are plain Python in the percent format (cells start with ``# %%``; markdown cells
 with ``# %% [markdown]``): Jupyter opens them with jupytext, VS Code and Spyder run them cell by
 cell, and this runner executes each in a fresh process, cell by cell in one namespace, saving
-every figure a cell leaves open as ``OUT/<notebook>-<cell>-<k>.png``. A failing cell stops its
+every figure a cell leaves open as ``OUT/<notebook>-<cell>-<k>.png``. Files are numbered
+(``01_tuning.py`` ...) in reading order, and so that none shadows the package it imports. A failing cell stops its
 notebook with the cell's number and traceback; the run exits 1 if any notebook failed.
 
     python experiments/notebooks/run.py [NAME ...] [--out DIR] [--timeout S]
@@ -19,7 +20,11 @@ import time
 import traceback
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-NOTEBOOKS = ("tuning", "robustness", "bimodal", "dynamics", "speed")
+NOTEBOOKS = ("tuning", "robustness", "bimodal", "dynamics", "speed")  # files NN_<name>.py, in this order
+
+
+def _file(name: str) -> str:
+    return os.path.join(HERE, f"{NOTEBOOKS.index(name) + 1:02d}_{name}.py")
 
 
 def cells(path: str) -> list[tuple[int, str, str]]:
@@ -47,7 +52,7 @@ def execute(path: str, out: str) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    name = os.path.splitext(os.path.basename(path))[0]
+    name = os.path.splitext(os.path.basename(path))[0].split("_", 1)[-1]
     os.makedirs(out, exist_ok=True)
     namespace = {"__name__": "__main__", "__file__": path, "OUT": out}
     code_cells = [c for c in cells(path) if c[1] == "code"]
@@ -83,7 +88,7 @@ def main(argv=None) -> int:
     failed, rows = [], []
     for name in names:
         t0 = time.perf_counter()
-        cmd = [sys.executable, os.path.abspath(__file__), "--one", os.path.join(HERE, f"{name}.py"), "--out", args.out]
+        cmd = [sys.executable, os.path.abspath(__file__), "--one", _file(name), "--out", args.out]
         try:
             rc = subprocess.run(cmd, timeout=args.timeout, env=os.environ | {"MPLBACKEND": "Agg"}).returncode
         except subprocess.TimeoutExpired:
