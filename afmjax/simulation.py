@@ -339,14 +339,23 @@ def _steps(one_step, carry, length, unroll, state_bytes, blocked):
     step is one kernel already and measured ~25 % slower blocked."""
     k_max = max(1, _SMALL_BUFFER // state_bytes) if blocked else 1
     k = max(d for d in range(1, min(k_max, length) + 1) if length % d == 0)
+    if 2 * k < min(k_max, length):  # no divisor near k_max: whole blocks of k_max and a remainder
+        k = min(k_max, length)
     if k == 1:
         return jax.lax.scan(one_step, carry, None, length=length, unroll=min(unroll, length))
 
     def block(c, _):
         return jax.lax.scan(one_step, c, None, length=k, unroll=min(unroll, k))
 
+    # whole blocks, then any remainder step by step (a record of a prime number of steps, one
+    # drive period of `tapping` at 8 ns, would otherwise lose the blocking and run ~5x slower)
     carry, ys = jax.lax.scan(block, carry, None, length=length // k)
-    return carry, ys.reshape(length, *ys.shape[2:])
+    ys = jax.tree.map(lambda a: a.reshape((length // k) * k, *a.shape[2:]), ys)
+    rest = length % k
+    if rest:
+        carry, tail = jax.lax.scan(one_step, carry, None, length=rest, unroll=min(unroll, rest))
+        ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, tail)
+    return carry, ys
 
 
 def _record_harmonics(ys, z_tip, layout: Layout, k):

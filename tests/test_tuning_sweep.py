@@ -60,6 +60,22 @@ def test_replicated_sweep_gives_replica_means_per_surface(prep):
     assert np.allclose(metrics[1], direct, rtol=2e-3, atol=1e-12)
 
 
+def test_replica_sets_with_an_offset_are_disjoint(prep):
+    # the judging runs (offset 0) and the selection runs (offset R) share no initial state, and
+    # replicating a replicated problem starts again from the engaged state (float32 states of
+    # ~20 nm round a 1e-3 nm step to ~1e-3 of itself)
+    from tuning.problem import REPLICA_DZ_NM
+
+    judge, select = tuning.replicate(prep, 3), tuning.replicate(prep, 3, offset=3)
+    dz_judge = np.asarray(judge.initial[:3, 0] - prep.initial[0, 0]) / REPLICA_DZ_NM
+    dz_select = np.asarray(select.initial[:3, 0] - prep.initial[0, 0]) / REPLICA_DZ_NM
+    assert np.allclose(dz_judge, [0, 1, 2], atol=1e-2) and np.allclose(dz_select, [3, 4, 5], atol=1e-2)
+    again = tuning.replicate(select, 2)
+    assert np.allclose(np.asarray(again.initial[:2, 0] - prep.initial[0, 0]) / REPLICA_DZ_NM, [0, 1], atol=1e-2)
+    with pytest.raises(aj.ParameterError, match="offset"):
+        tuning.replicate(prep, 2, offset=-1)
+
+
 def test_regimes_label_each_point():
     setpoint = 45.0
     m = np.zeros((4, 2, len(tuning.METRICS)))

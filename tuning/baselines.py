@@ -52,9 +52,24 @@ def _step_surface(prep: Prepared):
     return calibration_surface("step", length, prep.problem.scan_speed), 0.25 * length / prep.problem.scan_speed
 
 
+_TRACES: dict = {}  # id(prep) -> (prep, trace, setpoint): ZN, its variant and SIMC share one compilation
+
+
 def disturbance_trace(prep: Prepared):
     """``trace(kp, ki=0, kd=0) -> (t [s], e [nm])``: the loop's error A_r - A once per drive period
-    over the calibration step from the engaged state; and A_r [nm]."""
+    over the calibration step from the engaged state; and A_r [nm]. Built (and compiled) once per
+    prepared problem."""
+    hit = _TRACES.get(id(prep))
+    if hit is not None and hit[0] is prep:
+        return hit[1], hit[2]
+    if len(_TRACES) >= 4:
+        _TRACES.pop(next(iter(_TRACES)))
+    trace, setpoint = _disturbance_trace(prep)
+    _TRACES[id(prep)] = (prep, trace, setpoint)
+    return trace, setpoint
+
+
+def _disturbance_trace(prep: Prepared):
     params, problem = prep.params, prep.problem
     f_drive = float(np.asarray(params.drive_frequency)[0])
     per_period = max(1, int(round(1.0 / (f_drive * problem.dt))))

@@ -73,7 +73,9 @@ def compare(
     on_result: Callable[[dict], None] | None = None,
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` (from `METHODS`) and judge every result on the
-    same exact-mode runs, ``replicas`` per surface (mean and standard error). ``grid``: points
+    same exact-mode runs, ``replicas`` per surface (mean and standard error); the grid and the
+    gradient tuner select their gains on other runs (a single one per surface for the grid,
+    ``replicas`` for the tuner's exact evaluations). ``grid``: points
     per axis of the log grid over ``kp_range`` x ``ki_range`` [-, 1/s] (``grid_out``: a folder
     to keep and resume its chunks); ``start``, ``steps``, ``learning_rate``, ``truncate``
     [periods]: the gradient tuner's (start {name: SI value}, default Kp = 1, Ki = 1e4 /s).
@@ -89,6 +91,9 @@ def compare(
     start = {"kp": 1.0, "ki": 1e4} if start is None else dict(start)
     exact = prepare(problem)
     judge = replicate(exact, replicas)
+    # methods that pick gains by the exact objective (grid, gradient) pick on runs disjoint from
+    # the judging ones: otherwise the luck of the judging runs would be selected for
+    select = replicate(exact, replicas, offset=replicas)
     results, extra = [], {}
     for method in methods:
         t1 = time.perf_counter()
@@ -102,11 +107,12 @@ def compare(
         elif method == "simc":
             r = simc(exact, problem.form)
         elif method == "grid":
-            r = grid_best(exact, kp=kp_range, ki=ki_range, n=grid, robust=robust, progress=progress, out=grid_out)
+            single = replicate(exact, 1, offset=replicas)
+            r = grid_best(single, kp=kp_range, ki=ki_range, n=grid, robust=robust, progress=progress, out=grid_out)
             extra["grid"] = r.pop("grid")
         else:
             smooth = prepare(problem, mode="smooth")
-            tuned = autotune(smooth, judge, start, steps=steps, learning_rate=learning_rate, robust=robust,
+            tuned = autotune(smooth, select, start, steps=steps, learning_rate=learning_rate, robust=robust,
                              progress=progress, truncate=truncate)  # fmt: skip
             r = {"gains": tuned.gains, "evaluations": tuned.evaluations["gradients"] + tuned.evaluations["exact"]}
             extra["history"] = tuned.history

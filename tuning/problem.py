@@ -104,6 +104,7 @@ class Prepared(NamedTuple):
     initial: jnp.ndarray  # (surfaces x replicas, state) engaged states
     mode: str
     replicas: int = 1  # runs per surface, the engaged state perturbed by REPLICA_DZ_NM each
+    replica_offset: int = 0  # the first replica's perturbation, in REPLICA_DZ_NM
 
 
 def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
@@ -145,21 +146,26 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
 REPLICA_DZ_NM = 1e-3
 
 
-def replicate(prep: Prepared, replicas: int) -> Prepared:
+def replicate(prep: Prepared, replicas: int, *, offset: int = 0) -> Prepared:
     """``prep`` with every surface run ``replicas`` times, replica k's engaged deflection moved by
-    k x `REPLICA_DZ_NM`: at aggressive gains the impacting loop amplifies such a perturbation
-    into a different error history (measured: an ISE spread of 20-50 % for 1e-4 changes of Kp),
-    so metrics are the replicas' mean, an estimate of the expected error, with a spread to quote."""
+    (``offset`` + k) x `REPLICA_DZ_NM`: at aggressive gains the impacting loop amplifies such a
+    perturbation into a different error history (measured: an ISE spread of 20-50 % for 1e-4
+    changes of Kp), so metrics are the replicas' mean, an estimate of the expected error, with a
+    spread to quote. A different ``offset`` gives runs disjoint from these (tuners select on one
+    set, the comparison judges on another)."""
     if not (isinstance(replicas, int) and replicas >= 1):
         raise aj.ParameterError("replicas", replicas, "a whole number >= 1")
+    if not (isinstance(offset, int) and offset >= 0):
+        raise aj.ParameterError("offset", offset, "a whole number >= 0")
     base = prep.initial.reshape(-1, prep.replicas, prep.initial.shape[-1])[:, 0]
-    k = jnp.arange(replicas, dtype=base.dtype) * REPLICA_DZ_NM
+    base = base.at[:, 0].add(-prep.replica_offset * REPLICA_DZ_NM)  # back to the engaged state
+    k = (offset + jnp.arange(replicas, dtype=base.dtype)) * REPLICA_DZ_NM
     initial = (base[:, None, :].repeat(replicas, axis=1)).at[:, :, 0].add(k[None, :]).reshape(-1, base.shape[-1])
     n_surfaces = base.shape[0]
     single = jax.tree.map(lambda a: np.asarray(a).reshape(n_surfaces, prep.replicas, *np.shape(a)[1:])[:, 0],
                           prep.surfaces)  # fmt: skip
     surfaces = jax.tree.map(lambda a: np.repeat(a, replicas, axis=0), single)
-    return prep._replace(surfaces=surfaces, initial=initial, replicas=replicas)
+    return prep._replace(surfaces=surfaces, initial=initial, replicas=replicas, replica_offset=offset)
 
 
 def loop_sums(result: aj.Result, params: aj.Params):

@@ -48,6 +48,7 @@ def _meta(prep: Prepared, names, values):
         "problem": dataclasses.asdict(prep.problem),
         "mode": prep.mode,
         "replicas": prep.replicas,
+        "replica_offset": prep.replica_offset,
         "names": list(names),
         "grid": np.asarray(values).tolist(),
         "metrics": list(METRICS),

@@ -4,7 +4,8 @@
 # The default problem of `afmjax tune` (preset `tapping`, lock-in PI, set-point 0.9 A_f, 8 ns
 # steps, 600-period runs over the flat, the 10 nm ramp and the 5 nm square wave, each from the
 # engaged steady state), with fewer judging replicas (2), a coarser grid (5 x 5) and fewer
-# gradient iterations (6) so that the notebook runs in about two minutes. Every method is judged
+# gradient iterations (6, at a larger step of 0.5 in log gain) so that the notebook runs in
+# under two minutes. Every method is judged
 # on the same exact-mode runs. `afmjax tune --out DIR` runs the full comparison.
 
 # %%
@@ -15,7 +16,7 @@ import tuning
 from tuning.plots import plot_sweep
 
 problem = tuning.make_problem(periods=600.0)
-comparison = tuning.compare(problem, replicas=2, grid=5, steps=6, traces=True, progress=False)
+comparison = tuning.compare(problem, replicas=2, grid=5, steps=6, learning_rate=0.5, traces=True, progress=False)
 results = {r["method"]: r for r in comparison.results}
 
 # %%
