@@ -3,7 +3,7 @@
 #
 # The default problem of `afmjax tune` (preset `tapping`, lock-in PI, set-point 0.9 A_f, 8 ns
 # steps, 600-period runs over the flat, the 10 nm ramp and the 5 nm square wave, each from the
-# engaged steady state), with fewer judging replicas (2), a coarser grid (5 x 5) and fewer
+# engaged steady state), with fewer judging replicas (2), a coarser grid (4 x 4) and fewer
 # gradient iterations (6, at a larger step of 0.5 in log gain) so that the notebook runs in
 # under two minutes. Every method is judged
 # on the same exact-mode runs. `afmjax tune --out DIR` runs the full comparison.
@@ -16,7 +16,7 @@ import tuning
 from tuning.plots import plot_sweep
 
 problem = tuning.make_problem(periods=600.0)
-comparison = tuning.compare(problem, replicas=2, grid=5, steps=6, learning_rate=0.5, traces=True, progress=False)
+comparison = tuning.compare(problem, replicas=2, grid=4, steps=6, learning_rate=0.5, traces=True, progress=False)
 results = {r["method"]: r for r in comparison.results}
 
 # %%
@@ -58,7 +58,7 @@ grid = comparison.extra["grid"]
 from tuning.sweep import regimes as regime_labels  # noqa: E402
 
 labels = regime_labels(grid["metrics"], setpoint)
-fig, (a, b) = plot_sweep(grid["values"], grid["objective"], labels, 5)
+fig, (a, b) = plot_sweep(grid["values"], grid["objective"], labels, 4)
 for name, r in results.items():
     for ax in (a, b):
         ax.plot(r["gains"]["ki"], r["gains"]["kp"], "o", mfc="none", ms=9, mew=1.5, label=name)
