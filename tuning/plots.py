@@ -8,7 +8,7 @@ import numpy as np
 
 import afmjax as aj
 
-__all__ = ["plot_tuning", "plot_sweep"]
+__all__ = ["plot_tuning", "plot_history", "plot_responses", "plot_gains", "plot_sweep"]
 
 
 def _plt():
@@ -57,46 +57,67 @@ def plot_sweep(values, objective, labels, n, path=None):
     return None
 
 
-def plot_tuning(out, extra, prep, folder):
-    """Writes history.png (the gradient tuner's smooth and exact objective per iteration),
-    responses.png (every method's error on every surface) and gains.png (the grid's heat map
-    with every method's gains)."""
+def _save(fig, path):
+    if path is None:
+        return fig
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return None
+
+
+def plot_history(history, path=None):
+    """The gradient tuner's smooth objective (followed) and exact objective (judged) per iteration
+    (`tuning.autotune.TuneResult.history`); written to ``path``, or returned without one."""
     plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 3.8), constrained_layout=True)
+    ax.semilogy([r["iteration"] for r in history], [r["smooth_objective"] for r in history], "o-",
+                label="smooth (followed)")  # fmt: skip
+    ex = [(r["iteration"], r["exact_objective"]) for r in history if r["exact_objective"] is not None]
+    ax.semilogy(*zip(*ex, strict=True), "s-", label="exact (judged)")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("robust objective [nm^2 s]")
+    ax.legend()
+    return _save(fig, path)
+
+
+def plot_responses(traces, surfaces, prep, path=None):
+    """Every method's amplitude error A_r - A [nm] on every surface against time: ``traces``
+    {method: (surfaces, records) estimated amplitude [nm]} on ``prep``'s runs."""
+    plt = _plt()
+    fig, axes = plt.subplots(len(surfaces), 1, figsize=(7, 2.4 * len(surfaces)), sharex=True,
+                             constrained_layout=True, squeeze=False)  # fmt: skip
+    setpoint = prep.control.setpoint * float(np.asarray(prep.params.drive_amplitude)[0]) / aj.units.LENGTH
+    for method, est in traces.items():
+        t_ms = np.arange(1, est.shape[1] + 1) * prep.run.record_every * prep.run.dt * 1e3
+        for ax, row in zip(axes[:, 0], est, strict=True):
+            ax.plot(t_ms, setpoint - row, lw=0.8, label=method)
+    for ax, name in zip(axes[:, 0], surfaces, strict=True):
+        ax.set_ylabel(f"{name}: A_r - A [nm]")
+    axes[0, 0].legend(ncol=len(traces), fontsize=8)
+    axes[-1, 0].set_xlabel("t [ms]")
+    return _save(fig, path)
+
+
+def plot_gains(grid, results, path=None):
+    """The grid's objective over (Ki, Kp) with every method's gains marked."""
+    plt = _plt()
+    n = int(round(np.sqrt(len(grid["objective"]))))
+    fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
+    obj = np.asarray(grid["objective"])
+    z = np.where(np.isfinite(obj), np.log10(np.maximum(obj, 1e-30)), np.nan)
+    fig.colorbar(_heat(ax, np.asarray(grid["values"]), z, n, "log10 objective, exact [nm^2 s]"), ax=ax)
+    for r in results:
+        ax.plot(r["gains"].get("ki", np.nan), r["gains"].get("kp", np.nan), "o", mec="w", label=r["method"])
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_tuning(out, extra, prep, folder):
+    """Writes history.png (`plot_history`), responses.png (`plot_responses`) and gains.png
+    (`plot_gains`) into ``folder``, for the parts ``extra`` holds."""
     if "history" in extra:
-        h = extra["history"]
-        fig, ax = plt.subplots(figsize=(5.5, 3.8), constrained_layout=True)
-        ax.semilogy([r["iteration"] for r in h], [r["smooth_objective"] for r in h], "o-", label="smooth (followed)")
-        ex = [(r["iteration"], r["exact_objective"]) for r in h if r["exact_objective"] is not None]
-        ax.semilogy(*zip(*ex, strict=True), "s-", label="exact (judged)")
-        ax.set_xlabel("iteration")
-        ax.set_ylabel("robust objective [nm^2 s]")
-        ax.legend()
-        fig.savefig(os.path.join(folder, "history.png"), dpi=110)
-        plt.close(fig)
+        plot_history(extra["history"], os.path.join(folder, "history.png"))
     if "traces" in extra:
-        surfaces = out["problem"]["surfaces"]
-        fig, axes = plt.subplots(len(surfaces), 1, figsize=(7, 2.4 * len(surfaces)), sharex=True,
-                                 constrained_layout=True, squeeze=False)  # fmt: skip
-        setpoint = prep.control.setpoint * float(np.asarray(prep.params.drive_amplitude)[0]) / aj.units.LENGTH
-        for method, est in extra["traces"].items():
-            t_ms = np.arange(1, est.shape[1] + 1) * prep.run.record_every * prep.run.dt * 1e3
-            for ax, row in zip(axes[:, 0], est, strict=True):
-                ax.plot(t_ms, setpoint - row, lw=0.8, label=method)
-        for ax, name in zip(axes[:, 0], surfaces, strict=True):
-            ax.set_ylabel(f"{name}: A_r - A [nm]")
-        axes[0, 0].legend(ncol=len(extra["traces"]), fontsize=8)
-        axes[-1, 0].set_xlabel("t [ms]")
-        fig.savefig(os.path.join(folder, "responses.png"), dpi=110)
-        plt.close(fig)
+        plot_responses(extra["traces"], out["problem"]["surfaces"], prep, os.path.join(folder, "responses.png"))
     if "grid" in extra:
-        g = extra["grid"]
-        n = int(round(np.sqrt(len(g["objective"]))))
-        fig, ax = plt.subplots(figsize=(6, 4.5), constrained_layout=True)
-        obj = np.asarray(g["objective"])
-        z = np.where(np.isfinite(obj), np.log10(np.maximum(obj, 1e-30)), np.nan)
-        fig.colorbar(_heat(ax, np.asarray(g["values"]), z, n, "log10 objective, exact [nm^2 s]"), ax=ax)
-        for r in out["results"]:
-            ax.plot(r["gains"].get("ki", np.nan), r["gains"].get("kp", np.nan), "o", mec="w", label=r["method"])
-        ax.legend(fontsize=8)
-        fig.savefig(os.path.join(folder, "gains.png"), dpi=110)
-        plt.close(fig)
+        plot_gains(extra["grid"], out["results"], os.path.join(folder, "gains.png"))

@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import tuning
-from tuning.plots import plot_sweep
+from tuning.plots import plot_history, plot_responses, plot_sweep
 
 problem = tuning.make_problem(periods=600.0)
 comparison = tuning.compare(problem, replicas=2, grid=4, steps=6, learning_rate=0.5, traces=True, progress=False)
@@ -34,19 +34,10 @@ for name, r in results.items():
 # A_r - A of the loop's lock-in estimate on each surface (first replica), every method.
 
 # %%
-traces = comparison.extra["traces"]
 judge = comparison.judge
-t_ms = np.arange(1, next(iter(traces.values())).shape[1] + 1) * judge.run.record_every * judge.run.dt * 1e3
-setpoint = problem.setpoint * float(judge.params.drive_amplitude[0]) * 1e9
-fig, axes = plt.subplots(len(problem.surfaces), 1, figsize=(8, 7), sharex=True)
-for method, est in traces.items():
-    for ax, row in zip(axes, est, strict=True):
-        ax.plot(t_ms, setpoint - row, lw=0.7, label=method)
-for ax, s in zip(axes, problem.surfaces, strict=True):
-    ax.set_ylabel(f"{s}: A_r - A [nm]")
+fig = plot_responses(comparison.extra["traces"], problem.surfaces, judge)
+for ax in fig.axes:
     ax.set_ylim(-6, 6)
-axes[0].legend(ncol=5, fontsize=8)
-axes[-1].set_xlabel("t [ms]")
 
 # %% [markdown]
 # ## The gain plane
@@ -55,9 +46,8 @@ axes[-1].set_xlabel("t [ms]")
 
 # %%
 grid = comparison.extra["grid"]
-from tuning.sweep import regimes as regime_labels  # noqa: E402
-
-labels = regime_labels(grid["metrics"], setpoint)
+setpoint = problem.setpoint * float(judge.params.drive_amplitude[0]) * 1e9  # A_r [nm]
+labels = tuning.regimes(grid["metrics"], setpoint)
 fig, (a, b) = plot_sweep(grid["values"], grid["objective"], labels, 4)
 for name, r in results.items():
     for ax in (a, b):
@@ -72,13 +62,8 @@ a.legend(fontsize=7, loc="lower left")
 
 # %%
 history = comparison.extra["history"]
-fig, ax = plt.subplots(figsize=(6, 3.8))
-ax.semilogy([h["iteration"] for h in history], [h["smooth_objective"] for h in history], "o-", label="smooth")
+plot_history(history)
 ex = [(h["iteration"], h["exact_objective"]) for h in history if h["exact_objective"] is not None]
-ax.semilogy(*zip(*ex, strict=True), "s-", label="exact")
-ax.set_xlabel("iteration")
-ax.set_ylabel("robust objective [nm^2 s]")
-ax.legend()
 ratio = [e / history[i]["smooth_objective"] for i, e in ex]
 print("exact / smooth objective at the exact evaluations:", np.round(ratio, 1).tolist())
 plt.show()
