@@ -14,8 +14,6 @@ import jax
 import jax.numpy as jnp
 
 import afmjax as aj
-from afmjax.integrator import Layout
-from afmjax.loop import loop_size
 
 from .problem import Prepared, loop_metrics, loop_sums
 
@@ -29,24 +27,20 @@ def with_gains(control, names, values):
     return dataclasses.replace(control, **{n: values[i] for i, n in enumerate(names)})
 
 
-def _truncated_run(prep: Prepared, control, surface, y0, truncate: float, keep_loop: bool = False):
+def _truncated_run(prep: Prepared, control, surface, y0, truncate: float):
     """The tracking run as segments of ``truncate`` periods, the state passed on between them with
-    its gradient stopped (truncated backpropagation: the forward values are the whole run's).
-    ``keep_loop``: stop it on the cantilever's states only, keeping the loop's (base, integrators,
-    estimator) across segments."""
+    its gradient stopped (truncated backpropagation: the forward values are the whole run's)."""
     n_seg = int(round(prep.problem.periods / truncate))
     if n_seg < 1 or abs(n_seg * truncate - prep.problem.periods) > 1e-6 * prep.problem.periods:
         raise aj.ParameterError("truncate", truncate, f"a divisor of the run's {prep.problem.periods} periods")
     run = aj.make_run(prep.params, dt=prep.run.dt, periods=truncate, window=truncate, mode=prep.mode,
                       impact=prep.run.impact, loop=prep.spec, records=1)  # fmt: skip
     seg_time = run.n_steps * run.dt
-    cut = Layout(prep.params.n_modes, prep.params.n_tones, loop_size(prep.spec)).loop.start if keep_loop else None
 
     def segment(carry, k):
         y, sums = carry
         moved = dataclasses.replace(surface, x_start=surface.x_start + surface.scan_speed * seg_time * k)
-        y = jax.lax.stop_gradient(y) if cut is None else jnp.concatenate([jax.lax.stop_gradient(y[:cut]), y[cut:]])
-        result = aj.simulate(prep.params, moved, run, initial=y, control=control)
+        result = aj.simulate(prep.params, moved, run, initial=jax.lax.stop_gradient(y), control=control)
         s = loop_sums(result, prep.params)
         sums = jnp.concatenate([sums[:4] + s[:4], jnp.maximum(sums[4:], s[4:])])
         return (result.state, sums), result.trace[-1, 4]
@@ -58,8 +52,7 @@ def _truncated_run(prep: Prepared, control, surface, y0, truncate: float, keep_l
     return jnp.stack([ise, jnp.sqrt(topo_sq / count), lost / count, force, jnp.std(late)])
 
 
-def surface_metrics(prep: Prepared, control, *, spread: bool = False, truncate: float | None = None,
-                    keep_loop: bool = False):  # fmt: skip
+def surface_metrics(prep: Prepared, control, *, spread: bool = False, truncate: float | None = None):
     """(surfaces, len(METRICS)) metrics of ``control`` on every surface of ``prep`` (the mean over
     its replicas, `tuning.problem.replicate`); the last, the standard deviation of the loop's
     amplitude estimate over the last fifth of the run, separates a settled loop from one that
@@ -74,9 +67,7 @@ def surface_metrics(prep: Prepared, control, *, spread: bool = False, truncate: 
         return jnp.stack([*loop_metrics(result, prep.params), jnp.std(late)])
 
     if truncate is not None and truncate < prep.problem.periods:
-        runs = jax.vmap(lambda s, y0: _truncated_run(prep, control, s, y0, truncate, keep_loop))(
-            prep.surfaces, prep.initial
-        )
+        runs = jax.vmap(lambda s, y0: _truncated_run(prep, control, s, y0, truncate))(prep.surfaces, prep.initial)
     else:
         runs = jax.vmap(one)(prep.surfaces, prep.initial)
     runs = runs.reshape(-1, prep.replicas, runs.shape[-1])
