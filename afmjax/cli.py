@@ -236,24 +236,32 @@ def _check_plot_path(path):
         raise ParameterError("--plot", path, f"a file in an existing folder ({folder} does not exist)")
 
 
-def _simulate(args) -> int:
+def _run_setup(args):
+    """What `simulate` and `dynamics` read alike: float64 if asked, then (preset, mode, impact,
+    params with the --set overrides, dt [s]), every value checked."""
     import jax
+
+    from .params import apply_overrides
 
     if args.x64:
         jax.config.update("jax_enable_x64", True)
-    from . import surfaces
-    from .observables import summary
-    from .params import apply_overrides, replace
-    from .simulation import make_run, simulate_timed
-
     preset = get_preset(args.preset)
     mode = _choice("--mode", args.mode, MODES)
     impact = _choice("--impact", args.impact or preset.impact, IMPACTS)
-    start = _choice("--start", args.start, STARTS)
     _check_plot_path(args.plot)
     params = apply_overrides(preset.params, args.set)
     dt = _positive("--dt-ns", args.dt_ns)
-    dt = preset.dt if dt is None else dt * 1e-9
+    return preset, mode, impact, params, preset.dt if dt is None else dt * 1e-9
+
+
+def _simulate(args) -> int:
+    from . import surfaces
+    from .observables import summary
+    from .params import replace
+    from .simulation import make_run, simulate_timed
+
+    preset, mode, impact, params, dt = _run_setup(args)
+    start = _choice("--start", args.start, STARTS)
     f_low = float(np.min(params.drive_frequency))
     if args.periods is not None and args.duration_us is not None:
         raise ParameterError("--duration-us", args.duration_us, "not together with --periods")
@@ -414,20 +422,9 @@ def _progress(total, quiet):
 def _dynamics(args) -> int:
     import time
 
-    import jax
-
-    if args.x64:
-        jax.config.update("jax_enable_x64", True)
     from . import dynamics as dyn
-    from .params import apply_overrides
 
-    preset = get_preset(args.preset)
-    mode = _choice("--mode", args.mode, MODES)
-    impact = _choice("--impact", args.impact or preset.impact, IMPACTS)
-    _check_plot_path(args.plot)
-    params = apply_overrides(preset.params, args.set)
-    dt = _positive("--dt-ns", args.dt_ns)
-    dt = preset.dt if dt is None else dt * 1e-9
+    preset, mode, impact, params, dt = _run_setup(args)
     periods = _positive("--periods", args.periods)
     window = _positive("--window", args.window)
     opts = dict(dt=dt, periods=periods, window=window, mode=mode, impact=impact, x64=args.x64)
