@@ -7,7 +7,7 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 from . import controllers, dynamics, estimators, units
 from .errors import ParameterError, SimulationDiverged
 from .forces import effective_modulus, interaction_force
-from .loop import Control, LoopSpec, make_control
+from .loop import Control, LoopSpec, make_control, setpoint_nm
 from .model import Model, build_model, free_response
 from .observables import (
     check_finite,
@@ -48,6 +48,7 @@ __all__ = [
     "Control",
     "LoopSpec",
     "make_control",
+    "setpoint_nm",
     "Model",
     "build_model",
     "free_response",

@@ -15,6 +15,7 @@ import sys
 import numpy as np
 
 from .errors import ParameterError, SimulationDiverged
+from .loop import setpoint_nm
 from .presets import PRESETS, get_preset
 from .simulation import IMPACTS, MODES, STARTS
 
@@ -317,7 +318,7 @@ def _simulate(args) -> int:
         title = f"{preset.name}, {mode} mode, b = {out['base_nm']:.2f} nm"
         if spec is not None:
             title = f"{preset.name}, {mode} mode, {args.controller.upper()} loop, {spec.estimator} estimator"
-        setpoint = args.setpoint * float(params.drive_amplitude[0]) * 1e9
+        setpoint = float(setpoint_nm(params, args.setpoint))
         plot_trajectory(result, params, run, args.plot, title=title, setpoint_nm=setpoint)
         if not args.json:
             print(f"plot written to {args.plot}")

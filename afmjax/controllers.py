@@ -85,9 +85,13 @@ class PIDState(NamedTuple):
 STATE = len(PIDState._fields)  # slots of a controller state
 
 
-def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, anti_windup=True) -> Controller:
+def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, anti_windup=True,
+        terms=Gains._fields) -> Controller:  # fmt: skip
     """The eq. 2.3 controller. ``setpoint`` A_r, ``offset`` b0, ``limits`` (b_min, b_max),
-    ``derivative_tau`` filter time constant of the measured amplitude (0: unfiltered).
+    ``derivative_tau`` filter time constant of the measured amplitude (0: unfiltered);
+    ``terms``: the gains that may be non-zero (static, e.g. ``FORMS[form]``): the state of a
+    term left out (the double integral, the derivative filter) is carried unchanged, which is
+    exact for a zero gain and saves its update (batched, each state slot is a kernel of its own).
 
     ``init(measurement, dtype)`` -> `PIDState`; ``update(state, gains, measurement, dt)`` ->
     (state, b): one controller sample of period ``dt`` (hold b between samples for a zero-order
@@ -102,21 +106,26 @@ def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, a
 
     def update(state: PIDState, gains: Gains, measurement, dt):
         e = setpoint - measurement
-        tau = jnp.asarray(derivative_tau)
-        keep = jnp.where(tau > 0, jnp.exp(-dt / jnp.where(tau > 0, tau, 1.0)), 0.0)
-        filtered = measurement + (state.filtered - measurement) * keep
-        rate = (filtered - state.filtered) / dt
-        r_inc = gains.kii * e * dt
+        filtered, rate = state.filtered, 0.0
+        if "kd" in terms:
+            tau = jnp.asarray(derivative_tau)
+            keep = jnp.where(tau > 0, jnp.exp(-dt / jnp.where(tau > 0, tau, 1.0)), 0.0)
+            filtered = measurement + (state.filtered - measurement) * keep
+            rate = (filtered - state.filtered) / dt
         i1, c1 = kahan_add(state.i1, gains.ki * e * dt, state.c1)
-        i2, c2 = kahan_add(state.i2, r_inc, state.c2)
-        i3, c3 = kahan_add(state.i3, (state.i2 + r_inc) * dt, state.c3)
+        i2, i3, c2, c3 = state.i2, state.i3, state.c2, state.c3
+        if "kii" in terms:
+            r_inc = gains.kii * e * dt
+            i2, c2 = kahan_add(state.i2, r_inc, state.c2)
+            i3, c3 = kahan_add(state.i3, (state.i2 + r_inc) * dt, state.c3)
         raw = offset + gains.kp * e + i1 + i3 - gains.kd * rate
         b = jnp.clip(raw, lo, hi)
         if anti_windup:
             pushing = ((raw > hi) & (e > 0)) | ((raw < lo) & (e < 0))
             hold = lambda new, old: jnp.where(pushing, old, new)  # noqa: E731
-            i1, i2, i3 = hold(i1, state.i1), hold(i2, state.i2), hold(i3, state.i3)
-            c1, c2, c3 = hold(c1, state.c1), hold(c2, state.c2), hold(c3, state.c3)
+            i1, c1 = hold(i1, state.i1), hold(c1, state.c1)
+            if "kii" in terms:
+                i2, i3, c2, c3 = hold(i2, state.i2), hold(i3, state.i3), hold(c2, state.c2), hold(c3, state.c3)
         return PIDState(b, i1, i2, i3, filtered, c1, c2, c3), b
 
     return Controller(init, update)

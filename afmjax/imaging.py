@@ -29,6 +29,7 @@ from . import surfaces as surf
 from . import units
 from .errors import ParameterError
 from .loop import Control, LoopSpec
+from .loop import setpoint_nm as loop_setpoint_nm
 from .observables import check_finite
 from .params import Params
 from .simulation import make_run, simulate, translate_state
@@ -188,8 +189,7 @@ def scan_image(
     f_low = float(np.min(params.drive_frequency))
     warm_run = make_run(params, dt=dt, periods=max(warm_periods, 1.0), window=1.0, mode=mode, impact=impact,
                         start="free", loop=spec, records=1)  # fmt: skip
-    warm = simulate(params, surf.flat(0.0), warm_run, control=control)
-    check_finite(warm, warm_run)
+    warm = simulate(params, surf.flat(0.0), warm_run, control=control, throw=True)
 
     lead = scan_speed * lead_periods / f_low
     line_time = (lead + smp.size) / scan_speed
@@ -218,7 +218,7 @@ def scan_image(
         np.add.at(out, (slice(None), pix), v)
         return out / count.reshape((1, pixels) + (1,) * (v.ndim - 2))
 
-    setpoint_nm = float(control.setpoint) * float(np.asarray(params.drive_amplitude)[0]) / units.LENGTH
+    setpoint_nm = float(loop_setpoint_nm(params, control))
     free_nm = float(np.asarray(params.drive_amplitude)[0]) / units.LENGTH
     topo = binned(trace[:, :, 3]) - setpoint_nm
     truth = binned(trace[:, :, 1])

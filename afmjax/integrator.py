@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
 from . import surfaces as surf
@@ -35,7 +34,9 @@ __all__ = [
     "initial_state",
     "interaction",
     "project_onto_surface",
+    "sample_ahead",
     "step",
+    "step_ahead",
     "tip_distance",
 ]
 
@@ -184,9 +185,9 @@ def interaction(model: Model, surface, y, n, *, layout: Layout, mode: str, impac
     return _forces(model, surface, _unpack(y, layout, model), n, mode=mode, impact=impact, force_model=force_model)
 
 
-def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str):
+def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str, ahead=None):
     """The step without the impact law: (new state, kick accelerations, l_n, the sample's mean
-    rate over the step)."""
+    rate over the step). ``ahead``: the sample (height, rate) at t_{n+1} if already known."""
     dt = model.dt
     t = n.astype(dt.dtype) * dt
     force, drive, l = _forces(model, surface, st, n, mode=mode, impact=impact, force_model=force_model)
@@ -206,7 +207,7 @@ def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, fo
         sk, csk = kahan_add(st.s[k], -(st.s[k] * model.rot_omc[k] - st.c[k] * model.rot_sin[k]), st.cs[k])
         norm = 1.5 - 0.5 * (ck * ck + sk * sk)
         c.append(ck * norm), s.append(sk * norm), cc.append(cck), cs.append(csk)
-    sigma, rate = _sample(surface, t + dt)
+    sigma, rate = _sample(surface, t + dt) if ahead is None else ahead
     # the sample's mean velocity over the step, analytic: a difference of heights would lose
     # ~3e-4 of the approach speed to float32 cancellation at 1 ns steps
     rate_mid = 0.5 * (st.rate + rate)
@@ -226,16 +227,44 @@ def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str,
     and the cantilever's in separate small kernels: fused with the end-of-step deflection, XLA
     recomputes the whole step inside each loop slot's kernel (~10x slower).
     """
+    return step_ahead(model, surface, y, n, None, layout=layout, mode=mode, impact=impact, force_model=force_model,
+                      loop=loop)[0]  # fmt: skip
+
+
+def sample_ahead(surface, n, dt):
+    """The sample (height, rate) at t_{n+1}, as `step_ahead` carries it (the same rounding as the
+    step's own)."""
+    return _sample(surface, n.astype(dt.dtype) * dt + dt)
+
+
+def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str, impact: str, force_model: str,
+               loop=None, record: bool = False):  # fmt: skip
+    """`step` with the sample at t_{n+1} passed in (``ahead``, from `sample_ahead`; None: computed
+    here) and the sample at t_{n+2} returned: (new state, next ``ahead``[, impact record]).
+
+    Why: XLA's CPU fusion copies a cheap producer into every consumer kernel, and the sample
+    height (a table look-up for a profile) feeds every slot of the state through the impact law:
+    batched, the look-up ran ~6 times per step. Carried one step ahead in the scan, it is
+    computed once, into the carry. ``record``: also return the step's impact record
+    (`impact_record`), for scans that observe inside the step."""
     st0 = _unpack(y, layout, model)
-    st, acc, l, rate_mid = _advance(model, surface, st0, n, mode=mode, impact=impact, force_model=force_model)
+    st, acc, l, rate_mid = _advance(model, surface, st0, n, mode=mode, impact=impact, force_model=force_model,
+                                    ahead=ahead)  # fmt: skip
+    rec = None
     if impact == "reset" and mode == "exact":
-        z, v, _ = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
+        z, v, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
+        dv = jnp.stack([va - vb for va, vb in zip(v, st.v, strict=True)])
+        rec = (hit, theta, speed, dv)
         st = st._replace(z=z, v=v)
+    elif record:
+        zero = jnp.zeros((), model.dt.dtype)
+        rec = (zero, zero, zero, jnp.zeros(layout.n_modes, model.dt.dtype))
     if loop is not None:
         spec, consts = loop
         new = loop_step(spec, consts, st0.loop, n, sum(st0.z), st0.sigma, st0.c[0], st0.s[0], model.dt)
         st = st._replace(loop=new)
-    return _pack(st)
+    out = (_pack(st), sample_ahead(surface, n + 1, model.dt))
+    return out + (rec,) if record else out
 
 
 def impact_record(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
@@ -263,7 +292,8 @@ def project_onto_surface(model: Model, y, layout: Layout):
 
 def _sample(surface, t):
     """Sample height under the tip at time ``t`` and its rate of change."""
-    return jax.jvp(lambda tt: surf.height(surface, surf.position(surface, tt)), (t,), (jnp.ones_like(t),))
+    h, slope = surf.height_and_slope(surface, surf.position(surface, t))
+    return h, slope * surface.scan_speed
 
 
 def _reset(model: Model, l, z_new, v_new, acc, sigma_rate, sigma_new, b):

@@ -29,13 +29,13 @@ import jax
 import jax.numpy as jnp
 
 from . import units
-from .controllers import STATE, Gains, PIDState, gains_for, pid
+from .controllers import FORMS, STATE, Gains, PIDState, gains_for, pid
 from .errors import ParameterError
 from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak
 from .params import Params
 
-__all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "loop_consts", "loop_size", "loop_init", "loop_step",
-           "loop_amplitude", "loop_shifted_slots", "piezo_step"]  # fmt: skip
+__all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "setpoint_nm", "loop_consts", "loop_size",
+           "loop_init", "loop_step", "loop_amplitude", "loop_shifted_slots", "piezo_step"]  # fmt: skip
 
 
 @jax.tree_util.register_dataclass
@@ -153,6 +153,13 @@ class LoopConsts(NamedTuple):
     piezo_damping: jnp.ndarray
 
 
+def setpoint_nm(params: Params, setpoint) -> float:
+    """The amplitude set-point A_r [nm] of the ratio ``setpoint`` = A_r / A_f (a float, or a
+    `Control` whose ``setpoint`` it reads): A_f is the first tone's free amplitude."""
+    ratio = setpoint.setpoint if isinstance(setpoint, Control) else setpoint
+    return ratio * jnp.asarray(params.drive_amplitude)[0] / units.LENGTH
+
+
 def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
     T, L = units.TIME, units.LENGTH
     c = lambda a: jnp.asarray(a, dtype)  # noqa: E731
@@ -163,7 +170,7 @@ def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
         gains,
         lost,
         c(control.loss_ratio),
-        c(control.setpoint * a_free),
+        c(setpoint_nm(params, control)),
         c(control.lockin_bandwidth * T),
         c(control.derivative_tau / T),
         c(control.b_min / L),
@@ -219,6 +226,7 @@ def _controller(spec: LoopSpec, consts: LoopConsts):
         limits=(consts.b_min, consts.b_max),
         derivative_tau=consts.tau,
         anti_windup=spec.anti_windup,
+        terms=FORMS[spec.form],
     )
 
 

@@ -14,9 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import units
-from .errors import SimulationDiverged
 from .params import Params
-from .simulation import Acc, Result, Run
+from .simulation import Acc, Result, Run, check_finite
 
 __all__ = [
     "tone_lockin",
@@ -74,14 +73,6 @@ def mean_deflection(result: Result, params: Params):
     """Mean tip deflection in the window [nm]."""
     A, a = _acc(result, params)
     return a[A.index("sum_z")] / a[A.index("count")]
-
-
-def check_finite(result: Result, run: Run) -> None:
-    """Raise `SimulationDiverged` if the run (or any run of a vmapped batch) left the finite range."""
-    steps = np.asarray(result.counters).reshape(-1, 3)[:, 2]
-    if np.any(steps >= 0):
-        step = int(steps[steps >= 0].min())
-        raise SimulationDiverged(step, step * run.dt)
 
 
 def impact_list(result: Result, run: Run):

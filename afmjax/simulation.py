@@ -21,8 +21,17 @@ import numpy as np
 
 from . import surfaces as surf
 from .contact import MIN_CONTACT_STEPS
-from .errors import ParameterError
-from .integrator import Layout, impact_record, initial_state, interaction, project_onto_surface, step
+from .errors import ParameterError, SimulationDiverged
+from .integrator import (
+    Layout,
+    impact_record,
+    initial_state,
+    interaction,
+    project_onto_surface,
+    sample_ahead,
+    step_ahead,
+)
+from .kahan import kahan_add
 from .loop import LoopSpec, loop_amplitude, loop_consts, loop_init, loop_shifted_slots, loop_size
 from .model import Model, build_model, free_lockin
 from .params import Params
@@ -34,15 +43,18 @@ __all__ = [
     "make_run",
     "simulate",
     "simulate_timed",
+    "check_finite",
     "translate_state",
     "MODES",
     "IMPACTS",
     "STARTS",
+    "OBSERVE",
 ]
 
 MODES = ("exact", "smooth")
 IMPACTS = ("reset", "none")
 STARTS = ("rest", "free")
+OBSERVE = ("full", "loop")
 MAX_OMEGA_DT = 0.1  # >= 63 steps per period of the fastest mode or tone
 _BIG = 1e30
 _TRACE = 5  # trace columns: deflection, sample height, impacts, base, loop's amplitude estimate,
@@ -57,7 +69,8 @@ class Run:
     ``dt`` [s]; ``n_steps``; ``window_start``: first step of the observation window (whole
     periods of the lowest tone); ``tone_window_start``: per tone, the first step of the longest
     whole number of that tone's periods inside the window; ``record_every``: steps per trace row;
-    ``chunk``: steps per checkpointed chunk (a multiple of ``record_every``).
+    ``chunk``: steps per checkpointed chunk (a multiple of ``record_every``); ``observe``:
+    which window reductions the run keeps (`OBSERVE`, see `make_run`).
     """
 
     dt: float
@@ -73,6 +86,7 @@ class Run:
     unroll: int = 1
     chunk: int = 256
     loop: LoopSpec | None = None
+    observe: str = "full"
 
     @property
     def dtype(self):
@@ -180,6 +194,7 @@ def make_run(
     unroll: int = 1,
     chunk: int = 256,
     loop: LoopSpec | None = None,
+    observe: str = "full",
 ) -> Run:
     """Validate the run settings against ``params`` and build a `Run`.
 
@@ -188,11 +203,19 @@ def make_run(
     ``max_impacts``: how many first impacts to keep; ``chunk``: steps per checkpointed chunk
     (256 measured best on 2 cores, single and batched); ``unroll``: of the step loop (1: more
     splits the loop body into separately dispatched kernels, slower on CPU); ``loop``: the
-    feedback loop's static choices (`afmjax.loop.LoopSpec`), None for a fixed base.
+    feedback loop's static choices (`afmjax.loop.LoopSpec`), None for a fixed base;
+    ``observe``: 'full' (every window reduction of `Acc`, the first impacts, the trace's
+    harmonics) or 'loop' (a closed-loop run's metrics only: the loop block of `Acc`, the step
+    count, impacts and peak force, accumulated inside the step loop; the other sums, the impact
+    list and the trace's harmonics are NaN / empty). 'loop' is what tuning reads, ~6x faster
+    batched (the full reductions are recomputed from every emitted state).
     """
-    for name, val, allowed in (("mode", mode, MODES), ("impact", impact, IMPACTS), ("start", start, STARTS)):
+    for name, val, allowed in (("mode", mode, MODES), ("impact", impact, IMPACTS), ("start", start, STARTS),
+                               ("observe", observe, OBSERVE)):  # fmt: skip
         if val not in allowed:
             raise ParameterError(name, val, f"one of {', '.join(allowed)}")
+    if observe == "loop" and loop is None:
+        raise ParameterError("observe", observe, "'full' for a run without a feedback loop (loop=None)")
     if not (np.isfinite(dt) and dt > 0):
         raise ParameterError("dt", dt, "a finite time step > 0 s")
     if not (np.isfinite(periods) and periods > 0):
@@ -241,6 +264,7 @@ def make_run(
         unroll=int(unroll),
         chunk=chunk,
         loop=loop,
+        observe=observe,
     )
 
 
@@ -284,16 +308,22 @@ def _step_terms(
     blocks = [-mode_work, z * sn[own], z * cs[own], drive * v_mid * dt, model.m * model.g * v_mid**2 * dt, mode_energy,
               jnp.ones_like(sn), z_tip * sn, z_tip * cs]  # fmt: skip
     if A.controlled:
-        sigma = y0[layout.sigma]
-        b = y0[layout.loop.start]
-        amplitude = loop_amplitude(run.loop, y0[layout.loop], sigma)
-        e = consts.setpoint - amplitude
-        topo = b - consts.setpoint - sigma
-        lost = amplitude > 0.5 * (consts.setpoint + consts.free_amplitude)
-        t = n.astype(dt.dtype) * dt
-        blocks.append(jnp.stack([e * e * dt, jnp.abs(e) * dt, t * jnp.abs(e) * dt, topo * topo, topo, lost]))
+        blocks.append(jnp.stack(_loop_terms(run, layout, consts, y0, n, dt)))
     extrema = jnp.stack([z_tip, -z_tip, -l, force])
     return jnp.concatenate([scalars] + blocks), extrema
+
+
+def _loop_terms(run: Run, layout: Layout, consts, y0, n, dt):
+    """The closed-loop terms of the step from ``y0`` (order of `Acc.LOOP`, unweighted): from the
+    step's input, as the loop reads it."""
+    sigma = y0[layout.sigma]
+    b = y0[layout.loop.start]
+    amplitude = loop_amplitude(run.loop, y0[layout.loop], sigma)
+    e = consts.setpoint - amplitude
+    topo = b - consts.setpoint - sigma
+    lost = (amplitude > 0.5 * (consts.setpoint + consts.free_amplitude)).astype(dt.dtype)
+    t = n.astype(dt.dtype) * dt
+    return e * e * dt, jnp.abs(e) * dt, t * jnp.abs(e) * dt, topo * topo, topo, lost
 
 
 def _weights(n, run: Run, A: Acc, dtype):
@@ -387,9 +417,9 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     n_trace = _TRACE + 2 * params.n_tones
 
     def one_step(carry, _):
-        y, n = carry
-        y = step(model, surface, y, n, **step_opts)
-        return (y, n + 1), y
+        y, n, ahead = carry
+        y, ahead = step_ahead(model, surface, y, n, ahead, **step_opts)
+        return (y, n + 1, ahead), y
 
     def window_terms(sums, extrema, prev, ys, records, n):
         q, ext = jax.vmap(
@@ -410,7 +440,9 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         # merges the two increments: a second, independent one makes the CPU runtime dispatch
         # the loop body's kernels concurrently, ~15x slower
         n0 = counters[0].astype(jax.dtypes.canonicalize_dtype(np.int64))  # int32 unless x64
-        (y_end, _), ys = _steps(one_step, (y, n0), length, run.unroll, y.size * y.dtype.itemsize, controlled)
+        ahead = sample_ahead(surface, n0, model.dt)
+        (y_end, _, _), ys = _steps(one_step, (y, n0, ahead), length, run.unroll, y.size * y.dtype.itemsize,
+                                   controlled)  # fmt: skip
         n = (counters[0] + jnp.arange(length, dtype=jnp.int32)).astype(jnp.int32)
         prev = jnp.concatenate([y[None], ys[:-1]])
         all_records = jax.vmap(lambda a, k: impact_record(model, surface, a, k, **opts))
@@ -435,6 +467,8 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         ibuf = ibuf.at[slot].set(rows, mode="drop")
         z_tip = jnp.sum(ys[:, layout.z], axis=1)
         bad = ~jnp.isfinite(z_tip) | (jnp.abs(z_tip) > _RUNAWAY_NM)
+        if controlled:  # a NaN base leaves the tip's force finite (no contact): flag it itself
+            bad = bad | ~jnp.isfinite(ys[:, layout.loop.start])
         first_bad = jnp.where(jnp.any(bad), n[jnp.argmax(bad)], -1)
         diverged = jnp.where(counters[2] < 0, first_bad, counters[2])
         counters = jnp.stack([counters[0] + length, counters[1] + jnp.sum(hit, dtype=jnp.int32), diverged])
@@ -468,6 +502,8 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
             y0 = jnp.concatenate([y0, start])
     if run.mode == "exact" and run.impact == "reset":
         y0 = project_onto_surface(model, y0, layout)  # a start inside the sample is carried onto it
+    if run.observe == "loop":
+        return _observe_loop(model, surface, run, layout, A, consts, y0, step_opts)
     carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
     # chunks that end before the window need no observables: a static split, so that vmap
     # (which would turn a traced condition into computing both branches) keeps the saving
@@ -486,6 +522,83 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         trace = jnp.concatenate([trace, tail_trace])
     y, acc, ibuf, counters = carry
     return Result(y, A.pack(acc), ibuf, counters, trace, model)
+
+
+def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, consts, y0, step_opts) -> Result:
+    """The ``observe='loop'`` scan: chunks (checkpointed) of trace records of steps, the loop's
+    window sums carried through the step loop (no state is emitted but one per record).
+
+    Each carried sum is a scalar of its own (a packed vector updated by slices costs ~2x). A
+    record's sums start from zero and are added to the run's totals with a Kahan compensation
+    at the record's end: float32 error ~1e-5 of a record's sum, none growing with the run (a
+    compensation in every step measured ~1.4x the cost of the whole step)."""
+    dtype = run.dtype
+    dt = model.dt
+    n_terms = 2 + len(A.LOOP)  # count, impacts, then the loop block
+    k = run.record_every
+    zeros = (jnp.zeros((), dtype),) * n_terms
+
+    def one_step(carry, _):
+        y, n, ahead, sums, peak = carry
+        y1, ahead, rec = step_ahead(model, surface, y, n, ahead, **step_opts, record=True)
+        force = interaction(model, surface, y, n, layout=layout, mode=run.mode, impact=run.impact,
+                            force_model=step_opts["force_model"])[0]  # fmt: skip
+        inside = n >= run.window_start
+        w = inside.astype(dtype)
+        terms = (jnp.ones((), dtype), rec[0], *_loop_terms(run, layout, consts, y, n, dt))
+        sums = tuple(a + w * q for a, q in zip(sums, terms, strict=True))
+        peak = jnp.maximum(peak, jnp.where(inside, force, -_BIG))
+        return (y1, n + 1, ahead, sums, peak), None
+
+    def block(carry, length):
+        (y, n, ahead, peak), totals, comps = carry
+        (y, n, ahead, sums, peak), _ = jax.lax.scan(one_step, (y, n, ahead, zeros, peak), None, length=length)
+        added = [kahan_add(a, q, c) for a, q, c in zip(totals, sums, comps, strict=True)]
+        return ((y, n, ahead, peak), tuple(a for a, _ in added), tuple(c for _, c in added))
+
+    def record(carry, _):
+        carry = block(carry, k)
+        y = carry[0][0]
+        estimate = loop_amplitude(run.loop, y[layout.loop], y[layout.sigma])
+        row = jnp.stack([jnp.sum(y[layout.z]), y[layout.sigma], carry[1][1], y[layout.loop.start], estimate])
+        return carry, row
+
+    def steps(carry, length):
+        """``length`` steps: whole records (rows), then any steps past the last record (no row)."""
+        rows = length // k
+        carry, out = jax.lax.scan(record, carry, None, length=rows)
+        if length % k:
+            carry = block(carry, length % k)
+        return carry, out
+
+    n0 = jnp.zeros((), jax.dtypes.canonicalize_dtype(np.int64))
+    carry = ((y0, n0, sample_ahead(surface, n0, dt), jnp.asarray(-_BIG, dtype)), zeros, zeros)
+    n_chunks = run.n_steps // run.chunk
+    pieces = []
+    if n_chunks:
+        carry, rows = jax.lax.scan(jax.checkpoint(lambda c, _: steps(c, run.chunk)), carry, None, length=n_chunks)
+        pieces.append(rows.reshape(-1, 5))
+    tail = run.n_steps - n_chunks * run.chunk
+    if tail:
+        carry, rows = steps(carry, tail)
+        pieces.append(rows)
+    rows = jnp.concatenate(pieces) if pieces else jnp.zeros((0, 5), dtype)
+    (y, _, _, peak), sums, _ = carry
+    # impacts per record from the running count; the tone harmonics are not observed
+    hits = jnp.diff(rows[:, 2], prepend=jnp.zeros((1,), dtype))
+    trace = jnp.concatenate([rows.at[:, 2].set(hits), jnp.full((rows.shape[0], 2 * layout.n_tones), jnp.nan, dtype)],
+                            axis=1)  # fmt: skip
+    acc = jnp.full(A.n_sums + len(A.EXTREMA), jnp.nan, dtype)
+    acc = acc.at[A.index("count")].set(sums[0]).at[A.index("impacts")].set(sums[1])
+    acc = acc.at[A.block("loop")].set(jnp.stack(sums[2:])).at[A.index("max_force")].set(peak)
+    # divergence at record resolution (a non-finite state stays non-finite), the final state too
+    z_end = jnp.concatenate([rows[:, 0], jnp.sum(y[layout.z])[None]])
+    b_end = jnp.concatenate([rows[:, 3], y[layout.loop.start][None]])
+    bad = ~jnp.isfinite(z_end) | (jnp.abs(z_end) > _RUNAWAY_NM) | ~jnp.isfinite(b_end)
+    at = jnp.minimum((jnp.arange(z_end.shape[0]) + 1) * k - 1, run.n_steps - 1)
+    diverged = jnp.where(jnp.any(bad), at[jnp.argmax(bad)], -1)
+    counters = jnp.stack([jnp.asarray(run.n_steps), sums[1].astype(jnp.int32), diverged]).astype(jnp.int32)
+    return Result(y, acc, jnp.zeros((run.max_impacts, 3), dtype), counters, trace, model)
 
 
 _simulate_jit = jax.jit(_simulate, static_argnames=("run",))
@@ -516,7 +629,9 @@ def simulate_timed(params: Params, surface: surf.Surface, run: Run, *, initial=N
     return result, t1 - t0, time.perf_counter() - t1
 
 
-def simulate(params: Params, surface: surf.Surface, run: Run, *, initial=None, control=None) -> Result:
+def simulate(
+    params: Params, surface: surf.Surface, run: Run, *, initial=None, control=None, throw: bool = False
+) -> Result:
     """Integrate ``params`` over ``surface`` with the static settings ``run``.
 
     ``initial``: optional packed state to start from (``Result.state`` of an earlier run, e.g.
@@ -524,8 +639,23 @@ def simulate(params: Params, surface: surf.Surface, run: Run, *, initial=None, c
     numeric settings (`afmjax.loop.Control`) when ``run.loop`` is set; the base then starts at
     ``params.base`` and follows the controller. Pure and jit-compiled; `vmap` and
     `grad` apply to the numeric leaves of ``params``, ``surface`` and ``initial``. Returns a
-    `Result` in internal units.
+    `Result` in internal units. ``throw``: raise `SimulationDiverged` when the run (any run of a
+    batch) left the finite range; only outside a transformation (under jit or vmap the result is
+    not known yet: call `afmjax.check_finite` on the result instead).
     """
     if run.x64 and not jax.config.read("jax_enable_x64"):
         raise ParameterError("x64", True, 'needs jax.config.update("jax_enable_x64", True) first')
-    return _simulate_jit(params, surface, run, initial, control)
+    result = _simulate_jit(params, surface, run, initial, control)
+    if throw:
+        if isinstance(result.counters, jax.core.Tracer):
+            raise ParameterError("throw", True, "False inside jit/vmap/grad (check the result with check_finite)")
+        check_finite(result, run)
+    return result
+
+
+def check_finite(result: Result, run: Run) -> None:
+    """Raise `SimulationDiverged` if the run (or any run of a vmapped batch) left the finite range."""
+    steps = np.asarray(result.counters).reshape(-1, 3)[:, 2]
+    if np.any(steps >= 0):
+        step = int(steps[steps >= 0].min())
+        raise SimulationDiverged(step, step * run.dt)

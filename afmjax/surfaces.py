@@ -31,6 +31,8 @@ __all__ = [
     "with_material",
     "to_internal",
     "height",
+    "height_and_slope",
+    "interp",
     "modulus",
     "position",
 ]
@@ -215,10 +217,43 @@ def height(surface: Surface, x):
     if kind == "sinusoid":
         return p[0] + p[1] * jnp.sin(2 * jnp.pi * x / p[2] + p[3])
     if kind == "profile":
-        return jnp.interp(x, surface.table_x, surface.table_h)
+        return interp(x, surface.table_x, surface.table_h)[0]
     raise ValueError(f"unknown surface kind {kind!r}")
+
+
+def height_and_slope(surface: Surface, x):
+    """(sigma, d sigma / dx) at ``x``: the slope of a profile in closed form, of the other kinds by
+    forward-mode differentiation (closed forms too, so both fuse into the step's kernel)."""
+    if surface.kind == "profile":
+        return interp(x, surface.table_x, surface.table_h)
+    return jax.jvp(lambda xx: height(surface, xx), (x,), (jnp.ones_like(x),))
+
+
+_SELECT_CHAIN_MAX = 32  # table sizes up to which `interp` is a chain of selects
+
+
+def interp(x, xp, fp):
+    """Linear interpolation of the table (``xp`` increasing, ``fp``) at ``x``, constant beyond
+    the ends, with its slope: (value, slope). A short table (<= 32 points, the calibration
+    profiles) is a chain of selects over its segments, which fuses into the step's kernel; a
+    longer one (an image line) the binary search of `jnp.interp`, a loop of its own but
+    logarithmic in the table's size."""
+    n = xp.shape[-1]
+    if n > _SELECT_CHAIN_MAX:
+        value, slope = jax.jvp(lambda xx: jnp.interp(xx, xp, fp), (x,), (jnp.ones_like(x),))
+        return value, slope
+    x0, f0, slope = xp[..., 0], fp[..., 0], jnp.zeros_like(x)
+    for j in range(n - 1):
+        width = xp[..., j + 1] - xp[..., j]
+        inside = x >= xp[..., j]
+        x0 = jnp.where(inside, xp[..., j], x0)
+        f0 = jnp.where(inside, fp[..., j], f0)
+        slope = jnp.where(inside, (fp[..., j + 1] - fp[..., j]) / jnp.where(width > 0, width, 1.0), slope)
+    beyond = x >= xp[..., n - 1]
+    value = jnp.where(beyond, fp[..., n - 1], f0 + slope * (x - x0))
+    return value, jnp.where(beyond, 0.0, slope)
 
 
 def modulus(surface: Surface, x):
     """Sample Young's modulus at ``x`` from the material map (only if ``has_material``)."""
-    return jnp.interp(x, surface.material_x, surface.material_E)
+    return interp(x, surface.material_x, surface.material_E)[0]

@@ -42,6 +42,42 @@ def _sweep_part(batch: int) -> dict:
     }
 
 
+def _closed_part(arg: str) -> dict:
+    """ns per trajectory-step of the tuner's tracking run (lock-in PI on `tapping`, 8 ns steps,
+    60 periods over the ramp), vmapped over Kp at ``batch``, with the run's ``observe`` mode."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    import afmjax as aj
+    import tuning
+
+    batch, observe = arg.split(":")
+    batch = int(batch)
+    prep = tuning.prepare(tuning.make_problem(periods=60.0, warm_periods=400.0))
+    run = dataclasses.replace(prep.run, observe=observe)
+    surface = jax.tree.map(lambda a: jnp.asarray(a)[1], prep.surfaces)
+    y0 = prep.initial[1]
+
+    def one(kp):
+        result = aj.simulate(prep.params, surface, run, initial=y0, control=dataclasses.replace(prep.control, kp=kp))
+        return tuning.problem.loop_sums(result, prep.params)
+
+    kps = jnp.geomspace(1.0, 20.0, batch).astype(jnp.float32)
+    f = jax.jit(jax.vmap(one))
+    jax.block_until_ready(f(kps))
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(kps))
+    wall = time.perf_counter() - t0
+    return {
+        "batch": batch,
+        "observe": observe,
+        "wall_s": wall,
+        "ns_per_trajectory_step": wall / (run.n_steps * batch) * 1e9,
+    }
+
+
 def _grad_part() -> dict:
     import jax
     import jax.numpy as jnp
@@ -68,7 +104,8 @@ def _tune_part() -> dict:
 
 
 def _child(part: str, arg: str) -> None:
-    out = {"sweep": lambda: _sweep_part(int(arg)), "grad": _grad_part, "tune": _tune_part}[part]()
+    out = {"sweep": lambda: _sweep_part(int(arg)), "closed": lambda: _closed_part(arg), "grad": _grad_part,
+           "tune": _tune_part}[part]()  # fmt: skip
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(out))
 
@@ -96,6 +133,13 @@ def main(argv=None):
         rows.append({"part": f"sweep batch {b}"} | r)
         print(f"{'sweep batch ' + str(b):24} {r['wall_s']:8.2f} {r['evaluations_per_s']:12.2f} "
               f"{r['ns_per_trajectory_step']:13.1f} {r['peak_rss_mib']:9.0f}")  # fmt: skip
+    print(f"{'closed-loop step':24} {'batch':>8} {'observe':>12} {'ns/traj-step':>13} {'peak MiB':>9}")
+    for b in (1, 256) if args.quick else (1, 256, 1024):
+        for observe in ("full", "loop"):
+            r = run("closed", f"{b}:{observe}")
+            rows.append({"part": f"closed-loop step batch {b} observe {observe}"} | r)
+            print(f"{'closed-loop step':24} {b:8d} {observe:>12} {r['ns_per_trajectory_step']:13.1f} "
+                  f"{r['peak_rss_mib']:9.0f}")  # fmt: skip
     r = run("grad")
     rows.append({"part": "gradient"} | r)
     print(f"{'gradient (600 periods)':24} {r['wall_s_per_gradient']:8.2f} {r['gradients_per_s']:12.3f} "

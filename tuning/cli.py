@@ -210,7 +210,7 @@ def _sweep(args) -> int:
     prep = replicate(prepare(problem), args.replicas)
     names, values = log_grid(kp=(*kp, args.grid), ki=(*ki, args.grid))
     metrics, stats = sweep(prep, names, values, chunk=args.chunk, out=args.out, progress=not args.json)
-    setpoint = problem.setpoint * float(np.asarray(prep.params.drive_amplitude)[0]) / aj.units.LENGTH
+    setpoint = float(aj.setpoint_nm(prep.params, problem.setpoint))
     objective = np.array([float(combine(m, robust=args.robust)) for m in metrics])
     labels = regimes(metrics, setpoint)
     best = int(np.nanargmin(np.where(np.isfinite(objective), objective, np.nan)))

@@ -34,7 +34,7 @@ def _truncated_run(prep: Prepared, control, surface, y0, truncate: float):
     if n_seg < 1 or abs(n_seg * truncate - prep.problem.periods) > 1e-6 * prep.problem.periods:
         raise aj.ParameterError("truncate", truncate, f"a divisor of the run's {prep.problem.periods} periods")
     run = aj.make_run(prep.params, dt=prep.run.dt, periods=truncate, window=truncate, mode=prep.mode,
-                      impact=prep.run.impact, loop=prep.spec, records=1)  # fmt: skip
+                      impact=prep.run.impact, loop=prep.spec, records=1, observe="loop")  # fmt: skip
     seg_time = run.n_steps * run.dt
 
     def segment(carry, k):

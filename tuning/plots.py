@@ -86,7 +86,7 @@ def plot_responses(traces, surfaces, prep, path=None):
     plt = _plt()
     fig, axes = plt.subplots(len(surfaces), 1, figsize=(7, 2.4 * len(surfaces)), sharex=True,
                              constrained_layout=True, squeeze=False)  # fmt: skip
-    setpoint = prep.control.setpoint * float(np.asarray(prep.params.drive_amplitude)[0]) / aj.units.LENGTH
+    setpoint = float(aj.setpoint_nm(prep.params, prep.control))
     for method, est in traces.items():
         t_ms = np.arange(1, est.shape[1] + 1) * prep.run.record_every * prep.run.dt * 1e3
         for ax, row in zip(axes[:, 0], est, strict=True):

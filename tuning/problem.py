@@ -128,15 +128,14 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     impact = preset.impact
     warm_run = aj.make_run(params, dt=problem.dt, periods=problem.warm_periods, window=1.0, mode=mode,
                            impact=impact, start="free", loop=warm_spec, records=1)  # fmt: skip
-    warm = aj.simulate(params, aj.flat(0.0), warm_run, control=warm_control)
-    aj.check_finite(warm, warm_run)
+    warm = aj.simulate(params, aj.flat(0.0), warm_run, control=warm_control, throw=True)
     state = warm.state
     f_low = float(np.min(params.drive_frequency))
     duration = problem.periods / f_low
     length = problem.scan_speed * duration
     surfaces = [calibration_surface(n, length, problem.scan_speed) for n in problem.surfaces]
     run = aj.make_run(params, dt=problem.dt, periods=problem.periods, window=problem.periods, mode=mode,
-                      impact=impact, loop=spec, records=200)  # fmt: skip
+                      impact=impact, loop=spec, records=200, observe="loop")  # fmt: skip
     heights = [float(aj.surfaces.height(s, jnp.asarray(s.x_start))) / NM for s in surfaces]
     initial = jnp.stack([translate_state(state, params, run, h) for h in heights])
     stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)

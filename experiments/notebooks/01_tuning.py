@@ -12,6 +12,7 @@
 import matplotlib.pyplot as plt
 import numpy as np
 
+import afmjax as aj
 import tuning
 from tuning.plots import plot_history, plot_responses, plot_sweep
 
@@ -46,7 +47,7 @@ for ax in fig.axes:
 
 # %%
 grid = comparison.extra["grid"]
-setpoint = problem.setpoint * float(judge.params.drive_amplitude[0]) * 1e9  # A_r [nm]
+setpoint = float(aj.setpoint_nm(judge.params, problem.setpoint))  # A_r [nm]
 labels = tuning.regimes(grid["metrics"], setpoint)
 fig, (a, b) = plot_sweep(grid["values"], grid["objective"], labels, 4)
 for name, r in results.items():

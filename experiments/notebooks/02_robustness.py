@@ -13,6 +13,7 @@
 import matplotlib.pyplot as plt
 import numpy as np
 
+import afmjax as aj
 import tuning
 from tuning.plots import plot_sweep
 
@@ -68,7 +69,7 @@ fig.tight_layout()
 
 # %%
 objective = ise.mean(axis=1)
-regimes = tuning.regimes(metrics, problem.setpoint * float(prep.params.drive_amplitude[0]) * 1e9)  # A_r [nm]
+regimes = tuning.regimes(metrics, float(aj.setpoint_nm(prep.params, problem.setpoint)))  # A_r [nm]
 fig, (a, b) = plot_sweep(values, objective, regimes, 10)
 for label, (g, _, _) in table.items():
     for ax in (a, b):

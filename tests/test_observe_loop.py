@@ -1,0 +1,85 @@
+"""The lean closed-loop observation (``observe='loop'``) against the full one, and the fused
+profile look-up against numpy's interpolation."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import afmjax as aj
+import tuning
+from afmjax.simulation import Acc
+from tuning.problem import loop_sums
+
+
+@pytest.fixture(scope="module")
+def prepared():
+    # a short problem: 20-period tracking runs after a 200-period engagement
+    return tuning.prepare(tuning.make_problem(periods=20.0, warm_periods=200.0))
+
+
+def test_loop_observation_matches_the_full_one(prepared):
+    prep = prepared
+    control = dataclasses.replace(prep.control, kp=14.1, ki=6.6e4)  # ZN-like: impacts and motion
+    runs = {o: dataclasses.replace(prep.run, observe=o) for o in aj.simulation.OBSERVE}
+    A = Acc(prep.params.n_modes, prep.params.n_tones, True)
+    for i in range(prep.initial.shape[0]):  # flat, ramp, square
+        surface = jax.tree.map(lambda a, i=i: a[i], prep.surfaces)
+        res = {
+            o: aj.simulate(prep.params, surface, r, initial=prep.initial[i], control=control) for o, r in runs.items()
+        }
+        full, lean = res["full"], res["loop"]
+        # the same step function: the trajectory is bit-identical
+        np.testing.assert_array_equal(np.asarray(full.state), np.asarray(lean.state))
+        np.testing.assert_array_equal(np.asarray(full.trace[:, :5]), np.asarray(lean.trace[:, :5]))
+        np.testing.assert_array_equal(np.asarray(full.counters), np.asarray(lean.counters))
+        # the sums differ only by float32 summation order (records of <= 256 steps added with a
+        # compensation, chunks of 256 vectorised): ~1e-6 relative, 1e-5 allows 10x
+        a, b = np.asarray(full.acc[A.block("loop")]), np.asarray(lean.acc[A.block("loop")])
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(loop_sums(lean, prep.params)), np.asarray(loop_sums(full, prep.params)),
+                                   rtol=1e-5)  # fmt: skip
+        # what the lean run does not observe is NaN, not a plausible number
+        assert np.isnan(np.asarray(lean.acc[A.index("sum_z")]))
+        assert np.all(np.isnan(np.asarray(lean.trace[:, 5:])))
+
+
+def test_loop_observation_needs_a_loop():
+    p = aj.get_preset("tapping").params
+    with pytest.raises(aj.ParameterError, match="observe"):
+        aj.make_run(p, dt=8e-9, periods=2, observe="loop")
+    with pytest.raises(aj.ParameterError, match="observe"):
+        aj.make_run(p, dt=8e-9, periods=2, observe="everything")
+
+
+def test_loop_observation_flags_divergence(prepared):
+    prep = prepared
+    # a NaN gain poisons the base at the first controller sample: the state is NaN from then on
+    control = dataclasses.replace(prep.control, kp=float("nan"))
+    surface = jax.tree.map(lambda a: a[0], prep.surfaces)
+    lean = aj.simulate(prep.params, surface, prep.run, initial=prep.initial[0], control=control)
+    full = aj.simulate(prep.params, surface, dataclasses.replace(prep.run, observe="full"), initial=prep.initial[0],
+                       control=control)  # fmt: skip
+    first_full = int(full.counters[2])
+    assert first_full >= 0
+    # the lean run reports the end of the record in which the full run saw the first bad step
+    k = prep.run.record_every
+    assert int(lean.counters[2]) == min((first_full // k + 1) * k - 1, prep.run.n_steps - 1)
+    with pytest.raises(aj.SimulationDiverged):
+        aj.check_finite(lean, prep.run)
+
+
+@pytest.mark.parametrize("size", [16, 64])  # the select chain and the binary search
+def test_profile_lookup_matches_numpy_interp(size):
+    rng = np.random.default_rng(3)
+    xp = np.sort(rng.uniform(0.0, 10.0, size))
+    fp = rng.normal(size=size)
+    x = np.concatenate([rng.uniform(-2.0, 12.0, 500), xp, [xp[0] - 1.0, xp[-1] + 1.0]])
+    value, slope = aj.surfaces.interp(jnp.asarray(x), jnp.asarray(xp), jnp.asarray(fp))
+    np.testing.assert_allclose(np.asarray(value), np.interp(x, xp, fp), rtol=1e-5, atol=1e-5)
+    # the slope is the segment's (0 beyond the ends), what jax.jvp of jnp.interp gives
+    grad = jax.vmap(jax.grad(lambda xx: jnp.interp(xx, jnp.asarray(xp), jnp.asarray(fp))))(jnp.asarray(x))
+    inside = np.all(np.abs(x[:, None] - xp[None, :]) > 1e-6, axis=1)  # away from the knots
+    np.testing.assert_allclose(np.asarray(slope)[inside], np.asarray(grad)[inside], rtol=1e-4, atol=1e-5)
