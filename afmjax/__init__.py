@@ -1,7 +1,7 @@
 """afmjax: a JAX differentiable simulator of tapping-mode and bimodal AFM.
 
 Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulate` -> `Result`
--> `observables`. See DESIGN notes in the README for units and conventions.
+-> `observables`. See "The model" in the README for units and conventions.
 """
 
 from . import controllers, dynamics, estimators, units

@@ -1,4 +1,4 @@
-"""Amplitude estimators of the Z loop (DESIGN.md section 2, "Control"), as pure init/update pairs.
+"""Amplitude estimators of the Z loop, as pure init/update pairs.
 
 Each estimator is a NamedTuple of two pure functions, ``init(dtype) -> state`` and
 ``update(state, inputs) -> (state, (amplitude, phase))``, in the style of optax, so that a scan
@@ -61,7 +61,7 @@ def ideal() -> Estimator:
 def lockin(*, bandwidth: float, dt: float, order: int = 2) -> Estimator:
     """Lock-in amplifier: ``bandwidth`` corner of each low-pass stage [1/time unit of ``dt``],
     ``order`` stages (static). Amplitude 2 hypot(X, Y), phase atan2(Y, X) relative to the tone's
-    own waveform (DESIGN convention: -90 deg at resonance, free)."""
+    own waveform (-90 deg at resonance, free)."""
     if isinstance(bandwidth, (int, float)) and not (math.isfinite(bandwidth) and bandwidth > 0):
         raise ParameterError("lockin bandwidth", bandwidth, "a frequency > 0")
     if not (isinstance(order, int) and 1 <= order <= 8):

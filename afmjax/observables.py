@@ -2,7 +2,7 @@
 
 `tone_lockin` and `mode_lockin` are jax functions (usable under `grad`/`vmap`) in internal
 units; `summary` converts everything to SI-named plain Python values for reports and JSON.
-First harmonics follow the sign convention of DESIGN.md: a response A sin(w t + psi + phi) to
+First harmonics follow this sign convention: a response A sin(w t + psi + phi) to
 the drive sin(w t + psi) has phase phi (-90 deg at resonance, free).
 """
 

@@ -1,4 +1,4 @@
-"""Named parameter sets (DESIGN.md section 2) with their default run settings."""
+"""Named parameter sets with their default run settings."""
 
 from __future__ import annotations
 

@@ -43,7 +43,7 @@ def test_settled_base_matches_the_fixed_base_amplitude_curve(settled):
         run = aj.make_run(q, dt=1e-9, periods=300, window=50, start="rest")
         amps.append(aj.summary(aj.simulate(q, aj.flat(0.0), run), q, run)["tones"][0]["amplitude_nm"])
     assert amps[0] < 45.0 < amps[1]
-    # at grazing the amplitude follows b - sigma (DESIGN.md section 2): static plant gain 1
+    # at grazing the amplitude follows b - sigma: static plant gain 1
     slope = (amps[1] - amps[0]) / ((bases[1] - bases[0]) * 1e9)
     assert slope == pytest.approx(1.0, abs=0.05)
     b_star = np.interp(45.0, amps, np.array(bases) * 1e9)

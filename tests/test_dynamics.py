@@ -69,7 +69,7 @@ def test_approach_retract_soft_large_amplitude_has_no_hysteresis():
     # amplitude grows), 200 periods after a 1 nm step left it 1 deg short
     out = dyn.approach_retract(p, from_nm=51, to_nm=45, step_nm=0.5, dt=4e-9, periods=300, window=50)
     for a, r in zip(out["approach"], out["retract"][::-1], strict=True):
-        # measured <= 0.02 deg: the irregular orbit's window scatter (DESIGN: ~1e-4)
+        # measured <= 0.02 deg: the irregular orbit's window scatter (~1e-4)
         assert abs(a["phase_deg"] - r["phase_deg"]) < 0.2
         assert a["amplitude_nm"] == pytest.approx(r["amplitude_nm"], rel=1e-3)
     assert out["approach"][-1]["phase_deg"] > -90  # repulsive at the end, reached smoothly

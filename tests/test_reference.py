@@ -1,6 +1,6 @@
 """Exact mode against an independent event-driven SciPy solution (tests/reference.py).
 
-The hybrid orbit is irregular in the long run (DESIGN.md section 2), so the comparison is on
+The hybrid orbit is irregular in the long run, so the comparison is on
 well-defined quantities: the first impacts' times and speeds, and window averages.
 """
 
@@ -65,7 +65,7 @@ def test_window_averages_match_reference_on_tapping():
         run = aj.make_run(p, dt=1e-9, periods=per, window=win, start="rest", x64=x64)
         s = aj.summary(aj.simulate(p, aj.flat(0.0), run), p, run)
         # measured: amplitude within 1e-4 relative, phase within 0.03 deg, mean deflection within
-        # 0.3 %; the bounds allow the irregular orbit's window-to-window scatter (DESIGN: ~1e-4)
+        # 0.3 %; the bounds allow the irregular orbit's window-to-window scatter (~1e-4)
         assert s["tones"][0]["amplitude_nm"] == pytest.approx(np.hypot(X, Y), rel=5e-4)
         assert s["tones"][0]["phase_deg"] == pytest.approx(np.degrees(np.arctan2(Y, X)), abs=0.1)
         assert s["mean_deflection_nm"] == pytest.approx(mean, rel=2e-2)
