@@ -4,7 +4,8 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 -> `observables`. See "The model" in the README for units and conventions.
 """
 
-from . import controllers, dynamics, estimators, units
+from . import controllers, dynamics, estimators, interrupt, progress, provenance, units
+from .engage import engage
 from .errors import ParameterError, SimulationDiverged
 from .forces import effective_modulus, interaction_force
 from .loop import Control, LoopSpec, make_control, setpoint_nm
@@ -20,7 +21,7 @@ from .observables import (
     tone_lockin,
 )
 from .params import Params, apply_overrides, modal_mass, params_to_dict, replace, validate_params
-from .presets import PRESETS, Preset, get_preset, preset_names
+from .presets import PRESETS, Preset, get_preset, place_base, preset_names
 from .simulation import Result, Run, make_run, simulate
 from .surfaces import (
     Surface,
@@ -40,7 +41,11 @@ __all__ = [
     "controllers",
     "dynamics",
     "estimators",
+    "interrupt",
+    "progress",
+    "provenance",
     "units",
+    "engage",
     "ParameterError",
     "SimulationDiverged",
     "effective_modulus",
@@ -69,6 +74,7 @@ __all__ = [
     "PRESETS",
     "Preset",
     "get_preset",
+    "place_base",
     "preset_names",
     "Result",
     "Run",

@@ -14,6 +14,7 @@ import sys
 
 import numpy as np
 
+from . import interrupt
 from .errors import ParameterError, SimulationDiverged
 from .loop import setpoint_nm
 from .presets import PRESETS, get_preset
@@ -30,12 +31,21 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     parser = _Parser(prog="afmjax", description="Differentiable tapping-mode / bimodal AFM simulator")
+    parser.add_argument("--version", action="version", version=f"afmjax {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     sim = sub.add_parser("simulate", help="run one fixed-base simulation and report window observables")
     sim.add_argument("--preset", default="tapping", help=f"parameter set: {', '.join(PRESETS)} (default tapping)")
-    sim.add_argument("--base-nm", type=float, help="fixed base height b [nm] (default: the preset's)")
+    sim.add_argument(
+        "--base-nm",
+        type=float,
+        help="base height [nm] above the surface under the tip at the start (default: the preset's; "
+        "with a loop, where engaging starts)",
+    )
+    sim.add_argument("--allow-base-inside", action="store_true", help="allow a base height <= 0 (tip in the sample)")
     sim.add_argument(
         "--surface",
         default=None,
@@ -50,21 +60,30 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--dt-ns", type=float, help="time step [ns] (default: the preset's)")
     sim.add_argument("--mode", default="exact", help="exact (impact reset) or smooth (penalty contact)")
     sim.add_argument("--impact", default=None, help="reset (impact law) or none (forces only); default: preset's")
-    sim.add_argument("--start", default="rest", help="rest (zero state) or free (steady free oscillation)")
+    sim.add_argument(
+        "--start",
+        default=None,
+        help="rest (zero state), free (steady free oscillation) or engaged (the loop settled at the "
+        "set-point over the first height; the default with a loop, rest without)",
+    )
     sim.add_argument("--x64", action="store_true", help="integrate in float64 (default float32)")
     sim.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field (SI)")
     sim.add_argument("--plot", metavar="FILE", help="save the trajectory plot (PNG)")
     _add_loop_flags(sim.add_argument_group("feedback loop (the base follows the controller; --base-nm is its start)"))
     sim.add_argument("--json", action="store_true", help="print one JSON object")
+    _long_flags(sim)
 
     img = sub.add_parser("image", help="raster-scan a 2-D sample with the feedback loop and save the images")
     img.add_argument("--preset", default="tapping", help=f"parameter set: {', '.join(PRESETS)} (default tapping)")
     img.add_argument("--sample", default="grating", help="steps, pits, grating, spheres or material (default grating)")
-    img.add_argument("--size-um", type=float, default=1.0, help="side of the square sample [um] (default 1)")
-    img.add_argument("--lines", type=int, default=16, help="scan lines, run in parallel (default 16)")
-    img.add_argument("--pixels", type=int, default=32, help="pixels per line (default 32)")
-    img.add_argument("--scan-speed-um-s", type=float, default=10.0, help="tip speed along a line [um/s] (default 10)")
-    img.add_argument("--dt-ns", type=float, help="time step [ns] (default: the preset's)")
+    # the defaults finish in under a minute on 2 cores; an instrument's 1 um at 10 um/s is ~100x that
+    img.add_argument("--size-um", type=float, default=0.25, help="side of the square sample [um] (default 0.25)")
+    img.add_argument("--lines", type=int, default=4, help="scan lines, run in parallel (default 4)")
+    img.add_argument("--pixels", type=int, default=16, help="pixels per line (default 16)")
+    img.add_argument("--scan-speed-um-s", type=float, default=25.0, help="tip speed along a line [um/s] (default 25)")
+    img.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8, as the tuning runs)")
+    img.add_argument("--base-nm", type=float, help="base height [nm] above the surface where engaging starts "
+                     "(default: the preset's)")  # fmt: skip
     img.add_argument("--warm-periods", type=float, default=800.0, help="engaging run over a flat [periods]")
     img.add_argument("--lead-periods", type=float, default=100.0, help="settling before each line [periods]")
     img.add_argument("--mode", default="exact", help="exact (impact reset) or smooth (penalty contact)")
@@ -72,8 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
     img.add_argument("--plot", metavar="FILE", help="save the images (PNG)")
     img.add_argument("--npz", metavar="FILE", help="save the image arrays (NumPy .npz)")
     img.add_argument("--json", action="store_true", help="print one JSON object, images included")
-    _add_loop_flags(img.add_argument_group("feedback loop"))
-    img.set_defaults(controller="pi", ki=5e3)
+    _long_flags(img)
+    _add_loop_flags(img.add_argument_group("feedback loop (default: lock-in PI, Kp = 3, Ki = 6.6e4 /s)"))
+    img.set_defaults(controller="pi", kp=3.0, ki=6.6e4)
 
     dyn = sub.add_parser("dynamics", help="nonlinear dynamics: approach-retract curves, bifurcations, regime maps")
     dsub = dyn.add_subparsers(dest="what", required=True, parser_class=_Parser)
@@ -101,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--x64", action="store_true", help="integrate in float64")
         p.add_argument("--plot", metavar="FILE", help="save the plot (PNG)")
         p.add_argument("--json", action="store_true", help="print one JSON object")
+        _long_flags(p)
         if p is not app:
             _add_loop_flags(p.add_argument_group("feedback loop (for Control-field parameters such as kp, ki)"))
 
@@ -108,10 +129,17 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", required=True, help="output folder (created if missing)")
     rep.add_argument("--figures", help="comma list of figure names (default all: fig4_1 .. fig4_11)")
     rep.add_argument("--json", action="store_true", help="print the figures' numbers as one JSON object")
+    _long_flags(rep, dry_run=False)
 
     pre = sub.add_parser("presets", help="list the presets and their parameters")
     pre.add_argument("--json", action="store_true", help="every field of every preset, SI, as JSON")
     return parser
+
+
+def _long_flags(p, *, dry_run=True):
+    p.add_argument("--quiet", action="store_true", help="no progress bar (stderr)")
+    if dry_run:
+        p.add_argument("--dry-run", action="store_true", help="print the run's steps, memory and time; run nothing")
 
 
 def _add_loop_flags(loop):
@@ -256,13 +284,22 @@ def _run_setup(args):
 
 
 def _simulate(args) -> int:
-    from . import surfaces
+    from .engage import ENGAGE_PERIODS, engage, start_height
+    from .estimate import check, estimate
     from .observables import summary
-    from .params import replace
-    from .simulation import make_run, simulate_timed
+    from .presets import place_base
+    from .progress import bar
+    from .simulation import make_run, simulate_timed, tracking
 
+    for text in args.set:
+        if text.split("=", 1)[0].split("[", 1)[0].strip() == "base":
+            raise ParameterError("--set", text, "--base-nm for the base (its height above the surface under the tip)")
     preset, mode, impact, params, dt = _run_setup(args)
-    start = _choice("--start", args.start, STARTS)
+    control, spec = _loop(args, preset)
+    start = args.start or ("engaged" if spec is not None else "rest")
+    _choice("--start", start, (*STARTS, "engaged"))
+    if start == "engaged" and spec is None:
+        raise ParameterError("--start", start, "rest or free without a feedback loop (engaged needs --controller)")
     f_low = float(np.min(params.drive_frequency))
     if args.periods is not None and args.duration_us is not None:
         raise ParameterError("--duration-us", args.duration_us, "not together with --periods")
@@ -271,29 +308,35 @@ def _simulate(args) -> int:
     window = _positive("--window", args.window) or min(20.0, periods)
     duration = periods / f_low
     surface = _surface(args, args.surface or preset.surface, duration)
-    if args.base_nm is not None:
-        if not math.isfinite(args.base_nm):
-            raise ParameterError("--base-nm", args.base_nm, "a finite height in nm")
-        params = replace(params, base=args.base_nm * 1e-9)
-    elif preset.base_above_surface:
-        sigma0 = float(surfaces.height(surface, surface.x_start))
-        params = replace(params, base=params.base + sigma0)
-    control, spec = _loop(args, preset)
-    n_est = int(round(duration / dt))
+    height = preset.base_height if args.base_nm is None else args.base_nm * 1e-9
+    if not math.isfinite(height):
+        raise ParameterError("--base-nm", args.base_nm, "a finite height in nm above the surface under the tip")
+    if height <= 0 and not args.allow_base_inside:
+        raise ParameterError("--base-nm", height * 1e9, "a height > 0 nm above the surface under the tip (the base "
+                             "would start inside the sample; --allow-base-inside runs it anyway)")  # fmt: skip
+    params = place_base(params, surface, height)
+    n_est = int(min(round(duration / dt), 2**62))
     records = int(min(max(n_est, 1), max(4000, 40 * periods), 20000))
-    run = make_run(
-        params,
-        dt=dt,
-        periods=periods,
-        window=window,
-        mode=mode,
-        impact=impact,
-        start=start,
-        x64=args.x64,
-        records=records,
-        loop=spec,
-    )
-    result, compile_s, wall = simulate_timed(params, surface, run, control=control)
+    run = make_run(params, dt=dt, periods=periods, window=window, mode=mode, impact=impact,
+                   start="rest" if start == "engaged" else start, x64=args.x64, records=records, loop=spec,
+                   progress=not args.quiet)  # fmt: skip
+    est = estimate(run, params.n_modes, params.n_tones)
+    if args.dry_run:
+        return _dry_run(args, est)
+    check(est, flags="--periods/--duration-us/--dt-ns")
+    initial = None
+    if start == "engaged":
+        eng = bar(int(round(ENGAGE_PERIODS / f_low / dt)), desc="engaging", unit="step", quiet=args.quiet)
+        with tracking(eng):
+            # the base starts `height` above the sample, as when the loop engages at the set-point
+            initial = engage(params, control, spec, dt=dt, height=start_height(surface), mode=mode, impact=impact,
+                             x64=args.x64, progress=not args.quiet)  # fmt: skip
+        eng.close()
+    progress = bar(run.n_steps, desc="simulate", unit="step", quiet=args.quiet)
+    with tracking(progress):
+        result, compile_s, wall = simulate_timed(params, surface, run, initial=initial, control=control)
+    progress.update(run.n_steps - progress.n)
+    progress.close()
     out = {
         "preset": preset.name,
         "mode": mode,
@@ -307,7 +350,10 @@ def _simulate(args) -> int:
     out.update(summary(result, params, run, control=control))
     out["wall_s"] = wall  # the run itself; compiling it is reported apart
     out["compile_s"] = compile_s
+    out["base_height_nm"] = height * 1e9
     out["base_nm"] = params.base * 1e9
+    out["provenance"] = _provenance(params, dt_s=dt, periods=periods, window=window, mode=mode, impact=impact,
+                                    start=start, surface=out["surface"], loop=_loop_record(control, spec))  # fmt: skip
     if args.json:
         print(json.dumps(out))
     else:
@@ -315,7 +361,7 @@ def _simulate(args) -> int:
     if args.plot:
         from .plotting import plot_trajectory
 
-        title = f"{preset.name}, {mode} mode, b = {out['base_nm']:.2f} nm"
+        title = f"{preset.name}, {mode} mode, base {out['base_height_nm']:.2f} nm above the surface"
         if spec is not None:
             title = f"{preset.name}, {mode} mode, {args.controller.upper()} loop, {spec.estimator} estimator"
         setpoint = float(setpoint_nm(params, args.setpoint))
@@ -325,11 +371,35 @@ def _simulate(args) -> int:
     return 0
 
 
+def _dry_run(args, est) -> int:
+    if getattr(args, "json", False):
+        print(json.dumps({"dry_run": est.as_dict()}))
+    else:
+        print(f"afmjax {args.command} (dry run): {est.describe()}")
+    return 0
+
+
+def _provenance(params, **settings):
+    from .provenance import provenance
+
+    return provenance(argv=sys.argv[1:], params=params, **settings)
+
+
+def _loop_record(control, spec):
+    import dataclasses
+
+    if spec is None:
+        return None
+    return dataclasses.asdict(spec) | {k: float(v) for k, v in dataclasses.asdict(control).items()}
+
+
 def _image(args) -> int:
     import time
 
-    from .imaging import sample, scan_image
-    from .params import apply_overrides
+    from .estimate import check, estimate
+    from .imaging import image_runs, sample, scan_image
+    from .params import apply_overrides, replace
+    from .progress import bar
 
     preset = get_preset(args.preset)
     mode = _choice("--mode", args.mode, MODES)
@@ -338,15 +408,32 @@ def _image(args) -> int:
     smp = sample(args.sample, _positive("--size-um", args.size_um) * 1e-6)
     _check_plot_path(args.plot)
     _check_plot_path(args.npz)
-    params = apply_overrides(preset.params, args.set)
-    dt = _positive("--dt-ns", args.dt_ns)
-    dt = preset.dt if dt is None else dt * 1e-9
+    for text in args.set:
+        if text.split("=", 1)[0].split("[", 1)[0].strip() == "base":
+            raise ParameterError("--set", text, "--base-nm for the base (its height above the surface under the tip)")
+    height = preset.base_height if args.base_nm is None else args.base_nm * 1e-9
+    if not (math.isfinite(height) and height > 0):
+        raise ParameterError("--base-nm", args.base_nm, "a height > 0 nm above the surface where engaging starts")
+    params = replace(apply_overrides(preset.params, args.set), base=height)  # engaging runs over a flat at 0
+    dt = _positive("--dt-ns", args.dt_ns) * 1e-9
     speed = _positive("--scan-speed-um-s", args.scan_speed_um_s) * 1e-6
     control, spec = _loop(args, preset)
+    opts = dict(dt=dt, scan_speed=speed, lines=args.lines, pixels=args.pixels, warm_periods=args.warm_periods,
+                lead_periods=args.lead_periods, mode=mode, impact=preset.impact)  # fmt: skip
+    warm_run, run, _ = image_runs(params, smp, spec, **opts)
+    est = estimate(run, params.n_modes, params.n_tones, trajectories=args.lines)
+    warm_est = estimate(warm_run, params.n_modes, params.n_tones)
+    est = est._replace(seconds=est.seconds + warm_est.seconds)
+    if args.dry_run:
+        return _dry_run(args, est)
+    check(est, flags="--lines/--pixels/--size-um/--scan-speed-um-s/--dt-ns", what="scan")
+    bars = (bar(warm_run.n_steps, desc="engaging", unit="step", quiet=args.quiet),
+            bar(run.n_steps, desc=f"{args.lines} lines", unit="step", quiet=args.quiet))  # fmt: skip
     t0 = time.perf_counter()
-    im = scan_image(params, smp, control, spec, dt=dt, scan_speed=speed, lines=args.lines, pixels=args.pixels,
-                    warm_periods=args.warm_periods, lead_periods=args.lead_periods, mode=mode,
-                    impact=preset.impact)  # fmt: skip
+    im = scan_image(params, smp, control, spec, progress=bars, **opts)
+    for b in bars:
+        b.update(b.total - b.n)
+        b.close()
     wall = time.perf_counter() - t0
     out = {
         "preset": preset.name,
@@ -355,6 +442,8 @@ def _image(args) -> int:
         "lines": args.lines,
         "pixels": args.pixels,
         "scan_speed_um_s": args.scan_speed_um_s,
+        "dt_s": dt,
+        "base_height_nm": height * 1e9,
         "controller": args.controller,
         "estimator": spec.estimator,
         "topography_rmse_nm": im.topography_rmse_nm,
@@ -363,8 +452,12 @@ def _image(args) -> int:
         "probe_loss_fraction": im.probe_loss_fraction,
         "wall_s": wall,
     }
+    settings = dict(sample=smp.name, size_m=smp.size, lines=args.lines, pixels=args.pixels, scan_speed_m_s=speed,
+                    dt_s=dt, warm_periods=args.warm_periods, lead_periods=args.lead_periods, mode=mode)  # fmt: skip
+    out["provenance"] = _provenance(params, **settings, loop=_loop_record(control, spec))
     if args.npz:
-        np.savez(args.npz, **{k: np.asarray(v) for k, v in im._asdict().items()})
+        arrays = {k: np.asarray(v) for k, v in im._asdict().items()}
+        np.savez(args.npz, **arrays, provenance=np.array(json.dumps(out["provenance"])))
     if args.plot:
         from .plotting import plot_image
 
@@ -409,49 +502,64 @@ def _values(flag, text):
     return vals
 
 
-def _progress(total, quiet):
-    """A progress line on stderr (points done / total); silent with --json piped nowhere else."""
-    if quiet or not sys.stderr.isatty():
-        return None
+def _points_bar(total, args):
+    """A bar over the points of a dynamics command and the tick the library calls per point."""
+    from .progress import bar
+
+    progress = bar(total, desc=f"dynamics {args.what}", unit="point", quiet=args.quiet)
 
     def tick(i, st):
-        print(f"\r  point {i + 1}/{total}: {st.regime:<10s}", end="" if i + 1 < total else "\n", file=sys.stderr)
+        progress.set_postfix_str(st.regime, refresh=False)
+        progress.update(i + 1 - progress.n)
 
-    return tick
+    return progress, tick
 
 
 def _dynamics(args) -> int:
     import time
 
     from . import dynamics as dyn
+    from .estimate import estimate
+    from .simulation import make_run
 
     preset, mode, impact, params, dt = _run_setup(args)
     periods = _positive("--periods", args.periods)
     window = _positive("--window", args.window)
     opts = dict(dt=dt, periods=periods, window=window, mode=mode, impact=impact, x64=args.x64)
     head = {"preset": preset.name, "mode": mode, "impact": impact, "dt_s": dt, "periods": periods, "window": window}
-    t0 = time.perf_counter()
+    control, spec = (None, None) if args.what == "approach" else _loop(args, preset)
     if args.what == "approach":
         n = 2 * (int(abs(args.to_nm - args.from_nm) / args.step_nm) + 1) if args.step_nm and args.step_nm > 0 else 0
+    elif args.what == "bifurcation":
+        vals = _values("--values", args.values)
+        n = len(vals)
+    else:
+        xs, ys = _values("--x-values", args.x_values), _values("--y-values", args.y_values)
+        n = len(xs) * len(ys)
+    if args.dry_run:
+        one = estimate(make_run(params, dt=dt, periods=periods, window=window, mode=mode, impact=impact,
+                                x64=args.x64, loop=spec), params.n_modes, params.n_tones)  # fmt: skip
+        return _dry_run(args, one._replace(trajectories=max(n, 1), seconds=one.seconds * max(n, 1)))
+    progress, tick = _points_bar(n, args)
+    t0 = time.perf_counter()
+    if args.what == "approach":
         out = dyn.approach_retract(params, from_nm=args.from_nm, to_nm=args.to_nm, step_nm=args.step_nm,
-                                   progress=_progress(n, args.json), **opts)  # fmt: skip
+                                   progress=tick, **opts)  # fmt: skip
         title = f"{preset.name}, {mode} mode: approach and retract"
         plot = lambda: plotting.plot_approach(out, args.plot, title=title)  # noqa: E731
+    elif args.what == "bifurcation":
+        out = dyn.bifurcation(params, args.parameter, vals, continued=not args.no_continuation, control=control,
+                              loop=spec, progress=tick, **opts)  # fmt: skip
+        title = f"{preset.name}, {mode} mode: bifurcation diagram"
+        plot = lambda: plotting.plot_bifurcation(out, args.plot, title=title)  # noqa: E731
     else:
-        control, spec = _loop(args, preset)
-        if args.what == "bifurcation":
-            vals = _values("--values", args.values)
-            out = dyn.bifurcation(params, args.parameter, vals, continued=not args.no_continuation, control=control,
-                                  loop=spec, progress=_progress(len(vals), args.json), **opts)  # fmt: skip
-            title = f"{preset.name}, {mode} mode: bifurcation diagram"
-            plot = lambda: plotting.plot_bifurcation(out, args.plot, title=title)  # noqa: E731
-        else:
-            xs, ys = _values("--x-values", args.x_values), _values("--y-values", args.y_values)
-            out = dyn.regime_map(params, (args.x, xs), (args.y, ys), control=control, loop=spec,
-                                 progress=_progress(len(xs) * len(ys), args.json), **opts)  # fmt: skip
-            title = f"{preset.name}, {mode} mode: regimes"
-            plot = lambda: plotting.plot_regime_map(out, args.plot, title=title)  # noqa: E731
+        out = dyn.regime_map(params, (args.x, xs), (args.y, ys), control=control, loop=spec, progress=tick,
+                             **opts)  # fmt: skip
+        title = f"{preset.name}, {mode} mode: regimes"
+        plot = lambda: plotting.plot_regime_map(out, args.plot, title=title)  # noqa: E731
+    progress.close()
     out = head | out | {"wall_s": time.perf_counter() - t0}
+    out["provenance"] = _provenance(params, **head, loop=_loop_record(control, spec))
     if args.plot:
         from . import plotting
 
@@ -468,6 +576,7 @@ def _dynamics(args) -> int:
 def _reproduce(args) -> int:
     import time
 
+    from .progress import bar
     from .reproduce import FIGURES, reproduce
 
     names = None if args.figures is None else [n.strip() for n in args.figures.split(",") if n.strip()]
@@ -478,12 +587,13 @@ def _reproduce(args) -> int:
         raise ParameterError("--out", args.out, f"a folder inside an existing one ({parent} does not exist)")
     t0 = time.perf_counter()
     todo = names or list(FIGURES)
-    tick = None if args.json else (lambda n: print(f"  [{todo.index(n) + 1}/{len(todo)}] {n}", flush=True))
-    numbers = reproduce(args.out, figures=names, progress=tick)
+    progress = bar(len(todo), desc="reproduce", unit="figure", quiet=args.quiet)
+    numbers = reproduce(args.out, figures=names, progress=progress, provenance=_provenance(None, figures=todo))
+    progress.close()
     if args.json:
         print(json.dumps({"out": args.out, "figures": numbers, "wall_s": time.perf_counter() - t0}))
     else:
-        print(f"afmjax reproduce: {len(numbers)} figures written to {args.out} ({time.perf_counter() - t0:.0f} s)")
+        print(f"afmjax reproduce: {len(numbers)} figures in {args.out} ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 
@@ -514,7 +624,8 @@ def _print_summary(o):
         f"  {o['steps']} steps of {o['dt_s'] * 1e9:.3g} ns ({o['precision']}) in {o['wall_s']:.2f} s "
         f"(+ {o['compile_s']:.1f} s compiling)"
     )
-    print(f"  base b = {o['base_nm']:.3f} nm; window {o['window_periods']:.1f} periods")
+    print(f"  base {o['base_height_nm']:.3f} nm above the surface at the start (b = {o['base_nm']:.3f} nm in the "
+          f"sample's frame); window {o['window_periods']:.1f} periods")  # fmt: skip
     print(
         f"  amplitude (half peak-to-peak) {o['amplitude_nm']:.4f} nm, mean deflection {o['mean_deflection_nm']:.4f} nm"
     )
@@ -539,6 +650,35 @@ def _print_summary(o):
         )
 
 
+# how `presets` shows each field: (label, unit, scale from SI)
+_SHOWN = {
+    "k": ("stiffness k", "N/m", 1.0),
+    "f": ("resonance f", "kHz", 1e-3),
+    "Q": ("quality factor Q", "", 1.0),
+    "drive_frequency": ("drive frequency", "kHz", 1e-3),
+    "drive_amplitude": ("free amplitude A_f", "nm", 1e9),
+    "drive_phase": ("drive phase", "deg", 180.0 / math.pi),
+    "H": ("Hamaker constant H", "zJ", 1e21),
+    "R": ("tip radius R", "nm", 1e9),
+    "a0": ("intermolecular distance a0", "nm", 1e9),
+    "E_tip": ("tip modulus", "GPa", 1e-9),
+    "nu_tip": ("tip Poisson ratio", "", 1.0),
+    "E_sample": ("sample modulus", "GPa", 1e-9),
+    "nu_sample": ("sample Poisson ratio", "", 1.0),
+    "restitution": ("restitution r", "", 1.0),
+    "contact_time": ("smooth contact time", "ns", 1e9),
+    "q_gain": ("Q-control gain", "", 1.0),
+    "q_delay": ("Q-control delay", "us", 1e6),
+    "mass": ("modal mass", "ng", 1e12),
+}
+
+
+def _shown(value, scale):
+    values = value if isinstance(value, list) else [value]
+    text = ", ".join(f"{v * scale:.5g}" for v in values)
+    return f"[{text}]" if isinstance(value, list) and len(values) > 1 else text
+
+
 def _presets(args) -> int:
     from .params import params_to_dict
 
@@ -550,8 +690,9 @@ def _presets(args) -> int:
                 "periods": p.periods,
                 "surface": p.surface,
                 "impact": p.impact,
-                "base_above_surface": p.base_above_surface,
-                "params": params_to_dict(p.params),
+                "estimator": p.estimator,
+                "base_height_m": p.base_height,
+                "params": {k: v for k, v in params_to_dict(p.params).items() if k != "base"},
             }
             for name, p in PRESETS.items()
         }
@@ -559,14 +700,25 @@ def _presets(args) -> int:
         return 0
     for name, p in PRESETS.items():
         print(f"{name}: {p.description}")
-        print(f"  run: dt {p.dt * 1e9:g} ns, {p.periods:g} periods, surface {p.surface}, impact {p.impact}")
-        for field, value in params_to_dict(p.params).items():
-            print(f"  {field} = {value}")
+        print(f"  run: dt {p.dt * 1e9:g} ns, {p.periods:g} periods, surface {p.surface}, impact {p.impact}, "
+              f"loop estimator {p.estimator}")  # fmt: skip
+        print(f"  base height: {p.base_height * 1e9:.4g} nm above the surface under the tip (--base-nm)")
+        fields = params_to_dict(p.params)
+        for field, value in fields.items():
+            if field in _SHOWN:
+                label, unit, scale = _SHOWN[field]
+                print(f"  {label:28s} {_shown(value, scale)} {unit}".rstrip())
+        print(f"  {'force model':28s} {fields['force_model']}")
     return 0
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    with interrupt.watch():
+        return _dispatch(args)
+
+
+def _dispatch(args) -> int:
     try:
         if args.command == "simulate":
             return _simulate(args)
@@ -586,6 +738,8 @@ def main(argv=None) -> int:
     except BrokenPipeError:  # output piped into `head` and closed: not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except KeyboardInterrupt:
+        return interrupt.report()
 
 
 if __name__ == "__main__":

@@ -32,9 +32,9 @@ from .loop import Control, LoopSpec
 from .loop import setpoint_nm as loop_setpoint_nm
 from .observables import check_finite
 from .params import Params
-from .simulation import make_run, simulate, translate_state
+from .simulation import make_run, simulate, tracking, translate_state
 
-__all__ = ["Sample", "SAMPLES", "sample", "sample_names", "line_surfaces", "Image", "scan_image"]
+__all__ = ["Sample", "SAMPLES", "sample", "sample_names", "line_surfaces", "Image", "image_runs", "scan_image"]
 
 NM = 1e-9
 
@@ -161,6 +161,43 @@ class Image(NamedTuple):
     probe_loss_fraction: float
 
 
+_MAX_RECORD = 4096
+
+
+def _tracking(bar):
+    import contextlib
+
+    return contextlib.nullcontext() if bar is None else tracking(bar)
+
+
+def image_runs(params: Params, smp: Sample, spec: LoopSpec, *, dt: float, scan_speed: float, lines: int = 16,
+               pixels: int = 32, warm_periods: float = 600.0, lead_periods: float = 100.0, mode: str = "exact",
+               impact: str = "reset", progress: bool = False):  # fmt: skip
+    """The runs `scan_image` makes, checked: (engaging run, line run, lead [m] before each line)."""
+    for name, value in (("lines", lines), ("pixels", pixels)):
+        if not (isinstance(value, int) and 1 <= value <= 4096):
+            raise ParameterError(name, value, "a whole number from 1 to 4096")
+    if not (np.isfinite(scan_speed) and scan_speed > 0):
+        raise ParameterError("scan_speed", scan_speed, "a finite speed > 0 m/s")
+    for name, value in (("warm_periods", warm_periods), ("lead_periods", lead_periods)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ParameterError(name, value, "a number of periods >= 0")
+    f_low = float(np.min(params.drive_frequency))
+    warm_run = make_run(params, dt=dt, periods=max(warm_periods, 1.0), window=1.0, mode=mode, impact=impact,
+                        start="free", loop=spec, records=1, progress=progress)  # fmt: skip
+    lead = scan_speed * lead_periods / f_low
+    line_time = (lead + smp.size) / scan_speed
+    steps_per_pixel = smp.size / pixels / scan_speed / dt
+    # at least four records per pixel (a pixel averages them); a record (= a chunk of the scan)
+    # of at most 4096 steps, so that a slow scan does not hold huge chunks of states in memory
+    record = max(1, min(int(steps_per_pixel // 4), _MAX_RECORD))
+    n_steps = int(round(line_time / dt))
+    chunk = record * max(1, 1024 // record)  # whole records; short chunks cost ~5x per step
+    run = make_run(params, dt=dt, periods=line_time * f_low, window=1.0, mode=mode, impact=impact, loop=spec,
+                   records=max(1, n_steps // record), chunk=chunk, progress=progress)  # fmt: skip
+    return warm_run, run, lead
+
+
 def scan_image(
     params: Params,
     smp: Sample,
@@ -175,34 +212,24 @@ def scan_image(
     lead_periods: float = 100.0,
     mode: str = "exact",
     impact: str = "reset",
+    progress=None,
 ) -> Image:
     """Raster-scan ``smp`` with the loop (``control``, ``spec``): ``lines`` x ``pixels`` image,
-    ``scan_speed`` [m/s], ``dt`` [s]; ``params.base`` is the engaged base above a flat at 0."""
-    for name, value in (("lines", lines), ("pixels", pixels)):
-        if not (isinstance(value, int) and 1 <= value <= 4096):
-            raise ParameterError(name, value, "a whole number from 1 to 4096")
-    if not (np.isfinite(scan_speed) and scan_speed > 0):
-        raise ParameterError("scan_speed", scan_speed, "a finite speed > 0 m/s")
-    for name, value in (("warm_periods", warm_periods), ("lead_periods", lead_periods)):
-        if not (np.isfinite(value) and value >= 0):
-            raise ParameterError(name, value, "a number of periods >= 0")
-    f_low = float(np.min(params.drive_frequency))
-    warm_run = make_run(params, dt=dt, periods=max(warm_periods, 1.0), window=1.0, mode=mode, impact=impact,
-                        start="free", loop=spec, records=1)  # fmt: skip
-    warm = simulate(params, surf.flat(0.0), warm_run, control=control, throw=True)
-
-    lead = scan_speed * lead_periods / f_low
-    line_time = (lead + smp.size) / scan_speed
-    steps_per_pixel = smp.size / pixels / scan_speed / dt
-    record = max(1, int(steps_per_pixel // 4))  # four records per pixel: a pixel averages them
-    n_steps = int(round(line_time / dt))
-    run = make_run(params, dt=dt, periods=line_time * f_low, window=1.0, mode=mode, impact=impact, loop=spec,
-                   records=max(1, n_steps // record), chunk=record)  # fmt: skip
+    ``scan_speed`` [m/s], ``dt`` [s]; ``params.base`` is the engaged base above a flat at 0.
+    ``progress``: None or a pair of bars over steps (engaging, lines), see `afmjax.progress.bar`."""
+    warm_bar, line_bar = (None, None) if progress is None else progress
+    warm_run, run, lead = image_runs(params, smp, spec, dt=dt, scan_speed=scan_speed, lines=lines, pixels=pixels,
+                                     warm_periods=warm_periods, lead_periods=lead_periods, mode=mode, impact=impact,
+                                     progress=progress is not None)  # fmt: skip
+    with _tracking(warm_bar):
+        warm = simulate(params, surf.flat(0.0), warm_run, control=control, throw=True)
     ys = (np.arange(lines) + 0.5) * smp.size / lines
     stacked = line_surfaces(smp, ys, scan_speed=scan_speed, lead=lead, e_base=float(params.E_sample))
     first = np.array([smp.height(np.zeros(1), np.full(1, y))[0] for y in ys])
     initial = jax.vmap(lambda h: translate_state(warm.state, params, warm_run, h / units.LENGTH))(first)
-    result = jax.vmap(lambda s, y0: simulate(params, s, run, initial=y0, control=control))(stacked, initial)
+    with _tracking(line_bar):
+        result = jax.vmap(lambda s, y0: simulate(params, s, run, initial=y0, control=control))(stacked, initial)
+        result = jax.block_until_ready(result)
 
     check_finite(result, run)
     trace = np.asarray(result.trace, dtype=float)  # (lines, records, columns)

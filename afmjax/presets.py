@@ -10,17 +10,19 @@ import numpy as np
 from .errors import ParameterError
 from .params import Params, validate_params
 
-__all__ = ["Preset", "PRESETS", "get_preset", "preset_names"]
+__all__ = ["Preset", "PRESETS", "get_preset", "preset_names", "place_base"]
 
 
 class Preset(NamedTuple):
     """A parameter set plus the run settings it is meant for.
 
     ``dt`` [s] time step; ``periods`` run length in periods of the lowest drive tone;
-    ``surface`` default named surface; ``impact`` 'reset' or 'none'; ``base_above_surface``:
-    if True the default base is ``params.base`` above the surface's starting height (the
-    cantilever engaged at the set-point), else ``params.base`` is absolute (as the dissertation);
+    ``surface`` default named surface; ``impact`` 'reset' or 'none'; ``base_height`` [m]: the
+    height of the cantilever base above the surface under the tip at the start, what the command
+    line's ``--base-nm`` sets (`place_base` turns it into the absolute ``Params.base``);
     ``estimator`` the amplitude estimator a feedback loop uses by default.
+
+    ``params.base`` is the absolute base height over a surface at 0 (the frame of the physics).
     """
 
     name: str
@@ -30,7 +32,7 @@ class Preset(NamedTuple):
     periods: float
     surface: str
     impact: str
-    base_above_surface: bool
+    base_height: float
     estimator: str = "lockin"
 
 
@@ -83,13 +85,13 @@ PRESETS = {
         Preset(
             "thesis-single",
             "Table 4.1 as run in section 4.1: 100 kHz drive (below the 285 kHz resonance), "
-            "A_f = 50 nm, b = A_r = 45 nm absolute, 100 us, r = 0.9",
+            "A_f = 50 nm, base 39 nm above the 6 nm flat (b = A_r = 45 nm), 100 us, r = 0.9",
             validate_params(_single(1e5)),
             1e-9,
             10.0,
             "flat",
             "reset",
-            False,
+            39e-9,
             "ideal",
         ),
         Preset(
@@ -101,7 +103,7 @@ PRESETS = {
             200.0,
             "flat",
             "reset",
-            True,
+            0.9 * _AF,
         ),
         Preset(
             "thesis-bimodal",
@@ -112,10 +114,24 @@ PRESETS = {
             100.0,
             "flat",
             "none",
-            True,
+            9e-9,
         ),
     )
 }
+
+
+def place_base(params: Params, surface, height: float) -> Params:
+    """``params`` with the base ``height`` [m] above ``surface`` under the tip at the start of
+    its scan (the meaning of base height everywhere in the command line). A base below the
+    surface (``height`` < 0) starts with the tip inside the sample."""
+    import dataclasses
+
+    from .surfaces import height as sample_height
+
+    if not math.isfinite(height):
+        raise ParameterError("base height", height, "a finite height in m")
+    sigma0 = float(np.asarray(sample_height(surface, surface.x_start)))
+    return dataclasses.replace(params, base=float(height) + sigma0)
 
 
 def preset_names() -> tuple[str, ...]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import pathlib
 
 import jax.numpy as jnp
 import numpy as np
@@ -45,8 +46,8 @@ def experiment(
     periods = pre.periods if periods is None else periods
     duration = periods / float(np.min(params.drive_frequency))
     smp = named_surface(surface, 1e-6, scan_speed=1e-6 / duration)
-    if pre.base_above_surface:
-        params = _with_base(params, params.base + float(height(smp, jnp.asarray(smp.x_start))))
+    if pre.name != "thesis-single":  # the dissertation's own runs keep its absolute b = 45 nm
+        params = _with_base(params, pre.base_height + float(height(smp, jnp.asarray(smp.x_start))))
     control = spec = None
     if kp is not None:
         control, spec = make_control("pi", kp=kp, ki=ki * KI_UNIT, estimator=estimator or pre.estimator)
@@ -199,26 +200,38 @@ FIGURES = {
 }
 
 
-def reproduce(out_dir: str, *, figures=None, progress=None) -> dict:
+def reproduce(out_dir: str, *, figures=None, progress=None, provenance: dict | None = None) -> dict:
     """Write every chapter-4 figure (or the names in ``figures``) as ``out_dir/NAME.png`` and
-    their numbers as ``out_dir/figures.json``; returns those numbers. ``progress``: callable
-    (name) before each figure."""
+    their numbers into ``out_dir/figures.json`` (``{"provenance": ..., "figures": {NAME: ...}}``),
+    rewritten atomically after each figure; returns the numbers. A figure whose PNG and numbers
+    are already there is not recomputed, so a rerun after an interruption finishes the rest.
+    ``progress``: a bar (``update(1)`` per figure, see `afmjax.progress.bar`) or None."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from .errors import ParameterError
+    from .interrupt import saving
 
     names = list(FIGURES) if figures is None else list(figures)
     unknown = [n for n in names if n not in FIGURES]
     if unknown:
         raise ParameterError("figures", unknown, f"names among {', '.join(FIGURES)}")
     os.makedirs(out_dir, exist_ok=True)
-    numbers = {}
+    index = os.path.join(out_dir, "figures.json")
+    done = {}
+    if os.path.exists(index):
+        with open(index) as fh:
+            done = {n: v for n, v in json.load(fh).get("figures", {}).items()
+                    if os.path.exists(os.path.join(out_dir, f"{n}.png"))}  # fmt: skip
+    numbers = {n: done[n] for n in names if n in done}
+    if progress is not None:
+        progress.update(len(numbers))
     for name in names:
-        if progress is not None:
-            progress(name)
+        if name in numbers:
+            continue
+        saving(f"{len(done)} figures finished in {out_dir} (figures.json); the same command finishes the rest")
         title, (rows, build) = FIGURES[name]
         fig, axes = plt.subplots(rows, 2, figsize=(11, 2.6 * rows + 0.6), squeeze=False, constrained_layout=True)
         numbers[name] = build(axes)
@@ -228,8 +241,19 @@ def reproduce(out_dir: str, *, figures=None, progress=None) -> dict:
             axes[0][0].legend(fontsize=7, loc="best")
         number = name[3:].replace("_", ".")
         fig.suptitle(f"Figure {number}: {title} (left: as in the dissertation; right: instrument-like)")
-        fig.savefig(os.path.join(out_dir, f"{name}.png"), dpi=110)
+        _atomic(os.path.join(out_dir, f"{name}.png"), lambda path, fig=fig: fig.savefig(path, dpi=110, format="png"))
         plt.close(fig)
-    with open(os.path.join(out_dir, "figures.json"), "w") as fh:
-        json.dump(numbers, fh, indent=1, default=lambda x: float(x) if math.isfinite(float(x)) else None)
+        done[name] = numbers[name]
+        record = {"provenance": provenance or {}, "figures": done}
+        text = json.dumps(record, indent=1, default=lambda x: float(x) if math.isfinite(float(x)) else None)
+        _atomic(index, lambda path, text=text: pathlib.Path(path).write_text(text))
+        if progress is not None:
+            progress.update(1)
     return numbers
+
+
+def _atomic(path, write):
+    """``write(tmp)`` then rename onto ``path``: an interruption leaves the old file or the new one."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    write(tmp)
+    os.replace(tmp, path)

@@ -10,6 +10,7 @@ never grows with the number of steps beyond the trace.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -51,6 +52,7 @@ __all__ = [
     "OBSERVE",
 ]
 
+MAX_STEPS = 2**31 - 1  # the step counter is int32
 MODES = ("exact", "smooth")
 IMPACTS = ("reset", "none")
 STARTS = ("rest", "free")
@@ -70,7 +72,8 @@ class Run:
     periods of the lowest tone); ``tone_window_start``: per tone, the first step of the longest
     whole number of that tone's periods inside the window; ``record_every``: steps per trace row;
     ``chunk``: steps per checkpointed chunk (a multiple of ``record_every``); ``observe``:
-    which window reductions the run keeps (`OBSERVE`, see `make_run`).
+    which window reductions the run keeps (`OBSERVE`, see `make_run`); ``progress``: report the
+    steps done to the bar of `tracking` after each chunk (a host callback, for the command line).
     """
 
     dt: float
@@ -87,6 +90,7 @@ class Run:
     chunk: int = 256
     loop: LoopSpec | None = None
     observe: str = "full"
+    progress: bool = False
 
     @property
     def dtype(self):
@@ -195,6 +199,7 @@ def make_run(
     chunk: int = 256,
     loop: LoopSpec | None = None,
     observe: str = "full",
+    progress: bool = False,
 ) -> Run:
     """Validate the run settings against ``params`` and build a `Run`.
 
@@ -208,7 +213,7 @@ def make_run(
     harmonics) or 'loop' (a closed-loop run's metrics only: the loop block of `Acc`, the step
     count, impacts and peak force, accumulated inside the step loop; the other sums, the impact
     list and the trace's harmonics are NaN / empty). 'loop' is what tuning reads, ~6x faster
-    batched (the full reductions are recomputed from every emitted state).
+    batched (the full reductions are recomputed from every emitted state); ``progress``: see `Run`.
     """
     for name, val, allowed in (("mode", mode, MODES), ("impact", impact, IMPACTS), ("start", start, STARTS),
                                ("observe", observe, OBSERVE)):  # fmt: skip
@@ -246,6 +251,9 @@ def make_run(
     n_window = max(1, int(round(window / f_low / dt)))
     if n_steps < 1:
         raise ParameterError("periods", periods, "a run of at least one step")
+    if n_steps > MAX_STEPS:
+        raise ParameterError("periods", periods, f"at most {MAX_STEPS * dt * f_low:.4g} periods at dt = {dt:.3g} s "
+                             f"(the step counter holds {MAX_STEPS} steps)")  # fmt: skip
     tone_start = []
     for fk in np.asarray(params.drive_frequency, dtype=float):
         whole = max(1, math.floor(window * fk / f_low + 1e-9))
@@ -265,6 +273,7 @@ def make_run(
         chunk=chunk,
         loop=loop,
         observe=observe,
+        progress=bool(progress),
     )
 
 
@@ -430,7 +439,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         inw = (n >= run.window_start)[:, None]
         return sums, jnp.maximum(extrema, jnp.max(jnp.where(inw, ext, -_BIG), axis=0))
 
-    def chunk(carry, length, observe=True):
+    def chunk(carry, length, observe=True, index=None):
         # The step loop carries and emits only the packed state: on XLA's CPU backend a loop body
         # of one or two kernels runs ~15x faster per step than one split into many (each kernel
         # is a separately dispatched task). Impacts and window observables are then recomputed
@@ -473,6 +482,10 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         diverged = jnp.where(counters[2] < 0, first_bad, counters[2])
         counters = jnp.stack([counters[0] + length, counters[1] + jnp.sum(hit, dtype=jnp.int32), diverged])
         counters = counters.astype(jnp.int32)
+        if index is not None:  # a host callback costs ~0.5 ms: report ~100 times per run
+            every = max(1, run.n_steps // run.chunk // 100)
+            steps = (index + 1) * run.chunk
+            jax.lax.cond(index % every == 0, lambda: jax.debug.callback(_tick, steps), lambda: None)
 
         k = run.record_every
         rec = length // k
@@ -509,12 +522,15 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     # (which would turn a traced condition into computing both branches) keeps the saving
     n_chunks = run.n_steps // run.chunk
     n_quiet = min(run.window_start // run.chunk, n_chunks)
-    traces = []
+    traces, first = [], 0
     for count, observe in ((n_quiet, False), (n_chunks - n_quiet, True)):
         if count:
-            body = jax.checkpoint(lambda c, _, observe=observe: chunk(c, run.chunk, observe))
-            carry, tr = jax.lax.scan(body, carry, None, length=count)
+            # with progress, the scan's own index (never batched under vmap) picks the reporting chunks
+            index = jnp.arange(first, first + count) if run.progress else None
+            body = jax.checkpoint(lambda c, i, observe=observe: chunk(c, run.chunk, observe, i))
+            carry, tr = jax.lax.scan(body, carry, index, length=count)
             traces.append(tr.reshape(-1, n_trace))
+            first += count
     trace = jnp.concatenate(traces) if traces else jnp.zeros((0, n_trace), dtype)
     tail = run.n_steps - n_chunks * run.chunk
     if tail:
@@ -602,6 +618,28 @@ def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, const
 
 
 _simulate_jit = jax.jit(_simulate, static_argnames=("run",))
+
+_BARS = []  # the bar that runs made with progress=True report to (the innermost `tracking`)
+
+
+def _tick(steps):
+    if _BARS:
+        bar = _BARS[-1]
+        done = min(int(np.max(np.asarray(steps))), bar.total or 0)
+        if bar.n == 0:
+            bar.reset(bar.total)  # the clock starts with the first chunk, after compiling
+        if done > bar.n:
+            bar.update(done - bar.n)
+
+
+@contextlib.contextmanager
+def tracking(bar):
+    """Inside, runs made with ``progress=True`` move ``bar`` (a tqdm bar over steps) as they go."""
+    _BARS.append(bar)
+    try:
+        yield bar
+    finally:
+        _BARS.remove(bar)
 
 
 def translate_state(state, params: Params, run: Run, dh):

@@ -54,8 +54,8 @@ def test_bimodal_json_has_two_tones_and_modes(capsys):
             "--start",
             "free",
             "--json",
-            "--set",
-            "base=1e-6",
+            "--base-nm",
+            "1000",
         ]
     )
     assert code == 0
@@ -292,7 +292,8 @@ def test_reproduce_writes_figures_and_numbers(tmp_path, capsys):
     assert main(["reproduce", "--out", str(out), "--figures", "fig4_1,fig4_10", "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert (out / "fig4_1.png").stat().st_size > 0 and (out / "fig4_10.png").stat().st_size > 0
-    assert set(json.loads((out / "figures.json").read_text())) == {"fig4_1", "fig4_10"}
+    saved = json.loads((out / "figures.json").read_text())
+    assert set(saved["figures"]) == {"fig4_1", "fig4_10"} and saved["provenance"]["versions"]["afmjax"]
     sq = data["figures"]["fig4_10"]["square"]
     # the ideal estimator reads b - sigma: with Ki = 3.5 /us its error ends centred near zero
     assert abs(sq["thesis"]["final_error_nm"]) < 0.5

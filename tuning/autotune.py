@@ -85,6 +85,7 @@ def autotune(
     history, n_grad, n_exact, stale = [], 1, 0, 0
     previous = None  # the last accepted point, for backing off a bad step
     best_smooth, step_scale = float("inf"), 1.0
+    bar = aj.progress.bar(steps, desc="gradient tuner", unit="iteration", quiet=not progress)
     for it in range(steps):
         value, grad = value_and_grad(log_g)
         n_grad += 1
@@ -100,10 +101,9 @@ def autotune(
             else:
                 stale += 1
         history.append(row)
-        if progress:
-            exact_txt = f"exact {row['exact_objective']:.4g}" if row["exact_objective"] is not None else ""
-            sys.stderr.write(f"\rautotune: iteration {it + 1}/{steps} smooth {float(value):.4g} {exact_txt}   ")
-            sys.stderr.flush()
+        exact_txt = f", exact {row['exact_objective']:.4g}" if row["exact_objective"] is not None else ""
+        bar.set_postfix_str(f"smooth {float(value):.4g}{exact_txt}", refresh=False)
+        bar.update(1)
         if stale >= patience:
             break
         # the forward value is the whole run's (only the gradient is truncated): a step that raised
@@ -117,8 +117,7 @@ def autotune(
         best_smooth, previous = float(value), log_g
         updates, state = optimiser.update(grad / scale, state, log_g)
         log_g = optax.apply_updates(log_g, step_scale * updates)  # updates: one array, like log_g
-    if progress:
-        sys.stderr.write("\n")
+    bar.close()
     if best[1] is None:
         raise aj.ParameterError("start", start, "gains whose exact-mode runs stay finite")
     return TuneResult(best[1], best[0], history, {"gradients": n_grad, "exact": n_exact}, time.perf_counter() - t0)

@@ -38,6 +38,7 @@ def _problem_flags(p):
     p.add_argument("--periods", type=float, default=600.0, help="tracking run length [drive periods] (default 600)")
     p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8)")
     p.add_argument("--robust", default="mean", help="mean or worst over the surfaces (default mean)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars (stderr)")
 
 
 def build_parser():
@@ -69,7 +70,8 @@ def build_parser():
         help="runs per surface, each slightly perturbed, for the judged (exact) objectives: mean and "
         "standard error (default 8; the impacting loop makes a single run's ISE scatter by 20-50 %%)",
     )
-    tune.add_argument("--out", help="folder for the plots and results.json")
+    tune.add_argument("--out", help="folder for the plots and results.json; finished methods are kept there and a "
+                      "rerun of the same command resumes")  # fmt: skip
     tune.add_argument("--json", action="store_true", help="print one JSON object")
     sw = sub.add_parser("sweep", help="run (or resume) a Kp x Ki sweep into a folder")
     _problem_flags(sw)
@@ -158,16 +160,24 @@ def _tune(args) -> int:
         os.makedirs(args.out, exist_ok=True)
     if not (isinstance(args.replicas, int) and 1 <= args.replicas <= 64):
         raise aj.ParameterError("--replicas", args.replicas, "1 to 64")
+    if "grad" in methods and not (isinstance(args.steps, int) and args.steps >= 1):
+        raise aj.ParameterError("--steps", args.steps, "at least 1 gradient iteration (or leave grad out of --methods)")
+    if not (np.isfinite(args.learning_rate) and args.learning_rate > 0):
+        raise aj.ParameterError("--learning-rate", args.learning_rate, "a finite step > 0")
     t0 = time.perf_counter()
     comp = compare(problem, methods=methods, replicas=args.replicas, robust=args.robust, grid=args.grid,
                    kp_range=kp_range, ki_range=ki_range, grid_out=os.path.join(args.out, "grid") if args.out else None,
                    start=start, steps=args.steps, learning_rate=args.learning_rate,
-                   truncate=args.truncate_periods or None, traces=bool(args.out), progress=not args.json,
-                   on_result=None if args.json else (lambda e: _print_row(e, problem.surfaces)))  # fmt: skip
-    out = {"problem": _problem_dict(problem, args), "results": comp.results, "wall_s": time.perf_counter() - t0}
+                   truncate=args.truncate_periods or None, traces=bool(args.out), progress=not args.quiet,
+                   on_result=None if args.json else (lambda e: _print_row(e, problem.surfaces)),
+                   out=args.out)  # fmt: skip
+    out = {"problem": _problem_dict(problem, args), "results": comp.results, "wall_s": time.perf_counter() - t0,
+           "provenance": aj.provenance.provenance(params=comp.judge.params)}  # fmt: skip
     if args.out:
-        with open(os.path.join(args.out, "results.json"), "w") as fh:
+        tmp = os.path.join(args.out, f"results.json.tmp{os.getpid()}")
+        with open(tmp, "w") as fh:
             json.dump(out, fh, indent=2, default=float)
+        os.replace(tmp, os.path.join(args.out, "results.json"))
         from .plots import plot_tuning
 
         plot_tuning(out, comp.extra, comp.judge, args.out)
@@ -186,14 +196,16 @@ def _problem_dict(problem, args):
 
 def _print_row(entry, surfaces):
     if not hasattr(_print_row, "header"):
-        columns = " ".join(f"{s + ' ISE':>11}" for s in surfaces)
+        columns = " ".join(f"{s + ' ISE':>11} {'RMSE nm':>8}" for s in surfaces)
         print(f"{'method':10} {'Kp':>9} {'Ki [1/s]':>10} {'objective +- se':>21} {columns} {'evals':>6} {'wall s':>7}")
+        print(f"{'':53}" + " ".join(f"{'[nm^2 s]':>11} {'topogr.':>8}" for _ in surfaces))
         _print_row.header = True
     g = entry["gains"]
-    ises = " ".join(f"{entry['surfaces'][s]['ise_nm2_s']:11.4g}" for s in surfaces)
+    per = " ".join(f"{entry['surfaces'][s]['ise_nm2_s']:11.4g} {entry['surfaces'][s]['topography_rmse_nm']:8.4f}"
+                   for s in surfaces)  # fmt: skip
     obj = f"{entry['objective']:10.4g} +- {entry['objective_se']:<7.2g}"
-    print(f"{entry['method']:10} {g.get('kp', 0):9.4g} {g.get('ki', 0):10.4g} {obj} {ises} "
-          f"{entry['evaluations']:6d} {entry['wall_s']:7.1f}")  # fmt: skip
+    print(f"{entry['method']:10} {g.get('kp', 0):9.4g} {g.get('ki', 0):10.4g} {obj} {per} "
+          f"{entry['evaluations']:6d} {entry['wall_s']:7.1f}", flush=True)  # fmt: skip
 
 
 def _sweep(args) -> int:
@@ -209,7 +221,9 @@ def _sweep(args) -> int:
         raise aj.ParameterError("--replicas", args.replicas, "1 to 64")
     prep = replicate(prepare(problem), args.replicas)
     names, values = log_grid(kp=(*kp, args.grid), ki=(*ki, args.grid))
-    metrics, stats = sweep(prep, names, values, chunk=args.chunk, out=args.out, progress=not args.json)
+    if not (isinstance(args.chunk, int) and args.chunk >= 1):
+        raise aj.ParameterError("--chunk", args.chunk, "at least 1 point per chunk")
+    metrics, stats = sweep(prep, names, values, chunk=args.chunk, out=args.out, progress=not args.quiet)
     setpoint = float(aj.setpoint_nm(prep.params, problem.setpoint))
     objective = np.array([float(combine(m, robust=args.robust)) for m in metrics])
     labels = regimes(metrics, setpoint)
@@ -220,6 +234,7 @@ def _sweep(args) -> int:
         "best": {"gains": dict(zip(names, values[best].tolist(), strict=True)), "objective": objective[best]},
         "chunks": stats,
         "regimes": {r: int(np.sum(labels == i)) for i, r in enumerate(REGIMES)},
+        "provenance": aj.provenance.provenance(params=prep.params),
     }
     if args.plot:
         from .plots import plot_sweep
@@ -236,8 +251,22 @@ def _sweep(args) -> int:
     return 0
 
 
+def entry() -> None:
+    """The ``afmjax`` console script: after an interruption the process ends at once (JAX's
+    threads may still be running a computation that interpreter shutdown would wait on)."""
+    code = main()
+    if code == aj.interrupt.EXIT_INTERRUPTED:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv == ["--version"]:
+        print(f"afmjax {aj.__version__}")
+        return 0
     if argv in ([], ["-h"], ["--help"]):
         sim_cli.build_parser().print_help()
         print("\ntuning commands:\n  tune    tune the Z-loop gains with every method (afmjax tune --help)"
@@ -246,6 +275,11 @@ def main(argv=None) -> int:
     if argv[0] not in ("tune", "sweep"):
         return sim_cli.main(argv)
     args = build_parser().parse_args(argv)
+    with aj.interrupt.watch():
+        return _dispatch(args)
+
+
+def _dispatch(args) -> int:
     try:
         return _tune(args) if args.command == "tune" else _sweep(args)
     except aj.ParameterError as exc:
@@ -257,7 +291,9 @@ def main(argv=None) -> int:
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except KeyboardInterrupt:
+        return aj.interrupt.report()
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -8,6 +8,10 @@ error traces).
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import os
+import pickle
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -71,6 +75,7 @@ def compare(
     traces: bool = False,
     progress: bool = True,
     on_result: Callable[[dict], None] | None = None,
+    out: str | None = None,
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` (from `METHODS`) and judge every result on the
     same exact-mode runs, ``replicas`` per surface (mean and standard error); the grid and the
@@ -79,7 +84,9 @@ def compare(
     per axis of the log grid over ``kp_range`` x ``ki_range`` [-, 1/s] (``grid_out``: a folder
     to keep and resume its chunks); ``start``, ``steps``, ``learning_rate``, ``truncate``
     [periods]: the gradient tuner's (start {name: SI value}, default Kp = 1, Ki = 1e4 /s).
-    ``on_result`` is called with each entry as soon as it is done (the CLI prints it)."""
+    ``on_result`` is called with each entry as soon as it is done (the CLI prints it). ``out``:
+    a folder where each finished method is kept (``methods/NAME.pkl``, written atomically); a
+    rerun with the same settings loads those instead of recomputing them."""
     from .autotune import autotune
     from .baselines import grid_best, simc, zn, zn_thesis
 
@@ -95,27 +102,39 @@ def compare(
     # the judging ones: otherwise the luck of the judging runs would be selected for
     select = replicate(exact, replicas, offset=replicas)
     results, extra = [], {}
+    settings = {"problem": dataclasses.asdict(problem), "replicas": replicas, "robust": robust, "grid": grid,
+                "kp_range": list(kp_range), "ki_range": list(ki_range), "start": start, "steps": steps,
+                "learning_rate": learning_rate, "truncate": truncate, "traces": traces}  # fmt: skip
+    keep = _Kept(out, settings) if out is not None else None
+    bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:
+        bar.set_postfix_str(method)
+        if keep is not None and (kept := keep.load(method)) is not None:
+            entry, parts = kept
+            _add(results, extra, method, entry, parts, on_result)
+            bar.update(1)
+            continue
         t1 = time.perf_counter()
+        parts = {}
         # ZN and the dissertation's variant share the ultimate-gain search (steps 1-2 of the latter)
         if method == "zn":
             r = zn(exact, problem.form, ultimate=extra.get("ultimate"))
-            extra["ultimate"] = r.pop("ultimate")
+            parts["ultimate"] = r.pop("ultimate")
         elif method == "zn-thesis":
             r = zn_thesis(exact, problem.form, ultimate=extra.get("ultimate"))
-            extra["ultimate"] = r.pop("ultimate")
+            parts["ultimate"] = r.pop("ultimate")
         elif method == "simc":
             r = simc(exact, problem.form)
         elif method == "grid":
             single = replicate(exact, 1, offset=replicas)
             r = grid_best(single, kp=kp_range, ki=ki_range, n=grid, robust=robust, progress=progress, out=grid_out)
-            extra["grid"] = r.pop("grid")
+            parts["grid"] = r.pop("grid")
         else:
             smooth = prepare(problem, mode="smooth")
             tuned = autotune(smooth, select, start, steps=steps, learning_rate=learning_rate, robust=robust,
                              progress=progress, truncate=truncate)  # fmt: skip
             r = {"gains": tuned.gains, "evaluations": tuned.evaluations["gradients"] + tuned.evaluations["exact"]}
-            extra["history"] = tuned.history
+            parts["history"] = tuned.history
         gains = {k: float(v) for k, v in r["gains"].items()}
         metrics, se, est = evaluate(judge, gains, traces=traces)
         # the standard error of the robust objective: of the mean over surfaces, or of the worst one
@@ -140,9 +159,59 @@ def compare(
             "wall_s": time.perf_counter() - t1,
         }
         entry |= {k: v for k, v in r.items() if k not in ("gains", "evaluations")}
-        results.append(entry)
         if est is not None:
-            extra.setdefault("traces", {})[method] = est
-        if on_result is not None:
-            on_result(entry)
+            parts["trace"] = est
+        if keep is not None:
+            keep.save(method, entry, parts)
+        _add(results, extra, method, entry, parts, on_result)
+        bar.update(1)
+    bar.close()
     return Comparison(results, extra, judge)
+
+
+def _add(results, extra, method, entry, parts, on_result):
+    results.append(entry)
+    for key, value in parts.items():
+        if key == "trace":
+            extra.setdefault("traces", {})[method] = value
+        else:
+            extra[key] = value
+    if on_result is not None:
+        on_result(entry)
+
+
+class _Kept:
+    """The finished methods of one comparison in ``folder/methods``; another comparison's folder
+    is refused, as `sweep` refuses another sweep's."""
+
+    def __init__(self, folder, settings):
+        self.folder = os.path.join(folder, "methods")
+        os.makedirs(self.folder, exist_ok=True)
+        self.settings = json.loads(json.dumps(settings, default=float))
+        path = os.path.join(self.folder, "settings.json")
+        if os.path.exists(path):
+            with open(path) as fh:
+                if json.load(fh) != self.settings:
+                    raise aj.ParameterError("out", folder, "an empty folder or one holding this same tuning run "
+                                            "(its methods/ was made with other settings)")  # fmt: skip
+        else:
+            _atomic(path, json.dumps(self.settings).encode())
+
+    def load(self, method):
+        path = os.path.join(self.folder, f"{method}.pkl")
+        if not os.path.exists(path):
+            return None
+        with open(path, "rb") as fh:
+            return pickle.load(fh)
+
+    def save(self, method, entry, parts):
+        _atomic(os.path.join(self.folder, f"{method}.pkl"), pickle.dumps((entry, parts)))
+        done = sorted(f[:-4] for f in os.listdir(self.folder) if f.endswith(".pkl"))
+        aj.interrupt.saving(f"methods {', '.join(done)} kept in {self.folder}; the same command resumes")
+
+
+def _atomic(path, data: bytes):
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)

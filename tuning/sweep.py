@@ -15,8 +15,6 @@ import dataclasses
 import json
 import os
 import platform
-import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -56,15 +54,6 @@ def _meta(prep: Prepared, names, values):
     }
 
 
-def _progress(done, total, t0, stream):
-    width = 30
-    fill = int(width * done / total)
-    stream.write(f"\rsweep: chunk {done}/{total} [{'#' * fill}{'.' * (width - fill)}] {time.perf_counter() - t0:.1f} s")
-    if done == total:
-        stream.write("\n")
-    stream.flush()
-
-
 def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = None, progress: bool = True,
           max_chunks: int | None = None, devices=None):  # fmt: skip
     """Metrics (points, surfaces, METRICS) for the grid ``values`` (points, len(names)) of the
@@ -78,16 +67,22 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
     devices = list(jax.devices() if devices is None else devices)
     chunk = max(len(devices), int(chunk) // len(devices) * len(devices))  # whole shards per device
     n_chunks = -(-values.shape[0] // chunk)
-    meta = json.loads(json.dumps(_meta(prep, names, values)))  # as it reads back
+    meta = json.loads(json.dumps(_meta(prep, names, values) | {"chunk": chunk}))  # as it reads back
     if out is not None:
         os.makedirs(out, exist_ok=True)
         path = os.path.join(out, "meta.json")
         if os.path.exists(path):
             with open(path) as fh:
-                if json.load(fh) | {"versions": None} != meta | {"versions": None}:
-                    raise aj.ParameterError("out", out, "an empty folder or one holding this same sweep")
+                old = json.load(fh)
+            ignored = {"versions": None, "provenance": None, "chunk": None}
+            if old | ignored != meta | ignored:
+                raise aj.ParameterError("out", out, "an empty folder or one holding this same sweep")
+            if old.get("chunk", chunk) != chunk:
+                raise aj.ParameterError("chunk", chunk, f"{old['chunk']}, the chunk of the sweep in {out} "
+                                        "(its finished chunks are kept by that size)")  # fmt: skip
         else:
-            _atomic_write(path, json.dumps(meta).encode())
+            _atomic_write(path, json.dumps(meta | {"provenance": aj.provenance.provenance(params=prep.params)},
+                                           default=float).encode())  # fmt: skip
 
     evaluate = jax.jit(jax.vmap(lambda v: surface_metrics(prep, with_gains(prep.control, names, v))))
     if len(devices) > 1:
@@ -96,7 +91,8 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
     n_surfaces = prep.initial.shape[0] // prep.replicas  # metrics are replica means per surface
     results = np.full((values.shape[0], n_surfaces, len(METRICS)), np.nan)
     stats = {"computed": 0, "loaded": 0}
-    t0 = time.perf_counter()
+    bar = progress if not isinstance(progress, bool) else aj.progress.bar(n_chunks, desc="sweep", unit="chunk",
+                                                                         quiet=not progress)  # fmt: skip
     for i in range(n_chunks):
         rows = slice(i * chunk, min((i + 1) * chunk, values.shape[0]))
         file = os.path.join(out, f"chunk_{i:05d}.npz") if out is not None else None
@@ -121,8 +117,11 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
                 buf = io.BytesIO()
                 np.savez(buf, metrics=metrics, values=values[rows])
                 _atomic_write(file, buf.getvalue())
-        if progress:
-            _progress(i + 1, n_chunks, t0, sys.stderr)
+                aj.interrupt.saving(f"{stats['computed'] + stats['loaded']} of {n_chunks} chunks in {out}; "
+                                    "the same command resumes")  # fmt: skip
+        bar.update(1)
+    if isinstance(progress, bool):
+        bar.close()
     return results, stats
 
 

@@ -1,0 +1,59 @@
+"""Engaging the loop: the closed-loop state settled at its set-point, as an instrument starts a scan.
+
+An AFM approaches the sample with the loop on and starts scanning once the amplitude holds at
+the set-point. `engage` does the same: it runs the loop from the steady free oscillation over a
+flat, with a gentle integral gain (the tuning runs' 5e3 /s) when the controller has an integral
+term, and returns the final state moved onto the sample height under the tip at the start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from . import surfaces as surf
+from . import units
+from .controllers import FORMS
+from .loop import Control, LoopSpec
+from .params import Params
+from .simulation import make_run, simulate, translate_state
+
+__all__ = ["engage", "start_height", "GENTLE_KI", "ENGAGE_PERIODS"]
+
+GENTLE_KI = 5e3  # [1/s]: settles the default cantilevers within a few hundred periods, no overshoot
+ENGAGE_PERIODS = 800.0  # the tuning problem's engaging run
+
+
+def engage(
+    params: Params,
+    control: Control,
+    spec: LoopSpec,
+    *,
+    dt: float,
+    height: float = 0.0,
+    periods: float = ENGAGE_PERIODS,
+    mode: str = "exact",
+    impact: str = "reset",
+    x64: bool = False,
+    progress: bool = False,
+):
+    """The engaged state (internal units) for a closed-loop run whose sample starts at ``height``
+    [m] under the tip. ``params.base`` is the base's height above the surface when the loop
+    starts engaging; ``dt`` [s]; ``periods`` of the lowest drive tone. Pass the result as
+    ``simulate(..., initial=...)`` with a run of the same ``spec``, ``mode`` and ``x64``;
+    ``progress``: as `make_run`'s."""
+    warm_control = control
+    if "ki" in FORMS[spec.form]:
+        warm_control = dataclasses.replace(control, kp=0.0, ki=GENTLE_KI, kii=0.0, kd=0.0, kp2=0.0, ki2=GENTLE_KI,
+                                           kii2=0.0, kd2=0.0)  # fmt: skip
+    run = make_run(params, dt=dt, periods=max(float(periods), 1.0), window=1.0, mode=mode, impact=impact,
+                   start="free", loop=spec, records=1, x64=x64,
+                   progress=progress)  # fmt: skip
+    warm = simulate(params, surf.flat(0.0), run, control=warm_control, throw=True)
+    return translate_state(warm.state, params, run, float(height) / units.LENGTH)
+
+
+def start_height(surface: surf.Surface) -> float:
+    """The sample height [m] under the tip at the start of ``surface``'s scan."""
+    return float(np.asarray(surf.height(surface, surface.x_start)))
