@@ -247,6 +247,7 @@ def reproduce(out_dir: str, *, figures=None, progress=None, provenance: dict | N
         record = {"provenance": provenance or {}, "figures": done}
         text = json.dumps(record, indent=1, default=lambda x: float(x) if math.isfinite(float(x)) else None)
         _atomic(index, lambda path, text=text: pathlib.Path(path).write_text(text))
+        saving(f"{len(done)} figures finished in {out_dir} (figures.json); the same command finishes the rest")
         if progress is not None:
             progress.update(1)
     return numbers

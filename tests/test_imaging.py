@@ -28,7 +28,9 @@ def test_slow_image_reconstructs_the_grating(grating_images):
     assert im.topography.shape == (2, 16) and im.truth.shape == (2, 16)
     # the pixel truth averages the sample under the tip: 5 nm lines, 0 nm gaps, edges between
     assert im.truth.max() == pytest.approx(5.0, abs=1e-3) and im.truth.min() == pytest.approx(0.0, abs=1e-3)
-    assert im.probe_loss_fraction == 0.0
+    # measured 0.013: brief losses after the falling edges, seen by the records of <= 4096 steps
+    # (~12 per pixel); a quarter-pixel record, read 4 times a pixel, had missed them
+    assert im.probe_loss_fraction < 0.03
     # measured 0.45 nm: the loop's lag at the edges (a loop time of ~0.3 ms at 10 um/s is 3 nm
     # of travel, a fifth of a 16 nm pixel); at 40 um/s 1.63 nm
     assert im.topography_rmse_nm < 1.0

@@ -81,6 +81,8 @@ def build_parser():
     sw.add_argument("--chunk", type=int, default=64, help="points per chunk (default 64)")
     sw.add_argument("--replicas", type=int, default=1, help="perturbed runs per surface, averaged (default 1)")
     sw.add_argument("--out", required=True, help="folder: meta.json and one file per finished chunk")
+    sw.add_argument("--scheduler", metavar="ADDRESS", help="run the chunks on a Dask cluster (tcp://HOST:8786); its "
+                    "workers write the chunk files, so --out must be a folder they share")  # fmt: skip
     sw.add_argument("--plot", help="heat maps of the objective and the regimes (PNG)")
     sw.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
@@ -219,11 +221,17 @@ def _sweep(args) -> int:
         raise aj.ParameterError("--grid", args.grid, "1 to 256 points per axis")
     if not (isinstance(args.replicas, int) and 1 <= args.replicas <= 64):
         raise aj.ParameterError("--replicas", args.replicas, "1 to 64")
-    prep = replicate(prepare(problem), args.replicas)
-    names, values = log_grid(kp=(*kp, args.grid), ki=(*ki, args.grid))
     if not (isinstance(args.chunk, int) and args.chunk >= 1):
         raise aj.ParameterError("--chunk", args.chunk, "at least 1 point per chunk")
-    metrics, stats = sweep(prep, names, values, chunk=args.chunk, out=args.out, progress=not args.quiet)
+    client = _client(args.scheduler) if args.scheduler else None  # before the slow part: a bad address fails fast
+    prep = replicate(prepare(problem), args.replicas)
+    names, values = log_grid(kp=(*kp, args.grid), ki=(*ki, args.grid))
+    try:
+        metrics, stats = sweep(prep, names, values, chunk=args.chunk, out=args.out, progress=not args.quiet,
+                               client=client)  # fmt: skip
+    finally:
+        if client is not None:
+            client.close()
     setpoint = float(aj.setpoint_nm(prep.params, problem.setpoint))
     objective = np.array([float(combine(m, robust=args.robust)) for m in metrics])
     labels = regimes(metrics, setpoint)
@@ -260,6 +268,17 @@ def entry() -> None:
         sys.stderr.flush()
         os._exit(code)
     sys.exit(code)
+
+
+def _client(address):
+    try:
+        from distributed import Client
+    except ImportError:
+        raise aj.ParameterError("--scheduler", address, 'the Dask extra: pip install -e ".[distributed]"') from None
+    try:
+        return Client(address, timeout=10)
+    except (OSError, TimeoutError) as exc:
+        raise aj.ParameterError("--scheduler", address, f"the address of a running dask scheduler ({exc})") from None
 
 
 def main(argv=None) -> int:

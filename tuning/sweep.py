@@ -12,6 +12,7 @@ only the rest; a folder holding another sweep is refused. A progress bar goes to
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import platform
@@ -25,7 +26,7 @@ import afmjax as aj
 from .objective import METRICS, surface_metrics, with_gains
 from .problem import Prepared
 
-__all__ = ["log_grid", "sweep", "regimes", "REGIMES"]
+__all__ = ["log_grid", "sweep", "run_chunk", "regimes", "REGIMES"]
 
 REGIMES = ("settled", "oscillating", "probe loss", "diverged")
 
@@ -55,12 +56,14 @@ def _meta(prep: Prepared, names, values):
 
 
 def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = None, progress: bool = True,
-          max_chunks: int | None = None, devices=None):  # fmt: skip
+          max_chunks: int | None = None, devices=None, client=None):  # fmt: skip
     """Metrics (points, surfaces, METRICS) for the grid ``values`` (points, len(names)) of the
     control fields ``names``. Returns (metrics, stats) with stats = {'computed': chunks computed
     now, 'loaded': chunks read from ``out``}; points of chunks not done (``max_chunks`` stops
     early, as an interruption would) are NaN. ``devices``: where the chunks are sharded (default
-    all `jax.devices()`)."""
+    all `jax.devices()`). ``client``: a `distributed.Client`; each chunk then runs as a task on
+    its workers (`run_chunk`), which write the chunk files themselves (``out`` must be a folder
+    they all see); a task whose worker dies is rerun elsewhere. ``progress``: a bool or a bar."""
     values = np.asarray(values, dtype=float)
     if values.ndim != 2 or values.shape[1] != len(names):
         raise aj.ParameterError("values", values.shape, f"(points, {len(names)})")
@@ -84,45 +87,82 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
             _atomic_write(path, json.dumps(meta | {"provenance": aj.provenance.provenance(params=prep.params)},
                                            default=float).encode())  # fmt: skip
 
-    evaluate = jax.jit(jax.vmap(lambda v: surface_metrics(prep, with_gains(prep.control, names, v))))
-    if len(devices) > 1:
-        mesh = jax.sharding.Mesh(np.asarray(devices), ("points",))
-        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("points"))
     n_surfaces = prep.initial.shape[0] // prep.replicas  # metrics are replica means per surface
     results = np.full((values.shape[0], n_surfaces, len(METRICS)), np.nan)
     stats = {"computed": 0, "loaded": 0}
     bar = progress if not isinstance(progress, bool) else aj.progress.bar(n_chunks, desc="sweep", unit="chunk",
                                                                          quiet=not progress)  # fmt: skip
+    todo = []
     for i in range(n_chunks):
         rows = slice(i * chunk, min((i + 1) * chunk, values.shape[0]))
         file = os.path.join(out, f"chunk_{i:05d}.npz") if out is not None else None
         if file is not None and os.path.exists(file):
             results[rows] = np.load(file)["metrics"]
             stats["loaded"] += 1
+            bar.update(1)
         else:
-            if max_chunks is not None and stats["computed"] >= max_chunks:
-                break
             block = np.zeros((chunk, len(names)))
             block[: rows.stop - rows.start] = values[rows]
             block[rows.stop - rows.start :] = values[rows.start]  # padding: a valid point, dropped
-            x = jnp.asarray(block, dtype=prep.initial.dtype)
-            if len(devices) > 1:
-                x = jax.device_put(x, sharding)
-            metrics = np.asarray(evaluate(x), dtype=float)[: rows.stop - rows.start]
-            results[rows] = metrics
-            stats["computed"] += 1
-            if file is not None:
-                import io
+            todo.append((rows, block, file))
+    if max_chunks is not None:
+        todo = todo[:max_chunks]
 
-                buf = io.BytesIO()
-                np.savez(buf, metrics=metrics, values=values[rows])
-                _atomic_write(file, buf.getvalue())
-                aj.interrupt.saving(f"{stats['computed'] + stats['loaded']} of {n_chunks} chunks in {out}; "
-                                    "the same command resumes")  # fmt: skip
+    def finished(rows, metrics):
+        results[rows] = metrics
+        stats["computed"] += 1
+        if out is not None:
+            aj.interrupt.saving(f"{stats['computed'] + stats['loaded']} of {n_chunks} chunks in {out}; "
+                                "the same command resumes")  # fmt: skip
         bar.update(1)
+
+    token = json.dumps(meta, sort_keys=True)
+    if client is None:
+        for rows, block, file in todo:
+            finished(rows, run_chunk(prep, names, block, rows.stop - rows.start, file, token=token, devices=devices))
+    else:
+        from distributed import as_completed
+
+        # the problem travels once to every worker; each chunk is one task that writes its own file
+        shared = client.scatter(prep, broadcast=True)
+        x64 = bool(jax.config.jax_enable_x64)  # part of what the computation is: the workers follow
+        futures = {client.submit(run_chunk, shared, names, block, rows.stop - rows.start, file, token=token, x64=x64,
+                                 key=f"afmjax-chunk-{i}-{hash(token)}", pure=False, retries=3): rows
+                   for i, (rows, block, file) in enumerate(todo)}  # fmt: skip
+        for future in as_completed(futures):
+            finished(futures[future], future.result())
     if isinstance(progress, bool):
         bar.close()
     return results, stats
+
+
+_EVALUATORS = {}  # compiled chunk evaluators of this process, by sweep
+
+
+def run_chunk(prep: Prepared, names, block, n_valid: int, file: str | None = None, *, token: str = "",
+              devices=None, x64: bool | None = None) -> np.ndarray:  # fmt: skip
+    """Metrics of the first ``n_valid`` points of one chunk ``block`` (chunk, len(names)), written
+    atomically to ``file`` when given: the unit of work of `sweep`, in this process or on a Dask
+    worker (which compiles the chunk's function once per sweep, ``token``). ``x64``: the
+    ``jax_enable_x64`` setting of the process that planned the sweep (a worker adopts it)."""
+    if x64 is not None and bool(jax.config.jax_enable_x64) != x64:
+        jax.config.update("jax_enable_x64", x64)
+        _EVALUATORS.clear()
+    devices = list(jax.devices() if devices is None else devices)
+    key = (token, tuple(names), len(devices))
+    if key not in _EVALUATORS:
+        _EVALUATORS.clear()  # one sweep at a time keeps its function
+        _EVALUATORS[key] = jax.jit(jax.vmap(lambda v: surface_metrics(prep, with_gains(prep.control, names, v))))
+    x = jnp.asarray(block, dtype=prep.initial.dtype)
+    if len(devices) > 1:
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("points",))
+        x = jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("points")))
+    metrics = np.asarray(_EVALUATORS[key](x), dtype=float)[:n_valid]
+    if file is not None:
+        buf = io.BytesIO()
+        np.savez(buf, metrics=metrics, values=np.asarray(block)[:n_valid])
+        _atomic_write(file, buf.getvalue())
+    return metrics
 
 
 def _atomic_write(path, data: bytes):

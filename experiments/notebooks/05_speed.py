@@ -22,7 +22,8 @@ import numpy as np
 import afmjax as aj
 import tuning
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "tests"))
+# the SciPy reference solver of the test suite (a notebook runs in its own folder)
+sys.path.insert(0, os.path.join(os.path.abspath(""), "..", "..", "tests"))
 import reference as ref  # noqa: E402
 
 

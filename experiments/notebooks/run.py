@@ -1,11 +1,11 @@
-"""Run the comparison notebooks top to bottom, cell by cell, as CI does.
+"""Execute the comparison notebooks as Jupyter notebooks, as CI does, and keep their figures.
 
-The notebooks are plain Python in the percent format (cells start with ``# %%``; markdown cells
-with ``# %% [markdown]``): Jupyter opens them with jupytext, VS Code and Spyder run them cell by
-cell, and this runner executes each in a fresh process, cell by cell in one namespace, saving
-every figure a cell leaves open as ``OUT/<notebook>-<cell>-<k>.png``. Files are numbered
-(``01_tuning.py`` ...) in reading order, and so that none shadows the package it imports. A failing cell stops its
-notebook with the cell's number and traceback; the run exits 1 if any notebook failed.
+The notebooks are plain Python in jupytext's percent format (cells start with ``# %%``). With
+the ``notebooks`` extra (``pip install -e ".[notebooks]"``) JupyterLab opens them as notebooks;
+this runner converts each with jupytext, executes it in a fresh kernel through nbclient (cells
+run in the notebook's own folder; a failing cell stops it), writes the executed notebook as
+``OUT/<name>.ipynb`` and every figure it shows as ``OUT/<name>-<cell>-<k>.png``, and exits 1 if
+any notebook failed. Files are numbered (``01_tuning.py`` ...) in reading order.
 
     python experiments/notebooks/run.py [NAME ...] [--out DIR] [--timeout S]
 """
@@ -13,95 +13,90 @@ notebook with the cell's number and traceback; the run exits 1 if any notebook f
 from __future__ import annotations
 
 import argparse
+import base64
 import os
-import subprocess
+import re
 import sys
 import time
-import traceback
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 NOTEBOOKS = ("tuning", "robustness", "bimodal", "dynamics", "speed")  # files NN_<name>.py, in this order
 
 
-def _file(name: str) -> str:
+def notebook_file(name: str) -> str:
     return os.path.join(HERE, f"{NOTEBOOKS.index(name) + 1:02d}_{name}.py")
 
 
-def cells(path: str) -> list[tuple[int, str, str]]:
-    """(first line, kind 'code' or 'markdown', source) of each cell of a percent-format script."""
-    out, kind, start, lines = [], "code", 1, []
-    with open(path) as fh:
-        text = fh.read().splitlines()
-    for i, line in enumerate(text, start=1):
-        if line.startswith("# %%"):
-            if any(s.strip() for s in lines):
-                out.append((start, kind, "\n".join(lines)))
-            kind = "markdown" if "[markdown]" in line else "code"
-            start, lines = i, []
-        else:
-            lines.append(line)
-    if any(s.strip() for s in lines):
-        out.append((start, kind, "\n".join(lines)))
-    return out
+def execute(name: str, out: str, timeout: float) -> tuple[int, str]:
+    """Run one notebook; (0, '') on success, else (1, what failed). Figures and the executed
+    notebook are written either way, up to the failing cell."""
+    import jupytext
+    import nbformat
+    from nbclient import NotebookClient
+    from nbclient.exceptions import CellExecutionError, CellTimeoutError, DeadKernelError
 
-
-def execute(path: str, out: str) -> int:
-    """Run one notebook's code cells in one namespace; 0 on success, 1 at the first failing cell."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    name = os.path.splitext(os.path.basename(path))[0].split("_", 1)[-1]
+    nb = jupytext.read(notebook_file(name))
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    # figures as PNG outputs, whatever backend the environment sets
+    env = {"MPLBACKEND": "module://matplotlib_inline.backend_inline"}
+    os.environ.update(env)
+    client = NotebookClient(nb, timeout=int(timeout), kernel_name="python3", resources={"metadata": {"path": HERE}})
+    status, message = 0, ""
+    t0 = time.perf_counter()
+    try:
+        client.execute()
+    except CellTimeoutError:
+        status, message = 124, f"a cell ran past {timeout:.0f} s"
+    except (CellExecutionError, DeadKernelError) as exc:
+        text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).strip()  # the traceback's colours
+        status, message = 1, text.splitlines()[-1] if text else type(exc).__name__
     os.makedirs(out, exist_ok=True)
-    namespace = {"__name__": "__main__", "__file__": path, "OUT": out}
-    code_cells = [c for c in cells(path) if c[1] == "code"]
-    for n, (line, _, source) in enumerate(code_cells, start=1):
-        t0 = time.perf_counter()
-        try:
-            exec(compile(source, f"{path}:cell{n}", "exec"), namespace)
-        except Exception:
-            print(f"{name}: cell {n} (line {line}) failed:", file=sys.stderr)
-            traceback.print_exc()
-            return 1
-        for k, num in enumerate(plt.get_fignums(), start=1):
-            plt.figure(num).savefig(os.path.join(out, f"{name}-{n:02d}-{k}.png"), dpi=100)
-        plt.close("all")
-        print(f"{name}: cell {n}/{len(code_cells)} (line {line}) {time.perf_counter() - t0:.1f} s", flush=True)
-    return 0
+    nbformat.write(nb, os.path.join(out, f"{name}.ipynb"))
+    n_code = 0
+    for cell in nb.cells:
+        if cell.cell_type != "code":
+            continue
+        n_code += 1
+        k = 0
+        for output in cell.get("outputs", []):
+            png = output.get("data", {}).get("image/png")
+            if png:
+                k += 1
+                with open(os.path.join(out, f"{name}-{n_code:02d}-{k}.png"), "wb") as fh:
+                    fh.write(base64.b64decode(png))
+    print(f"{name}: {n_code} code cells, {time.perf_counter() - t0:.1f} s{'' if not status else ': ' + message}",
+          flush=True)  # fmt: skip
+    return status, message
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("names", nargs="*", help=f"notebooks to run (default all: {', '.join(NOTEBOOKS)})")
-    parser.add_argument("--out", default=os.path.join("results", "notebooks"), help="folder for the figures")
-    parser.add_argument("--timeout", type=float, default=240.0, help="seconds per notebook (default 240)")
-    parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one notebook in this process
+    parser.add_argument("--out", default=os.path.join("results", "notebooks"), help="folder for notebooks and figures")
+    parser.add_argument("--timeout", type=float, default=600.0, help="seconds per cell (default 600)")
     args = parser.parse_args(argv)
-    if args.one:
-        return execute(args.one, args.out)
     names = args.names or list(NOTEBOOKS)
     unknown = [n for n in names if n not in NOTEBOOKS]
     if unknown:
         print(f"run.py: error: unknown notebook {unknown[0]!r}: one of {', '.join(NOTEBOOKS)}", file=sys.stderr)
         return 2
-    failed, rows = [], []
+    try:
+        import jupytext  # noqa: F401
+        import nbclient  # noqa: F401
+    except ImportError as exc:
+        print(f"run.py: error: {exc.name} is missing: pip install -e \".[notebooks]\"", file=sys.stderr)
+        return 2
+    out = os.path.abspath(args.out)
+    rows = []
     for name in names:
         t0 = time.perf_counter()
-        cmd = [sys.executable, os.path.abspath(__file__), "--one", _file(name), "--out", args.out]
-        try:
-            rc = subprocess.run(cmd, timeout=args.timeout, env=os.environ | {"MPLBACKEND": "Agg"}).returncode
-        except subprocess.TimeoutExpired:
-            print(f"{name}: over {args.timeout:.0f} s", file=sys.stderr)
-            rc = 124
-        rows.append((name, rc, time.perf_counter() - t0))
-        if rc:
-            failed.append(name)
+        status, _ = execute(name, out, args.timeout)
+        rows.append((name, status, time.perf_counter() - t0))
     print(f"\n{'notebook':12} {'status':>8} {'wall [s]':>9}")
-    for name, rc, wall in rows:
-        print(f"{name:12} {'ok' if rc == 0 else f'rc {rc}':>8} {wall:9.1f}")
-    print(f"figures: {args.out}")
-    return 1 if failed else 0
+    for name, status, wall in rows:
+        print(f"{name:12} {'ok' if status == 0 else f'rc {status}':>8} {wall:9.1f}")
+    print(f"executed notebooks and figures: {out}")
+    return 1 if any(status for _, status, _ in rows) else 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,69 @@
+"""Ctrl-C: a sweep and `reproduce` stop with exit status 130 and one line saying what was kept,
+and the same command then finishes the rest without recomputing what was finished."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+CLI = [sys.executable, "-m", "tuning.cli"]
+# the sweep's problem: one surface, 20-period runs after a 100-period engagement, 1 point a chunk
+SWEEP = ["sweep", "--surfaces", "flat", "--periods", "20", "--grid", "2", "--chunk", "1", "--quiet"]
+
+
+def _interrupt_when(cmd, ready, timeout=600):
+    """Start ``cmd``, send SIGINT once ``ready()`` holds, return (exit status, stderr, seconds the
+    process took to stop after the signal)."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + timeout
+    while not ready() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, f"finished before the interrupt: {proc.communicate()[1][-2000:]}"
+    t0 = time.time()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    return proc.returncode, err, time.time() - t0
+
+
+def _files(folder, prefix):
+    return sorted(f for f in os.listdir(folder) if f.startswith(prefix)) if os.path.isdir(folder) else []
+
+
+@pytest.mark.parametrize("chunks_before", [1])
+def test_interrupted_sweep_exits_130_and_resumes(tmp_path, chunks_before):
+    out = str(tmp_path / "sweep")
+    cmd = [*CLI, *SWEEP, "--out", out]
+    rc, err, stop_s = _interrupt_when(cmd, lambda: len(_files(out, "chunk_")) >= chunks_before)
+    assert rc == 130, err[-2000:]
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("afmjax: interrupted;") and "chunks in" in last and "resumes" in last
+    assert stop_s < 10  # the helper thread ends a compiled computation that ignores the signal
+    done = _files(out, "chunk_")
+    assert 1 <= len(done) < 4 and not _files(out, "chunk_00000.npz.tmp")
+    mtimes = {f: os.path.getmtime(os.path.join(out, f)) for f in done}
+    res = subprocess.run([*cmd, "--json"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    stats = json.loads(res.stdout)["chunks"]
+    assert stats == {"computed": 4 - len(done), "loaded": len(done)}
+    assert all(os.path.getmtime(os.path.join(out, f)) == t for f, t in mtimes.items())  # not rewritten
+
+
+def test_interrupted_reproduce_exits_130_and_resumes(tmp_path):
+    out = str(tmp_path / "figs")
+    cmd = [*CLI, "reproduce", "--out", out, "--figures", "fig4_1,fig4_10", "--quiet"]
+    rc, err, _ = _interrupt_when(cmd, lambda: bool(_files(out, "figures.json")))  # written after each PNG
+    assert rc == 130, err[-2000:]
+    assert "Traceback" not in err and "figures finished in" in err.strip().splitlines()[-1]
+    saved = json.load(open(os.path.join(out, "figures.json")))
+    assert list(saved["figures"]) == ["fig4_1"] and not _files(out, "fig4_10.png")
+    first = os.path.getmtime(os.path.join(out, "fig4_1.png"))
+    res = subprocess.run([*cmd, "--json"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert set(json.loads(res.stdout)["figures"]) == {"fig4_1", "fig4_10"}
+    assert os.path.getmtime(os.path.join(out, "fig4_1.png")) == first  # fig4_1 was not recomputed
+    assert set(json.load(open(os.path.join(out, "figures.json")))["figures"]) == {"fig4_1", "fig4_10"}
