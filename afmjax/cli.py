@@ -194,15 +194,31 @@ def _positive(name, value):
 
 
 def _load_profile(path):
+    """A two-column CSV x_m,h_m [m], with or without a header line."""
     from . import surfaces
 
+    flag = "--surface profile"
     try:
-        data = np.loadtxt(path, delimiter=",", ndmin=2)
-    except (OSError, ValueError) as exc:
-        raise ParameterError("--surface profile", path, f"a readable CSV of x_m,h_m ({exc})") from None
-    if data.shape[1] != 2:
-        raise ParameterError("--surface profile", path, "two columns x_m,h_m")
-    return surfaces.profile(data[:, 0], data[:, 1])
+        with open(path) as fh:
+            lines = [line for line in fh if line.strip() and not line.lstrip().startswith("#")]
+    except OSError as exc:
+        raise ParameterError(flag, path, f"a readable CSV of x_m,h_m ({exc.strerror})") from None
+    if lines:
+        try:
+            [float(v) for v in lines[0].split(",")]
+        except ValueError:
+            lines = lines[1:]  # a header such as x_m,h_m
+    try:
+        data = np.loadtxt(lines, delimiter=",", ndmin=2)
+    except ValueError as exc:
+        raise ParameterError(flag, path, f"numbers in two columns x_m,h_m ({exc})") from None
+    if data.shape[0] < 2 or data.shape[1] != 2:
+        raise ParameterError(flag, path, "two columns x_m,h_m and at least two rows")
+    x, h = data[:, 0], data[:, 1]
+    if np.max(np.abs(h)) > 1e-5 or np.ptp(x) > 1e-2:
+        raise ParameterError(flag, path, f"positions and heights in metres (largest |h| {np.max(np.abs(h)):.3g}, "
+                             f"x spans {np.ptp(x):.3g}: nm values need a factor 1e-9)")  # fmt: skip
+    return surfaces.profile(x, h)
 
 
 def _surface(args, name, duration_s):
@@ -421,7 +437,7 @@ def _image(args) -> int:
     opts = dict(dt=dt, scan_speed=speed, lines=args.lines, pixels=args.pixels, warm_periods=args.warm_periods,
                 lead_periods=args.lead_periods, mode=mode, impact=preset.impact)  # fmt: skip
     warm_run, run, _ = image_runs(params, smp, spec, **opts)
-    est = estimate(run, params.n_modes, params.n_tones, trajectories=args.lines)
+    est = estimate(run, params.n_modes, params.n_tones, trajectories=args.lines, slowdown=3.0)
     warm_est = estimate(warm_run, params.n_modes, params.n_tones)
     est = est._replace(seconds=est.seconds + warm_est.seconds)
     if args.dry_run:

@@ -43,9 +43,11 @@ class Estimate(NamedTuple):
                 "seconds": self.seconds}  # fmt: skip
 
 
-def estimate(run: Run, n_modes: int, n_tones: int, *, trajectories: int = 1, extra_bytes: int = 0) -> Estimate:
+def estimate(run: Run, n_modes: int, n_tones: int, *, trajectories: int = 1, extra_bytes: int = 0,
+             slowdown: float = 1.0) -> Estimate:  # fmt: skip
     """Cost of ``trajectories`` runs of ``run`` at once for a cantilever of ``n_modes`` modes
-    driven at ``n_tones`` tones; ``extra_bytes`` for what the caller keeps besides."""
+    driven at ``n_tones`` tones; ``extra_bytes`` for what the caller keeps besides; ``slowdown``
+    of the step against a short profile (a 1024-point image line: 3, measured)."""
     n_loop = loop_size(run.loop) if run.loop is not None else 0
     state = Layout(n_modes, n_tones, n_loop).size
     item = 8 if run.x64 else 4
@@ -57,7 +59,7 @@ def estimate(run: Run, n_modes: int, n_tones: int, *, trajectories: int = 1, ext
     per_chunk = run.chunk * (3 * state + 3 + n_modes + (2 * sums if run.observe == "full" else 0))
     per_traj = item * (per_chunk + records * columns + 3 * run.max_impacts + 2 * state)
     memory = int(trajectories * per_traj * 2 + extra_bytes)  # x2: XLA's temporaries beside the live arrays
-    rate = _NS_SINGLE if trajectories == 1 else _NS_BATCHED
+    rate = slowdown * (_NS_BATCHED + (_NS_SINGLE - _NS_BATCHED) / trajectories)  # dispatch shared by the batch
     return Estimate(int(run.n_steps), int(trajectories), memory, run.n_steps * trajectories * rate * 1e-9)
 
 

@@ -48,12 +48,27 @@ def plot_trajectory(
     trace = np.asarray(result.trace, dtype=float)
     t_us = (np.arange(1, trace.shape[0] + 1) * run.record_every) * run.dt / units.TIME
     loop = run.loop is not None
+    # left the whole run (a band: the tip swings hundreds of times), right the last 3 periods of
+    # the lowest tone, where the taps on the sample can be seen
+    rows = 2 if loop else 1
+    fig, axes = plt.subplots(rows, 2, figsize=(12, 6.4 if loop else 4.2), constrained_layout=True, squeeze=False,
+                             gridspec_kw=dict(width_ratios=(3, 1), height_ratios=(2, 1) if loop else (1,)))  # fmt: skip
+    ax, zoom = axes[0]
+    ax_e = axes[1, 0] if loop else None
     if loop:
-        fig, (ax, ax_e) = plt.subplots(
-            2, 1, figsize=(9, 6.4), sharex=True, constrained_layout=True, gridspec_kw=dict(height_ratios=(2, 1))
-        )
+        axes[1, 0].sharex(ax)
+        axes[1, 1].sharex(zoom)
+    period_us = 1.0 / float(np.min(params.drive_frequency)) / 1e-6
+    last = t_us >= t_us[-1] - 3 * period_us
+    zoom.plot(t_us[last], trace[last, 3] + trace[last, 0], lw=1.0, color="tab:blue", marker=".", ms=2)
+    zoom.plot(t_us[last], trace[last, 1], lw=1.2, color="k")
+    if loop:
+        zoom.plot(t_us[last], trace[last, 3], lw=1.0, color="tab:green")
+        axes[1, 1].plot(t_us[last], setpoint_nm - trace[last, 4], lw=0.8, color="tab:purple")
+        axes[1, 1].set_xlabel("time [us]")
     else:
-        fig, ax = plt.subplots(figsize=(9, 4.2), constrained_layout=True)
+        zoom.set_xlabel("time [us]")
+    zoom.set_title("last 3 periods", fontsize=9)
     ax.plot(t_us, trace[:, 3] + trace[:, 0], lw=0.6, color="tab:blue", label="tip position b + z")
     ax.plot(t_us, trace[:, 1], lw=1.2, color="k", label="sample height sigma")
     if loop:
@@ -66,6 +81,8 @@ def plot_trajectory(
     if times.size:
         ti = times / units.TIME
         ax.plot(ti, np.interp(ti, t_us, trace[:, 1]), "o", mfc="none", color="tab:red", ms=5, label="impacts")
+        late = ti >= t_us[last][0]
+        zoom.plot(ti[late], np.interp(ti[late], t_us, trace[:, 1]), "o", mfc="none", color="tab:red", ms=5)
     ax.axvspan(
         run.window_start * run.dt / units.TIME,
         run.n_steps * run.dt / units.TIME,
@@ -76,8 +93,8 @@ def plot_trajectory(
     if not loop:
         ax.set_xlabel("time [us]")
     ax.set_ylabel("height [nm]")
-    ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
+    fig.suptitle(title)
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=5, fontsize=8, frameon=False)
     return _finish(fig, path, dpi=130, tight=False)
 
 

@@ -23,10 +23,23 @@ def _plt():
     return plt
 
 
+def _log_edges(centres):
+    """Cell edges around log-spaced centres (geometric midpoints, the end cells as wide as their
+    neighbours): with shading='nearest' on log axes the first row and column fall off the plot."""
+    c = np.log(np.asarray(centres, dtype=float))
+    if c.size == 1:
+        return np.exp(c[0] + np.array([-0.5, 0.5]))
+    mid = 0.5 * (c[1:] + c[:-1])
+    return np.exp(np.concatenate([[2 * c[0] - mid[0]], mid, [2 * c[-1] - mid[-1]]]))
+
+
+MARKERS = ("o", "s", "D", "^", "v", "P", "X", "*")  # one per method, hollow: coinciding gains stay visible
+
+
 def _heat(ax, values, z, n, title, **kw):
     kp = values[:, 0].reshape(n, n)[:, 0]
     ki = values[:, 1].reshape(n, n)[0]
-    im = ax.pcolormesh(ki, kp, z.reshape(n, n), shading="nearest", **kw)
+    im = ax.pcolormesh(_log_edges(ki), _log_edges(kp), z.reshape(n, n), shading="flat", **kw)
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("Ki [1/s]")
@@ -106,8 +119,9 @@ def plot_gains(grid, results, path=None):
     obj = np.asarray(grid["objective"])
     z = np.where(np.isfinite(obj), np.log10(np.maximum(obj, 1e-30)), np.nan)
     fig.colorbar(_heat(ax, np.asarray(grid["values"]), z, n, "log10 objective, exact [nm^2 s]"), ax=ax)
-    for r in results:
-        ax.plot(r["gains"].get("ki", np.nan), r["gains"].get("kp", np.nan), "o", mec="w", label=r["method"])
+    for k, r in enumerate(results):
+        ax.plot(r["gains"].get("ki", np.nan), r["gains"].get("kp", np.nan), MARKERS[k % len(MARKERS)], mfc="none",
+                mec="w", mew=1.8, ms=12 - 1.2 * k, label=r["method"])  # fmt: skip
     ax.legend(fontsize=8)
     return _save(fig, path)
 

@@ -54,11 +54,11 @@ for label, (g, m, se) in table.items():
 labels = list(table)
 rel = np.array([table[k][1] for k in labels])
 rel = rel / rel.min(axis=0, keepdims=True)
-fig, ax = plt.subplots(figsize=(6.5, 3.8))
-im = ax.imshow(np.log10(rel), cmap="magma_r", vmin=0)
+fig, ax = plt.subplots(figsize=(7.5, 3.8))
+im = ax.imshow(np.log10(rel), cmap="magma_r", vmin=0, aspect="auto")
 for (i, j), r in np.ndenumerate(rel):
     ax.text(j, i, f"{r:.1f}x", ha="center", va="center", color="w" if np.log10(r) > 0.6 else "k", fontsize=9)
-ax.set_xticks(range(len(problem.surfaces)), [f"run on {s}" for s in problem.surfaces])
+ax.set_xticks(range(len(problem.surfaces)), [f"run on\n{s}" for s in problem.surfaces])
 ax.set_yticks(range(len(labels)), labels)
 fig.colorbar(im, ax=ax, label="log10 ISE / best on that surface")
 fig.tight_layout()
@@ -71,8 +71,8 @@ fig.tight_layout()
 objective = ise.mean(axis=1)
 regimes = tuning.regimes(metrics, float(aj.setpoint_nm(prep.params, problem.setpoint)))  # A_r [nm]
 fig, (a, b) = plot_sweep(values, objective, regimes, 10)
-for label, (g, _, _) in table.items():
-    for ax in (a, b):
-        ax.plot(g["ki"], g["kp"], "o", mfc="none", ms=9, mew=1.5, label=label)
+for k, (label, (g, _, _)) in enumerate(table.items()):
+    for ax in (a, b):  # hollow markers of shrinking size: choices that coincide stay visible
+        ax.plot(g["ki"], g["kp"], "osD^v"[k % 5], mfc="none", ms=12 - 1.5 * k, mew=1.5, label=label)
 a.legend(fontsize=7, loc="lower left")
 plt.show()

@@ -84,7 +84,7 @@ def main(argv=None) -> int:
         import jupytext  # noqa: F401
         import nbclient  # noqa: F401
     except ImportError as exc:
-        print(f"run.py: error: {exc.name} is missing: pip install -e \".[notebooks]\"", file=sys.stderr)
+        print(f'run.py: error: {exc.name} is missing: pip install -e ".[notebooks]"', file=sys.stderr)
         return 2
     out = os.path.abspath(args.out)
     rows = []
