@@ -368,7 +368,7 @@ def _simulate(args) -> int:
     out["compile_s"] = compile_s
     out["base_height_nm"] = height * 1e9
     out["base_nm"] = params.base * 1e9
-    out["provenance"] = _provenance(params, dt_s=dt, periods=periods, window=window, mode=mode, impact=impact,
+    out["provenance"] = _provenance(args, params, dt_s=dt, periods=periods, window=window, mode=mode, impact=impact,
                                     start=start, surface=out["surface"], loop=_loop_record(control, spec))  # fmt: skip
     if args.json:
         print(json.dumps(out))
@@ -395,10 +395,10 @@ def _dry_run(args, est) -> int:
     return 0
 
 
-def _provenance(params, **settings):
+def _provenance(args, params, **settings):
     from .provenance import provenance
 
-    return provenance(argv=sys.argv[1:], params=params, **settings)
+    return provenance(argv=args.argv, params=params, **settings)
 
 
 def _loop_record(control, spec):
@@ -470,7 +470,7 @@ def _image(args) -> int:
     }
     settings = dict(sample=smp.name, size_m=smp.size, lines=args.lines, pixels=args.pixels, scan_speed_m_s=speed,
                     dt_s=dt, warm_periods=args.warm_periods, lead_periods=args.lead_periods, mode=mode)  # fmt: skip
-    out["provenance"] = _provenance(params, **settings, loop=_loop_record(control, spec))
+    out["provenance"] = _provenance(args, params, **settings, loop=_loop_record(control, spec))
     if args.npz:
         arrays = {k: np.asarray(v) for k, v in im._asdict().items()}
         np.savez(args.npz, **arrays, provenance=np.array(json.dumps(out["provenance"])))
@@ -575,7 +575,7 @@ def _dynamics(args) -> int:
         plot = lambda: plotting.plot_regime_map(out, args.plot, title=title)  # noqa: E731
     progress.close()
     out = head | out | {"wall_s": time.perf_counter() - t0}
-    out["provenance"] = _provenance(params, **head, loop=_loop_record(control, spec))
+    out["provenance"] = _provenance(args, params, **head, loop=_loop_record(control, spec))
     if args.plot:
         from . import plotting
 
@@ -604,7 +604,7 @@ def _reproduce(args) -> int:
     t0 = time.perf_counter()
     todo = names or list(FIGURES)
     progress = bar(len(todo), desc="reproduce", unit="figure", quiet=args.quiet)
-    numbers = reproduce(args.out, figures=names, progress=progress, provenance=_provenance(None, figures=todo))
+    numbers = reproduce(args.out, figures=names, progress=progress, provenance=_provenance(args, None, figures=todo))
     progress.close()
     if args.json:
         print(json.dumps({"out": args.out, "figures": numbers, "wall_s": time.perf_counter() - t0}))
@@ -730,6 +730,7 @@ def _presets(args) -> int:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # for the provenance records
     with interrupt.watch():
         return _dispatch(args)
 

@@ -22,6 +22,18 @@ def test_tune_json_contract(capsys, tmp_path):
         assert set(r["surfaces"]["step"]) == keys and r["objective_se"] >= 0
     assert (tmp_path / "results.json").exists() and (tmp_path / "responses.png").exists()
     assert (tmp_path / "gains.png").exists()
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["provenance"]["command"] == ["afmjax", *args] and saved["provenance"]["versions"]["jax"]
+    assert saved["provenance"]["params"]["k"] == [42.0]
+    # the same command again: every method is loaded from OUT/methods, nothing is recomputed
+    assert sorted((tmp_path / "methods").iterdir())[0].name == "grid.pkl"
+    assert main(args) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert [r["gains"] for r in again["results"]] == [r["gains"] for r in out["results"]]
+    assert [r["wall_s"] for r in again["results"]] == [r["wall_s"] for r in out["results"]]  # the kept entries
+    # other settings in the same folder are refused, naming the folder
+    assert main([*args[:-5], "--replicas", "3", "--json", "--out", str(tmp_path)]) == 2
+    assert "out" in capsys.readouterr().err
 
 
 def test_sweep_resumes_from_its_folder(capsys, tmp_path):
@@ -32,6 +44,10 @@ def test_sweep_resumes_from_its_folder(capsys, tmp_path):
     assert main(args) == 0
     again = json.loads(capsys.readouterr().out)
     assert again["chunks"] == {"computed": 0, "loaded": 2} and again["best"] == first["best"]
+    assert again["provenance"]["params"]["Q"][0] == pytest.approx(100.0, rel=1e-3)
+    # resumed with another chunk size: refused, naming the chunk the folder holds
+    assert main([*args[:-5], "--chunk", "3", "--out", str(tmp_path / "s"), "--json"]) == 2
+    assert "invalid chunk=3: 2" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

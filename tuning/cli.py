@@ -174,7 +174,7 @@ def _tune(args) -> int:
                    on_result=None if args.json else (lambda e: _print_row(e, problem.surfaces)),
                    out=args.out)  # fmt: skip
     out = {"problem": _problem_dict(problem, args), "results": comp.results, "wall_s": time.perf_counter() - t0,
-           "provenance": aj.provenance.provenance(params=comp.judge.params)}  # fmt: skip
+           "provenance": aj.provenance.provenance(argv=args.argv, params=comp.judge.params)}  # fmt: skip
     if args.out:
         tmp = os.path.join(args.out, f"results.json.tmp{os.getpid()}")
         with open(tmp, "w") as fh:
@@ -242,7 +242,7 @@ def _sweep(args) -> int:
         "best": {"gains": dict(zip(names, values[best].tolist(), strict=True)), "objective": objective[best]},
         "chunks": stats,
         "regimes": {r: int(np.sum(labels == i)) for i, r in enumerate(REGIMES)},
-        "provenance": aj.provenance.provenance(params=prep.params),
+        "provenance": aj.provenance.provenance(argv=args.argv, params=prep.params),
     }
     if args.plot:
         from .plots import plot_sweep
@@ -294,6 +294,7 @@ def main(argv=None) -> int:
     if argv[0] not in ("tune", "sweep"):
         return sim_cli.main(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv  # for the provenance records
     with aj.interrupt.watch():
         return _dispatch(args)
 

@@ -20,12 +20,18 @@ problem = tuning.make_problem(periods=600.0)
 comparison = tuning.compare(problem, replicas=2, grid=4, steps=6, learning_rate=0.5, traces=True, progress=False)
 results = {r["method"]: r for r in comparison.results}
 
+# %% [markdown]
+# Per surface: the ISE of the amplitude error [nm^2 s], which the methods minimise, and the
+# topography RMSE [nm] (b - A_r against the true height), which is what an image shows. A stiff
+# proportional gain copies every fluctuation of the impacting orbit's amplitude into the base.
+
 # %%
-print(f"{'method':10} {'Kp':>7} {'Ki [1/s]':>9} {'robust ISE [nm^2 s]':>22} "
-      + " ".join(f"{s:>9}" for s in problem.surfaces) + f" {'evals':>6} {'wall [s]':>8}")  # fmt: skip
+columns = " ".join(f"{s + ' ISE':>11} {'RMSE':>6}" for s in problem.surfaces)
+print(f"{'method':10} {'Kp':>7} {'Ki [1/s]':>9} {'robust ISE [nm^2 s]':>22} {columns} {'evals':>6} {'wall [s]':>8}")
 for name, r in results.items():
     g = r["gains"]
-    per = " ".join(f"{r['surfaces'][s]['ise_nm2_s']:9.2e}" for s in problem.surfaces)
+    per = " ".join(f"{r['surfaces'][s]['ise_nm2_s']:11.2e} {r['surfaces'][s]['topography_rmse_nm']:6.2f}"
+                   for s in problem.surfaces)  # fmt: skip
     print(f"{name:10} {g['kp']:7.3g} {g['ki']:9.3g} {r['objective']:12.3e} +- {r['objective_se']:.1e} {per} "
           f"{r['evaluations']:6d} {r['wall_s']:8.1f}")  # fmt: skip
 
@@ -50,9 +56,9 @@ grid = comparison.extra["grid"]
 setpoint = float(aj.setpoint_nm(judge.params, problem.setpoint))  # A_r [nm]
 labels = tuning.regimes(grid["metrics"], setpoint)
 fig, (a, b) = plot_sweep(grid["values"], grid["objective"], labels, 4)
-for name, r in results.items():
-    for ax in (a, b):
-        ax.plot(r["gains"]["ki"], r["gains"]["kp"], "o", mfc="none", ms=9, mew=1.5, label=name)
+for k, (name, r) in enumerate(results.items()):
+    for ax in (a, b):  # hollow markers of shrinking size: methods that pick the same gains stay visible
+        ax.plot(r["gains"]["ki"], r["gains"]["kp"], "osD^v"[k % 5], mfc="none", ms=12 - 1.5 * k, mew=1.5, label=name)
 a.legend(fontsize=7, loc="lower left")
 
 # %% [markdown]
