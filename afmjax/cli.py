@@ -273,6 +273,13 @@ def _loop(args, preset):
     )
 
 
+def _refuse_set_base(overrides):
+    """``--set base=`` would be the absolute height: the command line speaks of height above the surface."""
+    for text in overrides:
+        if text.split("=", 1)[0].split("[", 1)[0].strip() == "base":
+            raise ParameterError("--set", text, "--base-nm for the base (its height above the surface under the tip)")
+
+
 def _check_plot_path(path):
     if path is None:
         return
@@ -303,13 +310,12 @@ def _simulate(args) -> int:
     from .engage import ENGAGE_PERIODS, engage, start_height
     from .estimate import check, estimate
     from .observables import summary
+    from .params import replace
     from .presets import place_base
     from .progress import bar
     from .simulation import make_run, simulate_timed, tracking
 
-    for text in args.set:
-        if text.split("=", 1)[0].split("[", 1)[0].strip() == "base":
-            raise ParameterError("--set", text, "--base-nm for the base (its height above the surface under the tip)")
+    _refuse_set_base(args.set)
     preset, mode, impact, params, dt = _run_setup(args)
     control, spec = _loop(args, preset)
     start = args.start or ("engaged" if spec is not None else "rest")
@@ -344,9 +350,9 @@ def _simulate(args) -> int:
     if start == "engaged":
         eng = bar(int(round(ENGAGE_PERIODS / f_low / dt)), desc="engaging", unit="step", quiet=args.quiet)
         with tracking(eng):
-            # the base starts `height` above the sample, as when the loop engages at the set-point
-            initial = engage(params, control, spec, dt=dt, height=start_height(surface), mode=mode, impact=impact,
-                             x64=args.x64, progress=not args.quiet)  # fmt: skip
+            # engaging starts `height` above a flat, and its settled state is moved onto the first height
+            initial = engage(replace(params, base=height), control, spec, dt=dt, height=start_height(surface),
+                             mode=mode, impact=impact, x64=args.x64, progress=not args.quiet)  # fmt: skip
         eng.close()
     progress = bar(run.n_steps, desc="simulate", unit="step", quiet=args.quiet)
     with tracking(progress):
@@ -424,9 +430,7 @@ def _image(args) -> int:
     smp = sample(args.sample, _positive("--size-um", args.size_um) * 1e-6)
     _check_plot_path(args.plot)
     _check_plot_path(args.npz)
-    for text in args.set:
-        if text.split("=", 1)[0].split("[", 1)[0].strip() == "base":
-            raise ParameterError("--set", text, "--base-nm for the base (its height above the surface under the tip)")
+    _refuse_set_base(args.set)
     height = preset.base_height if args.base_nm is None else args.base_nm * 1e-9
     if not (math.isfinite(height) and height > 0):
         raise ParameterError("--base-nm", args.base_nm, "a height > 0 nm above the surface where engaging starts")

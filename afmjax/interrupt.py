@@ -18,12 +18,27 @@ import sys
 import threading
 import time
 
-__all__ = ["watch", "saving", "report", "EXIT_INTERRUPTED"]
+__all__ = ["watch", "saving", "report", "write_atomic", "EXIT_INTERRUPTED"]
 
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
 
 _state = {"kept": "nothing was saved", "reported": False}
 _lock = threading.Lock()
+
+
+def write_atomic(path: str, data) -> None:
+    """Write ``data`` (bytes, or a callable writing to the path it is given, such as a figure's
+    ``savefig``) to a temporary file beside ``path``, then rename it onto ``path``: an
+    interruption leaves the old file or the new one, never a part."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    if callable(data):
+        data(tmp)
+    else:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+    os.replace(tmp, path)
 
 
 def saving(text: str) -> None:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import pathlib
 
 import jax.numpy as jnp
 import numpy as np
@@ -212,7 +211,7 @@ def reproduce(out_dir: str, *, figures=None, progress=None, provenance: dict | N
     import matplotlib.pyplot as plt
 
     from .errors import ParameterError
-    from .interrupt import saving
+    from .interrupt import saving, write_atomic
 
     names = list(FIGURES) if figures is None else list(figures)
     unknown = [n for n in names if n not in FIGURES]
@@ -241,20 +240,14 @@ def reproduce(out_dir: str, *, figures=None, progress=None, provenance: dict | N
             axes[0][0].legend(fontsize=7, loc="best")
         number = name[3:].replace("_", ".")
         fig.suptitle(f"Figure {number}: {title} (left: as in the dissertation; right: instrument-like)")
-        _atomic(os.path.join(out_dir, f"{name}.png"), lambda path, fig=fig: fig.savefig(path, dpi=110, format="png"))
+        png = os.path.join(out_dir, f"{name}.png")
+        write_atomic(png, lambda path, fig=fig: fig.savefig(path, dpi=110, format="png"))
         plt.close(fig)
         done[name] = numbers[name]
         record = {"provenance": provenance or {}, "figures": done}
         text = json.dumps(record, indent=1, default=lambda x: float(x) if math.isfinite(float(x)) else None)
-        _atomic(index, lambda path, text=text: pathlib.Path(path).write_text(text))
+        write_atomic(index, text.encode())
         saving(f"{len(done)} figures finished in {out_dir} (figures.json); the same command finishes the rest")
         if progress is not None:
             progress.update(1)
     return numbers
-
-
-def _atomic(path, write):
-    """``write(tmp)`` then rename onto ``path``: an interruption leaves the old file or the new one."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    write(tmp)
-    os.replace(tmp, path)

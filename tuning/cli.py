@@ -176,10 +176,8 @@ def _tune(args) -> int:
     out = {"problem": _problem_dict(problem, args), "results": comp.results, "wall_s": time.perf_counter() - t0,
            "provenance": aj.provenance.provenance(argv=args.argv, params=comp.judge.params)}  # fmt: skip
     if args.out:
-        tmp = os.path.join(args.out, f"results.json.tmp{os.getpid()}")
-        with open(tmp, "w") as fh:
-            json.dump(out, fh, indent=2, default=float)
-        os.replace(tmp, os.path.join(args.out, "results.json"))
+        text = json.dumps(out, indent=2, default=float)
+        aj.interrupt.write_atomic(os.path.join(args.out, "results.json"), text.encode())
         from .plots import plot_tuning
 
         plot_tuning(out, comp.extra, comp.judge, args.out)

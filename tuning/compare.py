@@ -195,7 +195,7 @@ class _Kept:
                     raise aj.ParameterError("out", folder, "an empty folder or one holding this same tuning run "
                                             "(its methods/ was made with other settings)")  # fmt: skip
         else:
-            _atomic(path, json.dumps(self.settings).encode())
+            aj.interrupt.write_atomic(path, json.dumps(self.settings).encode())
 
     def load(self, method):
         path = os.path.join(self.folder, f"{method}.pkl")
@@ -205,13 +205,6 @@ class _Kept:
             return pickle.load(fh)
 
     def save(self, method, entry, parts):
-        _atomic(os.path.join(self.folder, f"{method}.pkl"), pickle.dumps((entry, parts)))
+        aj.interrupt.write_atomic(os.path.join(self.folder, f"{method}.pkl"), pickle.dumps((entry, parts)))
         done = sorted(f[:-4] for f in os.listdir(self.folder) if f.endswith(".pkl"))
         aj.interrupt.saving(f"methods {', '.join(done)} kept in {self.folder}; the same command resumes")
-
-
-def _atomic(path, data: bytes):
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)

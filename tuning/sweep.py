@@ -84,8 +84,8 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
                 raise aj.ParameterError("chunk", chunk, f"{old['chunk']}, the chunk of the sweep in {out} "
                                         "(its finished chunks are kept by that size)")  # fmt: skip
         else:
-            _atomic_write(path, json.dumps(meta | {"provenance": aj.provenance.provenance(params=prep.params)},
-                                           default=float).encode())  # fmt: skip
+            record = meta | {"provenance": aj.provenance.provenance(params=prep.params)}
+            aj.interrupt.write_atomic(path, json.dumps(record, default=float).encode())
 
     n_surfaces = prep.initial.shape[0] // prep.replicas  # metrics are replica means per surface
     results = np.full((values.shape[0], n_surfaces, len(METRICS)), np.nan)
@@ -161,17 +161,8 @@ def run_chunk(prep: Prepared, names, block, n_valid: int, file: str | None = Non
     if file is not None:
         buf = io.BytesIO()
         np.savez(buf, metrics=metrics, values=np.asarray(block)[:n_valid])
-        _atomic_write(file, buf.getvalue())
+        aj.interrupt.write_atomic(file, buf.getvalue())
     return metrics
-
-
-def _atomic_write(path, data: bytes):
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def regimes(metrics, setpoint_nm: float) -> np.ndarray:
