@@ -388,6 +388,7 @@ def _simulate(args) -> int:
             title = f"{preset.name}, {mode} mode, {args.controller.upper()} loop, {spec.estimator} estimator"
         setpoint = float(setpoint_nm(params, args.setpoint))
         plot_trajectory(result, params, run, args.plot, title=title, setpoint_nm=setpoint)
+        _stamp(args.plot, out["provenance"])
         if not args.json:
             print(f"plot written to {args.plot}")
     return 0
@@ -405,6 +406,12 @@ def _provenance(args, params, **settings):
     from .provenance import provenance
 
     return provenance(argv=args.argv, params=params, **settings)
+
+
+def _stamp(path, record):
+    from .provenance import stamp_png
+
+    stamp_png(path, record)
 
 
 def _loop_record(control, spec):
@@ -482,6 +489,7 @@ def _image(args) -> int:
         from .plotting import plot_image
 
         plot_image(im, args.plot, title=f"{preset.name}, {smp.name}, {args.scan_speed_um_s:g} um/s")
+        _stamp(args.plot, out["provenance"])
     if args.json:
         images = {"topography_nm": im.topography, "truth_nm": im.truth, "amplitude_error_nm": im.error,
                   "tone_phase_deg": im.tone_phase_deg, "tone_amplitude_nm": im.tone_amplitude}  # fmt: skip
@@ -584,6 +592,7 @@ def _dynamics(args) -> int:
         from . import plotting
 
         plot()
+        _stamp(args.plot, out["provenance"])
     if args.json:
         print(json.dumps(out))
     else:

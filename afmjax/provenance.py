@@ -11,7 +11,7 @@ import os
 import platform
 import sys
 
-__all__ = ["provenance", "versions", "machine"]
+__all__ = ["provenance", "versions", "machine", "stamp_png"]
 
 
 def versions() -> dict:
@@ -64,3 +64,22 @@ def provenance(*, argv=None, params=None, **settings) -> dict:
     if settings:
         out["settings"] = settings
     return out
+
+
+def stamp_png(path: str, record: dict) -> None:
+    """Store ``record`` as JSON in the PNG at ``path`` (a tEXt chunk keyed "afmjax provenance",
+    which image viewers and ``PIL.Image.open(path).text`` show), so a saved plot says what made it."""
+    import json
+    import struct
+    import zlib
+
+    with open(path, "rb") as fh:
+        data = fh.read()
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        return
+    body = b"afmjax provenance\x00" + json.dumps(record, default=str).encode("latin-1", "replace")
+    chunk = struct.pack(">I", len(body)) + b"tEXt" + body + struct.pack(">I", zlib.crc32(b"tEXt" + body))
+    end = 8 + 12 + struct.unpack(">I", data[8:12])[0]  # after the header chunk
+    from .interrupt import write_atomic
+
+    write_atomic(path, data[:end] + chunk + data[end:])

@@ -241,7 +241,8 @@ def reproduce(out_dir: str, *, figures=None, progress=None, provenance: dict | N
         number = name[3:].replace("_", ".")
         fig.suptitle(f"Figure {number}: {title} (left: as in the dissertation; right: instrument-like)")
         png = os.path.join(out_dir, f"{name}.png")
-        write_atomic(png, lambda path, fig=fig: fig.savefig(path, dpi=110, format="png"))
+        stamp = {"afmjax provenance": json.dumps(provenance or {}, default=str)}  # a PNG text chunk
+        write_atomic(png, lambda path, fig=fig, stamp=stamp: fig.savefig(path, dpi=110, format="png", metadata=stamp))
         plt.close(fig)
         done[name] = numbers[name]
         record = {"provenance": provenance or {}, "figures": done}

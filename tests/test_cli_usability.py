@@ -71,11 +71,14 @@ def test_closed_loop_starts_engaged(capsys):
     assert abs(o["base_final_nm"] - o["base_nm"]) < 2.0 and o["probe_loss_fraction"] == 0.0
 
 
-def test_json_records_provenance(capsys):
-    argv = ["simulate", "--set", "Q=250", *SHORT]
+def test_json_and_plot_record_provenance(capsys, tmp_path):
+    from PIL import Image
+
+    argv = ["simulate", "--set", "Q=250", "--plot", str(tmp_path / "t.png"), *SHORT]
     code, out, _ = _run(capsys, argv)
     prov = json.loads(out)["provenance"]
     assert prov["command"] == ["afmjax", *argv]
+    assert json.loads(Image.open(tmp_path / "t.png").text["afmjax provenance"]) == prov
     assert prov["params"]["Q"] == [250.0] and prov["settings"]["dt_s"] == 1e-9
     assert {"afmjax", "jax", "numpy", "python"} <= set(prov["versions"]) and prov["machine"]["cpu_count"] >= 1
 

@@ -181,6 +181,9 @@ def _tune(args) -> int:
         from .plots import plot_tuning
 
         plot_tuning(out, comp.extra, comp.judge, args.out)
+        for name in os.listdir(args.out):
+            if name.endswith(".png"):
+                aj.provenance.stamp_png(os.path.join(args.out, name), out["provenance"])
     if args.json:
         print(json.dumps(out, default=float))
     elif args.out:
@@ -246,6 +249,7 @@ def _sweep(args) -> int:
         from .plots import plot_sweep
 
         plot_sweep(values, objective, labels, args.grid, args.plot)
+        aj.provenance.stamp_png(args.plot, out["provenance"])
     if args.json:
         print(json.dumps(out, default=float))
     else:
