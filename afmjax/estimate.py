@@ -21,6 +21,7 @@ __all__ = ["Estimate", "estimate", "check", "available_memory", "MAX_STEPS"]
 # measured per trajectory-step on the 2-core machine, full observation (README "Speed"), rounded up
 _NS_SINGLE = 4000.0
 _NS_BATCHED = 500.0
+_NS_BATCHED_LOOP = 200.0  # observe="loop", the tuner's runs
 
 
 class Estimate(NamedTuple):
@@ -59,7 +60,8 @@ def estimate(run: Run, n_modes: int, n_tones: int, *, trajectories: int = 1, ext
     per_chunk = run.chunk * (3 * state + 3 + n_modes + (2 * sums if run.observe == "full" else 0))
     per_traj = item * (per_chunk + records * columns + 3 * run.max_impacts + 2 * state)
     memory = int(trajectories * per_traj * 2 + extra_bytes)  # x2: XLA's temporaries beside the live arrays
-    rate = slowdown * (_NS_BATCHED + (_NS_SINGLE - _NS_BATCHED) / trajectories)  # dispatch shared by the batch
+    batched = _NS_BATCHED_LOOP if run.observe == "loop" else _NS_BATCHED
+    rate = slowdown * (batched + (_NS_SINGLE - batched) / trajectories)  # dispatch shared by the batch
     return Estimate(int(run.n_steps), int(trajectories), memory, run.n_steps * trajectories * rate * 1e-9)
 
 

@@ -85,6 +85,7 @@ def build_parser():
                     "workers write the chunk files, so --out must be a folder they share")  # fmt: skip
     sw.add_argument("--plot", help="heat maps of the objective and the regimes (PNG)")
     sw.add_argument("--json", action="store_true", help="print one JSON object")
+    sw.add_argument("--dry-run", action="store_true", help="print the sweep's steps, memory and time; run nothing")
     return parser
 
 
@@ -224,6 +225,8 @@ def _sweep(args) -> int:
         raise aj.ParameterError("--replicas", args.replicas, "1 to 64")
     if not (isinstance(args.chunk, int) and args.chunk >= 1):
         raise aj.ParameterError("--chunk", args.chunk, "at least 1 point per chunk")
+    if args.dry_run:
+        return _sweep_dry_run(args, problem)
     client = _client(args.scheduler) if args.scheduler else None  # before the slow part: a bad address fails fast
     prep = replicate(prepare(problem), args.replicas)
     names, values = log_grid(kp=(*kp, args.grid), ki=(*ki, args.grid))
@@ -270,6 +273,26 @@ def entry() -> None:
         sys.stderr.flush()
         os._exit(code)
     sys.exit(code)
+
+
+def _sweep_dry_run(args, problem):
+    from afmjax.estimate import estimate
+    from afmjax.loop import make_control
+
+    from .problem import tracking_run
+
+    params = aj.get_preset(problem.preset).params
+    _, spec = make_control(problem.form, estimator=problem.estimator)
+    per_point = len(problem.surfaces) * args.replicas
+    run = tracking_run(problem, params, spec)
+    chunk = estimate(run, params.n_modes, params.n_tones, trajectories=args.chunk * per_point)
+    points = args.grid**2
+    est = chunk._replace(trajectories=points * per_point, seconds=chunk.seconds * -(-points // args.chunk))
+    if args.json:
+        print(json.dumps({"dry_run": est.as_dict() | {"memory_bytes_per_chunk": chunk.memory_bytes}}))
+    else:
+        print(f"afmjax sweep (dry run): {est.describe()}; memory per chunk of {args.chunk} points")
+    return 0
 
 
 def _client(address):

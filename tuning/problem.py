@@ -107,6 +107,13 @@ class Prepared(NamedTuple):
     replica_offset: int = 0  # the first replica's perturbation, in REPLICA_DZ_NM
 
 
+def tracking_run(problem: Problem, params: aj.Params, spec: LoopSpec, *, mode: str = "exact") -> aj.Run:
+    """The run every surface of ``problem`` is tracked with (observed as the tuner reads it)."""
+    impact = aj.get_preset(problem.preset).impact
+    return aj.make_run(params, dt=problem.dt, periods=problem.periods, window=problem.periods, mode=mode,
+                       impact=impact, loop=spec, records=200, observe="loop")  # fmt: skip
+
+
 def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     """Engage once and build the stacked tracking runs (``mode`` 'exact' or 'smooth')."""
     preset = aj.get_preset(problem.preset)
@@ -134,8 +141,7 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     duration = problem.periods / f_low
     length = problem.scan_speed * duration
     surfaces = [calibration_surface(n, length, problem.scan_speed) for n in problem.surfaces]
-    run = aj.make_run(params, dt=problem.dt, periods=problem.periods, window=problem.periods, mode=mode,
-                      impact=impact, loop=spec, records=200, observe="loop")  # fmt: skip
+    run = tracking_run(problem, params, spec, mode=mode)
     heights = [float(aj.surfaces.height(s, jnp.asarray(s.x_start))) / NM for s in surfaces]
     initial = jnp.stack([translate_state(state, params, run, h) for h in heights])
     stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)
