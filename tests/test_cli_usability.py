@@ -3,6 +3,7 @@ memory refusal, provenance, --version, presets in readable units, profile CSVs."
 
 import json
 
+import numpy as np
 import pytest
 
 import afmjax as aj
@@ -115,3 +116,25 @@ def test_profile_csv_with_header_and_a_units_check(capsys, tmp_path):
     nm.write_text("x,h\n0,0\n1000,5\n")
     code, _, err = _run(capsys, ["simulate", "--surface", f"profile:{nm}", "--dry-run"])
     assert code == 2 and "metres" in err and "1e-9" in err
+
+
+def test_long_commands_show_a_progress_bar_on_stderr_only(capsys):
+    code = main(["simulate", "--periods", "4", "--window", "2", "--json"])
+    cap = capsys.readouterr()
+    assert code == 0 and "simulate: 100%" in cap.err and "step" in cap.err
+    json.loads(cap.out)  # stdout holds the result alone
+
+
+def test_one_pixel_lines_fit_in_memory(capsys):
+    # a pixel of a slow scan used to be one record, one chunk of ~1e8 states: 98 GB
+    code, out, _ = _run(capsys, ["image", "--pixels", "1", "--scan-speed-um-s", "10", "--dry-run", "--json"])
+    assert code == 0 and json.loads(out)["dry_run"]["memory_bytes"] < 2**28
+
+
+def test_sweep_heat_map_cells_cover_every_grid_point():
+    from tuning.plots import _log_edges
+
+    centres = np.geomspace(1e3, 1e6, 4)
+    edges = _log_edges(centres)
+    assert edges.size == 5 and np.all(edges[:-1] < centres) and np.all(centres < edges[1:])
+    assert np.allclose(edges[1:-1], np.sqrt(centres[1:] * centres[:-1]))  # geometric midpoints

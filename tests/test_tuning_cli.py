@@ -63,6 +63,9 @@ def test_sweep_resumes_from_its_folder(capsys, tmp_path):
         (["tune", "--periods", "-1"], "--periods"),
         (["sweep", "--out", "x", "--grid", "0"], "--grid"),
         (["tune", "--robust", "median"], "--robust"),
+        (["tune", "--steps", "0"], "--steps"),  # refused at once, not blamed on the start gains later
+        (["sweep", "--out", "x", "--chunk", "0"], "--chunk"),
+        (["sweep", "--out", "x", "--scheduler", "tcp://127.0.0.1:9", "--grid", "2"], "--scheduler"),
     ],
 )
 def test_bad_tuning_input_exits_2(capsys, args, name):
