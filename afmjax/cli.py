@@ -310,7 +310,6 @@ def _simulate(args) -> int:
     from .engage import ENGAGE_PERIODS, engage, start_height
     from .estimate import check, estimate
     from .observables import summary
-    from .params import replace
     from .presets import place_base
     from .progress import bar
     from .simulation import make_run, simulate_timed, tracking
@@ -350,9 +349,10 @@ def _simulate(args) -> int:
     if start == "engaged":
         eng = bar(int(round(ENGAGE_PERIODS / f_low / dt)), desc="engaging", unit="step", quiet=args.quiet)
         with tracking(eng):
-            # engaging starts `height` above a flat, and its settled state is moved onto the first height
-            initial = engage(replace(params, base=height), control, spec, dt=dt, height=start_height(surface),
-                             mode=mode, impact=impact, x64=args.x64, progress=not args.quiet)  # fmt: skip
+            # the loop's offset b0 is the run's params.base, so engaging (over a flat at 0) starts
+            # from it; the settled state, moved onto the first height, does not depend on the start
+            initial = engage(params, control, spec, dt=dt, height=start_height(surface), mode=mode, impact=impact,
+                             x64=args.x64, progress=not args.quiet)  # fmt: skip
         eng.close()
     progress = bar(run.n_steps, desc="simulate", unit="step", quiet=args.quiet)
     with tracking(progress):

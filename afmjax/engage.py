@@ -39,8 +39,10 @@ def engage(
     progress: bool = False,
 ):
     """The engaged state (internal units) for a closed-loop run whose sample starts at ``height``
-    [m] under the tip. ``params.base`` is the base's height above the surface when the loop
-    starts engaging; ``dt`` [s]; ``periods`` of the lowest drive tone. Pass the result as
+    [m] under the tip. ``params`` are the run's own: the controller's offset b0 is
+    ``params.base`` (the loop's integral is kept relative to it), and engaging starts from it over
+    the flat; the settled state does not depend on that start. ``dt`` [s]; ``periods`` of the
+    lowest drive tone. Pass the result as
     ``simulate(..., initial=...)`` with a run of the same ``spec``, ``mode`` and ``x64``;
     ``progress``: as `make_run`'s."""
     warm_control = control
