@@ -287,19 +287,6 @@ def test_dynamics_bad_input_exits_2(argv, name, capsys):
     assert name in err and "Traceback" not in err
 
 
-def test_reproduce_writes_figures_and_numbers(tmp_path, capsys):
-    out = tmp_path / "figs"
-    assert main(["reproduce", "--out", str(out), "--figures", "fig4_1,fig4_10", "--json"]) == 0
-    data = json.loads(capsys.readouterr().out)
-    assert (out / "fig4_1.png").stat().st_size > 0 and (out / "fig4_10.png").stat().st_size > 0
-    saved = json.loads((out / "figures.json").read_text())
-    assert set(saved["figures"]) == {"fig4_1", "fig4_10"} and saved["provenance"]["versions"]["afmjax"]
-    sq = data["figures"]["fig4_10"]["square"]
-    # the ideal estimator reads b - sigma: with Ki = 3.5 /us its error ends centred near zero
-    assert abs(sq["thesis"]["final_error_nm"]) < 0.5
-    assert data["figures"]["fig4_1"]["thesis"]["impacts"] > 0
-
-
 def test_reproduce_bad_figure_name_exits_2(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path / "x"), "--figures", "fig9_9"]) == 2
     assert "--figures" in capsys.readouterr().err

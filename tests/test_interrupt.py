@@ -54,6 +54,7 @@ def test_interrupted_sweep_exits_130_and_resumes(tmp_path, chunks_before):
 
 
 def test_interrupted_reproduce_exits_130_and_resumes(tmp_path):
+    # (also the test of what `reproduce` writes: one run of the two figures is the costly part)
     out = str(tmp_path / "figs")
     cmd = [*CLI, "reproduce", "--out", out, "--figures", "fig4_1,fig4_10", "--quiet"]
     rc, err, _ = _interrupt_when(cmd, lambda: bool(_files(out, "figures.json")))  # written after each PNG
@@ -64,6 +65,12 @@ def test_interrupted_reproduce_exits_130_and_resumes(tmp_path):
     first = os.path.getmtime(os.path.join(out, "fig4_1.png"))
     res = subprocess.run([*cmd, "--json"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert set(json.loads(res.stdout)["figures"]) == {"fig4_1", "fig4_10"}
+    data = json.loads(res.stdout)
+    assert set(data["figures"]) == {"fig4_1", "fig4_10"}
     assert os.path.getmtime(os.path.join(out, "fig4_1.png")) == first  # fig4_1 was not recomputed
-    assert set(json.load(open(os.path.join(out, "figures.json")))["figures"]) == {"fig4_1", "fig4_10"}
+    saved = json.load(open(os.path.join(out, "figures.json")))
+    assert set(saved["figures"]) == {"fig4_1", "fig4_10"} and saved["provenance"]["versions"]["afmjax"]
+    assert os.path.getsize(os.path.join(out, "fig4_10.png")) > 10000
+    # the ideal estimator reads b - sigma: with Ki = 3.5 /us its error ends centred near zero
+    assert abs(data["figures"]["fig4_10"]["square"]["thesis"]["final_error_nm"]) < 0.5
+    assert data["figures"]["fig4_1"]["thesis"]["impacts"] > 0
