@@ -91,3 +91,13 @@ def test_tune_any_loop_setting_from_the_command_line(capsys):
     assert main(args) == 0
     (result,) = json.loads(capsys.readouterr().out)["results"]
     assert set(result["gains"]) == {"kp", "ki", "kd"} and result["gains"]["kd"] == pytest.approx(1e-8, rel=1e-5)
+
+
+def test_tune_and_sweep_dry_runs_estimate_without_running(capsys):
+    assert main(["tune", "--dry-run", "--json"]) == 0
+    est = json.loads(capsys.readouterr().out)["dry_run"]
+    # the default problem: 3 surfaces x 8 replicas judged, a 12 x 12 grid on single runs
+    assert est["judged_evaluation"]["trajectories"] == 24 and est["grid"]["trajectories"] == 432
+    assert est["judged_evaluation"]["steps"] == round(600 / 284.998e3 / 8e-9)
+    assert main(["sweep", "--out", "unused", "--dry-run", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["dry_run"]["trajectories"] == 432

@@ -73,9 +73,10 @@ def build_parser():
     tune.add_argument("--out", help="folder for the plots and results.json; finished methods are kept there and a "
                       "rerun of the same command resumes")  # fmt: skip
     tune.add_argument("--json", action="store_true", help="print one JSON object")
+    tune.add_argument("--dry-run", action="store_true", help="print what one evaluation and the grid cost; run nothing")
     sw = sub.add_parser("sweep", help="run (or resume) a Kp x Ki sweep into a folder")
     _problem_flags(sw)
-    sw.add_argument("--grid", type=int, default=16, help="points per axis (default 16)")
+    sw.add_argument("--grid", type=int, default=12, help="points per axis (default 12, as tune's grid; ~1 min)")
     sw.add_argument("--kp-range", default="0.1,30", help="MIN,MAX (default 0.1,30)")
     sw.add_argument("--ki-range", default="1e3,1e6", help="MIN,MAX [1/s] (default 1e3,1e6)")
     sw.add_argument("--chunk", type=int, default=64, help="points per chunk (default 64)")
@@ -167,6 +168,8 @@ def _tune(args) -> int:
         raise aj.ParameterError("--steps", args.steps, "at least 1 gradient iteration (or leave grad out of --methods)")
     if not (np.isfinite(args.learning_rate) and args.learning_rate > 0):
         raise aj.ParameterError("--learning-rate", args.learning_rate, "a finite step > 0")
+    if args.dry_run:
+        return _tune_dry_run(args, problem, methods)
     t0 = time.perf_counter()
     comp = compare(problem, methods=methods, replicas=args.replicas, robust=args.robust, grid=args.grid,
                    kp_range=kp_range, ki_range=ki_range, grid_out=os.path.join(args.out, "grid") if args.out else None,
@@ -275,7 +278,7 @@ def entry() -> None:
     sys.exit(code)
 
 
-def _sweep_dry_run(args, problem):
+def _tracking_estimate(problem, trajectories):
     from afmjax.estimate import estimate
     from afmjax.loop import make_control
 
@@ -283,9 +286,32 @@ def _sweep_dry_run(args, problem):
 
     params = aj.get_preset(problem.preset).params
     _, spec = make_control(problem.form, estimator=problem.estimator)
+    return estimate(tracking_run(problem, params, spec), params.n_modes, params.n_tones, trajectories=trajectories)
+
+
+def _tune_dry_run(args, problem, methods):
+    judge = _tracking_estimate(problem, len(problem.surfaces) * args.replicas)
+    parts = {"judged_evaluation": judge.as_dict()}
+    if "grid" in methods:
+        grid = _tracking_estimate(problem, 64 * len(problem.surfaces))  # the grid's chunks of 64 points
+        parts["grid"] = grid._replace(trajectories=args.grid**2 * len(problem.surfaces),
+                                      seconds=grid.seconds * -(-(args.grid**2) // 64)).as_dict()  # fmt: skip
+    if args.json:
+        print(json.dumps({"dry_run": parts, "methods": methods}))
+        return 0
+    print(f"afmjax tune (dry run): {len(methods)} methods, each judged on {judge.describe()}")
+    if "grid" in parts:
+        g = parts["grid"]
+        print(f"  grid: {args.grid}^2 points, {g['trajectories']} trajectories, ~{g['seconds']:.3g} s")
+    if "grad" in methods:
+        print(f"  gradient: up to {args.steps} iterations, each a value and gradient (measured ~75x a forward "
+              "evaluation) and, every third, an exact evaluation")  # fmt: skip
+    return 0
+
+
+def _sweep_dry_run(args, problem):
     per_point = len(problem.surfaces) * args.replicas
-    run = tracking_run(problem, params, spec)
-    chunk = estimate(run, params.n_modes, params.n_tones, trajectories=args.chunk * per_point)
+    chunk = _tracking_estimate(problem, args.chunk * per_point)
     points = args.grid**2
     est = chunk._replace(trajectories=points * per_point, seconds=chunk.seconds * -(-points // args.chunk))
     if args.json:
