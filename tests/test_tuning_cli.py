@@ -4,6 +4,8 @@ import json
 
 import pytest
 
+import afmjax as aj
+
 from tuning.cli import main
 
 TINY = ["--surfaces", "flat,step", "--periods", "40"]
@@ -98,6 +100,7 @@ def test_tune_and_sweep_dry_runs_estimate_without_running(capsys):
     est = json.loads(capsys.readouterr().out)["dry_run"]
     # the default problem: 3 surfaces x 8 replicas judged, a 12 x 12 grid on single runs
     assert est["judged_evaluation"]["trajectories"] == 24 and est["grid"]["trajectories"] == 432
-    assert est["judged_evaluation"]["steps"] == round(600 / 284.998e3 / 8e-9)
+    f_drive = float(aj.get_preset("tapping").params.drive_frequency[0])
+    assert est["judged_evaluation"]["steps"] == round(600 / f_drive / 8e-9)
     assert main(["sweep", "--out", "unused", "--dry-run", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["dry_run"]["trajectories"] == 432
