@@ -5,7 +5,6 @@ import json
 import pytest
 
 import afmjax as aj
-
 from tuning.cli import main
 
 TINY = ["--surfaces", "flat,step", "--periods", "40"]
