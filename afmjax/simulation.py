@@ -73,7 +73,8 @@ class Run:
     whole number of that tone's periods inside the window; ``record_every``: steps per trace row;
     ``chunk``: steps per checkpointed chunk (a multiple of ``record_every``); ``observe``:
     which window reductions the run keeps (`OBSERVE`, see `make_run`); ``progress``: report the
-    steps done to the bar of `tracking` after each chunk (a host callback, for the command line).
+    steps done to the bar of `tracking` after each chunk (a host callback, for the command line;
+    ``observe='full'`` runs only).
     """
 
     dt: float
