@@ -30,7 +30,10 @@ def _interrupt_when(cmd, ready, timeout=600):
 
 
 def _files(folder, prefix):
-    return sorted(f for f in os.listdir(folder) if f.startswith(prefix)) if os.path.isdir(folder) else []
+    """Finished files only: a temporary one (``NAME.tmpPID``, renamed when complete) does not count."""
+    if not os.path.isdir(folder):
+        return []
+    return sorted(f for f in os.listdir(folder) if f.startswith(prefix) and ".tmp" not in f)
 
 
 @pytest.mark.parametrize("chunks_before", [1])
