@@ -68,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--x64", action="store_true", help="integrate in float64 (default float32)")
     sim.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field (SI)")
+    _add_noise_flags(sim)
     sim.add_argument("--plot", metavar="FILE", help="save the trajectory plot (PNG)")
     _add_loop_flags(sim.add_argument_group("feedback loop (the base follows the controller; --base-nm is its start)"))
     sim.add_argument("--json", action="store_true", help="print one JSON object")
@@ -131,6 +132,32 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--json", action="store_true", help="print the figures' numbers as one JSON object")
     _long_flags(rep, dry_run=False)
 
+    th = sub.add_parser(
+        "thermal", help="thermal tune: the free cantilever's noise spectrum, fitted f, Q and k per mode"
+    )
+    th.add_argument("--preset", default="tapping", help=f"parameter set: {', '.join(PRESETS)} (default tapping)")
+    th.add_argument("--temperature", type=float, default=300.0, help="temperature [K] (default 300)")
+    th.add_argument(
+        "--detector-noise-fm",
+        type=float,
+        default=0.0,
+        help="detector noise density [fm/sqrt(Hz)] added to the measured deflection (default 0)",
+    )
+    th.add_argument("--trajectories", type=int, default=64, help="independent trajectories averaged (default 64)")
+    th.add_argument(
+        "--segments",
+        type=int,
+        default=2,
+        help="Welch segments per trajectory, each resolving 1/8 of the narrowest linewidth (default 2)",
+    )
+    th.add_argument("--batch", type=int, default=64, help="trajectories run at once (memory; default 64)")
+    th.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    th.add_argument("--x64", action="store_true", help="integrate in float64 (default float32)")
+    th.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field (SI)")
+    th.add_argument("--plot", metavar="FILE", help="save the spectrum with its fit (PNG)")
+    th.add_argument("--json", action="store_true", help="print one JSON object")
+    _long_flags(th)
+
     pre = sub.add_parser("presets", help="list the presets and their parameters")
     pre.add_argument("--json", action="store_true", help="every field of every preset, SI, as JSON")
     return parser
@@ -140,6 +167,27 @@ def _long_flags(p, *, dry_run=True):
     p.add_argument("--quiet", action="store_true", help="no progress bar (stderr)")
     if dry_run:
         p.add_argument("--dry-run", action="store_true", help="print the run's steps, memory and time; run nothing")
+
+
+def _add_noise_flags(p):
+    g = p.add_argument_group("noise (off by default)")
+    g.add_argument("--temperature", type=float, help="thermal force on every mode at this temperature [K] (0: off)")
+    g.add_argument(
+        "--detector-noise-fm",
+        type=float,
+        help="white noise [fm/sqrt(Hz)] on the deflection the feedback loop reads (0: off)",
+    )
+    g.add_argument("--seed", type=int, default=0, help="random seed of the noise (default 0)")
+
+
+def _noise_overrides(args):
+    """--temperature / --detector-noise-fm as --set overrides (checked as every field is)."""
+    out = []
+    if args.temperature is not None:
+        out.append(("temperature", None, [args.temperature]))
+    if args.detector_noise_fm is not None:
+        out.append(("detector_noise", None, [args.detector_noise_fm * 1e-15]))
+    return out
 
 
 def _add_loop_flags(loop):
@@ -301,12 +349,14 @@ def _run_setup(args):
     mode = _choice("--mode", args.mode, MODES)
     impact = _choice("--impact", args.impact or preset.impact, IMPACTS)
     _check_plot_path(args.plot)
-    params = apply_overrides(preset.params, args.set)
+    params = apply_overrides(preset.params, list(args.set) + _noise_overrides(args))
     dt = _positive("--dt-ns", args.dt_ns)
     return preset, mode, impact, params, preset.dt if dt is None else dt * 1e-9
 
 
 def _simulate(args) -> int:
+    import jax
+
     from .engage import ENGAGE_PERIODS, engage, start_height
     from .estimate import check, estimate
     from .observables import summary
@@ -355,8 +405,9 @@ def _simulate(args) -> int:
                              x64=args.x64, progress=not args.quiet)  # fmt: skip
         eng.close()
     progress = bar(run.n_steps, desc="simulate", unit="step", quiet=args.quiet)
+    key = jax.random.key(args.seed) if (run.noise or run.start == "thermal") else None
     with tracking(progress):
-        result, compile_s, wall = simulate_timed(params, surface, run, initial=initial, control=control)
+        result, compile_s, wall = simulate_timed(params, surface, run, initial=initial, control=control, key=key)
     progress.update(run.n_steps - progress.n)
     progress.close()
     out = {
@@ -368,6 +419,8 @@ def _simulate(args) -> int:
         "periods": periods,
         "controller": args.controller,
         "precision": run.dtype.__name__,
+        "noise": list(run.noise),
+        "seed": args.seed if key is not None else None,
     }
     out.update(summary(result, params, run, control=control))
     out["wall_s"] = wall  # the run itself; compiling it is reported apart
@@ -602,6 +655,70 @@ def _dynamics(args) -> int:
     return 0
 
 
+def _thermal(args) -> int:
+    import jax
+
+    from .estimate import check, estimate
+    from .params import apply_overrides
+    from .progress import bar
+    from .thermal import fit_modes, spectrum_run, thermal_spectrum
+
+    if args.x64:
+        jax.config.update("jax_enable_x64", True)
+    preset = get_preset(args.preset)
+    _check_plot_path(args.plot)
+    _refuse_set_base(args.set)
+    params = apply_overrides(preset.params, args.set)
+    if not (math.isfinite(args.temperature) and args.temperature > 0):
+        raise ParameterError("--temperature", args.temperature, "a temperature > 0 K")
+    if not (math.isfinite(args.detector_noise_fm) and args.detector_noise_fm >= 0):
+        raise ParameterError("--detector-noise-fm", args.detector_noise_fm, "a density >= 0 fm/sqrt(Hz)")
+    for flag, value in (("--trajectories", args.trajectories), ("--segments", args.segments), ("--batch", args.batch)):
+        if value < 1:
+            raise ParameterError(flag, value, "a whole number >= 1")
+    free, run, nperseg = spectrum_run(params, temperature=args.temperature, segments=args.segments, x64=args.x64)
+    batch = min(args.batch, args.trajectories)
+    est = estimate(run, free.n_modes, free.n_tones, trajectories=batch)
+    est = est._replace(seconds=est.seconds * args.trajectories / batch)
+    if args.dry_run:
+        return _dry_run(args, est)
+    check(est, flags="--batch/--segments", what="batch of trajectories")
+    progress = bar(args.trajectories, desc="thermal", unit="trajectory", quiet=args.quiet)
+    spectrum = thermal_spectrum(params, temperature=args.temperature, detector_noise=args.detector_noise_fm * 1e-15,
+                                segments=args.segments, trajectories=args.trajectories, batch=batch, seed=args.seed,
+                                x64=args.x64, bar=progress)  # fmt: skip
+    progress.close()
+    fits = fit_modes(spectrum, params)
+    out = {
+        "preset": preset.name,
+        "temperature_k": args.temperature,
+        "segments": spectrum.segments,
+        "sample_rate_hz": spectrum.sample_rate,
+        "resolution_hz": float(spectrum.frequency[1] - spectrum.frequency[0]),
+        "modes": [fit.as_dict() for fit in fits],
+        "provenance": _provenance(
+            args, free, dt_s=run.dt, samples_per_segment=nperseg, trajectories=args.trajectories, seed=args.seed
+        ),  # fmt: skip
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"thermal tune of {preset.name} at {args.temperature:g} K: {spectrum.segments} segments, "
+              f"resolution {out['resolution_hz']:.3g} Hz")  # fmt: skip
+        for i, fit in enumerate(fits):
+            print(f"  mode {i}: f {fit.frequency_hz / 1e3:.4f} kHz (nominal {float(params.f[i]) / 1e3:.4f}), "
+                  f"Q {fit.quality_factor:.4g} ({float(params.Q[i]):.4g}), k {fit.stiffness_n_m:.4g} N/m "
+                  f"({float(params.k[i]):.4g}), <z^2> {fit.variance_nm2:.4g} nm^2")  # fmt: skip
+    if args.plot:
+        from .plotting import plot_thermal
+
+        plot_thermal(spectrum, fits, args.plot, title=f"thermal tune, {preset.name} at {args.temperature:g} K")
+        _stamp(args.plot, out["provenance"])
+        if not args.json:
+            print(f"plot written to {args.plot}")
+    return 0
+
+
 def _reproduce(args) -> int:
     import time
 
@@ -698,6 +815,9 @@ _SHOWN = {
     "contact_time": ("smooth contact time", "ns", 1e9),
     "q_gain": ("Q-control gain", "", 1.0),
     "q_delay": ("Q-control delay", "us", 1e6),
+    "eta": ("contact viscosity eta", "Pa s", 1.0),
+    "temperature": ("temperature", "K", 1.0),
+    "detector_noise": ("detector noise", "fm/sqrt(Hz)", 1e15),
     "mass": ("modal mass", "ng", 1e12),
 }
 
@@ -758,6 +878,8 @@ def _dispatch(args) -> int:
             return _dynamics(args)
         if args.command == "reproduce":
             return _reproduce(args)
+        if args.command == "thermal":
+            return _thermal(args)
         return _presets(args)
     except ParameterError as exc:
         print(f"afmjax: error: {exc}", file=sys.stderr)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["effective_modulus", "hertz_coefficient", "interaction_force", "FORCE_MODELS"]
+__all__ = ["effective_modulus", "hertz_coefficient", "interaction_force", "contact_damping", "FORCE_MODELS"]
 
 FORCE_MODELS = ("dmt", "hertz", "vdw")
 
@@ -45,3 +45,17 @@ def interaction_force(l, *, hr6, a0, hertz, model: str = "dmt"):
     if model == "vdw":
         return attraction
     raise ValueError(f"unknown force model {model!r}")
+
+
+def contact_damping(l, *, a0, visc, model: str = "dmt"):
+    """The Kelvin-Voigt contact's damping coefficient at distance ``l``: ``visc`` sqrt(a0 - l)
+    inside contact (``visc`` = eta sqrt(R)), 0 outside and for the 'vdw' law (no contact). The
+    viscous force is minus this times dl/dt: it opposes both approach and retraction, so the
+    contact dissipates eta sqrt(R (a0 - l)) (dl/dt)^2."""
+    if model not in FORCE_MODELS:
+        raise ValueError(f"unknown force model {model!r}")
+    if model == "vdw":
+        return jnp.zeros_like(l)
+    depth = jnp.where(l > a0, 0.0, a0 - l)
+    depth_safe = jnp.where(depth > 0, depth, 1.0)
+    return jnp.where(depth > 0, visc * jnp.sqrt(depth_safe), 0.0)

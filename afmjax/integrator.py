@@ -18,11 +18,12 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from . import surfaces as surf
 from .contact import penalty_force
-from .forces import interaction_force
+from .forces import contact_damping, interaction_force
 from .kahan import kahan_add
 from .loop import loop_step
 from .model import Model, free_response
@@ -102,16 +103,22 @@ def tip_distance(b, z_tip, sigma):
     return b + z_tip - sigma
 
 
-def initial_state(model: Model, surface, layout: Layout, start: str):
-    """State at t = 0: 'rest' (all modes at zero deflection and velocity) or 'free' (the
-    steady linear free oscillation, velocities taken at t = -dt/2 as the scheme stores them)."""
+def initial_state(model: Model, surface, layout: Layout, start: str, key=None):
+    """State at t = 0: 'rest' (all modes at zero deflection and velocity), 'free' (the
+    steady linear free oscillation, velocities taken at t = -dt/2 as the scheme stores them) or
+    'thermal' ('free' plus each mode's thermal equilibrium draw from ``key``: z_i ~ N(0, k_B T /
+    k_i), v_i ~ N(0, k_B T / m_i), the stationary state of the linear free cantilever)."""
     dtype = model.dt.dtype
     if start == "rest":
         z = jnp.zeros(layout.n_modes, dtype)
         v = jnp.zeros(layout.n_modes, dtype)
-    elif start == "free":
+    elif start in ("free", "thermal"):
         z, _ = free_response(model, jnp.zeros((), dtype))
         _, v = free_response(model, -0.5 * model.dt)
+        if start == "thermal":
+            draw = jax.random.normal(key, (2, layout.n_modes), dtype)
+            z = z + draw[0] * jnp.sqrt(model.kT * model.invm / model.w2)
+            v = v + draw[1] * jnp.sqrt(model.kT * model.invm)
     else:
         raise ValueError(f"unknown start {start!r}")
     ph = model.drive_phase
@@ -185,18 +192,30 @@ def interaction(model: Model, surface, y, n, *, layout: Layout, mode: str, impac
     return _forces(model, surface, _unpack(y, layout, model), n, mode=mode, impact=impact, force_model=force_model)
 
 
-def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str, ahead=None):
+def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str, ahead=None,
+             noise=None):  # fmt: skip
     """The step without the impact law: (new state, kick accelerations, l_n, the sample's mean
-    rate over the step). ``ahead``: the sample (height, rate) at t_{n+1} if already known."""
+    rate over the step). ``ahead``: the sample (height, rate) at t_{n+1} if already known;
+    ``noise``: the step's N standard normal draws for the thermal forces, or None."""
     dt = model.dt
     t = n.astype(dt.dtype) * dt
     force, drive, l = _forces(model, surface, st, n, mode=mode, impact=impact, force_model=force_model)
     # Q-control on the delayed tip velocity, the delay as a phase shift at the drive (see Params)
     f_tip = drive + force - model.q_control * sum(st.v) - model.q_control_z * sum(st.z)
+    N = len(st.z)
+    kicks = []  # accelerations without the viscous contact force, damping at the mid step
+    for i in range(N):
+        f_i = f_tip if noise is None else f_tip + model.thermal_force[i] * noise[i]
+        kicks.append((-model.w2[i] * st.z[i] + f_i * model.invm[i] - model.g[i] * st.v[i]) * model.kick_den[i])
+    # the viscous contact force -c (dl/dt) at the mid-step approach speed, as the damping: implicit,
+    # solved in closed form (it couples the modes through the tip's speed, a rank-one system)
+    c_visc = contact_damping(l, a0=model.a0, visc=model.visc, model=force_model)
+    u_mid = (sum(st.v) - st.rate + 0.5 * dt * sum(kicks)) / (1.0 + 0.5 * dt * c_visc * model.visc_share)
+    f_visc = c_visc * u_mid
     z, v, cz, cv, acc = [], [], [], [], []
-    for i in range(len(st.z)):
-        # kick (damping at the mid-step velocity, closed form) then drift
-        a = (-model.w2[i] * st.z[i] + f_tip * model.invm[i] - model.g[i] * st.v[i]) * model.kick_den[i]
+    for i in range(N):
+        # kick then drift
+        a = kicks[i] - f_visc * model.invm[i] * model.kick_den[i]
         vi, cvi = kahan_add(st.v[i], dt * a, st.cv[i])
         zi, czi = kahan_add(st.z[i], dt * (st.v[i] + dt * a), st.cz[i])
         z.append(zi), v.append(vi), cz.append(czi), cv.append(cvi), acc.append(a)
@@ -214,7 +233,8 @@ def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, fo
     return _State(z, v, cz, cv, c, s, cc, cs, sigma, rate, st.b, st.loop), acc, l, rate_mid
 
 
-def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str, loop=None):
+def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str, loop=None,
+         noise=None):  # fmt: skip
     """Advance ``y`` from t_n = n dt to t_{n+1}; returns the new packed state.
 
     ``mode``: 'exact' (reset law with located crossing) or 'smooth' (penalty contact);
@@ -226,9 +246,12 @@ def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str,
     controller's conversion). Reading the step's input, not its result, keeps the loop's update
     and the cantilever's in separate small kernels: fused with the end-of-step deflection, XLA
     recomputes the whole step inside each loop slot's kernel (~10x slower).
+    ``noise``: None, or (thermal, detector), each None or the step's standard normal draws: mode i's
+    thermal force is ``model.thermal_force[i]`` times thermal[i], the noise on the deflection the loop
+    reads ``model.detector_std`` times detector (a scalar).
     """
     return step_ahead(model, surface, y, n, None, layout=layout, mode=mode, impact=impact, force_model=force_model,
-                      loop=loop)[0]  # fmt: skip
+                      loop=loop, noise=noise)[0]  # fmt: skip
 
 
 def sample_ahead(surface, n, dt):
@@ -238,7 +261,7 @@ def sample_ahead(surface, n, dt):
 
 
 def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str, impact: str, force_model: str,
-               loop=None, record: bool = False):  # fmt: skip
+               loop=None, record: bool = False, noise=None):  # fmt: skip
     """`step` with the sample at t_{n+1} passed in (``ahead``, from `sample_ahead`; None: computed
     here) and the sample at t_{n+2} returned: (new state, next ``ahead``[, impact record]).
 
@@ -248,8 +271,9 @@ def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str,
     computed once, into the carry. ``record``: also return the step's impact record
     (`impact_record`), for scans that observe inside the step."""
     st0 = _unpack(y, layout, model)
+    thermal, detector = _noise_parts(noise, layout)
     st, acc, l, rate_mid = _advance(model, surface, st0, n, mode=mode, impact=impact, force_model=force_model,
-                                    ahead=ahead)  # fmt: skip
+                                    ahead=ahead, noise=thermal)  # fmt: skip
     rec = None
     if impact == "reset" and mode == "exact":
         z, v, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
@@ -261,25 +285,45 @@ def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str,
         rec = (zero, zero, zero, jnp.zeros(layout.n_modes, model.dt.dtype))
     if loop is not None:
         spec, consts = loop
-        new = loop_step(spec, consts, st0.loop, n, sum(st0.z), st0.sigma, st0.c[0], st0.s[0], model.dt)
+        read = sum(st0.z) if detector is None else sum(st0.z) + model.detector_std * detector
+        new = loop_step(spec, consts, st0.loop, n, read, st0.sigma, st0.c[0], st0.s[0], model.dt)
         st = st._replace(loop=new)
     out = (_pack(st), sample_ahead(surface, n + 1, model.dt))
     return out + (rec,) if record else out
 
 
-def impact_record(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str):
+def impact_record(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str,
+                  noise=None):  # fmt: skip
     """The impact law's record of the step from ``y`` at t_n, recomputed with the step's own
-    code: (hit, theta, speed, dv) -- 1 if a non-resting impact happened, its crossing time as a
-    fraction of the step, its approach speed [nm/us], and the velocity change (N,) that the
-    impulses (impact and projection) gave each mode. Zeros without the exact reset."""
+    code (and its ``noise``, see `step`): (hit, theta, speed, dv) -- 1 if a non-resting impact
+    happened, its crossing time as a fraction of the step, its approach speed [nm/us], and the
+    velocity change (N,) that the impulses (impact and projection) gave each mode. Zeros without
+    the exact reset."""
     zero = jnp.zeros((), model.dt.dtype)
     if not (impact == "reset" and mode == "exact"):
         return zero, zero, zero, jnp.zeros(layout.n_modes, model.dt.dtype)
     st, acc, l, rate_mid = _advance(
-        model, surface, _unpack(y, layout, model), n, mode=mode, impact=impact, force_model=force_model
+        model,
+        surface,
+        _unpack(y, layout, model),
+        n,
+        mode=mode,
+        impact=impact,
+        force_model=force_model,
+        noise=_noise_parts(noise, layout)[0],
     )
     _, v_after, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
     return hit, theta, speed, jnp.stack([va - vb for va, vb in zip(v_after, st.v, strict=True)])
+
+
+def _noise_parts(noise, layout: Layout):
+    """(thermal draws as a list of N scalars or None, detector draw or None) of a step's ``noise``."""
+    if noise is None:
+        return None, None
+    thermal, detector = noise
+    if thermal is not None:
+        thermal = [thermal[i] for i in range(layout.n_modes)]
+    return thermal, detector
 
 
 def project_onto_surface(model: Model, y, layout: Layout):

@@ -15,7 +15,9 @@ from .contact import penalty_coefficients
 from .forces import effective_modulus, hertz_coefficient
 from .params import Params
 
-__all__ = ["Model", "build_model", "free_response", "free_lockin"]
+__all__ = ["Model", "build_model", "free_response", "free_lockin", "BOLTZMANN"]
+
+BOLTZMANN = 1.380649e-23  # J/K (exact, SI 2019)
 
 
 class Model(NamedTuple):
@@ -46,6 +48,11 @@ class Model(NamedTuple):
     base: jnp.ndarray
     q_control: jnp.ndarray  # Q-control force per unit tip velocity, G m_1 w_1 cos(w_d tau)
     q_control_z: jnp.ndarray  # ... per unit tip deflection, G m_1 w_1 w_d sin(w_d tau) (the delay's phase shift)
+    visc: jnp.ndarray  # eta sqrt(R): the viscous contact force is visc sqrt(a0 - l) per unit approach speed
+    visc_share: jnp.ndarray  # sum_i kick_den_i / m_i: the tip's implicit response to a force at the mid step
+    kT: jnp.ndarray  # k_B T, the thermal energy
+    thermal_force: jnp.ndarray  # (N,) std of the thermal force held over one step, sqrt(2 k_B T m w / (Q dt))
+    detector_std: jnp.ndarray  # std of the detector noise sample, density / sqrt(2 dt)
 
 
 def build_model(params: Params, dt_s, dtype) -> Model:
@@ -71,6 +78,11 @@ def build_model(params: Params, dt_s, dtype) -> Model:
     R = params.R / L
     E_star = effective_modulus(params.E_tip, params.nu_tip, params.E_sample, params.nu_sample) / P
     invm = 1.0 / m
+    kick_den = 1.0 / (1.0 + 0.5 * g * dt)
+    # fluctuation-dissipation: one-sided force density 4 k_B T c_i, c_i = m_i w_i / Q_i; a force held
+    # over a step of dt with variance S / (2 dt) gives each step's impulse its exact variance 2 k_B T c dt
+    kT = BOLTZMANN * params.temperature / units.ENERGY
+    thermal = jnp.sqrt(2.0 * kT * m * g / dt)
     m_eff = 1.0 / jnp.sum(invm)
     k_c, c_c = penalty_coefficients(params.restitution, params.contact_time / T, m_eff)
     return Model(
@@ -80,7 +92,7 @@ def build_model(params: Params, dt_s, dtype) -> Model:
         omega=c(w),
         w2=c(w**2),
         g=c(g),
-        kick_den=c(1.0 / (1.0 + 0.5 * g * dt)),
+        kick_den=c(kick_den),
         drive_force=c(drive_force),
         drive_omega=c(wd),
         drive_phase=c(params.drive_phase),
@@ -99,6 +111,11 @@ def build_model(params: Params, dt_s, dtype) -> Model:
         base=c(params.base / L),
         q_control=c(params.q_gain * m[0] * w[0] * jnp.cos(wd[0] * params.q_delay / T)),
         q_control_z=c(params.q_gain * m[0] * w[0] * wd[0] * jnp.sin(wd[0] * params.q_delay / T)),
+        visc=c(params.eta / (P * T) * jnp.sqrt(R)),
+        visc_share=c(jnp.sum(kick_den * invm)),
+        kT=c(kT),
+        thermal_force=c(thermal),
+        detector_std=c(params.detector_noise / jnp.sqrt(2.0 * jnp.asarray(dt_s)) / L),
     )
 
 

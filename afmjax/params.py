@@ -59,6 +59,12 @@ class Params:
     Q_1 / (1 + G Q_1) (0: off). ``q_delay`` tau [s]: the feedback's delay line, realised as Q-control
     electronics do, as a phase shift at the first drive tone w_d: z'(t - tau) = z' cos(w_d tau)
     + w_d z sin(w_d tau), exact for the oscillation at that tone.
+    ``eta`` [Pa s]: the sample's viscosity in the Kelvin-Voigt contact, a force
+    -eta sqrt(R (a0 - l)) dl/dt inside contact (l < a0) beside the repulsion (0: elastic).
+    ``temperature`` T [K]: a thermal force on every mode of one-sided spectral density
+    4 k_B T m_i w_i / Q_i (fluctuation-dissipation; 0: none). ``detector_noise`` [m/sqrt(Hz)]:
+    white noise of that one-sided density added to the deflection the feedback loop reads (not to
+    the motion). Both need a random key (`afmjax.simulate`'s ``key``).
     ``force_model`` (static) is one of ``FORCE_MODELS``.
     """
 
@@ -80,6 +86,9 @@ class Params:
     base: float
     q_gain: float = 0.0
     q_delay: float = 0.0
+    eta: float = 0.0
+    temperature: float = 0.0
+    detector_noise: float = 0.0
     force_model: str = dataclasses.field(default="dmt", metadata=dict(static=True))
 
     @property
@@ -106,6 +115,9 @@ SCALAR_FIELDS = (
     "base",
     "q_gain",
     "q_delay",
+    "eta",
+    "temperature",
+    "detector_noise",
 )
 NUMERIC_FIELDS = MODE_FIELDS + TONE_FIELDS + SCALAR_FIELDS
 
@@ -182,6 +194,9 @@ def validate_params(params: Params) -> Params:
             raise ParameterError(name, out[name], "a Poisson ratio in (-1, 0.5]")
     if not 0.0 <= out["restitution"] <= 1.0:
         raise ParameterError("restitution", out["restitution"], "must lie in [0, 1]")
+    for name, unit in (("eta", "Pa s"), ("temperature", "K"), ("detector_noise", "m/sqrt(Hz)")):
+        if out[name] < 0:
+            raise ParameterError(name, out[name], f"must be >= 0 {unit} (0: off)")
     if not out["q_delay"] >= 0:
         raise ParameterError("q_delay", out["q_delay"], "a delay >= 0 s")
     if not 1.0 + out["q_gain"] * out["Q"][0] > 0:

@@ -11,7 +11,7 @@ from .observables import impact_list
 from .params import Params
 from .simulation import Result, Run
 
-__all__ = ["plot_trajectory", "plot_image", "plot_approach", "plot_bifurcation", "plot_regime_map"]
+__all__ = ["plot_trajectory", "plot_image", "plot_approach", "plot_bifurcation", "plot_regime_map", "plot_thermal"]
 
 
 def _pyplot():
@@ -177,4 +177,34 @@ def plot_regime_map(regimes: dict, path: str | None = None, *, title: str = ""):
     ax.set_xlabel(regimes["x"] + " (SI)")
     ax.set_ylabel(regimes["y"] + " (SI)")
     ax.set_title(title)
+    return _finish(fig, path)
+
+
+def plot_thermal(spectrum, fits, path: str | None = None, *, title: str = ""):
+    """A thermal tune (`afmjax.thermal`): the deflection's amplitude spectral density [fm/sqrt(Hz)]
+    over the whole band with each mode's fit, and below one panel per mode around its peak."""
+    plt = _pyplot()
+
+    f, asd = spectrum.frequency[1:], np.sqrt(spectrum.psd[1:]) * 1e15
+    n = len(fits)
+    fig = plt.figure(figsize=(max(8.0, 4.0 * n), 7.0))
+    grid = fig.add_gridspec(2, n)
+    top = fig.add_subplot(grid[0, :])
+    top.loglog(f / 1e3, asd, lw=0.6, color="0.3", label="simulated deflection")
+    for i, fit in enumerate(fits):
+        lo, hi = fit.band
+        fb = np.linspace(lo, hi, 800)
+        top.loglog(fb / 1e3, np.sqrt(fit.curve(fb)) * 1e15, lw=1.4, label=f"mode {i} fit")
+        ax = fig.add_subplot(grid[1, i])
+        sel = (f >= lo) & (f <= hi)
+        ax.semilogy(f[sel] / 1e3, asd[sel], ".", ms=2, color="0.4")
+        ax.semilogy(fb / 1e3, np.sqrt(fit.curve(fb)) * 1e15, lw=1.4, color=f"C{i}")
+        ax.set_title(f"mode {i}: f {fit.frequency_hz / 1e3:.4g} kHz, Q {fit.quality_factor:.4g}, "
+                     f"k {fit.stiffness_n_m:.3g} N/m", fontsize=9)  # fmt: skip
+        ax.set_xlabel("frequency [kHz]")
+        ax.set_ylabel("fm/sqrt(Hz)")
+    top.set_xlabel("frequency [kHz]")
+    top.set_ylabel("deflection noise [fm/sqrt(Hz)]")
+    top.legend(fontsize=8, frameon=False)
+    fig.suptitle(title)
     return _finish(fig, path)

@@ -20,9 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import noise
 from . import surfaces as surf
 from .contact import MIN_CONTACT_STEPS
 from .errors import ParameterError, SimulationDiverged
+from .forces import contact_damping
 from .integrator import (
     Layout,
     impact_record,
@@ -55,8 +57,9 @@ __all__ = [
 MAX_STEPS = 2**31 - 1  # the step counter is int32
 MODES = ("exact", "smooth")
 IMPACTS = ("reset", "none")
-STARTS = ("rest", "free")
+STARTS = ("rest", "free", "thermal")
 OBSERVE = ("full", "loop")
+NOISE = ("thermal", "detector")
 MAX_OMEGA_DT = 0.1  # >= 63 steps per period of the fastest mode or tone
 _BIG = 1e30
 _TRACE = 5  # trace columns: deflection, sample height, impacts, base, loop's amplitude estimate,
@@ -74,7 +77,8 @@ class Run:
     ``chunk``: steps per checkpointed chunk (a multiple of ``record_every``); ``observe``:
     which window reductions the run keeps (`OBSERVE`, see `make_run`); ``progress``: report the
     steps done to the bar of `tracking` after each chunk (a host callback, for the command line;
-    ``observe='full'`` runs only).
+    ``observe='full'`` runs only); ``noise``: the random sources compiled in (`NOISE`; a run with
+    any needs a key).
     """
 
     dt: float
@@ -92,6 +96,7 @@ class Run:
     loop: LoopSpec | None = None
     observe: str = "full"
     progress: bool = False
+    noise: tuple = ()
 
     @property
     def dtype(self):
@@ -119,13 +124,16 @@ class Acc(NamedTuple):
         "virial",
         "drive_work",
         "damping_loss",
+        "viscous",
         "energy_start",
         "energy_end",
     )
-    # per mode: eq. 2.5's transfer, the lock-in sums at the mode's own tone, the drive's work, the
-    # damping loss and the stored energy's change over the window (each mode's energy balance)
-    BLOCKS = ("transfer", "mode_sin", "mode_cos", "mode_drive", "mode_damping", "mode_energy", "tone_count",
-              "tone_sin", "tone_cos", "loop")  # fmt: skip
+    # "viscous": the energy the viscous contact dissipated, sum of c (dl/dt)^2 dt at the mid step.
+    # Per mode: eq. 2.5's transfer, the lock-in sums at the mode's own tone, the drive's work, the
+    # damping loss and the stored energy's change over the window (each mode's energy balance), the
+    # sum of z_i^2 (a thermal run's variance)
+    BLOCKS = ("transfer", "mode_sin", "mode_cos", "mode_drive", "mode_damping", "mode_energy", "mode_sq",
+              "tone_count", "tone_sin", "tone_cos", "loop")  # fmt: skip
     EXTREMA = ("max_z", "neg_min_z", "neg_min_l", "max_force")
     # closed-loop metrics in the "loop" block: ISE, IAE, ITAE of e = A_r - A, sums of the
     # topography error (b - A_r - sigma) squared and plain, steps with the probe lost
@@ -201,6 +209,7 @@ def make_run(
     loop: LoopSpec | None = None,
     observe: str = "full",
     progress: bool = False,
+    noise: tuple | None = None,
 ) -> Run:
     """Validate the run settings against ``params`` and build a `Run`.
 
@@ -214,8 +223,20 @@ def make_run(
     harmonics) or 'loop' (a closed-loop run's metrics only: the loop block of `Acc`, the step
     count, impacts and peak force, accumulated inside the step loop; the other sums, the impact
     list and the trace's harmonics are NaN / empty). 'loop' is what tuning reads, ~6x faster
-    batched (the full reductions are recomputed from every emitted state); ``progress``: see `Run`.
+    batched (the full reductions are recomputed from every emitted state); ``progress``: see `Run`;
+    ``noise``: which random sources to compile, from `NOISE` ('thermal': the thermal force,
+    'detector': the detector noise); None: those that ``params`` switches on (temperature > 0,
+    detector_noise > 0). A source not compiled is off whatever the parameters passed to
+    `simulate` later (vmapped over temperature from 0, say: name it here).
     """
+    if noise is None:  # the detector's noise only matters to a loop, which reads the deflection
+        on = {"thermal": np.any(np.asarray(params.temperature) > 0),
+              "detector": loop is not None and np.any(np.asarray(params.detector_noise) > 0)}  # fmt: skip
+        noise = tuple(name for name in NOISE if on[name])
+    noise = tuple(noise)
+    for name in noise:
+        if name not in NOISE:
+            raise ParameterError("noise", name, f"from {', '.join(NOISE)}")
     for name, val, allowed in (("mode", mode, MODES), ("impact", impact, IMPACTS), ("start", start, STARTS),
                                ("observe", observe, OBSERVE)):  # fmt: skip
         if val not in allowed:
@@ -275,6 +296,7 @@ def make_run(
         loop=loop,
         observe=observe,
         progress=bool(progress),
+        noise=tuple(name for name in NOISE if name in noise),
     )
 
 
@@ -296,7 +318,11 @@ def _step_terms(
     v_mid = 0.5 * (v_prev + v_pre)
     kick = (v_pre - v_prev) / dt
     v_cross = v_pre + kick * (theta - 0.5) * dt
-    mode_work = force * v_mid * dt + model.m * dv * (v_cross + 0.5 * dv)  # work of the sample on each mode
+    # the viscous contact force at the mid-step approach speed, as the step applied it
+    c_visc = contact_damping(l, a0=model.a0, visc=model.visc, model=force_model)
+    u_mid = jnp.sum(v_mid) - y0[layout.sigma_rate]
+    f_sample = force - c_visc * u_mid
+    mode_work = f_sample * v_mid * dt + model.m * dv * (v_cross + 0.5 * dv)  # work of the sample on each mode
     mode_energy = 0.5 * model.m * (v_mid**2 + model.w2 * z**2)
     energy = jnp.sum(mode_energy)
     own = A.own_tones()
@@ -311,12 +337,13 @@ def _step_terms(
             force * z_tip * dt,
             drive * jnp.sum(v_mid) * dt,
             jnp.sum(model.m * model.g * v_mid**2) * dt,
+            c_visc * u_mid * u_mid * dt,
             energy,
             energy,
         ]
     )
     blocks = [-mode_work, z * sn[own], z * cs[own], drive * v_mid * dt, model.m * model.g * v_mid**2 * dt, mode_energy,
-              jnp.ones_like(sn), z_tip * sn, z_tip * cs]  # fmt: skip
+              z * z, jnp.ones_like(sn), z_tip * sn, z_tip * cs]  # fmt: skip
     if A.controlled:
         blocks.append(jnp.stack(_loop_terms(run, layout, consts, y0, n, dt)))
     extrema = jnp.stack([z_tip, -z_tip, -l, force])
@@ -360,6 +387,7 @@ def _weights(n, run: Run, A: Acc, dtype):
             jnp.broadcast_to(w, (A.n_modes,)),
             jnp.broadcast_to(w, (A.n_modes,)),
             jnp.broadcast_to(last - first, (A.n_modes,)),
+            jnp.broadcast_to(w, (A.n_modes,)),
             wk,
             wk,
             wk,
@@ -371,7 +399,7 @@ def _weights(n, run: Run, A: Acc, dtype):
 _SMALL_BUFFER = 512  # bytes: XLA's CPU runtime runs a loop body inline when all its buffers are this small
 
 
-def _steps(one_step, carry, length, unroll, state_bytes, blocked):
+def _steps(one_step, carry, length, unroll, state_bytes, blocked, xs=None):
     """``length`` steps emitting every state, as a scan over blocks of k steps: a k-step block of
     emitted states fits XLA's small-buffer limit, so the CPU runtime runs the step's kernels
     inline instead of dispatching each as a task (measured ~8x faster for a closed-loop step;
@@ -382,18 +410,21 @@ def _steps(one_step, carry, length, unroll, state_bytes, blocked):
     if 2 * k < min(k_max, length):  # no divisor near k_max: whole blocks of k_max and a remainder
         k = min(k_max, length)
     if k == 1:
-        return jax.lax.scan(one_step, carry, None, length=length, unroll=min(unroll, length))
+        return jax.lax.scan(one_step, carry, xs, length=length, unroll=min(unroll, length))
 
-    def block(c, _):
-        return jax.lax.scan(one_step, c, None, length=k, unroll=min(unroll, k))
+    def block(c, x):
+        return jax.lax.scan(one_step, c, x, length=k, unroll=min(unroll, k))
 
     # whole blocks, then any remainder step by step (a record of a prime number of steps, one
     # drive period of `tapping` at 8 ns, would otherwise lose the blocking and run ~5x slower)
-    carry, ys = jax.lax.scan(block, carry, None, length=length // k)
-    ys = jax.tree.map(lambda a: a.reshape((length // k) * k, *a.shape[2:]), ys)
+    whole = (length // k) * k
+    bx = None if xs is None else xs[:whole].reshape(length // k, k, *xs.shape[1:])
+    carry, ys = jax.lax.scan(block, carry, bx, length=length // k)
+    ys = jax.tree.map(lambda a: a.reshape(whole, *a.shape[2:]), ys)
     rest = length % k
     if rest:
-        carry, tail = jax.lax.scan(one_step, carry, None, length=rest, unroll=min(unroll, rest))
+        tx = None if xs is None else xs[whole:]
+        carry, tail = jax.lax.scan(one_step, carry, tx, length=rest, unroll=min(unroll, rest))
         ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, tail)
     return carry, ys
 
@@ -412,7 +443,7 @@ def _record_harmonics(ys, z_tip, layout: Layout, k):
     return jnp.stack([scale * sn, scale * cs], axis=2).reshape(rec, -1)
 
 
-def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, control=None) -> Result:
+def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, control=None, key=None) -> Result:
     dtype = run.dtype
     model = build_model(params, run.dt, dtype)
     surface = surf.to_internal(surface, dtype)
@@ -425,10 +456,21 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     consts = loop_consts(control, params, dtype) if controlled else None
     step_opts = dict(opts, loop=(run.loop, consts) if controlled else None)
     n_trace = _TRACE + 2 * params.n_tones
+    if key is None and (run.start == "thermal" or run.noise):
+        raise ParameterError("key", None, "a random key (simulate(..., key=jax.random.key(seed))) for a run with "
+                             f"noise {run.noise} or start 'thermal'")  # fmt: skip
+    stream, init_key = noise.split(key) if key is not None else (None, None)
+    thermal, detector = "thermal" in run.noise, "detector" in run.noise
+    width = params.n_modes * thermal + detector
 
-    def one_step(carry, _):
+    def step_noise(n0, length):  # the steps' draws: (length, N thermal forces, then the detector's)
+        if not width:
+            return None
+        return noise.draws(stream, n0, length, run.record_every, width, dtype)
+
+    def one_step(carry, x):
         y, n, ahead = carry
-        y, ahead = step_ahead(model, surface, y, n, ahead, **step_opts)
+        y, ahead = step_ahead(model, surface, y, n, ahead, **step_opts, noise=_parts(x, thermal, detector))
         return (y, n + 1, ahead), y
 
     def window_terms(sums, extrema, prev, ys, records, n):
@@ -451,13 +493,21 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         # the loop body's kernels concurrently, ~15x slower
         n0 = counters[0].astype(jax.dtypes.canonicalize_dtype(np.int64))  # int32 unless x64
         ahead = sample_ahead(surface, n0, model.dt)
+        xs = step_noise(n0, length)
         (y_end, _, _), ys = _steps(one_step, (y, n0, ahead), length, run.unroll, y.size * y.dtype.itemsize,
-                                   controlled)  # fmt: skip
+                                   controlled, xs)  # fmt: skip
         n = (counters[0] + jnp.arange(length, dtype=jnp.int32)).astype(jnp.int32)
         prev = jnp.concatenate([y[None], ys[:-1]])
-        all_records = jax.vmap(lambda a, k: impact_record(model, surface, a, k, **opts))
+        if xs is None:
+            all_records = jax.vmap(lambda a, k: impact_record(model, surface, a, k, **opts))
+            rec_args = (prev, n)
+        else:
+            all_records = jax.vmap(
+                lambda a, k, x: impact_record(model, surface, a, k, noise=_parts(x, thermal, detector), **opts)
+            )
+            rec_args = (prev, n, xs)
         if observe or run.mode != "exact" or run.impact != "reset":
-            records = all_records(prev, n)
+            records = all_records(*rec_args)
         else:
             # a chunk whose tip stays further from the sample than it can move in one step cannot
             # hold an impact: skip recomputing its records (most chunks of a tapping run)
@@ -465,7 +515,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
             gap = b + jnp.sum(prev[:, layout.z], axis=1) - prev[:, layout.sigma]
             reach = jnp.max(jnp.abs(jnp.sum(ys[:, layout.v], axis=1) - ys[:, layout.sigma_rate])) * model.dt
             none = (jnp.zeros(length, dtype),) * 3 + (jnp.zeros((length, layout.n_modes), dtype),)
-            records = jax.lax.cond(jnp.min(gap) <= 4.0 * reach + 1e-3, all_records, lambda *_: none, prev, n)
+            records = jax.lax.cond(jnp.min(gap) <= 4.0 * reach + 1e-3, all_records, lambda *_: none, *rec_args)
         events = jnp.stack(records[:3], axis=1)
         if observe:
             sums, extrema = window_terms(sums, extrema, prev, ys, records, n)
@@ -509,7 +559,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     if initial is not None:
         y0 = jnp.asarray(initial, dtype)
     else:
-        y0 = initial_state(model, surface, layout, run.start)
+        y0 = initial_state(model, surface, layout, run.start, key=init_key)
         if controlled:
             free = free_lockin(model, 0) if run.start == "free" else None
             start = loop_init(run.loop, consts, model.dt, dtype, sigma0=y0[layout.sigma], free_response=free)
@@ -517,7 +567,8 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     if run.mode == "exact" and run.impact == "reset":
         y0 = project_onto_surface(model, y0, layout)  # a start inside the sample is carried onto it
     if run.observe == "loop":
-        return _observe_loop(model, surface, run, layout, A, consts, y0, step_opts)
+        parts = lambda x: _parts(x, thermal, detector)  # noqa: E731
+        return _observe_loop(model, surface, run, layout, A, consts, y0, step_opts, step_noise, parts)
     carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
     # chunks that end before the window need no observables: a static split, so that vmap
     # (which would turn a traced condition into computing both branches) keeps the saving
@@ -541,7 +592,15 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     return Result(y, A.pack(acc), ibuf, counters, trace, model)
 
 
-def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, consts, y0, step_opts) -> Result:
+def _parts(x, thermal: bool, detector: bool):
+    """A step's draws ``x`` as (thermal draws or None, detector draw or None)."""
+    if x is None:
+        return None
+    return (x if thermal else None), (x[-1] if detector else None)
+
+
+def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, consts, y0, step_opts,
+                  step_noise, parts) -> Result:  # fmt: skip
     """The ``observe='loop'`` scan: chunks (checkpointed) of trace records of steps, the loop's
     window sums carried through the step loop (no state is emitted but one per record).
 
@@ -555,9 +614,9 @@ def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, const
     k = run.record_every
     zeros = (jnp.zeros((), dtype),) * n_terms
 
-    def one_step(carry, _):
+    def one_step(carry, x):
         y, n, ahead, sums, peak = carry
-        y1, ahead, rec = step_ahead(model, surface, y, n, ahead, **step_opts, record=True)
+        y1, ahead, rec = step_ahead(model, surface, y, n, ahead, **step_opts, record=True, noise=parts(x))
         force = interaction(model, surface, y, n, layout=layout, mode=run.mode, impact=run.impact,
                             force_model=step_opts["force_model"])[0]  # fmt: skip
         inside = n >= run.window_start
@@ -569,7 +628,8 @@ def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, const
 
     def block(carry, length):
         (y, n, ahead, peak), totals, comps = carry
-        (y, n, ahead, sums, peak), _ = jax.lax.scan(one_step, (y, n, ahead, zeros, peak), None, length=length)
+        xs = step_noise(n, length)
+        (y, n, ahead, sums, peak), _ = jax.lax.scan(one_step, (y, n, ahead, zeros, peak), xs, length=length)
         added = [kahan_add(a, q, c) for a, q, c in zip(totals, sums, comps, strict=True)]
         return ((y, n, ahead, peak), tuple(a for a, _ in added), tuple(c for _, c in added))
 
@@ -657,19 +717,40 @@ def translate_state(state, params: Params, run: Run, dh):
     return state.at[layout.loop.start + jnp.asarray(loop_shifted_slots(run.loop))].add(dh)
 
 
-def simulate_timed(params: Params, surface: surf.Surface, run: Run, *, initial=None, control=None):
+def simulate_timed(params: Params, surface: surf.Surface, run: Run, *, initial=None, control=None, key=None):
     """`simulate`, compiled ahead of time: returns (result, compile seconds, run seconds)."""
-    if run.x64 and not jax.config.read("jax_enable_x64"):
-        raise ParameterError("x64", True, 'needs jax.config.update("jax_enable_x64", True) first')
+    _check_call(params, run, key)
     t0 = time.perf_counter()
-    compiled = _simulate_jit.lower(params, surface, run, initial, control).compile()
+    compiled = _simulate_jit.lower(params, surface, run, initial, control, key).compile()
     t1 = time.perf_counter()
-    result = jax.block_until_ready(compiled(params, surface, initial, control))
+    result = jax.block_until_ready(compiled(params, surface, initial, control, key))
     return result, t1 - t0, time.perf_counter() - t1
 
 
+def _check_call(params: Params, run: Run, key):
+    if run.x64 and not jax.config.read("jax_enable_x64"):
+        raise ParameterError("x64", True, 'needs jax.config.update("jax_enable_x64", True) first')
+    for source, name in zip(NOISE, ("temperature", "detector_noise"), strict=True):
+        value = getattr(params, name)
+        if source == "detector" and run.loop is None:
+            continue
+        if source not in run.noise and not isinstance(value, jax.core.Tracer) and np.any(np.asarray(value) > 0):
+            raise ParameterError("noise", run.noise, f"to include {source!r} when {name} > 0 (make_run(..., "
+                                 f"noise=...) or make the run from these params)")  # fmt: skip
+    if key is None and (run.noise or run.start == "thermal"):
+        raise ParameterError("key", None, "a random key (key=jax.random.key(seed)) for a run with noise or a thermal "
+                             "start")  # fmt: skip
+
+
 def simulate(
-    params: Params, surface: surf.Surface, run: Run, *, initial=None, control=None, throw: bool = False
+    params: Params,
+    surface: surf.Surface,
+    run: Run,
+    *,
+    initial=None,
+    control=None,
+    key=None,
+    throw: bool = False,
 ) -> Result:
     """Integrate ``params`` over ``surface`` with the static settings ``run``.
 
@@ -678,13 +759,14 @@ def simulate(
     numeric settings (`afmjax.loop.Control`) when ``run.loop`` is set; the base then starts at
     ``params.base`` and follows the controller. Pure and jit-compiled; `vmap` and
     `grad` apply to the numeric leaves of ``params``, ``surface`` and ``initial``. Returns a
-    `Result` in internal units. ``throw``: raise `SimulationDiverged` when the run (any run of a
+    `Result` in internal units. ``key``: the trajectory's random key (`jax.random.key`), needed
+    when the run has noise (``run.noise``) or a 'thermal' start; vmap over keys for independent
+    trajectories (`afmjax.noise`). ``throw``: raise `SimulationDiverged` when the run (any run of a
     batch) left the finite range; only outside a transformation (under jit or vmap the result is
     not known yet: call `afmjax.check_finite` on the result instead).
     """
-    if run.x64 and not jax.config.read("jax_enable_x64"):
-        raise ParameterError("x64", True, 'needs jax.config.update("jax_enable_x64", True) first')
-    result = _simulate_jit(params, surface, run, initial, control)
+    _check_call(params, run, key)
+    result = _simulate_jit(params, surface, run, initial, control, key)
     if throw:
         if isinstance(result.counters, jax.core.Tracer):
             raise ParameterError("throw", True, "False inside jit/vmap/grad (check the result with check_finite)")
