@@ -178,3 +178,28 @@ def test_thermal_tune_fits_the_cantilever():
     assert fit.frequency_hz == pytest.approx(float(p.f[0]), rel=1e-3)
     assert fit.quality_factor == pytest.approx(float(p.Q[0]), rel=0.04)
     assert fit.stiffness_n_m == pytest.approx(float(p.k[0]), rel=0.04)
+
+
+def test_thermal_replicas(loop_case):
+    import tuning
+    from tuning.problem import replicate
+
+    prep = loop_case[0]
+    judge = replicate(prep, 2, noise="thermal")
+    select = replicate(prep, 2, offset=2, noise="thermal")
+    assert judge.run.noise == ("thermal",) and judge.params.temperature == 300.0 and judge.keys.shape == (6, 2)
+    # every replica starts from the one engaged state; the streams differ per surface and replica
+    np.testing.assert_array_equal(np.asarray(judge.initial[0]), np.asarray(judge.initial[1]))
+    assert len({tuple(k) for k in judge.keys} | {tuple(k) for k in select.keys}) == 12
+    control = dataclasses.replace(prep.control, kp=14.1, ki=6.6e4)
+    m1, se = tuning.surface_metrics(judge, control, spread=True)
+    m2 = tuning.surface_metrics(judge, control)
+    np.testing.assert_array_equal(np.asarray(m1), np.asarray(m2))  # common random numbers
+    assert np.all(np.isfinite(np.asarray(m1))) and np.all(np.asarray(se)[:, 0] > 0)
+    m3 = tuning.surface_metrics(select, control)
+    assert not np.array_equal(np.asarray(m3), np.asarray(m1))
+    # back to offsets: the noise goes, the engaged state is the same
+    back = replicate(judge, 2, noise="offset")
+    assert back.keys is None and back.run.noise == () and back.params.temperature == 0.0
+    with pytest.raises(aj.ParameterError, match="replica noise"):
+        replicate(prep, 2, noise="shot")

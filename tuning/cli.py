@@ -38,6 +38,10 @@ def _problem_flags(p):
     p.add_argument("--periods", type=float, default=600.0, help="tracking run length [drive periods] (default 600)")
     p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8)")
     p.add_argument("--robust", default="mean", help="mean or worst over the surfaces (default mean)")
+    p.add_argument("--replica-noise", default="offset",
+                   help="what makes replicas differ: offset (the engaged deflection moved 1e-3 nm per replica, "
+                   "default) or thermal (the thermal force, a stream per replica)")  # fmt: skip
+    p.add_argument("--temperature", type=float, default=300.0, help="[K] of thermal replicas (default 300)")
     p.add_argument("--quiet", action="store_true", help="no progress bars (stderr)")
 
 
@@ -138,6 +142,12 @@ def _problem(args):
     for flag, value in (("--periods", args.periods), ("--dt-ns", args.dt_ns)):
         if not (np.isfinite(value) and value > 0):
             raise aj.ParameterError(flag, value, "a finite value > 0")
+    from .problem import REPLICA_NOISE
+
+    if args.replica_noise not in REPLICA_NOISE:
+        raise aj.ParameterError("--replica-noise", args.replica_noise, f"one of {', '.join(REPLICA_NOISE)}")
+    if not (np.isfinite(args.temperature) and args.temperature > 0):
+        raise aj.ParameterError("--temperature", args.temperature, "a temperature > 0 K")
     return make_problem(preset=args.preset, surfaces=surfaces, form=args.controller, estimator=args.estimator,
                         periods=args.periods, dt=args.dt_ns * 1e-9)  # fmt: skip
 
@@ -176,7 +186,7 @@ def _tune(args) -> int:
                    start=start, steps=args.steps, learning_rate=args.learning_rate,
                    truncate=args.truncate_periods or None, traces=bool(args.out), progress=not args.quiet,
                    on_result=None if args.json else (lambda e: _print_row(e, problem.surfaces)),
-                   out=args.out)  # fmt: skip
+                   out=args.out, replica_noise=args.replica_noise, temperature=args.temperature)  # fmt: skip
     out = {"problem": _problem_dict(problem, args), "results": comp.results, "wall_s": time.perf_counter() - t0,
            "provenance": aj.provenance.provenance(argv=args.argv, params=comp.judge.params)}  # fmt: skip
     if args.out:
@@ -198,7 +208,10 @@ def _tune(args) -> int:
 def _problem_dict(problem, args):
     import dataclasses
 
-    return dataclasses.asdict(problem) | {"robust": args.robust}
+    noise = {"replica_noise": args.replica_noise}
+    if args.replica_noise == "thermal":
+        noise["temperature_k"] = args.temperature
+    return dataclasses.asdict(problem) | {"robust": args.robust} | noise
 
 
 def _print_row(entry, surfaces):
@@ -231,7 +244,7 @@ def _sweep(args) -> int:
     if args.dry_run:
         return _sweep_dry_run(args, problem)
     client = _client(args.scheduler) if args.scheduler else None  # before the slow part: a bad address fails fast
-    prep = replicate(prepare(problem), args.replicas)
+    prep = replicate(prepare(problem), args.replicas, noise=args.replica_noise, temperature=args.temperature)
     names, values = log_grid(kp=(*kp, args.grid), ki=(*ki, args.grid))
     try:
         metrics, stats = sweep(prep, names, values, chunk=args.chunk, out=args.out, progress=not args.quiet,

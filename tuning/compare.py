@@ -17,6 +17,7 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import afmjax as aj
@@ -49,12 +50,13 @@ def evaluate(prep: Prepared, gains: dict, *, traces: bool = False):
     if not traces:
         return metrics, se, None
 
-    def one(surface, y0):
-        return aj.simulate(prep.params, surface, prep.run, initial=y0, control=control).trace[:, 4]
+    def one(surface, y0, key=None):
+        return aj.simulate(prep.params, surface, prep.run, initial=y0, control=control, key=key).trace[:, 4]
 
     first = slice(None, None, prep.replicas)
     single = jax.tree.map(lambda a: a[first], prep.surfaces)
-    est = np.asarray(jax.vmap(one)(single, prep.initial[first]), dtype=float)
+    keys = () if prep.keys is None else (jnp.asarray(prep.keys[first]),)
+    est = np.asarray(jax.vmap(one)(single, prep.initial[first], *keys), dtype=float)
     return metrics, se, est
 
 
@@ -76,6 +78,8 @@ def compare(
     progress: bool = True,
     on_result: Callable[[dict], None] | None = None,
     out: str | None = None,
+    replica_noise: str = "offset",
+    temperature: float = 300.0,
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` (from `METHODS`) and judge every result on the
     same exact-mode runs, ``replicas`` per surface (mean and standard error); the grid and the
@@ -97,14 +101,16 @@ def compare(
         raise aj.ParameterError("robust", robust, "mean or worst")
     start = {"kp": 1.0, "ki": 1e4} if start is None else dict(start)
     exact = prepare(problem)
-    judge = replicate(exact, replicas)
+    noise = dict(noise=replica_noise, temperature=temperature)
+    judge = replicate(exact, replicas, **noise)
     # methods that pick gains by the exact objective (grid, gradient) pick on runs disjoint from
     # the judging ones: otherwise the luck of the judging runs would be selected for
-    select = replicate(exact, replicas, offset=replicas)
+    select = replicate(exact, replicas, offset=replicas, **noise)
     results, extra = [], {}
     settings = {"problem": dataclasses.asdict(problem), "replicas": replicas, "robust": robust, "grid": grid,
                 "kp_range": list(kp_range), "ki_range": list(ki_range), "start": start, "steps": steps,
-                "learning_rate": learning_rate, "truncate": truncate, "traces": traces}  # fmt: skip
+                "learning_rate": learning_rate, "truncate": truncate, "traces": traces, "replica_noise": replica_noise,
+                "temperature": temperature if replica_noise == "thermal" else None}  # fmt: skip
     keep = _Kept(out, settings) if out is not None else None
     bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:
@@ -126,7 +132,7 @@ def compare(
         elif method == "simc":
             r = simc(exact, problem.form)
         elif method == "grid":
-            single = replicate(exact, 1, offset=replicas)
+            single = replicate(exact, 1, offset=replicas, **noise)
             r = grid_best(single, kp=kp_range, ki=ki_range, n=grid, robust=robust, progress=progress, out=grid_out)
             parts["grid"] = r.pop("grid")
         else:

@@ -27,20 +27,22 @@ def with_gains(control, names, values):
     return dataclasses.replace(control, **{n: values[i] for i, n in enumerate(names)})
 
 
-def _truncated_run(prep: Prepared, control, surface, y0, truncate: float):
+def _truncated_run(prep: Prepared, control, surface, y0, truncate: float, key=None):
     """The tracking run as segments of ``truncate`` periods, the state passed on between them with
     its gradient stopped (truncated backpropagation: the forward values are the whole run's)."""
     n_seg = int(round(prep.problem.periods / truncate))
     if n_seg < 1 or abs(n_seg * truncate - prep.problem.periods) > 1e-6 * prep.problem.periods:
         raise aj.ParameterError("truncate", truncate, f"a divisor of the run's {prep.problem.periods} periods")
     run = aj.make_run(prep.params, dt=prep.run.dt, periods=truncate, window=truncate, mode=prep.mode,
-                      impact=prep.run.impact, loop=prep.spec, records=1, observe="loop")  # fmt: skip
+                      impact=prep.run.impact, loop=prep.spec, records=1, observe="loop",
+                      noise=prep.run.noise)  # fmt: skip
     seg_time = run.n_steps * run.dt
 
     def segment(carry, k):
         y, sums = carry
         moved = dataclasses.replace(surface, x_start=surface.x_start + surface.scan_speed * seg_time * k)
-        result = aj.simulate(prep.params, moved, run, initial=jax.lax.stop_gradient(y), control=control)
+        seg_key = None if key is None else jax.random.fold_in(key, k.astype(jnp.int32))  # a stream per segment
+        result = aj.simulate(prep.params, moved, run, initial=jax.lax.stop_gradient(y), control=control, key=seg_key)
         s = loop_sums(result, prep.params)
         sums = jnp.concatenate([sums[:4] + s[:4], jnp.maximum(sums[4:], s[4:])])
         return (result.state, sums), result.trace[-1, 4]
@@ -60,16 +62,17 @@ def surface_metrics(prep: Prepared, control, *, spread: bool = False, truncate: 
     ``truncate``: run in segments of that many periods with the gradient stopped between them
     (the late spread is then read once per segment)."""
 
-    def one(surface, y0):
-        result = aj.simulate(prep.params, surface, prep.run, initial=y0, control=control)
+    def one(surface, y0, key=None):
+        result = aj.simulate(prep.params, surface, prep.run, initial=y0, control=control, key=key)
         estimate = result.trace[:, 4]
         late = estimate[-max(2, estimate.shape[0] // 5) :]
         return jnp.stack([*loop_metrics(result, prep.params), jnp.std(late)])
 
+    args = (prep.surfaces, prep.initial) + (() if prep.keys is None else (jnp.asarray(prep.keys),))
     if truncate is not None and truncate < prep.problem.periods:
-        runs = jax.vmap(lambda s, y0: _truncated_run(prep, control, s, y0, truncate))(prep.surfaces, prep.initial)
+        runs = jax.vmap(lambda s, y0, *key: _truncated_run(prep, control, s, y0, truncate, *key))(*args)
     else:
-        runs = jax.vmap(one)(prep.surfaces, prep.initial)
+        runs = jax.vmap(one)(*args)
     runs = runs.reshape(-1, prep.replicas, runs.shape[-1])
     mean = jnp.mean(runs, axis=1)
     if not spread:

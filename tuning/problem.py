@@ -20,7 +20,7 @@ from afmjax.loop import Control, LoopSpec, make_control
 from afmjax.simulation import Acc, translate_state
 
 __all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "replicate", "loop_sums", "loop_metrics",
-           "calibration_surface", "REPLICA_DZ_NM"]  # fmt: skip
+           "calibration_surface", "REPLICA_DZ_NM", "REPLICA_NOISE"]  # fmt: skip
 
 NM = 1e-9
 CALIBRATION = ("flat", "ramp", "square", "step")
@@ -104,7 +104,9 @@ class Prepared(NamedTuple):
     initial: jnp.ndarray  # (surfaces x replicas, state) engaged states
     mode: str
     replicas: int = 1  # runs per surface, the engaged state perturbed by REPLICA_DZ_NM each
-    replica_offset: int = 0  # the first replica's perturbation, in REPLICA_DZ_NM
+    replica_offset: int = 0  # the first replica's perturbation, in REPLICA_DZ_NM (or its stream)
+    noise: str = "offset"  # what makes replicas differ: `REPLICA_NOISE`
+    keys: np.ndarray | None = None  # (surfaces x replicas, 2) raw uint32 keys of the thermal streams
 
 
 def tracking_run(problem: Problem, params: aj.Params, spec: LoopSpec, *, mode: str = "exact") -> aj.Run:
@@ -149,28 +151,51 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
 
 
 REPLICA_DZ_NM = 1e-3
+REPLICA_NOISE = ("offset", "thermal")
+REPLICA_TEMPERATURE = 300.0  # K
 
 
-def replicate(prep: Prepared, replicas: int, *, offset: int = 0) -> Prepared:
-    """``prep`` with every surface run ``replicas`` times, replica k's engaged deflection moved by
-    (``offset`` + k) x `REPLICA_DZ_NM`: at aggressive gains the impacting loop amplifies such a
-    perturbation into a different error history (measured: an ISE spread of 20-50 % for 1e-4
-    changes of Kp), so metrics are the replicas' mean, an estimate of the expected error, with a
-    spread to quote. A different ``offset`` gives runs disjoint from these (tuners select on one
-    set, the comparison judges on another)."""
+def replicate(prep: Prepared, replicas: int, *, offset: int = 0, noise: str | None = None,
+              temperature: float = REPLICA_TEMPERATURE, seed: int = 0) -> Prepared:  # fmt: skip
+    """``prep`` with every surface run ``replicas`` times. ``noise`` (default: ``prep``'s) says
+    how replicas differ: 'offset', replica k's engaged deflection moved by (``offset`` + k) x
+    `REPLICA_DZ_NM`; 'thermal', the thermal force at ``temperature`` [K] with replica k's own
+    stream (key ``offset`` + k of surface s under ``seed``), the physical noise of the instrument.
+    At aggressive gains the impacting loop amplifies either into a different error history
+    (measured: an ISE spread of 20-50 % for 1e-4 changes of Kp), so metrics are the replicas'
+    mean, an estimate of the expected error, with a spread to quote. A different ``offset`` gives
+    runs disjoint from these (tuners select on one set, the comparison judges on another); every
+    gain set sees the same replicas (common random numbers)."""
+    noise = prep.noise if noise is None else noise
     if not (isinstance(replicas, int) and replicas >= 1):
         raise aj.ParameterError("replicas", replicas, "a whole number >= 1")
     if not (isinstance(offset, int) and offset >= 0):
         raise aj.ParameterError("offset", offset, "a whole number >= 0")
+    if noise not in REPLICA_NOISE:
+        raise aj.ParameterError("replica noise", noise, f"one of {', '.join(REPLICA_NOISE)}")
+    if noise == "thermal" and not (np.isfinite(temperature) and temperature > 0):
+        raise aj.ParameterError("temperature", temperature, "a temperature > 0 K for thermal replicas")
     base = prep.initial.reshape(-1, prep.replicas, prep.initial.shape[-1])[:, 0]
-    base = base.at[:, 0].add(-prep.replica_offset * REPLICA_DZ_NM)  # back to the engaged state
-    k = (offset + jnp.arange(replicas, dtype=base.dtype)) * REPLICA_DZ_NM
-    initial = (base[:, None, :].repeat(replicas, axis=1)).at[:, :, 0].add(k[None, :]).reshape(-1, base.shape[-1])
+    if prep.noise == "offset":
+        base = base.at[:, 0].add(-prep.replica_offset * REPLICA_DZ_NM)  # back to the engaged state
     n_surfaces = base.shape[0]
+    if noise == "offset":
+        k = (offset + jnp.arange(replicas, dtype=base.dtype)) * REPLICA_DZ_NM
+        initial = (base[:, None, :].repeat(replicas, axis=1)).at[:, :, 0].add(k[None, :])
+        params, keys, sources = aj.replace(prep.params, temperature=0.0), None, ()
+    else:
+        initial = base[:, None, :].repeat(replicas, axis=1)
+        params, sources = aj.replace(prep.params, temperature=float(temperature)), ("thermal",)
+        root = jax.random.key(seed)
+        keys = np.stack([np.asarray(jax.random.key_data(jax.random.fold_in(jax.random.fold_in(root, s), offset + k)))
+                         for s in range(n_surfaces) for k in range(replicas)])  # fmt: skip
+    initial = initial.reshape(-1, base.shape[-1])
     single = jax.tree.map(lambda a: np.asarray(a).reshape(n_surfaces, prep.replicas, *np.shape(a)[1:])[:, 0],
                           prep.surfaces)  # fmt: skip
     surfaces = jax.tree.map(lambda a: np.repeat(a, replicas, axis=0), single)
-    return prep._replace(surfaces=surfaces, initial=initial, replicas=replicas, replica_offset=offset)
+    run = dataclasses.replace(prep.run, noise=sources)
+    return prep._replace(surfaces=surfaces, initial=initial, replicas=replicas, replica_offset=offset, noise=noise,
+                         keys=keys, params=params, run=run)  # fmt: skip
 
 
 def loop_sums(result: aj.Result, params: aj.Params):

@@ -48,6 +48,8 @@ def _meta(prep: Prepared, names, values):
         "mode": prep.mode,
         "replicas": prep.replicas,
         "replica_offset": prep.replica_offset,
+        "replica_noise": prep.noise,
+        "temperature_k": float(prep.params.temperature),
         "names": list(names),
         "grid": np.asarray(values).tolist(),
         "metrics": list(METRICS),
