@@ -142,6 +142,26 @@ def _afmjax_rows(x64, batch, quick, T_ref):
                 wall_s=bwall,
             )
         )
+        # the same batch with the thermal force at 300 K (a key per trajectory)
+        hot = dataclasses.replace(p, temperature=300.0)
+        hrun = dataclasses.replace(brun, noise=("thermal",))
+        keys = jax.random.split(jax.random.key(0), batch)
+        hsim = jax.jit(
+            jax.vmap(
+                lambda b, k, hrun=hrun: aj.tone_lockin(
+                    aj.simulate(dataclasses.replace(hot, base=b), aj.flat(6e-9), hrun, key=k), p
+                )[0]
+            )
+        )
+        hwall = _timeit(lambda: jax.block_until_ready(hsim(bases, keys)), repeat=1)
+        rows.append(
+            dict(
+                method=f"afmjax vmap batch {batch} + thermal 300 K ({'f64' if x64 else 'f32'})",
+                ns_per_step=hwall / brun.n_steps / batch * 1e9,
+                impact_time_error_us=None,
+                wall_s=hwall,
+            )
+        )
     return rows
 
 

@@ -22,7 +22,7 @@ def quick_start_commands():
 
 def test_quick_start_lists_every_command():
     names = {shlex.split(c)[1] for c in quick_start_commands()}
-    assert {"simulate", "image", "tune", "sweep", "reproduce", "presets", "--version"} <= names
+    assert {"simulate", "image", "thermal", "tune", "sweep", "reproduce", "presets", "--version"} <= names
 
 
 def _written(command):
