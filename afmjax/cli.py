@@ -183,11 +183,20 @@ def _add_noise_flags(p):
 def _noise_overrides(args):
     """--temperature / --detector-noise-fm as --set overrides (checked as every field is)."""
     out = []
-    if args.temperature is not None:
+    if getattr(args, "temperature", None) is not None:  # commands without the noise flags: none
         out.append(("temperature", None, [args.temperature]))
-    if args.detector_noise_fm is not None:
+    if getattr(args, "detector_noise_fm", None) is not None:
         out.append(("detector_noise", None, [args.detector_noise_fm * 1e-15]))
     return out
+
+
+def _noiseless(params, command):
+    """Refuse noise where ``command`` does not draw it (its runs have no random keys)."""
+    for name in ("temperature", "detector_noise"):
+        value = float(getattr(params, name))
+        if value > 0:
+            raise ParameterError(f"--set {name}", value, f"0: `afmjax {command}` runs without noise (simulate, "
+                                 "thermal, and tune/sweep --replica-noise thermal draw it)")  # fmt: skip
 
 
 def _add_loop_flags(loop):
@@ -495,6 +504,7 @@ def _image(args) -> int:
     if not (math.isfinite(height) and height > 0):
         raise ParameterError("--base-nm", args.base_nm, "a height > 0 nm above the surface where engaging starts")
     params = replace(apply_overrides(preset.params, args.set), base=height)  # engaging runs over a flat at 0
+    _noiseless(params, "image")
     dt = _positive("--dt-ns", args.dt_ns) * 1e-9
     speed = _positive("--scan-speed-um-s", args.scan_speed_um_s) * 1e-6
     control, spec = _loop(args, preset)
@@ -604,6 +614,7 @@ def _dynamics(args) -> int:
     from .simulation import make_run
 
     preset, mode, impact, params, dt = _run_setup(args)
+    _noiseless(params, "dynamics")
     periods = _positive("--periods", args.periods)
     window = _positive("--window", args.window)
     opts = dict(dt=dt, periods=periods, window=window, mode=mode, impact=impact, x64=args.x64)

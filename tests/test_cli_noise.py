@@ -34,6 +34,22 @@ def test_thermal_json_and_plot(capsys, tmp_path):
         (["thermal", "--detector-noise-fm", "-1"], "--detector-noise-fm"),
         (["simulate", "--temperature", "-5", "--periods", "1"], "temperature"),
         (["simulate", "--set", "eta=-1", "--periods", "1"], "eta"),
+        (["image", "--set", "temperature=300"], "temperature"),
+        (
+            [
+                "dynamics",
+                "approach",
+                "--from-nm",
+                "50",
+                "--to-nm",
+                "40",
+                "--step-nm",
+                "5",
+                "--set",
+                "detector_noise=1e-14",
+            ],
+            "detector_noise",
+        ),
     ],
 )
 def test_bad_noise_input_exits_2(capsys, args, name):
