@@ -22,7 +22,7 @@ from .observables import (
 )
 from .params import Params, apply_overrides, modal_mass, params_to_dict, replace, validate_params
 from .presets import PRESETS, Preset, get_preset, place_base, preset_names
-from .simulation import Result, Run, make_run, simulate
+from .simulation import Result, Run, Trace, make_run, simulate
 from .surfaces import (
     Surface,
     flat,
@@ -77,6 +77,7 @@ __all__ = [
     "place_base",
     "preset_names",
     "Result",
+    "Trace",
     "Run",
     "make_run",
     "simulate",

@@ -168,7 +168,7 @@ def _observe(params, surface, runs: _Runs, initial, dt, control=None) -> Steady:
     if control is not None:
         row["base_final_nm"] = s["base_final_nm"]
         row["probe_loss_fraction"] = s["probe_loss_fraction"]
-    strobe = _strobe(np.asarray(res.trace)[:, 0], y0, params, dt, runs.window)
+    strobe = _strobe(np.asarray(res.trace.deflection), y0, params, dt, runs.window)
     contact = s["impacts_per_period"] > 0 or s["min_distance_nm"] <= float(params.a0) / units.LENGTH
     regime, period = classify(
         strobe,

@@ -14,7 +14,8 @@ from typing import NamedTuple
 from .errors import ParameterError
 from .integrator import Layout
 from .loop import loop_size
-from .simulation import MAX_STEPS, Acc, Run
+from .reductions import Acc
+from .simulation import MAX_STEPS, Run
 
 __all__ = ["Estimate", "estimate", "check", "available_memory", "MAX_STEPS"]
 

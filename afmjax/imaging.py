@@ -232,8 +232,8 @@ def scan_image(
         result = jax.block_until_ready(result)
 
     check_finite(result, run)
-    trace = np.asarray(result.trace, dtype=float)  # (lines, records, columns)
-    t = (np.arange(1, trace.shape[1] + 1) * run.record_every) * dt
+    trace = jax.tree.map(lambda a: np.asarray(a, dtype=float), result.trace)  # each (lines, records, ...)
+    t = (np.arange(1, trace.base.shape[1] + 1) * run.record_every) * dt
     x = -lead + scan_speed * t
     inside = (x >= 0) & (x < smp.size)
     pix = np.clip((x[inside] / smp.size * pixels).astype(int), 0, pixels - 1)
@@ -247,16 +247,16 @@ def scan_image(
 
     setpoint_nm = float(loop_setpoint_nm(params, control))
     free_nm = float(np.asarray(params.drive_amplitude)[0]) / units.LENGTH
-    topo = binned(trace[:, :, 3]) - setpoint_nm
-    truth = binned(trace[:, :, 1])
+    topo = binned(trace.base) - setpoint_nm
+    truth = binned(trace.sample)
     # pixels average the records' (A cos phi, A sin phi) before taking amplitude and phase
-    harmonics = binned(trace[:, :, 5 : 5 + 2 * params.n_tones].reshape(lines, trace.shape[1], -1, 2))
+    harmonics = binned(trace.harmonics)
     offset = float(np.mean(topo - truth))
-    lost = np.mean(trace[:, inside, 4] > 0.5 * (setpoint_nm + free_nm))
+    lost = np.mean(trace.estimate[:, inside] > 0.5 * (setpoint_nm + free_nm))
     return Image(
         topography=topo,
         truth=truth,
-        error=setpoint_nm - binned(trace[:, :, 4]),
+        error=setpoint_nm - binned(trace.estimate),
         tone_amplitude=np.hypot(harmonics[..., 0], harmonics[..., 1]),
         tone_phase_deg=np.degrees(np.arctan2(harmonics[..., 1], harmonics[..., 0])),
         x_nm=(np.arange(pixels) + 0.5) * smp.size / pixels / NM,

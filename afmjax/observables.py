@@ -15,7 +15,8 @@ import numpy as np
 
 from . import units
 from .params import Params
-from .simulation import Acc, Result, Run, check_finite
+from .reductions import Acc
+from .simulation import Result, Run, check_finite
 
 __all__ = [
     "tone_lockin",
@@ -59,7 +60,7 @@ def record_tones(result: Result, params: Params):
     """Per trace record, the deflection's first harmonic at each tone (a lock-in whose window is
     the record): (amplitude [nm], phase [rad]), each (records, K). Bimodal imaging reads mode 2's
     amplitude and phase here as its material channels."""
-    h = jnp.asarray(result.trace)[:, 5 : 5 + 2 * params.n_tones].reshape(-1, params.n_tones, 2)
+    h = jnp.asarray(result.trace.harmonics)
     return jnp.hypot(h[..., 0], h[..., 1]), jnp.arctan2(h[..., 1], h[..., 0])
 
 
@@ -157,7 +158,7 @@ def _loop_summary(A: Acc, a, y, result: Result, params: Params, run: Run, count,
     if control is not None:
         # last trace record at which the estimate was more than 2 % of A_r off the set-point
         setpoint = float(control.setpoint) * float(np.asarray(params.drive_amplitude)[0]) / units.LENGTH
-        off = np.abs(np.asarray(result.trace, dtype=float)[:, 4] - setpoint) > 0.02 * setpoint
+        off = np.abs(np.asarray(result.trace.estimate, dtype=float) - setpoint) > 0.02 * setpoint
         last = np.nonzero(off)[0]
         out["settling_time_s"] = float((last[-1] + 1) * run.record_every * run.dt) if last.size else 0.0
     return out | {

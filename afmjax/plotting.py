@@ -45,8 +45,9 @@ def plot_trajectory(
     estimator (cf. Fig. 4.4), ``setpoint_nm`` being A_r."""
     plt = _pyplot()
 
-    trace = np.asarray(result.trace, dtype=float)
-    t_us = (np.arange(1, trace.shape[0] + 1) * run.record_every) * run.dt / units.TIME
+    tr = result.trace
+    z, sigma, base, estimate = (np.asarray(a, dtype=float) for a in (tr.deflection, tr.sample, tr.base, tr.estimate))
+    t_us = (np.arange(1, base.shape[0] + 1) * run.record_every) * run.dt / units.TIME
     loop = run.loop is not None
     # left the whole run (a band: the tip swings hundreds of times), right the last 3 periods of
     # the lowest tone, where the taps on the sample can be seen
@@ -60,29 +61,29 @@ def plot_trajectory(
         axes[1, 1].sharex(zoom)
     period_us = 1.0 / float(np.min(params.drive_frequency)) / 1e-6
     last = t_us >= t_us[-1] - 3 * period_us
-    zoom.plot(t_us[last], trace[last, 3] + trace[last, 0], lw=1.0, color="tab:blue", marker=".", ms=2)
-    zoom.plot(t_us[last], trace[last, 1], lw=1.2, color="k")
+    zoom.plot(t_us[last], base[last] + z[last], lw=1.0, color="tab:blue", marker=".", ms=2)
+    zoom.plot(t_us[last], sigma[last], lw=1.2, color="k")
     if loop:
-        zoom.plot(t_us[last], trace[last, 3], lw=1.0, color="tab:green")
-        axes[1, 1].plot(t_us[last], setpoint_nm - trace[last, 4], lw=0.8, color="tab:purple")
+        zoom.plot(t_us[last], base[last], lw=1.0, color="tab:green")
+        axes[1, 1].plot(t_us[last], setpoint_nm - estimate[last], lw=0.8, color="tab:purple")
         axes[1, 1].set_xlabel("time [us]")
     else:
         zoom.set_xlabel("time [us]")
     zoom.set_title("last 3 periods", fontsize=9)
-    ax.plot(t_us, trace[:, 3] + trace[:, 0], lw=0.6, color="tab:blue", label="tip position b + z")
-    ax.plot(t_us, trace[:, 1], lw=1.2, color="k", label="sample height sigma")
+    ax.plot(t_us, base + z, lw=0.6, color="tab:blue", label="tip position b + z")
+    ax.plot(t_us, sigma, lw=1.2, color="k", label="sample height sigma")
     if loop:
-        ax.plot(t_us, trace[:, 3], lw=1.0, color="tab:green", label="base b")
-        ax_e.plot(t_us, setpoint_nm - trace[:, 4], lw=0.8, color="tab:purple")
+        ax.plot(t_us, base, lw=1.0, color="tab:green", label="base b")
+        ax_e.plot(t_us, setpoint_nm - estimate, lw=0.8, color="tab:purple")
         ax_e.axhline(0.0, color="0.5", lw=0.6)
         ax_e.set_ylabel("amplitude error A_r - A [nm]")
         ax_e.set_xlabel("time [us]")
     times, _ = impact_list(result, run)
     if times.size:
         ti = times / units.TIME
-        ax.plot(ti, np.interp(ti, t_us, trace[:, 1]), "o", mfc="none", color="tab:red", ms=5, label="impacts")
+        ax.plot(ti, np.interp(ti, t_us, sigma), "o", mfc="none", color="tab:red", ms=5, label="impacts")
         late = ti >= t_us[last][0]
-        zoom.plot(ti[late], np.interp(ti[late], t_us, trace[:, 1]), "o", mfc="none", color="tab:red", ms=5)
+        zoom.plot(ti[late], np.interp(ti[late], t_us, sigma), "o", mfc="none", color="tab:red", ms=5)
     ax.axvspan(
         run.window_start * run.dt / units.TIME,
         run.n_steps * run.dt / units.TIME,

@@ -54,8 +54,8 @@ def experiment(
     run = make_run(params, dt=dt, periods=periods, window=min(20.0, periods), impact=pre.impact, records=records,
                    start=start, loop=spec)  # fmt: skip
     res = simulate(params, smp, run, control=control)
-    tr = np.asarray(res.trace, dtype=float)
-    t_us = np.arange(1, tr.shape[0] + 1) * run.record_every * dt / units.TIME
+    tr = res.trace
+    t_us = np.arange(1, tr.base.shape[0] + 1) * run.record_every * dt / units.TIME
     # per-record harmonics need records of whole periods of the slowest tone: a second run with
     # one record per 2 periods (same dynamics, coarser trace)
     coarse = make_run(params, dt=dt, periods=periods, window=min(20.0, periods), impact=pre.impact,
@@ -69,10 +69,10 @@ def experiment(
     s = summary(res, params, run, control=control)
     return {
         "t_us": t_us,
-        "tip_nm": tr[:, 3] + tr[:, 0],
-        "sigma_nm": tr[:, 1],
-        "base_nm": tr[:, 3],
-        "error_nm": setpoint - tr[:, 4] if spec is not None else None,
+        "tip_nm": np.asarray(tr.base + tr.deflection, dtype=float),
+        "sigma_nm": np.asarray(tr.sample, dtype=float),
+        "base_nm": np.asarray(tr.base, dtype=float),
+        "error_nm": setpoint - np.asarray(tr.estimate, dtype=float) if spec is not None else None,
         "tone_amplitude_nm": np.asarray(amp, dtype=float),
         "tone_t_us": t_tone,
         "impacts_us": times / units.TIME,

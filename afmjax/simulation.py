@@ -24,7 +24,6 @@ from . import noise
 from . import surfaces as surf
 from .contact import MIN_CONTACT_STEPS
 from .errors import ParameterError, SimulationDiverged
-from .forces import contact_damping
 from .integrator import (
     Layout,
     impact_record,
@@ -38,11 +37,12 @@ from .kahan import kahan_add
 from .loop import LoopSpec, loop_amplitude, loop_consts, loop_init, loop_shifted_slots, loop_size
 from .model import Model, build_model, free_lockin
 from .params import Params
+from .reductions import BIG, Acc, loop_terms, step_terms, weights
 
 __all__ = [
     "Run",
     "Result",
-    "Acc",
+    "Trace",
     "make_run",
     "simulate",
     "simulate_timed",
@@ -61,9 +61,6 @@ STARTS = ("rest", "free", "thermal")
 OBSERVE = ("full", "loop")
 NOISE = ("thermal", "detector")
 MAX_OMEGA_DT = 0.1  # >= 63 steps per period of the fastest mode or tone
-_BIG = 1e30
-_TRACE = 5  # trace columns: deflection, sample height, impacts, base, loop's amplitude estimate,
-# then per tone the record's first harmonic (A cos phi, A sin phi): 5 + 2 K columns in all
 _RUNAWAY_NM = 1e6  # |deflection| beyond 1 mm means the integration blew up
 
 
@@ -103,92 +100,46 @@ class Run:
         return jnp.float64 if self.x64 else jnp.float32
 
 
-class Acc(NamedTuple):
-    """Layout of the running reductions for N modes and K tones.
+class Trace(NamedTuple):
+    """One row per record of ``Run.record_every`` steps (internal units; a vmapped run adds a
+    leading batch axis to each field). At each record's end: ``deflection`` the tip deflection z
+    [nm], ``sample`` the sample height sigma [nm], ``base`` the base height b [nm], ``estimate``
+    the feedback loop's amplitude estimate [nm] (0 without a loop); ``impacts`` during the record;
+    ``harmonics`` (records, K, 2) per tone the record's Hann-tapered first harmonic of the
+    deflection (A cos phi, A sin phi) [nm], NaN when ``observe='loop'`` (read it with
+    `afmjax.observables.record_tones`)."""
 
-    Two vectors travel in the carry: ``sums`` (window sums, `SUMS` then the per-mode and per-tone
-    `BLOCKS`) and ``extrema`` (running maxima of `EXTREMA`; minima are stored negated). Each is
-    updated by one vector expression per step: many small scalar updates stop XLA's CPU backend
-    from compiling the step loop into a single kernel and cost ~50x in speed.
-    """
+    deflection: jnp.ndarray
+    sample: jnp.ndarray
+    impacts: jnp.ndarray
+    base: jnp.ndarray
+    estimate: jnp.ndarray
+    harmonics: jnp.ndarray
 
-    n_modes: int
-    n_tones: int
-    controlled: bool = False
-    SUMS = (
-        "count",
-        "sum_z",
-        "impacts",
-        "sum_speed",
-        "dissipated",
-        "virial",
-        "drive_work",
-        "damping_loss",
-        "viscous",
-        "energy_start",
-        "energy_end",
-    )
-    # "viscous": the energy the viscous contact dissipated, sum of c (dl/dt)^2 dt at the mid step.
-    # Per mode: eq. 2.5's transfer, the lock-in sums at the mode's own tone, the drive's work, the
-    # damping loss and the stored energy's change over the window (each mode's energy balance), the
-    # sum of z_i^2 (a thermal run's variance)
-    BLOCKS = ("transfer", "mode_sin", "mode_cos", "mode_drive", "mode_damping", "mode_energy", "mode_sq",
-              "tone_count", "tone_sin", "tone_cos", "loop")  # fmt: skip
-    EXTREMA = ("max_z", "neg_min_z", "neg_min_l", "max_force")
-    # closed-loop metrics in the "loop" block: ISE, IAE, ITAE of e = A_r - A, sums of the
-    # topography error (b - A_r - sigma) squared and plain, steps with the probe lost
-    LOOP = ("ise", "iae", "itae", "topo_sq", "topo_sum", "probe_lost")
 
-    def _sizes(self):
-        sizes = {"tone": self.n_tones, "loop": len(self.LOOP) if self.controlled else 0}
-        return [sizes.get(key.split("_")[0], self.n_modes) for key in self.BLOCKS]
+def _empty_trace(n_tones: int, dtype) -> Trace:
+    zero = jnp.zeros((0,), dtype)
+    return Trace(zero, zero, zero, zero, zero, jnp.zeros((0, n_tones, 2), dtype))
 
-    @property
-    def n_sums(self):
-        return len(self.SUMS) + sum(self._sizes())
 
-    def index(self, name):
-        """Position of a scalar in the packed vector (sums first, then extrema)."""
-        if name in self.SUMS:
-            return self.SUMS.index(name)
-        return self.n_sums + self.EXTREMA.index(name)
-
-    def block(self, name):
-        o = len(self.SUMS)
-        for key, size in zip(self.BLOCKS, self._sizes(), strict=True):
-            if key == name:
-                return slice(o, o + size)
-            o += size
-        raise KeyError(name)
-
-    def own_tones(self):
-        """Mode i is read at tone i (tone k is calibrated on mode k); modes beyond K at the last."""
-        return np.minimum(np.arange(self.n_modes), self.n_tones - 1)
-
-    def init(self, dtype):
-        return jnp.zeros(self.n_sums, dtype), jnp.full(len(self.EXTREMA), -_BIG, dtype)
-
-    def pack(self, acc):
-        return jnp.concatenate(acc)
+def _join(traces) -> Trace:
+    return jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *traces)
 
 
 class Result(NamedTuple):
     """Raw simulation output (internal units; see `afmjax.observables` for SI).
 
-    ``state`` final packed state; ``acc`` window reductions (layout `Acc`); ``impacts`` (M, 3)
-    first M impacts as (step index, crossing fraction of that step, approach speed [nm/us]);
-    ``counters`` int32 (steps done, total impacts, first diverged step or -1); ``trace``
-    (records, 5 + 2K): tip deflection [nm], sample height [nm], impacts during the record, base
-    height [nm] and the loop's amplitude estimate [nm] (0 without a loop) at each record's end,
-    then per tone the record's tapered first harmonic (A cos phi, A sin phi) [nm] (read it with
-    `afmjax.observables.record_tones`); ``model`` the internal-unit constants used.
+    ``state`` final packed state; ``acc`` window reductions (layout `afmjax.reductions.Acc`);
+    ``impacts`` (M, 3) first M impacts as (step index, crossing fraction of that step, approach
+    speed [nm/us]); ``counters`` int32 (steps done, total impacts, first diverged step or -1);
+    ``trace`` the decimated record (`Trace`); ``model`` the internal-unit constants used.
     """
 
     state: jnp.ndarray
     acc: jnp.ndarray
     impacts: jnp.ndarray
     counters: jnp.ndarray
-    trace: jnp.ndarray
+    trace: Trace
     model: Model
 
 
@@ -300,102 +251,6 @@ def make_run(
     )
 
 
-def _step_terms(
-    model: Model, surface, y0, y1, record, n, run: Run, layout: Layout, force_model: str, A: Acc, consts=None
-):
-    """Observables of the step from state ``y0`` (time t_n) to ``y1`` with impact ``record``
-    (`impact_record`): the sum terms (unweighted, order of `Acc.SUMS` and `Acc.BLOCKS`) and the
-    extrema."""
-    dt = model.dt
-    force, drive, l = interaction(
-        model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact, force_model=force_model
-    )
-    z = y0[layout.z]
-    z_tip = jnp.sum(z)
-    v_prev = y0[layout.v]
-    hit, theta, speed, dv = record
-    v_pre = y1[layout.v] - dv  # mid-step velocity before this step's impulse
-    v_mid = 0.5 * (v_prev + v_pre)
-    kick = (v_pre - v_prev) / dt
-    v_cross = v_pre + kick * (theta - 0.5) * dt
-    # the viscous contact force at the mid-step approach speed, as the step applied it
-    c_visc = contact_damping(l, a0=model.a0, visc=model.visc, model=force_model)
-    u_mid = jnp.sum(v_mid) - y0[layout.sigma_rate]
-    f_sample = force - c_visc * u_mid
-    mode_work = f_sample * v_mid * dt + model.m * dv * (v_cross + 0.5 * dv)  # work of the sample on each mode
-    mode_energy = 0.5 * model.m * (v_mid**2 + model.w2 * z**2)
-    energy = jnp.sum(mode_energy)
-    own = A.own_tones()
-    sn, cs = y0[layout.sin], y0[layout.cos]
-    scalars = jnp.stack(
-        [
-            jnp.ones_like(z_tip),
-            z_tip,
-            hit,
-            hit * speed,
-            -jnp.sum(mode_work),
-            force * z_tip * dt,
-            drive * jnp.sum(v_mid) * dt,
-            jnp.sum(model.m * model.g * v_mid**2) * dt,
-            c_visc * u_mid * u_mid * dt,
-            energy,
-            energy,
-        ]
-    )
-    blocks = [-mode_work, z * sn[own], z * cs[own], drive * v_mid * dt, model.m * model.g * v_mid**2 * dt, mode_energy,
-              z * z, jnp.ones_like(sn), z_tip * sn, z_tip * cs]  # fmt: skip
-    if A.controlled:
-        blocks.append(jnp.stack(_loop_terms(run, layout, consts, y0, n, dt)))
-    extrema = jnp.stack([z_tip, -z_tip, -l, force])
-    return jnp.concatenate([scalars] + blocks), extrema
-
-
-def _loop_terms(run: Run, layout: Layout, consts, y0, n, dt):
-    """The closed-loop terms of the step from ``y0`` (order of `Acc.LOOP`, unweighted): from the
-    step's input, as the loop reads it."""
-    sigma = y0[layout.sigma]
-    b = y0[layout.loop.start]
-    amplitude = loop_amplitude(run.loop, y0[layout.loop], sigma)
-    e = consts.setpoint - amplitude
-    topo = b - consts.setpoint - sigma
-    lost = (amplitude > 0.5 * (consts.setpoint + consts.free_amplitude)).astype(dt.dtype)
-    t = n.astype(dt.dtype) * dt
-    return e * e * dt, jnp.abs(e) * dt, t * jnp.abs(e) * dt, topo * topo, topo, lost
-
-
-def _weights(n, run: Run, A: Acc, dtype):
-    """Per-term weights of the sums at step ``n``: window masks, a taper per tone for the lock-in."""
-    w = (n >= run.window_start).astype(dtype)
-    # lock-in taper: (4u(1-u))^2 over each tone's window, smooth like a Hann window, so that a
-    # strong tone (mode 1 in bimodal runs) does not leak into a weak one's projection
-    start = jnp.asarray(run.tone_window_start)
-    length = run.n_steps - start
-    u = (n - start + 0.5).astype(dtype) / length.astype(dtype)
-    wk = jnp.where((u > 0) & (u < 1), (4.0 * u * (1.0 - u)) ** 2, 0.0)
-    own = A.own_tones()
-    n_s = len(A.SUMS)
-    # stored energy at the window's first and last step, both from the mid-step velocity
-    first, last = (n == run.window_start).astype(dtype), (n == run.n_steps - 1).astype(dtype)
-    return jnp.concatenate(
-        [
-            jnp.broadcast_to(w, (n_s - 2,)),
-            first[None],
-            last[None],
-            jnp.broadcast_to(w, (A.n_modes,)),
-            wk[own],
-            wk[own],
-            jnp.broadcast_to(w, (A.n_modes,)),
-            jnp.broadcast_to(w, (A.n_modes,)),
-            jnp.broadcast_to(last - first, (A.n_modes,)),
-            jnp.broadcast_to(w, (A.n_modes,)),
-            wk,
-            wk,
-            wk,
-            jnp.broadcast_to(w, (len(A.LOOP) if A.controlled else 0,)),
-        ]
-    )
-
-
 _SMALL_BUFFER = 512  # bytes: XLA's CPU runtime runs a loop body inline when all its buffers are this small
 
 
@@ -431,7 +286,7 @@ def _steps(one_step, carry, length, unroll, state_bytes, blocked, xs=None):
 
 def _record_harmonics(ys, z_tip, layout: Layout, k):
     """First harmonic of the deflection at each tone over each trace record of ``k`` steps,
-    Hann-tapered (so that a strong tone does not leak into a weak one): (records, 2 K) as
+    Hann-tapered (so that a strong tone does not leak into a weak one): (records, K, 2) as
     (A cos phi, A sin phi) per tone, the phase convention of `afmjax.observables`. Meaningful
     when a record spans several periods of the tone: these are an image's material channels."""
     rec = ys.shape[0] // k
@@ -440,7 +295,7 @@ def _record_harmonics(ys, z_tip, layout: Layout, k):
     sn = jnp.sum(wz * ys[:, layout.sin].reshape(rec, k, -1), axis=1)
     cs = jnp.sum(wz * ys[:, layout.cos].reshape(rec, k, -1), axis=1)
     scale = 2.0 / jnp.sum(w)
-    return jnp.stack([scale * sn, scale * cs], axis=2).reshape(rec, -1)
+    return jnp.stack([scale * sn, scale * cs], axis=2)
 
 
 def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, control=None, key=None) -> Result:
@@ -455,7 +310,6 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     opts = dict(layout=layout, mode=run.mode, impact=run.impact, force_model=params.force_model)
     consts = loop_consts(control, params, dtype) if controlled else None
     step_opts = dict(opts, loop=(run.loop, consts) if controlled else None)
-    n_trace = _TRACE + 2 * params.n_tones
     if key is None and (run.start == "thermal" or run.noise):
         raise ParameterError("key", None, "a random key (simulate(..., key=jax.random.key(seed))) for a run with "
                              f"noise {run.noise} or start 'thermal'")  # fmt: skip
@@ -475,12 +329,12 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
 
     def window_terms(sums, extrema, prev, ys, records, n):
         q, ext = jax.vmap(
-            lambda a, b, e, k: _step_terms(model, surface, a, b, e, k, run, layout, params.force_model, A, consts)
+            lambda a, b, e, k: step_terms(model, surface, a, b, e, k, run, layout, params.force_model, A, consts)
         )(prev, ys, records, n)
-        weights = jax.vmap(lambda k: _weights(k, run, A, dtype))(n)
-        sums = sums + jnp.sum(weights * q, axis=0)
+        w = jax.vmap(lambda k: weights(k, run, A, dtype))(n)
+        sums = sums + jnp.sum(w * q, axis=0)
         inw = (n >= run.window_start)[:, None]
-        return sums, jnp.maximum(extrema, jnp.max(jnp.where(inw, ext, -_BIG), axis=0))
+        return sums, jnp.maximum(extrema, jnp.max(jnp.where(inw, ext, -BIG), axis=0))
 
     def chunk(carry, length, observe=True, index=None):
         # The step loop carries and emits only the packed state: on XLA's CPU backend a loop body
@@ -541,7 +395,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         k = run.record_every
         rec = length // k
         if rec == 0:  # a tail shorter than one record leaves no trace row
-            return (y_end, (sums, extrema), ibuf, counters), jnp.zeros((0, n_trace), dtype)
+            return (y_end, (sums, extrema), ibuf, counters), _empty_trace(params.n_tones, dtype)
         sub = ys[k - 1 : rec * k : k]
         hits = jnp.sum(events[: rec * k, 0].reshape(rec, k), axis=1)
         if controlled:
@@ -550,10 +404,8 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         else:
             base = jnp.broadcast_to(model.base, hits.shape)
             estimate = jnp.zeros_like(hits)
-        columns = [jnp.sum(sub[:, layout.z], axis=1), sub[:, layout.sigma], hits, base, estimate]
-        trace = jnp.concatenate(
-            [jnp.stack(columns, axis=1), _record_harmonics(ys[: rec * k], z_tip[: rec * k], layout, k)], axis=1
-        )
+        trace = Trace(jnp.sum(sub[:, layout.z], axis=1), sub[:, layout.sigma], hits, base, estimate,
+                      _record_harmonics(ys[: rec * k], z_tip[: rec * k], layout, k))  # fmt: skip
         return (y_end, (sums, extrema), ibuf, counters), trace
 
     if initial is not None:
@@ -581,13 +433,13 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
             index = jnp.arange(first, first + count) if run.progress else None
             body = jax.checkpoint(lambda c, i, observe=observe: chunk(c, run.chunk, observe, i))
             carry, tr = jax.lax.scan(body, carry, index, length=count)
-            traces.append(tr.reshape(-1, n_trace))
+            traces.append(jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:]), tr))
             first += count
-    trace = jnp.concatenate(traces) if traces else jnp.zeros((0, n_trace), dtype)
     tail = run.n_steps - n_chunks * run.chunk
     if tail:
         carry, tail_trace = chunk(carry, tail)
-        trace = jnp.concatenate([trace, tail_trace])
+        traces.append(tail_trace)
+    trace = _join(traces) if traces else _empty_trace(params.n_tones, dtype)
     y, acc, ibuf, counters = carry
     return Result(y, A.pack(acc), ibuf, counters, trace, model)
 
@@ -621,9 +473,9 @@ def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, const
                             force_model=step_opts["force_model"])[0]  # fmt: skip
         inside = n >= run.window_start
         w = inside.astype(dtype)
-        terms = (jnp.ones((), dtype), rec[0], *_loop_terms(run, layout, consts, y, n, dt))
+        terms = (jnp.ones((), dtype), rec[0], *loop_terms(run, layout, consts, y, n, dt))
         sums = tuple(a + w * q for a, q in zip(sums, terms, strict=True))
-        peak = jnp.maximum(peak, jnp.where(inside, force, -_BIG))
+        peak = jnp.maximum(peak, jnp.where(inside, force, -BIG))
         return (y1, n + 1, ahead, sums, peak), None
 
     def block(carry, length):
@@ -649,7 +501,7 @@ def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, const
         return carry, out
 
     n0 = jnp.zeros((), jax.dtypes.canonicalize_dtype(np.int64))
-    carry = ((y0, n0, sample_ahead(surface, n0, dt), jnp.asarray(-_BIG, dtype)), zeros, zeros)
+    carry = ((y0, n0, sample_ahead(surface, n0, dt), jnp.asarray(-BIG, dtype)), zeros, zeros)
     n_chunks = run.n_steps // run.chunk
     pieces = []
     if n_chunks:
@@ -663,8 +515,8 @@ def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, const
     (y, _, _, peak), sums, _ = carry
     # impacts per record from the running count; the tone harmonics are not observed
     hits = jnp.diff(rows[:, 2], prepend=jnp.zeros((1,), dtype))
-    trace = jnp.concatenate([rows.at[:, 2].set(hits), jnp.full((rows.shape[0], 2 * layout.n_tones), jnp.nan, dtype)],
-                            axis=1)  # fmt: skip
+    trace = Trace(rows[:, 0], rows[:, 1], hits, rows[:, 3], rows[:, 4],
+                  jnp.full((rows.shape[0], layout.n_tones, 2), jnp.nan, dtype))  # fmt: skip
     acc = jnp.full(A.n_sums + len(A.EXTREMA), jnp.nan, dtype)
     acc = acc.at[A.index("count")].set(sums[0]).at[A.index("impacts")].set(sums[1])
     acc = acc.at[A.block("loop")].set(jnp.stack(sums[2:])).at[A.index("max_force")].set(peak)

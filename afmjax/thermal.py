@@ -152,7 +152,7 @@ def thermal_spectrum(
     free, run, nperseg = spectrum_run(params, temperature=temperature, segments=segments, x64=x64,
                                       resolution=resolution)  # fmt: skip
     rate = 1.0 / (DECIMATE * run.dt)
-    sim = jax.jit(jax.vmap(lambda k: simulate(free, flat(0.0), run, key=k).trace[:, 0]))
+    sim = jax.jit(jax.vmap(lambda k: simulate(free, flat(0.0), run, key=k).trace.deflection))
     keys = jax.random.split(jax.random.key(seed), trajectories)
     rng = np.random.default_rng(seed)
     psd_sum, count = None, 0
@@ -173,7 +173,8 @@ def equipartition(params: Params, *, temperature: float = 300.0, periods: float 
     """Each mode's mean z_i^2 of the free cantilever ``params`` at ``temperature`` [K] over
     ``trajectories`` runs of ``periods`` (of the lowest drive tone), started in equilibrium, as
     one vmapped batch; ``dt`` [s] defaults to `thermal_settings`'."""
-    from .simulation import Acc, make_run, simulate
+    from .reductions import Acc
+    from .simulation import make_run, simulate
     from .surfaces import flat
 
     _check(temperature, trajectories=trajectories)

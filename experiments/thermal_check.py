@@ -85,7 +85,7 @@ def viscous_rows():
     import jax.numpy as jnp
 
     import afmjax as aj
-    from afmjax.simulation import Acc
+    from afmjax.reductions import Acc
 
     p = aj.replace(aj.get_preset("tapping").params, base=40e-9)
     run = aj.make_run(p, dt=1e-9, periods=400, window=20, impact="none", start="free", x64=True, records=40)

@@ -81,9 +81,10 @@ def _base_error(p, warm, surface, periods, form, **gains):
         form, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3, b_min=0.0, b_max=500e-9, **gains
     )
     run = aj.make_run(p, dt=1e-9, periods=periods, window=periods / 6, loop=spec)
-    trace = np.asarray(aj.simulate(p, surface, run, control=control, initial=y0).trace)
-    last = trace[-len(trace) // 6 :]
-    return float(np.mean(b_warm - (last[:, 3] - last[:, 1])))
+    tr = aj.simulate(p, surface, run, control=control, initial=y0).trace
+    base, sigma = np.asarray(tr.base), np.asarray(tr.sample)
+    last = slice(-len(base) // 6, None)
+    return float(np.mean(b_warm - (base[last] - sigma[last])))
 
 
 def test_pi_lags_a_ramp_by_rate_over_ki_and_pii_removes_the_lag(settled):
@@ -118,9 +119,9 @@ def _contact_regained_after(p, warm, surface, periods, t_step_us, form, **gains)
         form, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3, b_min=-500e-9, b_max=500e-9, **gains
     )
     run = aj.make_run(p, dt=1e-9, periods=periods, window=periods / 6, loop=spec)
-    trace = np.asarray(aj.simulate(p, surface, run, control=control, initial=warm[0]).trace)
-    t_us = np.arange(1, len(trace) + 1) * run.record_every * run.dt * 1e6
-    hits = t_us[(t_us > t_step_us) & (trace[:, 2] > 0)]
+    impacts = np.asarray(aj.simulate(p, surface, run, control=control, initial=warm[0]).trace.impacts)
+    t_us = np.arange(1, len(impacts) + 1) * run.record_every * run.dt * 1e6
+    hits = t_us[(t_us > t_step_us) & (impacts > 0)]
     return hits[0] - t_step_us
 
 
@@ -143,7 +144,7 @@ def test_controller_sample_period_holds_the_base_between_samples():
     p = aj.replace(aj.get_preset("tapping").params, base=B0)
     control, spec = make_control("pi", ki=2e4, setpoint=0.9, estimator="lockin", every=10)
     run = aj.make_run(p, dt=1e-9, periods=0.1, window=0.1, start="free", loop=spec, records=10**6)
-    base = np.asarray(aj.simulate(p, aj.flat(0.0), run, control=control).trace)[:, 3]
+    base = np.asarray(aj.simulate(p, aj.flat(0.0), run, control=control).trace.base)
     assert run.record_every == 1
     # trace row i holds the base after step i + 1, which the loop set from the sample at t_i:
     # the base moves only after samples at t_n with n a multiple of 10
@@ -199,11 +200,12 @@ def _after_tall_feature(anti_windup):
     x = np.array([0, 0.2, 0.2001, 1.2, 1.2001, 4.0]) * um
     feature = aj.profile(x, np.array([0, 0, 20, 20, 0, 0]) * nm, scan_speed=1e-3)  # 1 um per ms
     run = aj.make_run(p, dt=dt, periods=4e-3 * float(p.f[0]), window=1, loop=spec, records=2000)
-    trace = np.asarray(aj.simulate(p, feature, run, control=control, initial=warm.state).trace, dtype=float)
-    t_ms = np.arange(1, len(trace) + 1) * run.record_every * dt * 1e3
-    assert trace[t_ms < 1.2, 3].max() == pytest.approx(55.0)  # saturated during the feature
+    tr = aj.simulate(p, feature, run, control=control, initial=warm.state).trace
+    base, estimate = np.asarray(tr.base, dtype=float), np.asarray(tr.estimate, dtype=float)
+    t_ms = np.arange(1, len(base) + 1) * run.record_every * dt * 1e3
+    assert base[t_ms < 1.2].max() == pytest.approx(55.0)  # saturated during the feature
     after = t_ms > 1.2
-    return t_ms[after] - 1.2, trace[after, 3], trace[after, 4]
+    return t_ms[after] - 1.2, base[after], estimate[after]
 
 
 def test_anti_windup_on_the_afm_recovers_after_a_saturated_retract():

@@ -69,9 +69,9 @@ def test_sharp_step_edge_carries_the_tip():
     s = aj.summary(res, p, run)
     assert np.isfinite(s["amplitude_nm"])
     assert s["min_distance_nm"] > -1e-3
-    trace = np.asarray(res.trace)
-    assert trace[-1, 1] == pytest.approx(36.0)
-    assert np.all(p.base * 1e9 + trace[:, 0] - trace[:, 1] > -1e-3)
+    z, sigma = np.asarray(res.trace.deflection), np.asarray(res.trace.sample)
+    assert sigma[-1] == pytest.approx(36.0)
+    assert np.all(p.base * 1e9 + z - sigma > -1e-3)
 
 
 def test_force_laws_match_their_formulas():

@@ -12,7 +12,7 @@ import pytest
 
 import afmjax as aj
 from afmjax.model import BOLTZMANN
-from afmjax.simulation import Acc
+from afmjax.reductions import Acc
 from afmjax.thermal import Spectrum, equipartition, fit_modes, thermal_spectrum
 
 T = 300.0
@@ -61,7 +61,8 @@ def test_noise_off_is_the_noiseless_run():
     quiet = aj.simulate(p, aj.flat(0.0), _noisy_run(p))
     keyed = aj.simulate(p, aj.flat(0.0), _noisy_run(p, noise=("thermal",)), key=jax.random.key(3))
     np.testing.assert_array_equal(np.asarray(keyed.state), np.asarray(quiet.state))
-    np.testing.assert_array_equal(np.asarray(keyed.trace), np.asarray(quiet.trace))
+    for a, b in zip(keyed.trace, quiet.trace, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert _noisy_run(p).noise == ()
 
 
@@ -79,7 +80,7 @@ def test_keys_streams_and_checks():
         aj.make_run(p, dt=2e-9, periods=1, noise=("shot",))
     keys = jax.random.split(jax.random.key(0), 3)
     keys = jnp.concatenate([keys, keys[:1]])
-    z = jax.vmap(lambda k: aj.simulate(p, aj.flat(0.0), run, key=k).trace[:, 0])(keys)
+    z = jax.vmap(lambda k: aj.simulate(p, aj.flat(0.0), run, key=k).trace.deflection)(keys)
     z = np.asarray(z)
     np.testing.assert_array_equal(z[3], z[0])  # one key, one history
     assert not np.array_equal(z[1], z[0]) and not np.array_equal(z[2], z[1])
@@ -103,7 +104,8 @@ def test_both_observations_see_one_noise_history(loop_case):
     res = {o: aj.simulate(params, surface, r, initial=prep.initial[2], control=control, key=key)
            for o, r in runs.items()}  # fmt: skip
     np.testing.assert_array_equal(np.asarray(res["full"].state), np.asarray(res["loop"].state))
-    np.testing.assert_array_equal(np.asarray(res["full"].trace[:, :5]), np.asarray(res["loop"].trace[:, :5]))
+    for a, b in zip(res["full"].trace[:5], res["loop"].trace[:5], strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     noiseless = aj.simulate(prep.params, surface, prep.run, initial=prep.initial[2], control=control)
     assert not np.array_equal(np.asarray(noiseless.state), np.asarray(res["loop"].state))
 
@@ -119,8 +121,8 @@ def test_detector_noise_reaches_the_loop_not_the_motion(loop_case):
     key = jax.random.key(5)
     quiet = aj.simulate(prep.params, surface, run, initial=prep.initial[0], control=still, key=key)
     noisy = aj.simulate(only_detector, surface, run, initial=prep.initial[0], control=still, key=key)
-    np.testing.assert_array_equal(np.asarray(noisy.trace[:, 0]), np.asarray(quiet.trace[:, 0]))
-    assert not np.array_equal(np.asarray(noisy.trace[:, 4]), np.asarray(quiet.trace[:, 4]))
+    np.testing.assert_array_equal(np.asarray(noisy.trace.deflection), np.asarray(quiet.trace.deflection))
+    assert not np.array_equal(np.asarray(noisy.trace.estimate), np.asarray(quiet.trace.estimate))
 
 
 def test_gradient_with_the_noise_fixed():

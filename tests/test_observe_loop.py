@@ -10,7 +10,7 @@ import pytest
 
 import afmjax as aj
 import tuning
-from afmjax.simulation import Acc
+from afmjax.reductions import Acc
 from tuning.problem import loop_sums
 
 
@@ -33,7 +33,8 @@ def test_loop_observation_matches_the_full_one(prepared):
         full, lean = res["full"], res["loop"]
         # the same step function: the trajectory is bit-identical
         np.testing.assert_array_equal(np.asarray(full.state), np.asarray(lean.state))
-        np.testing.assert_array_equal(np.asarray(full.trace[:, :5]), np.asarray(lean.trace[:, :5]))
+        for a, b in zip(full.trace[:5], lean.trace[:5], strict=True):  # every field but the harmonics
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         np.testing.assert_array_equal(np.asarray(full.counters), np.asarray(lean.counters))
         # the sums differ only by float32 summation order (records of <= 256 steps added with a
         # compensation, chunks of 256 vectorised): ~1e-6 relative, 1e-5 allows 10x
@@ -43,7 +44,7 @@ def test_loop_observation_matches_the_full_one(prepared):
                                    rtol=1e-5)  # fmt: skip
         # what the lean run does not observe is NaN, not a plausible number
         assert np.isnan(np.asarray(lean.acc[A.index("sum_z")]))
-        assert np.all(np.isnan(np.asarray(lean.trace[:, 5:])))
+        assert np.all(np.isnan(np.asarray(lean.trace.harmonics)))
 
 
 def test_loop_observation_needs_a_loop():

@@ -10,7 +10,7 @@ import pytest
 
 import afmjax as aj
 from afmjax.forces import contact_damping
-from afmjax.simulation import Acc
+from afmjax.reductions import Acc
 
 ETAS = (0.0, 100.0, 500.0, 2000.0)  # Pa s
 

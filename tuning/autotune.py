@@ -28,7 +28,25 @@ import afmjax as aj
 from .objective import combine, surface_metrics, with_gains
 from .problem import Prepared
 
-__all__ = ["TuneResult", "autotune", "main"]
+__all__ = ["TuneResult", "autotune", "value_and_gradient", "GRADIENTS", "main"]
+
+GRADIENTS = ("forward", "reverse")
+
+
+def value_and_gradient(f, mode: str = "forward"):
+    """``x -> (f(x), df/dx)`` for a scalar ``f`` of a small vector ``x``: 'reverse' is
+    `jax.value_and_grad`; 'forward' pushes one tangent per entry of ``x`` through `jax.jvp`,
+    vmapped into one pass (its cost grows with len(x), not with the run's memory)."""
+    if mode == "reverse":
+        return jax.value_and_grad(f)
+    if mode != "forward":
+        raise aj.ParameterError("gradient", mode, f"one of {', '.join(GRADIENTS)}")
+
+    def both(x):
+        values, derivs = jax.vmap(lambda t: jax.jvp(f, (x,), (t,)))(jnp.eye(x.shape[0], dtype=x.dtype))
+        return values[0], derivs
+
+    return both
 
 
 class TuneResult(NamedTuple):
@@ -56,13 +74,17 @@ def autotune(
     robust: str = "mean",
     weights=(0.0, 0.0, 0.0),
     truncate: float | None = 20.0,
+    gradient: str = "forward",
     progress: bool = True,
 ) -> TuneResult:
     """Tune the gains named in ``start`` ({name: positive SI value}) on ``smooth`` (the surrogate,
     `prepare(..., mode='smooth')`), keeping the best in ``exact``. ``truncate``: backpropagate
     through segments of that many periods only (None: the whole run). Measured on the default
     problem at Kp = 9.8, Ki = 4e4: |dJ/dlog Kp| = 5e-5 (10 periods), 1.5e-3 (30), 850 (100),
-    1e15 (300), 6e33 (600, float32 overflow beyond); at Kp = 3, Ki = 2e4 every horizon agrees."""
+    1e15 (300), 6e33 (600, float32 overflow beyond); at Kp = 3, Ki = 2e4 every horizon agrees.
+    ``gradient``: `GRADIENTS` -- 'forward' (one jvp per tuned gain, batched: no reverse pass and
+    no checkpoint replay) or 'reverse' (`jax.value_and_grad` through the checkpointed scan); the
+    same derivative (`experiments/gradient_modes.py` measures both)."""
     names = tuple(start)
     for name, value in start.items():
         if not (np.isfinite(value) and value > 0):
@@ -74,7 +96,7 @@ def autotune(
         return combine(metrics, robust=robust, weights=weights)
 
     # the objective is normalised by its starting value: Adam is scale-free, but clipping is not
-    value_and_grad = jax.jit(jax.value_and_grad(lambda lg: loss(jnp.exp(lg), smooth, truncate)))
+    value_and_grad = jax.jit(value_and_gradient(lambda lg: loss(jnp.exp(lg), smooth, truncate), gradient))
     exact_loss = jax.jit(lambda values: loss(values, exact))
     log_g = jnp.log(jnp.asarray([start[n] for n in names], dtype=smooth.initial.dtype))
     v0, _ = value_and_grad(log_g)

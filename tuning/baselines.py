@@ -82,7 +82,7 @@ def _disturbance_trace(prep: Prepared):
     @jax.jit
     def estimate(kp, ki, kd):
         control = dataclasses.replace(prep.control, kp=kp, ki=ki, kd=kd)
-        return aj.simulate(params, surface, run, initial=prep.initial[0], control=control).trace[:, 4]
+        return aj.simulate(params, surface, run, initial=prep.initial[0], control=control).trace.estimate
 
     n = run.n_steps // run.record_every
     t = np.arange(1, n + 1) * run.record_every * problem.dt

@@ -51,7 +51,7 @@ def evaluate(prep: Prepared, gains: dict, *, traces: bool = False):
         return metrics, se, None
 
     def one(surface, y0, key=None):
-        return aj.simulate(prep.params, surface, prep.run, initial=y0, control=control, key=key).trace[:, 4]
+        return aj.simulate(prep.params, surface, prep.run, initial=y0, control=control, key=key).trace.estimate
 
     first = slice(None, None, prep.replicas)
     single = jax.tree.map(lambda a: a[first], prep.surfaces)

@@ -45,7 +45,7 @@ def _truncated_run(prep: Prepared, control, surface, y0, truncate: float, key=No
         result = aj.simulate(prep.params, moved, run, initial=jax.lax.stop_gradient(y), control=control, key=seg_key)
         s = loop_sums(result, prep.params)
         sums = jnp.concatenate([sums[:4] + s[:4], jnp.maximum(sums[4:], s[4:])])
-        return (result.state, sums), result.trace[-1, 4]
+        return (result.state, sums), result.trace.estimate[-1]
 
     zero = jnp.zeros(5, y0.dtype)
     (_, sums), estimate = jax.lax.scan(segment, (y0, zero), jnp.arange(n_seg, dtype=y0.dtype))
@@ -64,7 +64,7 @@ def surface_metrics(prep: Prepared, control, *, spread: bool = False, truncate: 
 
     def one(surface, y0, key=None):
         result = aj.simulate(prep.params, surface, prep.run, initial=y0, control=control, key=key)
-        estimate = result.trace[:, 4]
+        estimate = result.trace.estimate
         late = estimate[-max(2, estimate.shape[0] // 5) :]
         return jnp.stack([*loop_metrics(result, prep.params), jnp.std(late)])
 

@@ -17,7 +17,8 @@ import numpy as np
 
 import afmjax as aj
 from afmjax.loop import Control, LoopSpec, make_control
-from afmjax.simulation import Acc, translate_state
+from afmjax.reductions import Acc
+from afmjax.simulation import translate_state
 
 __all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "replicate", "loop_sums", "loop_metrics",
            "calibration_surface", "REPLICA_DZ_NM", "REPLICA_NOISE"]  # fmt: skip

@@ -1,0 +1,191 @@
+"""Window reductions: the running sums and extrema a run keeps over its observation window.
+
+`Acc` is their layout (names to positions in the packed vectors); `step_terms` gives one step's
+contribution, `loop_terms` the closed loop's, `weights` the window masks and lock-in tapers that
+multiply them. The full observation computes these vectorised over a chunk's emitted states;
+the loop-only observation carries `loop_terms` through the step loop itself.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .forces import contact_damping
+from .integrator import Layout, interaction
+from .loop import loop_amplitude
+from .model import Model
+
+if TYPE_CHECKING:
+    from .simulation import Run
+
+__all__ = ["Acc", "step_terms", "loop_terms", "weights", "BIG"]
+
+BIG = 1e30  # the start of a running maximum
+
+
+class Acc(NamedTuple):
+    """Layout of the running reductions for N modes and K tones.
+
+    Two vectors travel in the carry: ``sums`` (window sums, `SUMS` then the per-mode and per-tone
+    `BLOCKS`) and ``extrema`` (running maxima of `EXTREMA`; minima are stored negated). Each is
+    updated by one vector expression per step: many small scalar updates stop XLA's CPU backend
+    from compiling the step loop into a single kernel and cost ~50x in speed.
+    """
+
+    n_modes: int
+    n_tones: int
+    controlled: bool = False
+    SUMS = (
+        "count",
+        "sum_z",
+        "impacts",
+        "sum_speed",
+        "dissipated",
+        "virial",
+        "drive_work",
+        "damping_loss",
+        "viscous",
+        "energy_start",
+        "energy_end",
+    )
+    # "viscous": the energy the viscous contact dissipated, sum of c (dl/dt)^2 dt at the mid step.
+    # Per mode: eq. 2.5's transfer, the lock-in sums at the mode's own tone, the drive's work, the
+    # damping loss and the stored energy's change over the window (each mode's energy balance), the
+    # sum of z_i^2 (a thermal run's variance)
+    BLOCKS = ("transfer", "mode_sin", "mode_cos", "mode_drive", "mode_damping", "mode_energy", "mode_sq",
+              "tone_count", "tone_sin", "tone_cos", "loop")  # fmt: skip
+    EXTREMA = ("max_z", "neg_min_z", "neg_min_l", "max_force")
+    # closed-loop metrics in the "loop" block: ISE, IAE, ITAE of e = A_r - A, sums of the
+    # topography error (b - A_r - sigma) squared and plain, steps with the probe lost
+    LOOP = ("ise", "iae", "itae", "topo_sq", "topo_sum", "probe_lost")
+
+    def _sizes(self):
+        sizes = {"tone": self.n_tones, "loop": len(self.LOOP) if self.controlled else 0}
+        return [sizes.get(key.split("_")[0], self.n_modes) for key in self.BLOCKS]
+
+    @property
+    def n_sums(self):
+        return len(self.SUMS) + sum(self._sizes())
+
+    def index(self, name):
+        """Position of a scalar in the packed vector (sums first, then extrema)."""
+        if name in self.SUMS:
+            return self.SUMS.index(name)
+        return self.n_sums + self.EXTREMA.index(name)
+
+    def block(self, name):
+        o = len(self.SUMS)
+        for key, size in zip(self.BLOCKS, self._sizes(), strict=True):
+            if key == name:
+                return slice(o, o + size)
+            o += size
+        raise KeyError(name)
+
+    def own_tones(self):
+        """Mode i is read at tone i (tone k is calibrated on mode k); modes beyond K at the last."""
+        return np.minimum(np.arange(self.n_modes), self.n_tones - 1)
+
+    def init(self, dtype):
+        return jnp.zeros(self.n_sums, dtype), jnp.full(len(self.EXTREMA), -BIG, dtype)
+
+    def pack(self, acc):
+        return jnp.concatenate(acc)
+
+
+def step_terms(
+    model: Model, surface, y0, y1, record, n, run: Run, layout: Layout, force_model: str, A: Acc, consts=None
+):
+    """Observables of the step from state ``y0`` (time t_n) to ``y1`` with impact ``record``
+    (`impact_record`): the sum terms (unweighted, order of `Acc.SUMS` and `Acc.BLOCKS`) and the
+    extrema."""
+    dt = model.dt
+    force, drive, l = interaction(
+        model, surface, y0, n, layout=layout, mode=run.mode, impact=run.impact, force_model=force_model
+    )
+    z = y0[layout.z]
+    z_tip = jnp.sum(z)
+    v_prev = y0[layout.v]
+    hit, theta, speed, dv = record
+    v_pre = y1[layout.v] - dv  # mid-step velocity before this step's impulse
+    v_mid = 0.5 * (v_prev + v_pre)
+    kick = (v_pre - v_prev) / dt
+    v_cross = v_pre + kick * (theta - 0.5) * dt
+    # the viscous contact force at the mid-step approach speed, as the step applied it
+    c_visc = contact_damping(l, a0=model.a0, visc=model.visc, model=force_model)
+    u_mid = jnp.sum(v_mid) - y0[layout.sigma_rate]
+    f_sample = force - c_visc * u_mid
+    mode_work = f_sample * v_mid * dt + model.m * dv * (v_cross + 0.5 * dv)  # work of the sample on each mode
+    mode_energy = 0.5 * model.m * (v_mid**2 + model.w2 * z**2)
+    energy = jnp.sum(mode_energy)
+    own = A.own_tones()
+    sn, cs = y0[layout.sin], y0[layout.cos]
+    scalars = jnp.stack(
+        [
+            jnp.ones_like(z_tip),
+            z_tip,
+            hit,
+            hit * speed,
+            -jnp.sum(mode_work),
+            force * z_tip * dt,
+            drive * jnp.sum(v_mid) * dt,
+            jnp.sum(model.m * model.g * v_mid**2) * dt,
+            c_visc * u_mid * u_mid * dt,
+            energy,
+            energy,
+        ]
+    )
+    blocks = [-mode_work, z * sn[own], z * cs[own], drive * v_mid * dt, model.m * model.g * v_mid**2 * dt, mode_energy,
+              z * z, jnp.ones_like(sn), z_tip * sn, z_tip * cs]  # fmt: skip
+    if A.controlled:
+        blocks.append(jnp.stack(loop_terms(run, layout, consts, y0, n, dt)))
+    extrema = jnp.stack([z_tip, -z_tip, -l, force])
+    return jnp.concatenate([scalars] + blocks), extrema
+
+
+def loop_terms(run: Run, layout: Layout, consts, y0, n, dt):
+    """The closed-loop terms of the step from ``y0`` (order of `Acc.LOOP`, unweighted): from the
+    step's input, as the loop reads it."""
+    sigma = y0[layout.sigma]
+    b = y0[layout.loop.start]
+    amplitude = loop_amplitude(run.loop, y0[layout.loop], sigma)
+    e = consts.setpoint - amplitude
+    topo = b - consts.setpoint - sigma
+    lost = (amplitude > 0.5 * (consts.setpoint + consts.free_amplitude)).astype(dt.dtype)
+    t = n.astype(dt.dtype) * dt
+    return e * e * dt, jnp.abs(e) * dt, t * jnp.abs(e) * dt, topo * topo, topo, lost
+
+
+def weights(n, run: Run, A: Acc, dtype):
+    """Per-term weights of the sums at step ``n``: window masks, a taper per tone for the lock-in."""
+    w = (n >= run.window_start).astype(dtype)
+    # lock-in taper: (4u(1-u))^2 over each tone's window, smooth like a Hann window, so that a
+    # strong tone (mode 1 in bimodal runs) does not leak into a weak one's projection
+    start = jnp.asarray(run.tone_window_start)
+    length = run.n_steps - start
+    u = (n - start + 0.5).astype(dtype) / length.astype(dtype)
+    wk = jnp.where((u > 0) & (u < 1), (4.0 * u * (1.0 - u)) ** 2, 0.0)
+    own = A.own_tones()
+    n_s = len(A.SUMS)
+    # stored energy at the window's first and last step, both from the mid-step velocity
+    first, last = (n == run.window_start).astype(dtype), (n == run.n_steps - 1).astype(dtype)
+    return jnp.concatenate(
+        [
+            jnp.broadcast_to(w, (n_s - 2,)),
+            first[None],
+            last[None],
+            jnp.broadcast_to(w, (A.n_modes,)),
+            wk[own],
+            wk[own],
+            jnp.broadcast_to(w, (A.n_modes,)),
+            jnp.broadcast_to(w, (A.n_modes,)),
+            jnp.broadcast_to(last - first, (A.n_modes,)),
+            jnp.broadcast_to(w, (A.n_modes,)),
+            wk,
+            wk,
+            wk,
+            jnp.broadcast_to(w, (len(A.LOOP) if A.controlled else 0,)),
+        ]
+    )
