@@ -407,7 +407,9 @@ def _lyapunov_fn(params, surface, dt, periods, transient, mode, impact, x64, ste
     model = build_model(params, dt, dtype)
     surface = surf.to_internal(surface, dtype)
     layout = Layout(params.n_modes, params.n_tones)
-    opts = dict(layout=layout, mode=mode, impact=impact, force_model=params.force_model)
+    # the viscous contact where eta is known to be on (a traced eta leaves it out, as make_run does)
+    viscous = not isinstance(params.eta, jax.core.Tracer) and float(params.eta) > 0
+    opts = dict(layout=layout, mode=mode, impact=impact, force_model=params.force_model, viscous=viscous)
     N = params.n_modes
     phys = jnp.zeros(layout.size, dtype).at[: 2 * N].set(1.0)
     # energy metric (m w^2 z^2 + m v^2): over one period a linear oscillator's tangent then

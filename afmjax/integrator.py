@@ -193,10 +193,11 @@ def interaction(model: Model, surface, y, n, *, layout: Layout, mode: str, impac
 
 
 def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str, ahead=None,
-             noise=None):  # fmt: skip
+             noise=None, viscous: bool = False):  # fmt: skip
     """The step without the impact law: (new state, kick accelerations, l_n, the sample's mean
     rate over the step). ``ahead``: the sample (height, rate) at t_{n+1} if already known;
-    ``noise``: the step's N standard normal draws for the thermal forces, or None."""
+    ``noise``: the step's N standard normal draws for the thermal forces, or None; ``viscous``
+    (static): include the viscous contact force (without it the step is the elastic one, op for op)."""
     dt = model.dt
     t = n.astype(dt.dtype) * dt
     force, drive, l = _forces(model, surface, st, n, mode=mode, impact=impact, force_model=force_model)
@@ -207,15 +208,18 @@ def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, fo
     for i in range(N):
         f_i = f_tip if noise is None else f_tip + model.thermal_force[i] * noise[i]
         kicks.append((-model.w2[i] * st.z[i] + f_i * model.invm[i] - model.g[i] * st.v[i]) * model.kick_den[i])
-    # the viscous contact force -c (dl/dt) at the mid-step approach speed, as the damping: implicit,
-    # solved in closed form (it couples the modes through the tip's speed, a rank-one system)
-    c_visc = contact_damping(l, a0=model.a0, visc=model.visc, model=force_model)
-    u_mid = (sum(st.v) - st.rate + 0.5 * dt * sum(kicks)) / (1.0 + 0.5 * dt * c_visc * model.visc_share)
-    f_visc = c_visc * u_mid
+    if viscous:
+        # the viscous contact force -c (dl/dt) at the mid-step approach speed, as the damping:
+        # implicit, solved in closed form (it couples the modes through the tip's speed, a
+        # rank-one system)
+        c_visc = contact_damping(l, a0=model.a0, visc=model.visc, model=force_model)
+        u_mid = (sum(st.v) - st.rate + 0.5 * dt * sum(kicks)) / (1.0 + 0.5 * dt * c_visc * model.visc_share)
+        f_visc = c_visc * u_mid
+        kicks = [kicks[i] - f_visc * model.invm[i] * model.kick_den[i] for i in range(N)]
     z, v, cz, cv, acc = [], [], [], [], []
     for i in range(N):
         # kick then drift
-        a = kicks[i] - f_visc * model.invm[i] * model.kick_den[i]
+        a = kicks[i]
         vi, cvi = kahan_add(st.v[i], dt * a, st.cv[i])
         zi, czi = kahan_add(st.z[i], dt * (st.v[i] + dt * a), st.cz[i])
         z.append(zi), v.append(vi), cz.append(czi), cv.append(cvi), acc.append(a)
@@ -234,7 +238,7 @@ def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, fo
 
 
 def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str, loop=None,
-         noise=None):  # fmt: skip
+         noise=None, viscous: bool = False):  # fmt: skip
     """Advance ``y`` from t_n = n dt to t_{n+1}; returns the new packed state.
 
     ``mode``: 'exact' (reset law with located crossing) or 'smooth' (penalty contact);
@@ -248,10 +252,11 @@ def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str,
     recomputes the whole step inside each loop slot's kernel (~10x slower).
     ``noise``: None, or (thermal, detector), each None or the step's standard normal draws: mode i's
     thermal force is ``model.thermal_force[i]`` times thermal[i], the noise on the deflection the loop
-    reads ``model.detector_std`` times detector (a scalar).
+    reads ``model.detector_std`` times detector (a scalar). ``viscous`` (static): the Kelvin-Voigt
+    contact's viscous force is compiled in (`Run.viscous`).
     """
     return step_ahead(model, surface, y, n, None, layout=layout, mode=mode, impact=impact, force_model=force_model,
-                      loop=loop, noise=noise)[0]  # fmt: skip
+                      loop=loop, noise=noise, viscous=viscous)[0]  # fmt: skip
 
 
 def sample_ahead(surface, n, dt):
@@ -261,7 +266,7 @@ def sample_ahead(surface, n, dt):
 
 
 def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str, impact: str, force_model: str,
-               loop=None, record: bool = False, noise=None):  # fmt: skip
+               loop=None, record: bool = False, noise=None, viscous: bool = False):  # fmt: skip
     """`step` with the sample at t_{n+1} passed in (``ahead``, from `sample_ahead`; None: computed
     here) and the sample at t_{n+2} returned: (new state, next ``ahead``[, impact record]).
 
@@ -273,7 +278,7 @@ def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str,
     st0 = _unpack(y, layout, model)
     thermal, detector = _noise_parts(noise, layout)
     st, acc, l, rate_mid = _advance(model, surface, st0, n, mode=mode, impact=impact, force_model=force_model,
-                                    ahead=ahead, noise=thermal)  # fmt: skip
+                                    ahead=ahead, noise=thermal, viscous=viscous)  # fmt: skip
     rec = None
     if impact == "reset" and mode == "exact":
         z, v, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
@@ -293,7 +298,7 @@ def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str,
 
 
 def impact_record(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str,
-                  noise=None):  # fmt: skip
+                  noise=None, viscous: bool = False):  # fmt: skip
     """The impact law's record of the step from ``y`` at t_n, recomputed with the step's own
     code (and its ``noise``, see `step`): (hit, theta, speed, dv) -- 1 if a non-resting impact
     happened, its crossing time as a fraction of the step, its approach speed [nm/us], and the
@@ -311,6 +316,7 @@ def impact_record(model: Model, surface, y, n, *, layout: Layout, mode: str, imp
         impact=impact,
         force_model=force_model,
         noise=_noise_parts(noise, layout)[0],
+        viscous=viscous,
     )
     _, v_after, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
     return hit, theta, speed, jnp.stack([va - vb for va, vb in zip(v_after, st.v, strict=True)])

@@ -114,7 +114,7 @@ def step_terms(
     kick = (v_pre - v_prev) / dt
     v_cross = v_pre + kick * (theta - 0.5) * dt
     # the viscous contact force at the mid-step approach speed, as the step applied it
-    c_visc = contact_damping(l, a0=model.a0, visc=model.visc, model=force_model)
+    c_visc = contact_damping(l, a0=model.a0, visc=model.visc, model=force_model) if run.viscous else jnp.zeros_like(l)
     u_mid = jnp.sum(v_mid) - y0[layout.sigma_rate]
     f_sample = force - c_visc * u_mid
     mode_work = f_sample * v_mid * dt + model.m * dv * (v_cross + 0.5 * dv)  # work of the sample on each mode

@@ -75,7 +75,7 @@ class Run:
     which window reductions the run keeps (`OBSERVE`, see `make_run`); ``progress``: report the
     steps done to the bar of `tracking` after each chunk (a host callback, for the command line;
     ``observe='full'`` runs only); ``noise``: the random sources compiled in (`NOISE`; a run with
-    any needs a key).
+    any needs a key); ``viscous``: the viscous contact force is compiled in.
     """
 
     dt: float
@@ -94,6 +94,7 @@ class Run:
     observe: str = "full"
     progress: bool = False
     noise: tuple = ()
+    viscous: bool = False
 
     @property
     def dtype(self):
@@ -161,6 +162,7 @@ def make_run(
     observe: str = "full",
     progress: bool = False,
     noise: tuple | None = None,
+    viscous: bool | None = None,
 ) -> Run:
     """Validate the run settings against ``params`` and build a `Run`.
 
@@ -178,8 +180,12 @@ def make_run(
     ``noise``: which random sources to compile, from `NOISE` ('thermal': the thermal force,
     'detector': the detector noise); None: those that ``params`` switches on (temperature > 0,
     detector_noise > 0). A source not compiled is off whatever the parameters passed to
-    `simulate` later (vmapped over temperature from 0, say: name it here).
+    `simulate` later (vmapped over temperature from 0, say: name it here); ``viscous``: compile
+    the viscous contact force (None: if ``params.eta`` > 0; like the noise, a run compiled without
+    it ignores eta, and the elastic step stays exactly the elastic one).
     """
+    if viscous is None:
+        viscous = bool(np.any(np.asarray(params.eta) > 0))
     if noise is None:  # the detector's noise only matters to a loop, which reads the deflection
         on = {"thermal": np.any(np.asarray(params.temperature) > 0),
               "detector": loop is not None and np.any(np.asarray(params.detector_noise) > 0)}  # fmt: skip
@@ -248,6 +254,7 @@ def make_run(
         observe=observe,
         progress=bool(progress),
         noise=tuple(name for name in NOISE if name in noise),
+        viscous=bool(viscous),
     )
 
 
@@ -307,7 +314,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         raise ParameterError("control", None, "a Control when the run has a feedback loop (Run.loop)")
     layout = Layout(params.n_modes, params.n_tones, loop_size(run.loop) if controlled else 0)
     A = Acc(params.n_modes, params.n_tones, controlled)
-    opts = dict(layout=layout, mode=run.mode, impact=run.impact, force_model=params.force_model)
+    opts = dict(layout=layout, mode=run.mode, impact=run.impact, force_model=params.force_model, viscous=run.viscous)
     consts = loop_consts(control, params, dtype) if controlled else None
     step_opts = dict(opts, loop=(run.loop, consts) if controlled else None)
     if key is None and (run.start == "thermal" or run.noise):
@@ -592,6 +599,10 @@ def _check_call(params: Params, run: Run, key):
     if key is None and (run.noise or run.start == "thermal"):
         raise ParameterError("key", None, "a random key (key=jax.random.key(seed)) for a run with noise or a thermal "
                              "start")  # fmt: skip
+    eta = params.eta
+    if not run.viscous and not isinstance(eta, jax.core.Tracer) and np.any(np.asarray(eta) > 0):
+        raise ParameterError("viscous", False, "True when eta > 0 (make_run(..., viscous=True) or make the run "
+                             "from these params)")  # fmt: skip
 
 
 def simulate(

@@ -88,7 +88,8 @@ def viscous_rows():
     from afmjax.reductions import Acc
 
     p = aj.replace(aj.get_preset("tapping").params, base=40e-9)
-    run = aj.make_run(p, dt=1e-9, periods=400, window=20, impact="none", start="free", x64=True, records=40)
+    run = aj.make_run(p, dt=1e-9, periods=400, window=20, impact="none", start="free", x64=True, records=40,
+                      viscous=True)  # fmt: skip  # compiled in: eta is vmapped from 0
     etas = (0.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0)
 
     def one(eta):

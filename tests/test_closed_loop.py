@@ -87,6 +87,7 @@ def _base_error(p, warm, surface, periods, form, **gains):
     return float(np.mean(b_warm - (base[last] - sigma[last])))
 
 
+@pytest.mark.slow  # ~20-40 s on 2 cores: run with -m slow (CI runs both)
 def test_pi_lags_a_ramp_by_rate_over_ki_and_pii_removes_the_lag(settled):
     # a type-1 loop with static plant gain 1 follows a ramp sigma = rho t with e = rho / Ki; the
     # double integrator makes it type 2. 10 nm over 600 periods (2.1 ms): rho = 4.75 um/s.
@@ -125,6 +126,7 @@ def _contact_regained_after(p, warm, surface, periods, t_step_us, form, **gains)
     return hits[0] - t_step_us
 
 
+@pytest.mark.slow  # ~20-40 s on 2 cores: run with -m slow (CI runs both)
 def test_hybrid_pid_regains_contact_faster_after_a_downward_step(settled):
     # the sample drops 20 nm: the tip swings free (probe loss) until the base comes down. The
     # hybrid loop switches to a 10x integral gain while the amplitude is near the free one.
@@ -208,6 +210,7 @@ def _after_tall_feature(anti_windup):
     return t_ms[after] - 1.2, base[after], estimate[after]
 
 
+@pytest.mark.slow  # ~20-40 s on 2 cores: run with -m slow (CI runs both)
 def test_anti_windup_on_the_afm_recovers_after_a_saturated_retract():
     def recovered(t, estimate):  # time until the estimate stays within 2 % of A_r = 45 nm
         off = np.nonzero(np.abs(estimate - 45.0) > 0.9)[0]

@@ -41,6 +41,7 @@ def _jump(rows):
     return None
 
 
+@pytest.mark.slow  # ~20-40 s on 2 cores: run with -m slow (CI runs both)
 def test_approach_retract_stiff_small_amplitude_is_bistable():
     # Garcia & San Paulo 1999: stiff sample, small free amplitude -> a step between the
     # attractive (phase < -90, no contact) and repulsive branches, at different heights on
@@ -62,6 +63,7 @@ def test_approach_retract_stiff_small_amplitude_is_bistable():
         assert r["amplitude_nm"] > a["amplitude_nm"]
 
 
+@pytest.mark.slow  # ~20-40 s on 2 cores: run with -m slow (CI runs both)
 def test_approach_retract_soft_large_amplitude_has_no_hysteresis():
     # large free amplitude (50 nm) on a soft sample (1 GPa): a smooth transition, one branch.
     p = aj.apply_overrides(aj.get_preset("tapping").params, ["R=20e-9", "E_sample=1e9"])

@@ -56,6 +56,7 @@ def test_interrupted_sweep_exits_130_and_resumes(tmp_path, chunks_before):
     assert all(os.path.getmtime(os.path.join(out, f)) == t for f, t in mtimes.items())  # not rewritten
 
 
+@pytest.mark.slow  # ~20-40 s on 2 cores: run with -m slow (CI runs both)
 def test_interrupted_reproduce_exits_130_and_resumes(tmp_path):
     # (also the test of what `reproduce` writes: one run of the two figures is the costly part)
     out = str(tmp_path / "figs")

@@ -40,6 +40,21 @@ def test_smooth_objective_gradient_matches_central_differences(surrogate, kp, ki
     np.testing.assert_allclose(grad, fd, rtol=0.02)
 
 
+@pytest.mark.parametrize("kp, ki", [(1.0, 1e4), (20.0, 1e4)])
+def test_forward_and_reverse_mode_agree(surrogate, kp, ki):
+    # the tuner's two derivative modes, in float64: one derivative, two orders of evaluation
+    from tuning.autotune import value_and_gradient
+
+    f = lambda lg: objective(surrogate, NAMES, jnp.exp(lg))  # noqa: E731
+    lg = jnp.log(jnp.array([kp, ki]))
+    v_r, g_r = jax.jit(value_and_gradient(f, "reverse"))(lg)
+    v_f, g_f = jax.jit(value_and_gradient(f, "forward"))(lg)
+    assert float(v_f) == float(v_r)
+    np.testing.assert_allclose(np.asarray(g_f), np.asarray(g_r), rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(g_r))))
+    with pytest.raises(aj.ParameterError, match="gradient"):
+        value_and_gradient(f, "sideways")
+
+
 def test_autotuner_lowers_the_exact_objective():
     problem = tuning.make_problem(periods=100.0, surfaces=("step",), warm_periods=300.0)
     exact, smooth = tuning.prepare(problem), tuning.prepare(problem, mode="smooth")

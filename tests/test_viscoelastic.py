@@ -20,7 +20,8 @@ def steady():
     # tapping at resonance over a hard flat, the DMT law carrying the contact (impact 'none', as
     # the peers model it), base 40 nm: 400 periods settle ~12 amplitude time constants
     p = aj.replace(aj.get_preset("tapping").params, base=40e-9)
-    run = aj.make_run(p, dt=1e-9, periods=400, window=20, impact="none", start="free", x64=True, records=40)
+    run = aj.make_run(p, dt=1e-9, periods=400, window=20, impact="none", start="free", x64=True, records=40,
+                      viscous=True)  # fmt: skip  # compiled in: eta is vmapped from 0
 
     def one(eta):
         r = aj.simulate(aj.replace(p, eta=eta), aj.flat(0.0), run)
@@ -43,8 +44,14 @@ def test_contact_damping_law():
     # finite gradient at the contact's edge (the square root's branch is guarded)
     g = jax.grad(lambda x: contact_damping(x, a0=a0, visc=visc))(jnp.asarray(a0))
     assert np.isfinite(float(g))
+    p = aj.get_preset("tapping").params
     with pytest.raises(aj.ParameterError, match="eta"):
-        aj.validate_params(aj.replace(aj.get_preset("tapping").params, eta=-1.0))
+        aj.validate_params(aj.replace(p, eta=-1.0))
+    # a run made for an elastic contact refuses a viscous one; made from viscous params it compiles it
+    elastic = aj.make_run(p, dt=1e-9, periods=1, window=1)
+    assert not elastic.viscous and aj.make_run(aj.replace(p, eta=10.0), dt=1e-9, periods=1, window=1).viscous
+    with pytest.raises(aj.ParameterError, match="viscous"):
+        aj.simulate(aj.replace(p, eta=10.0), aj.flat(0.0), elastic)
 
 
 def test_dissipation_equals_the_viscous_integral(steady):

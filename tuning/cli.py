@@ -74,6 +74,11 @@ def build_parser():
         help="runs per surface, each slightly perturbed, for the judged (exact) objectives: mean and "
         "standard error (default 8; the impacting loop makes a single run's ISE scatter by 20-50 %%)",
     )
+    tune.add_argument(
+        "--gradient",
+        default="forward",
+        help="the gradient tuner's derivative: forward (jvp per gain, default) or reverse mode",
+    )
     tune.add_argument("--out", help="folder for the plots and results.json; finished methods are kept there and a "
                       "rerun of the same command resumes")  # fmt: skip
     tune.add_argument("--json", action="store_true", help="print one JSON object")
@@ -174,6 +179,10 @@ def _tune(args) -> int:
         os.makedirs(args.out, exist_ok=True)
     if not (isinstance(args.replicas, int) and 1 <= args.replicas <= 64):
         raise aj.ParameterError("--replicas", args.replicas, "1 to 64")
+    from .autotune import GRADIENTS
+
+    if args.gradient not in GRADIENTS:
+        raise aj.ParameterError("--gradient", args.gradient, f"one of {', '.join(GRADIENTS)}")
     if "grad" in methods and not (isinstance(args.steps, int) and args.steps >= 1):
         raise aj.ParameterError("--steps", args.steps, "at least 1 gradient iteration (or leave grad out of --methods)")
     if not (np.isfinite(args.learning_rate) and args.learning_rate > 0):
@@ -186,7 +195,8 @@ def _tune(args) -> int:
                    start=start, steps=args.steps, learning_rate=args.learning_rate,
                    truncate=args.truncate_periods or None, traces=bool(args.out), progress=not args.quiet,
                    on_result=None if args.json else (lambda e: _print_row(e, problem.surfaces)),
-                   out=args.out, replica_noise=args.replica_noise, temperature=args.temperature)  # fmt: skip
+                   out=args.out, replica_noise=args.replica_noise, temperature=args.temperature,
+                   gradient=args.gradient)  # fmt: skip
     out = {"problem": _problem_dict(problem, args), "results": comp.results, "wall_s": time.perf_counter() - t0,
            "provenance": aj.provenance.provenance(argv=args.argv, params=comp.judge.params)}  # fmt: skip
     if args.out:

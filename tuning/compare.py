@@ -80,6 +80,7 @@ def compare(
     out: str | None = None,
     replica_noise: str = "offset",
     temperature: float = 300.0,
+    gradient: str = "forward",
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` (from `METHODS`) and judge every result on the
     same exact-mode runs, ``replicas`` per surface (mean and standard error); the grid and the
@@ -110,7 +111,7 @@ def compare(
     settings = {"problem": dataclasses.asdict(problem), "replicas": replicas, "robust": robust, "grid": grid,
                 "kp_range": list(kp_range), "ki_range": list(ki_range), "start": start, "steps": steps,
                 "learning_rate": learning_rate, "truncate": truncate, "traces": traces, "replica_noise": replica_noise,
-                "temperature": temperature if replica_noise == "thermal" else None}  # fmt: skip
+                "temperature": temperature if replica_noise == "thermal" else None, "gradient": gradient}  # fmt: skip
     keep = _Kept(out, settings) if out is not None else None
     bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:
@@ -138,7 +139,7 @@ def compare(
         else:
             smooth = prepare(problem, mode="smooth")
             tuned = autotune(smooth, select, start, steps=steps, learning_rate=learning_rate, robust=robust,
-                             progress=progress, truncate=truncate)  # fmt: skip
+                             progress=progress, truncate=truncate, gradient=gradient)  # fmt: skip
             r = {"gains": tuned.gains, "evaluations": tuned.evaluations["gradients"] + tuned.evaluations["exact"]}
             parts["history"] = tuned.history
         gains = {k: float(v) for k, v in r["gains"].items()}
