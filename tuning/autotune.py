@@ -30,7 +30,7 @@ from .problem import Prepared
 
 __all__ = ["TuneResult", "autotune", "value_and_gradient", "GRADIENTS", "main"]
 
-GRADIENTS = ("forward", "reverse")
+GRADIENTS = ("reverse", "forward")
 
 
 def value_and_gradient(f, mode: str = "forward"):
@@ -74,7 +74,7 @@ def autotune(
     robust: str = "mean",
     weights=(0.0, 0.0, 0.0),
     truncate: float | None = 20.0,
-    gradient: str = "forward",
+    gradient: str = "reverse",
     progress: bool = True,
 ) -> TuneResult:
     """Tune the gains named in ``start`` ({name: positive SI value}) on ``smooth`` (the surrogate,
@@ -82,9 +82,10 @@ def autotune(
     through segments of that many periods only (None: the whole run). Measured on the default
     problem at Kp = 9.8, Ki = 4e4: |dJ/dlog Kp| = 5e-5 (10 periods), 1.5e-3 (30), 850 (100),
     1e15 (300), 6e33 (600, float32 overflow beyond); at Kp = 3, Ki = 2e4 every horizon agrees.
-    ``gradient``: `GRADIENTS` -- 'forward' (one jvp per tuned gain, batched: no reverse pass and
-    no checkpoint replay) or 'reverse' (`jax.value_and_grad` through the checkpointed scan); the
-    same derivative (`experiments/gradient_modes.py` measures both)."""
+    ``gradient``: `GRADIENTS` -- 'reverse' (`jax.value_and_grad` through the checkpointed scan, the
+    default) or 'forward' (one jvp per tuned gain, batched: no reverse pass, ~2x faster); one
+    derivative, evaluated in two orders whose float32 rounding an impacting orbit can amplify
+    (`experiments/gradient_modes.py`)."""
     names = tuple(start)
     for name, value in start.items():
         if not (np.isfinite(value) and value > 0):

@@ -76,8 +76,8 @@ def build_parser():
     )
     tune.add_argument(
         "--gradient",
-        default="forward",
-        help="the gradient tuner's derivative: forward (jvp per gain, default) or reverse mode",
+        default="reverse",
+        help="the gradient tuner's derivative: reverse mode (default) or forward (a jvp per gain, ~2x faster)",
     )
     tune.add_argument("--out", help="folder for the plots and results.json; finished methods are kept there and a "
                       "rerun of the same command resumes")  # fmt: skip

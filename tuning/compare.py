@@ -80,7 +80,7 @@ def compare(
     out: str | None = None,
     replica_noise: str = "offset",
     temperature: float = 300.0,
-    gradient: str = "forward",
+    gradient: str = "reverse",
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` (from `METHODS`) and judge every result on the
     same exact-mode runs, ``replicas`` per surface (mean and standard error); the grid and the
