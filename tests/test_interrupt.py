@@ -11,8 +11,11 @@ import time
 import pytest
 
 CLI = [sys.executable, "-m", "tuning.cli"]
-# the sweep's problem: one surface, 20-period runs after a 100-period engagement, 1 point a chunk
-SWEEP = ["sweep", "--surfaces", "flat", "--periods", "20", "--grid", "2", "--chunk", "1", "--quiet"]
+# the sweep's problem: one surface, 20-period runs after a 100-period engagement, 1 point a chunk;
+# 9 chunks, so that the signal lands mid-sweep however fast a chunk runs (4 could all finish
+# between the first chunk file and the signal's arrival)
+SWEEP = ["sweep", "--surfaces", "flat", "--periods", "20", "--grid", "3", "--chunk", "1", "--quiet"]
+N_CHUNKS = 9
 
 
 def _interrupt_when(cmd, ready, timeout=600):
@@ -47,12 +50,12 @@ def test_interrupted_sweep_exits_130_and_resumes(tmp_path, chunks_before):
     assert last.startswith("afmjax: interrupted;") and "chunks in" in last and "resumes" in last
     assert stop_s < 10  # the helper thread ends a compiled computation that ignores the signal
     done = _files(out, "chunk_")
-    assert 1 <= len(done) < 4 and not _files(out, "chunk_00000.npz.tmp")
+    assert 1 <= len(done) < N_CHUNKS and not _files(out, "chunk_00000.npz.tmp")
     mtimes = {f: os.path.getmtime(os.path.join(out, f)) for f in done}
     res = subprocess.run([*cmd, "--json"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     stats = json.loads(res.stdout)["chunks"]
-    assert stats == {"computed": 4 - len(done), "loaded": len(done)}
+    assert stats == {"computed": N_CHUNKS - len(done), "loaded": len(done)}
     assert all(os.path.getmtime(os.path.join(out, f)) == t for f, t in mtimes.items())  # not rewritten
 
 

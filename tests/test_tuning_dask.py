@@ -12,8 +12,10 @@ import tuning
 
 distributed = pytest.importorskip("distributed")
 
-# a short problem (two surfaces, 40-period runs) and 6 chunks of 1 point
+# a short problem (two surfaces, 40-period runs) and 12 chunks of 1 point (enough that the worker
+# dies with chunks still to do however fast a chunk runs)
 SMALL = dict(surfaces=("flat", "step"), periods=40.0, warm_periods=150.0)
+N = 12
 
 
 @pytest.fixture(scope="module")
@@ -26,18 +28,20 @@ def cluster():
 def test_dask_sweep_matches_in_process_and_survives_a_killed_worker(cluster, tmp_path):
     cl, client = cluster
     prep = tuning.prepare(tuning.make_problem(**SMALL))
-    names, values = tuning.log_grid(ki=(2e3, 2e4, 6))
+    names, values = tuning.log_grid(ki=(2e3, 2e4, N))
     here, _ = tuning.sweep(prep, names, values, chunk=1, progress=False)
     out = str(tmp_path / "sweep")
 
     killed = []
 
-    # kill one worker process as soon as the first chunk file appears
+    # kill one worker process as soon as the first chunk file appears (its pid asked for now: asked
+    # then, a busy worker answers late and the sweep may be over)
+    pids = list(client.run(os.getpid).values())
+
     def killer():
         deadline = time.time() + 300
         while time.time() < deadline and not any(f.startswith("chunk_") for f in os.listdir(out)):
             time.sleep(0.02)
-        pids = list(client.run(os.getpid).values())
         os.kill(pids[0], signal.SIGKILL)
         killed.append(sum(f.startswith("chunk_") for f in os.listdir(out)))
 
@@ -48,11 +52,11 @@ def test_dask_sweep_matches_in_process_and_survives_a_killed_worker(cluster, tmp
     thread.start()
     there, stats = tuning.sweep(prep, names, values, chunk=1, out=out, progress=False, client=client)
     thread.join(timeout=5)
-    assert killed and killed[0] < 6, killed  # the worker died with chunks still to do
-    assert stats["computed"] == 6
+    assert killed and killed[0] < N, killed  # the worker died with chunks still to do
+    assert stats["computed"] == N
     np.testing.assert_array_equal(there, here)  # same compiled function, same chunks: bit-identical
-    assert sorted(f for f in os.listdir(out) if f.startswith("chunk_")) == [f"chunk_{i:05d}.npz" for i in range(6)]
+    assert sorted(f for f in os.listdir(out) if f.startswith("chunk_")) == [f"chunk_{i:05d}.npz" for i in range(N)]
     # the rerun loads every chunk the workers wrote
     again, stats = tuning.sweep(prep, names, values, chunk=1, out=out, progress=False, client=client)
-    assert stats == {"computed": 0, "loaded": 6}
+    assert stats == {"computed": 0, "loaded": N}
     np.testing.assert_array_equal(again, here)
