@@ -206,7 +206,10 @@ def _add_loop_flags(loop):
     loop.add_argument("--kii", type=float, default=0.0, help="double-integral gain [1/s^2]")
     loop.add_argument("--kd", type=float, default=0.0, help="derivative gain [s]")
     loop.add_argument("--setpoint", type=float, default=0.9, help="A_r / A_f, in (0, 1) (default 0.9)")
-    loop.add_argument("--estimator", help="ideal (b - sigma, eq. 3.8), peak or lockin (default: the preset's)")
+    loop.add_argument(
+        "--estimator",
+        help="ideal (b - sigma, eq. 3.8), peak, lockin or sync (I/Q over each drive period) (default: the preset's)",
+    )
     loop.add_argument("--lockin-bandwidth-hz", type=float, default=20e3, help="lock-in low-pass corner [Hz]")
     loop.add_argument("--lockin-order", type=int, default=2, help="lock-in low-pass order (stages)")
     loop.add_argument("--base-range-nm", default="-1000,1000", help="actuator range MIN,MAX [nm]")
@@ -427,6 +430,7 @@ def _simulate(args) -> int:
         "surface": args.surface or preset.surface,
         "periods": periods,
         "controller": args.controller,
+        "estimator": None if run.loop is None else run.loop.estimator,
         "precision": run.dtype.__name__,
         "noise": list(run.noise),
         "seed": args.seed if key is not None else None,

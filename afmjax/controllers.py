@@ -50,6 +50,7 @@ class Gains(NamedTuple):
 class Controller(NamedTuple):
     init: Callable
     update: Callable
+    transfer: Callable
 
 
 def gains_for(form: str, **given) -> Gains:
@@ -95,7 +96,8 @@ def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, a
 
     ``init(measurement, dtype)`` -> `PIDState`; ``update(state, gains, measurement, dt)`` ->
     (state, b): one controller sample of period ``dt`` (hold b between samples for a zero-order
-    hold).
+    hold); ``transfer(state, old, new, measurement, dt)`` -> the state for an ``update`` with
+    gains ``new`` at this sample that outputs what ``old`` would have (bumpless switching).
     """
     lo, hi = limits
 
@@ -104,7 +106,7 @@ def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, a
         m, b0 = jnp.asarray(measurement, dtype), jnp.asarray(offset, dtype)
         return PIDState(b0, zero, zero, zero, m, zero, zero, zero)
 
-    def update(state: PIDState, gains: Gains, measurement, dt):
+    def error_and_rate(state: PIDState, measurement, dt):
         e = setpoint - measurement
         filtered, rate = state.filtered, 0.0
         if "kd" in terms:
@@ -112,6 +114,16 @@ def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, a
             keep = jnp.where(tau > 0, jnp.exp(-dt / jnp.where(tau > 0, tau, 1.0)), 0.0)
             filtered = measurement + (state.filtered - measurement) * keep
             rate = (filtered - state.filtered) / dt
+        return e, filtered, rate
+
+    def transfer(state: PIDState, old: Gains, new: Gains, measurement, dt):
+        e, _, rate = error_and_rate(state, measurement, dt)
+        jump = (old.kp - new.kp) * e - (old.kd - new.kd) * rate
+        i1, c1 = kahan_add(state.i1, jump, state.c1)
+        return state._replace(i1=i1, c1=c1)
+
+    def update(state: PIDState, gains: Gains, measurement, dt):
+        e, filtered, rate = error_and_rate(state, measurement, dt)
         i1, c1 = kahan_add(state.i1, gains.ki * e * dt, state.c1)
         i2, i3, c2, c3 = state.i2, state.i3, state.c2, state.c3
         if "kii" in terms:
@@ -128,4 +140,4 @@ def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, a
                 i2, i3, c2, c3 = hold(i2, state.i2), hold(i3, state.i3), hold(c2, state.c2), hold(c3, state.c3)
         return PIDState(b, i1, i2, i3, filtered, c1, c2, c3), b
 
-    return Controller(init, update)
+    return Controller(init, update, transfer)

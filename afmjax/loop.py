@@ -15,8 +15,10 @@ stepped like the cantilever (damping at the mid-step rate, closed form); otherwi
 Hybrid PID (after Coraggio et al. 2018, the seed's ref. [4]): a two-state machine. The probe is
 declared lost when the estimated amplitude rises above A_r + loss_ratio (A_f - A_r) (the tip no
 longer reaches the sample: the amplitude heads for the free one) and found again below
-A_r + loss_ratio (A_f - A_r) / 2 (hysteresis); while lost, the second gain set acts. The gains sit
-inside the integrals (`afmjax.controllers`), so the switch moves the base without a jump.
+A_r + loss_ratio (A_f - A_r) / 2 (hysteresis); while lost, the second gain set acts. The state
+machine runs at the controller's samples, and a switch is bumpless in every gain: Ki and Kii sit
+inside the integrals, and the change of the Kp and Kd terms is moved into the first integral
+(`afmjax.controllers`, ``transfer``), so the base does not jump.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ import jax.numpy as jnp
 from . import units
 from .controllers import FORMS, STATE, Gains, PIDState, gains_for, pid
 from .errors import ParameterError
-from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak
+from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak, sync
 from .params import Params
 
 __all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "setpoint_nm", "loop_consts", "loop_size",
@@ -187,11 +189,13 @@ def _estimator(spec: LoopSpec, consts: LoopConsts, dt):
         return ideal()
     if spec.estimator == "peak":
         return peak()
+    if spec.estimator == "sync":
+        return sync()
     return lockin(bandwidth=consts.bandwidth, dt=dt, order=spec.lockin_order)
 
 
 def _estimator_size(spec: LoopSpec) -> int:
-    return {"ideal": 0, "peak": 4, "lockin": 2 * spec.lockin_order}[spec.estimator]
+    return {"ideal": 0, "peak": 4, "lockin": 2 * spec.lockin_order, "sync": 8}[spec.estimator]
 
 
 _HEAD = STATE + 1  # the controller's state (b first), then the probe-lost flag
@@ -237,6 +241,8 @@ def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, sigma0=0.0, free
     est_state = list(_estimator(spec, consts, dt).init(dtype))
     if spec.estimator == "lockin" and free_response is not None:
         est_state = [jnp.asarray(free_response[i % 2], dtype) for i in range(len(est_state))]
+    if spec.estimator == "sync" and free_response is not None:
+        est_state[3:5] = [jnp.asarray(free_response[0], dtype), jnp.asarray(free_response[1], dtype)]
     a0 = _amplitude_of(spec, est_state, consts.b0, jnp.asarray(sigma0, dtype))
     head = [*_controller(spec, consts).init(a0, dtype), jnp.zeros((), dtype)]
     piezo = [consts.b0, jnp.zeros((), dtype)] if spec.piezo else []
@@ -248,6 +254,8 @@ def _amplitude_of(spec: LoopSpec, est_state, b, sigma):
         return b - sigma
     if spec.estimator == "peak":
         return est_state[2]
+    if spec.estimator == "sync":
+        return 2.0 * jnp.hypot(est_state[3], est_state[4])
     return 2.0 * jnp.hypot(est_state[-2], est_state[-1])
 
 
@@ -255,6 +263,11 @@ def loop_amplitude(spec: LoopSpec, ctrl, sigma):
     """The estimated amplitude held in a loop state vector ``ctrl`` (the slots `loop_size` describes)."""
     start = _est_start(spec)
     return _amplitude_of(spec, [ctrl[i] for i in range(start, ctrl.shape[-1])], ctrl[0], sigma)
+
+
+def _gains_of(consts: LoopConsts, lost):
+    """The hybrid's gain set in use: the second one while the probe is lost."""
+    return Gains(*(jnp.where(lost > 0, g2, g1) for g1, g2 in zip(consts.gains, consts.gains_lost, strict=True)))
 
 
 def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, sin0, dt):
@@ -270,14 +283,21 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, s
         pid_state = pid_state._replace(b=ctrl[_HEAD])
     lost = ctrl[STATE]
     gains = consts.gains
+    controller = _controller(spec, consts)
+    tick = (n % spec.every) == 0 if spec.every > 1 else True
     if spec.form == "hybrid":
         gap = consts.free_amplitude - consts.setpoint
         lose, regain = consts.setpoint + consts.loss_ratio * gap, consts.setpoint + 0.5 * consts.loss_ratio * gap
+        was_lost = lost
         lost = jnp.where(lost > 0, amplitude > regain, amplitude > lose).astype(b.dtype)
-        gains = Gains(*(jnp.where(lost > 0, g2, g1) for g1, g2 in zip(consts.gains, consts.gains_lost, strict=True)))
-    new_pid, _ = _controller(spec, consts).update(pid_state, gains, amplitude, dt * spec.every)
+        lost = jnp.where(tick, lost, was_lost)  # the state machine runs at the controller's samples
+        gains = _gains_of(consts, lost)
+        # bumpless switch: Kp and Kd change through the integral, not as a jump of the base
+        moved = controller.transfer(pid_state, _gains_of(consts, was_lost), gains, amplitude, dt * spec.every)
+        switched = lost != was_lost
+        pid_state = PIDState(*(jnp.where(switched, a, o) for a, o in zip(moved, pid_state, strict=True)))
+    new_pid, _ = controller.update(pid_state, gains, amplitude, dt * spec.every)
     if spec.every > 1:  # zero-order hold: the controller acts on every `every`-th step only
-        tick = (n % spec.every) == 0
         new_pid = PIDState(*(jnp.where(tick, a, o) for a, o in zip(new_pid, pid_state, strict=True)))
     head = [*new_pid, lost]
     if spec.piezo:

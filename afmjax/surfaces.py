@@ -198,6 +198,7 @@ def height(surface: Surface, x):
     """Sample height sigma at lateral position ``x`` (same length units as the surface)."""
     p = surface.p
     kind = surface.kind
+    x = jnp.asarray(x)  # a Python float (a surface's x_start) is welcome
     if kind == "flat":
         return p[0] + 0.0 * x
     if kind == "ramp":

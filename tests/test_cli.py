@@ -190,6 +190,19 @@ def test_closed_loop_json_and_plot(capsys, tmp_path):
     assert out["controller"] == "pi" and plot.stat().st_size > 10000
 
 
+@pytest.mark.parametrize("surface", ["flat", "step"])
+def test_closed_loop_under_the_synchronous_demodulator(capsys, surface):
+    # the sync estimator from the engaged start (the step surface: its start height is read from
+    # a Python float, which once failed)
+    argv = ["simulate", "--surface", surface, "--controller", "pi", "--ki", "2e4", "--estimator", "sync",
+            "--periods", "20", "--window", "10", "--json"]  # fmt: skip
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["estimator"] == "sync"
+    if surface == "flat":  # engaged over the flat: the estimate sits at A_r = 45 nm (measured 44.98)
+        assert out["amplitude_estimate_final_nm"] == pytest.approx(45.0, abs=0.1)
+
+
 @pytest.mark.parametrize(
     "argv, name",
     [

@@ -142,6 +142,26 @@ def test_hybrid_pid_regains_contact_faster_after_a_downward_step(settled):
     assert hybrid < 0.7 * plain
 
 
+def test_hybrid_switch_moves_the_base_without_a_jump(settled):
+    # the sample drops 20 nm: the amplitude rises past the loss threshold A_r + 0.5 (A_f - A_r),
+    # the hybrid switches from Kp 1 to Kp 20, and back when contact returns. Kp e outside the
+    # integral would jump the base by (20 - 1) x 2.5 nm = 47 nm at the first switch
+    p, _ = settled
+    warm = _warm_state(p)
+    periods = 240
+    duration = periods / float(p.f[0])
+    down = aj.step(0.0, -20e-9, 1e-6 / 12, 0.0, scan_speed=1e-6 / duration)
+    control, spec = make_control("hybrid", kp=1.0, ki=2e4, kp2=20.0, ki2=2e4, setpoint=0.9, estimator="lockin",
+                                 lockin_bandwidth=20e3, b_min=-500e-9, b_max=500e-9)  # fmt: skip
+    run = aj.make_run(p, dt=1e-9, periods=periods, window=periods, loop=spec, records=periods * 40)
+    trace = aj.simulate(p, down, run, control=control, initial=warm[0]).trace
+    estimate, base = np.asarray(trace.estimate), np.asarray(trace.base)
+    assert estimate.max() > 45.0 + 2.5  # the probe was lost: the switch happened
+    # between records (88 steps) the base moves by Kp2 times the change of e plus Ki e dt: at the
+    # amplitude's ~5 nm / 112 us rise that is < 0.3 nm; the jump would be 47 nm
+    assert np.max(np.abs(np.diff(base))) < 1.0
+
+
 def test_controller_sample_period_holds_the_base_between_samples():
     p = aj.replace(aj.get_preset("tapping").params, base=B0)
     control, spec = make_control("pi", ki=2e4, setpoint=0.9, estimator="lockin", every=10)

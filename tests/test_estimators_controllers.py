@@ -45,6 +45,49 @@ def test_peak_holds_half_peak_to_peak():
     assert amp[50] == 0.0  # nothing is held before the first full period
 
 
+def _harmonic_signal(A, phi, samples_per_period, periods):
+    n = np.arange(int(round(samples_per_period * periods)))
+    th = 2 * np.pi * n / samples_per_period
+    # the tone, a static offset and two harmonics: a tapping orbit's distortion
+    z = A * np.sin(th + phi) + 0.4 + 0.8 * np.sin(2 * th + 0.3) + 0.5 * np.cos(3 * th)
+    return np.stack([z, np.cos(th), np.sin(th)], axis=1)
+
+
+@pytest.mark.parametrize("phi", [-math.pi / 2, 0.3])
+def test_sync_reads_a_tone_exactly_after_one_period(phi):
+    n = 64  # a whole number of samples per period: the window's sums are exact (discrete orthogonality)
+    amp, phase = _run_estimator(estimators.sync(), _harmonic_signal(3.0, phi, n, 3))
+    assert np.all(amp[:n] == 0.0)  # nothing is held before the first whole period
+    # the dump lands on the first sample of the next period, or one later where the rounding of
+    # sin(2 pi) is negative; from then on: the tone's amplitude and phase, harmonics and offset gone
+    held = slice(n + 2, None)
+    np.testing.assert_allclose(amp[held], 3.0, rtol=1e-12)
+    np.testing.assert_allclose(phase[held], phi, atol=1e-12)
+
+
+def _whole_sample_windows(signal):
+    """Amplitudes of the plain means over the samples between phase wraps (numpy, for contrast)."""
+    z, c, s = signal.T
+    edges = np.flatnonzero((s[:-1] < 0) & (s[1:] >= 0) & (c[1:] > 0)) + 1
+    return np.array([2 * np.hypot(np.mean(z[a:b] * s[a:b]), np.mean(z[a:b] * c[a:b]))
+                     for a, b in zip(edges[:-1], edges[1:], strict=True)])  # fmt: skip
+
+
+@pytest.mark.parametrize("n", [63.37, 439.3])
+def test_sync_window_spans_a_period_between_samples(n):
+    # a period that is not a whole number of samples: the edge falls inside a step, and the shared
+    # edge sample keeps the window at one period. Left: the rectangle rule's error on a window
+    # whose ends are off the grid, O(1/n^2); a window of whole samples errs by O(1/n) (measured
+    # 3.5e-3 of A at n = 63.4 and 5e-4 at 439)
+    signal = _harmonic_signal(3.0, 0.7, n, 6)
+    amp, _ = _run_estimator(estimators.sync(), signal)
+    err = np.max(np.abs(amp[int(2 * n) :] / 3.0 - 1.0))
+    plain = np.max(np.abs(_whole_sample_windows(signal) / 3.0 - 1.0))
+    assert err < 0.2 * plain
+    # measured: err n^2 = 2.36 (n = 63.4), 2.12 (439), 2.12 (1001): the bound is 1.5x the largest
+    assert err < 3.5 / n**2
+
+
 def test_ideal_is_base_minus_sample():
     est = estimators.ideal()
     _, (a, _) = est.update(est.init(jnp.float64), estimators.EstimatorInputs(0.0, 45.0, 6.0, 1.0, 0.0))
@@ -114,3 +157,25 @@ def test_gain_patterns_are_checked():
         controllers.gains_for("pi", kp=1.0, kd=0.1)
     with pytest.raises(aj.ParameterError, match="controller"):
         controllers.gains_for("pidd", kp=1.0)
+
+
+def test_transfer_makes_a_gain_switch_bumpless():
+    # e = 0.5 held, the measurement ramping at 0.2 per unit time (so the derivative term is live):
+    # switching from (Kp 1, Kd 0.1) to (Kp 5, Kd 2) would move b by -(5 - 1) 0.5 ... at once; with
+    # transfer the output at the switch is the old gains' and only the next change of e feels Kp 5
+    ctl = controllers.pid(setpoint=1.0, offset=0.0)
+    old, new = controllers.Gains(kp=1.0, ki=10.0, kd=0.1), controllers.Gains(kp=5.0, ki=10.0, kd=2.0)
+    dt, m = 1e-3, lambda k: 0.5 + 0.2 * dt * k  # noqa: E731
+    state = ctl.init(m(0), jnp.float64)
+    for k in range(1, 6):
+        state, b = ctl.update(state, old, m(k), dt)
+    _, b_old = ctl.update(state, old, m(6), dt)  # what the old gains would output at the switch
+    _, b_jump = ctl.update(state, new, m(6), dt)  # switching without transfer
+    moved = ctl.transfer(state, old, new, m(6), dt)
+    moved, b_new = ctl.update(moved, new, m(6), dt)
+    assert float(b_new) == pytest.approx(float(b_old), abs=1e-12)
+    assert abs(float(b_jump) - float(b_old)) > 1.0  # the bump transfer removes: (Kp2 - Kp) e + ...
+    # afterwards the new gains act on the increments: b' = Ki e - Kp m' (Kd m'' = 0 on a ramp)
+    _, b_next = ctl.update(moved, new, m(7), dt)
+    e7 = 1.0 - m(7)
+    assert float(b_next - b_new) == pytest.approx(new.ki * e7 * dt - new.kp * 0.2 * dt, rel=1e-6)
