@@ -8,7 +8,7 @@ from . import controllers, dynamics, estimators, interrupt, progress, provenance
 from .engage import engage
 from .errors import ParameterError, SimulationDiverged
 from .forces import effective_modulus, interaction_force
-from .loop import Control, LoopSpec, make_control, setpoint_nm
+from .loop import Control, LoopSpec, free_amplitude_nm, make_control, setpoint_nm
 from .model import Model, build_model, free_response
 from .observables import (
     check_finite,
@@ -22,6 +22,7 @@ from .observables import (
 )
 from .params import Params, apply_overrides, modal_mass, params_to_dict, replace, validate_params
 from .presets import PRESETS, Preset, get_preset, place_base, preset_names
+from .qcontrol import q_controlled
 from .simulation import Result, Run, Trace, make_run, simulate
 from .surfaces import (
     Surface,
@@ -54,6 +55,8 @@ __all__ = [
     "LoopSpec",
     "make_control",
     "setpoint_nm",
+    "free_amplitude_nm",
+    "q_controlled",
     "Model",
     "build_model",
     "free_response",

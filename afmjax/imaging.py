@@ -28,7 +28,7 @@ import numpy as np
 from . import surfaces as surf
 from . import units
 from .errors import ParameterError
-from .loop import Control, LoopSpec
+from .loop import Control, LoopSpec, free_amplitude_nm
 from .loop import setpoint_nm as loop_setpoint_nm
 from .observables import check_finite
 from .params import Params
@@ -246,7 +246,7 @@ def scan_image(
         return out / count.reshape((1, pixels) + (1,) * (v.ndim - 2))
 
     setpoint_nm = float(loop_setpoint_nm(params, control))
-    free_nm = float(np.asarray(params.drive_amplitude)[0]) / units.LENGTH
+    free_nm = float(free_amplitude_nm(params, control))
     topo = binned(trace.base) - setpoint_nm
     truth = binned(trace.sample)
     # pixels average the records' (A cos phi, A sin phi) before taking amplitude and phase

@@ -36,8 +36,8 @@ from .errors import ParameterError
 from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak, sync
 from .params import Params
 
-__all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "setpoint_nm", "loop_consts", "loop_size",
-           "loop_init", "loop_step", "loop_amplitude", "loop_shifted_slots", "piezo_step"]  # fmt: skip
+__all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "setpoint_nm", "free_amplitude_nm", "loop_consts",
+           "loop_size", "loop_init", "loop_step", "loop_amplitude", "loop_shifted_slots", "piezo_step"]  # fmt: skip
 
 
 @jax.tree_util.register_dataclass
@@ -47,7 +47,10 @@ class Control:
     ``setpoint`` A_r / A_f [-]; ``lockin_bandwidth`` [Hz]; ``derivative_tau`` [s];
     ``b_min``, ``b_max`` actuator range [m]; hybrid PID only: ``kp2``, ``ki2``, ``kii2``, ``kd2``
     the gains while the probe is lost, ``loss_ratio`` the loss threshold [-]; piezo actuator:
-    ``piezo_frequency`` [Hz] and ``piezo_damping`` zeta [-] (used when `LoopSpec.piezo`)."""
+    ``piezo_frequency`` [Hz] and ``piezo_damping`` zeta [-] (used when `LoopSpec.piezo`);
+    ``free_amplitude`` A_f [m] the set-point ratio and the loss threshold refer to (0: the first
+    tone's ``drive_amplitude``, which is the free amplitude unless Q-control changed it, see
+    `afmjax.qcontrol`)."""
 
     kp: float
     ki: float
@@ -65,6 +68,7 @@ class Control:
     loss_ratio: float = 0.5
     piezo_frequency: float = 0.0
     piezo_damping: float = 0.7
+    free_amplitude: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +108,7 @@ def make_control(
     loss_ratio: float = 0.5,
     piezo_frequency: float = 0.0,
     piezo_damping: float = 0.7,
+    free_amplitude: float = 0.0,
 ) -> tuple[Control, LoopSpec]:
     """Validated (`Control`, `LoopSpec`); `ParameterError` names the offending setting.
 
@@ -132,8 +137,10 @@ def make_control(
         raise ParameterError("piezo_frequency", piezo_frequency, "0 (no actuator dynamics) or a frequency > 0 Hz")
     if not (math.isfinite(piezo_damping) and 0 < piezo_damping <= 2):
         raise ParameterError("piezo_damping", piezo_damping, "a damping ratio in (0, 2]")
+    if not (math.isfinite(free_amplitude) and free_amplitude >= 0):
+        raise ParameterError("free_amplitude", free_amplitude, "0 (the drive amplitude) or a free amplitude > 0 m")
     control = Control(kp, ki, kii, kd, setpoint, lockin_bandwidth, derivative_tau, b_min, b_max, kp2, ki2, kii2, kd2,
-                      loss_ratio, piezo_frequency, piezo_damping)  # fmt: skip
+                      loss_ratio, piezo_frequency, piezo_damping, free_amplitude)  # fmt: skip
     spec = LoopSpec(form, estimator, lockin_order, bool(anti_windup), int(every), piezo_frequency > 0)
     return control, spec
 
@@ -155,11 +162,25 @@ class LoopConsts(NamedTuple):
     piezo_damping: jnp.ndarray
 
 
-def setpoint_nm(params: Params, setpoint) -> float:
+def _free_amplitude_m(params: Params, control: Control | None):
+    drive = jnp.asarray(params.drive_amplitude)[0]
+    if control is None:
+        return drive
+    return jnp.where(jnp.asarray(control.free_amplitude) > 0, control.free_amplitude, drive)
+
+
+def free_amplitude_nm(params: Params, control: Control | None = None):
+    """A_f [nm] the loop refers to: ``control.free_amplitude`` where set, else the first tone's
+    drive amplitude."""
+    return _free_amplitude_m(params, control) / units.LENGTH
+
+
+def setpoint_nm(params: Params, setpoint):
     """The amplitude set-point A_r [nm] of the ratio ``setpoint`` = A_r / A_f (a float, or a
-    `Control` whose ``setpoint`` it reads): A_f is the first tone's free amplitude."""
-    ratio = setpoint.setpoint if isinstance(setpoint, Control) else setpoint
-    return ratio * jnp.asarray(params.drive_amplitude)[0] / units.LENGTH
+    `Control` whose ``setpoint`` and A_f it reads, see `free_amplitude_nm`)."""
+    if isinstance(setpoint, Control):
+        return setpoint.setpoint * _free_amplitude_m(params, setpoint) / units.LENGTH
+    return setpoint * _free_amplitude_m(params, None) / units.LENGTH
 
 
 def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
@@ -167,7 +188,7 @@ def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
     c = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     gains = Gains(c(control.kp), c(control.ki * T), c(control.kii * T**2), c(control.kd / T))
     lost = Gains(c(control.kp2), c(control.ki2 * T), c(control.kii2 * T**2), c(control.kd2 / T))
-    a_free = jnp.asarray(params.drive_amplitude)[0] / L
+    a_free = free_amplitude_nm(params, control)
     return LoopConsts(
         gains,
         lost,

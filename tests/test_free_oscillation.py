@@ -66,6 +66,38 @@ def test_q_control_sets_the_effective_quality_factor(gain):
         aj.apply_overrides(p, ["q_gain=-0.02"])
 
 
+def _ring_up(t, w, q, wd, f):
+    """Analytic z(t) of z'' + (w/q) z' + w^2 z = f sin(wd t) from rest (particular + homogeneous)."""
+    H = 1.0 / (w**2 - wd**2 + 1j * w * wd / q)
+    zp = np.imag(f * H * np.exp(1j * wd * t))
+    z0, v0 = np.imag(f * H), np.imag(1j * wd * f * H)  # the homogeneous part cancels these at t = 0
+    zeta = 1.0 / (2 * q)
+    wn = w * np.sqrt(1 - zeta**2)
+    c1, c2 = -z0, (-v0 - zeta * w * z0) / wn
+    return zp + np.exp(-zeta * w * t) * (c1 * np.cos(wn * t) + c2 * np.sin(wn * t))
+
+
+def test_q_controlled_keeps_the_free_amplitude_and_shortens_the_ring_up():
+    # Q_eff = 25 with the drive raised 4x: the steady free amplitude stays 50 nm at resonance, and
+    # the ring-up from rest is that of a Q = 25 oscillator (time constant 28 us, 8 periods)
+    p0 = aj.replace(aj.get_preset("tapping").params, base=FAR)
+    p = aj.q_controlled(p0, 25.0)
+    assert float(p.q_gain) == pytest.approx(1 / 25 - 1 / float(p0.Q[0]))
+    s, *_ = run_summary("tapping", params=p, periods=300, start="rest")  # 11 time constants
+    assert s["tones"][0]["amplitude_nm"] == pytest.approx(50.0, rel=5e-3)
+    assert s["tones"][0]["phase_deg"] == pytest.approx(-90.0, abs=1.0)
+    run = aj.make_run(p, dt=1e-9, periods=16, window=16, start="rest", records=16 * 50, x64=True)
+    z = np.asarray(aj.simulate(p, aj.flat(0.0), run).trace.deflection)
+    t = np.arange(1, len(z) + 1) * run.record_every * 1e-9  # record ends [s]
+    w, wd = 2 * np.pi * float(p0.f[0]), 2 * np.pi * float(p0.drive_frequency[0])
+    ref = _ring_up(t, w, 25.0, wd, 50e-9 * w * wd / 25.0) * 1e9  # the force that gives 50 nm at Q_eff
+    # the scheme's velocity (mid-step) lags by dt / 2: a phase error up to w dt / 2 = 9e-4 of A
+    # (measured: 0.020 nm, 4e-4)
+    assert np.max(np.abs(z - ref)) < 2e-3 * 50.0
+    # and the Q = 100 ring-up (drive unchanged) is a different curve: the check can tell them apart
+    assert np.max(np.abs(ref - _ring_up(t, w, 100.0, wd, 50e-9 * w * wd / 100.0) * 1e9)) > 10.0
+
+
 @pytest.mark.parametrize("delay_fraction", [0.25, 0.125])
 def test_delayed_q_control_matches_the_linear_response(delay_fraction):
     # delayed velocity feedback at the drive w = w_1: -G m w (z' cos(w tau) + w z sin(w tau)) adds
