@@ -98,8 +98,8 @@ def test_tune_any_loop_setting_from_the_command_line(capsys):
 def test_tune_and_sweep_dry_runs_estimate_without_running(capsys):
     assert main(["tune", "--dry-run", "--json"]) == 0
     est = json.loads(capsys.readouterr().out)["dry_run"]
-    # the default problem: 3 surfaces x 8 replicas judged, a 12 x 12 grid on single runs
-    assert est["judged_evaluation"]["trajectories"] == 24 and est["grid"]["trajectories"] == 432
+    # the default problem: 3 surfaces x 32 replicas judged, a 12 x 12 grid on single runs
+    assert est["judged_evaluation"]["trajectories"] == 96 and est["grid"]["trajectories"] == 432
     f_drive = float(aj.get_preset("tapping").params.drive_frequency[0])
     assert est["judged_evaluation"]["steps"] == round(600 / f_drive / 8e-9)
     assert main(["sweep", "--out", "unused", "--dry-run", "--json"]) == 0

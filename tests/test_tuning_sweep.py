@@ -52,7 +52,7 @@ def test_replicated_sweep_gives_replica_means_per_surface(prep):
     rep = tuning.replicate(prep, 2)
     metrics, _ = tuning.sweep(rep, names, values, chunk=2, progress=False)
     assert metrics.shape == (2, 2, len(tuning.METRICS))
-    direct, _, _ = tuning.evaluate(rep, {"ki": values[1, 0]})
+    direct = tuning.evaluate(rep, {"ki": values[1, 0]}).metrics
     # two compilations (vmapped over points, or not) round float32 differently and the impacting
     # loop amplifies that to ~1e-4 relative in 40 periods (measured); the two surfaces' ISEs are
     # 5e4 apart, so 2e-3 still tells a mean per surface from a mix of surfaces or replicas

@@ -25,7 +25,7 @@ import optax
 
 import afmjax as aj
 
-from .objective import combine, surface_metrics, with_gains
+from .objective import combine, configure, surface_metrics
 from .problem import Prepared
 
 __all__ = ["TuneResult", "autotune", "value_and_gradient", "GRADIENTS", "main"]
@@ -93,7 +93,8 @@ def autotune(
     t0 = time.perf_counter()
 
     def loss(values, prep, truncate=None):
-        metrics = surface_metrics(prep, with_gains(prep.control, names, values), truncate=truncate)
+        params, control = configure(prep, names, values)
+        metrics = surface_metrics(prep, control, params=params, truncate=truncate)
         return combine(metrics, robust=robust, weights=weights)
 
     # the objective is normalised by its starting value: Adam is scale-free, but clipping is not

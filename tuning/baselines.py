@@ -77,7 +77,8 @@ def _disturbance_trace(prep: Prepared):
     run = aj.make_run(params, dt=problem.dt, periods=periods, window=periods, mode=prep.mode,
                       impact=prep.run.impact, loop=prep.spec, records=int(periods), chunk=per_period)  # fmt: skip
     surface, _ = _step_surface(prep)
-    setpoint = float(prep.control.setpoint) * float(np.asarray(params.drive_amplitude)[0]) / aj.units.LENGTH
+    a_free = float(prep.control.free_amplitude) or float(np.asarray(params.drive_amplitude)[0])  # Q-control: kept A_f
+    setpoint = float(prep.control.setpoint) * a_free / aj.units.LENGTH
 
     @jax.jit
     def estimate(kp, ki, kd):

@@ -18,7 +18,7 @@ import numpy as np
 import afmjax as aj
 from afmjax import cli as sim_cli
 
-from .compare import METHODS
+from .compare import DEFAULT_METHODS, METHODS
 
 __all__ = ["main", "METHODS"]
 
@@ -42,6 +42,9 @@ def _problem_flags(p):
                    help="what makes replicas differ: offset (the engaged deflection moved 1e-3 nm per replica, "
                    "default) or thermal (the thermal force, a stream per replica)")  # fmt: skip
     p.add_argument("--temperature", type=float, default=300.0, help="[K] of thermal replicas (default 300)")
+    p.add_argument("--q-effective", type=float, default=None,
+                   help="Q-control at this effective Q_1 for every method, the drive raised so that A_f and A_r "
+                   "stay (default: off; method grad-q tunes it)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bars (stderr)")
 
 
@@ -50,7 +53,8 @@ def build_parser():
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     tune = sub.add_parser("tune", help="tune the gains with every method and compare them in exact mode")
     _problem_flags(tune)
-    tune.add_argument("--methods", default=",".join(METHODS), help=f"comma separated: {', '.join(METHODS)}")
+    tune.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                      help=f"comma separated: {', '.join(METHODS)} (default all but cma, cma-4x)")  # fmt: skip
     tune.add_argument("--grid", type=int, default=12, help="grid points per axis for 'grid' (default 12)")
     tune.add_argument("--kp-range", default="0.1,30", help="Kp range of the grid MIN,MAX (default 0.1,30)")
     tune.add_argument("--ki-range", default="1e3,1e6", help="Ki range of the grid MIN,MAX [1/s] (default 1e3,1e6)")
@@ -58,8 +62,9 @@ def build_parser():
     tune.add_argument("--learning-rate", type=float, default=0.3, help="Adam step on log gains (default 0.3)")
     tune.add_argument(
         "--start",
-        default="1,1e4",
-        help="gradient start: KP,KI or NAME=VALUE,... over any loop setting, e.g. kp=1,ki=1e4,kd=1e-7 (default 1,1e4)",
+        default="kp=1,ki=1e4,lockin_bandwidth=2e4",
+        help="gradient start: KP,KI or NAME=VALUE,... over any loop setting, e.g. kp=1,ki=1e4,kd=1e-7 "
+        "(default kp=1,ki=1e4,lockin_bandwidth=2e4; grad-q adds q_effective=50)",
     )
     tune.add_argument(
         "--truncate-periods",
@@ -70,9 +75,9 @@ def build_parser():
     tune.add_argument(
         "--replicas",
         type=int,
-        default=8,
-        help="runs per surface, each slightly perturbed, for the judged (exact) objectives: mean and "
-        "standard error (default 8; the impacting loop makes a single run's ISE scatter by 20-50 %%)",
+        default=32,
+        help="runs per surface, each slightly perturbed, for the judged (exact) objectives: mean, "
+        "standard error and paired intervals (default 32; a single run's ISE scatters by 20-50 %%)",
     )
     tune.add_argument(
         "--gradient",
@@ -116,7 +121,9 @@ def _start(text):
 
     from afmjax.loop import Control
 
-    fields = {f.name for f in dataclasses.fields(Control)}
+    from .objective import INSTRUMENT
+
+    fields = {f.name for f in dataclasses.fields(Control)} | set(INSTRUMENT)
     if "=" not in text:
         kp, ki = _range("--start", text) if text.count(",") == 1 else (None, None)
         if kp is None:
@@ -126,7 +133,9 @@ def _start(text):
     for item in text.split(","):
         name, _, value = item.partition("=")
         if name not in fields:
-            raise aj.ParameterError("--start", name, f"a loop setting: one of {', '.join(sorted(fields))}")
+            raise aj.ParameterError(
+                "--start", name, f"a loop setting or q_effective: one of {', '.join(sorted(fields))}"
+            )
         try:
             out[name] = float(value)
         except ValueError:
@@ -153,8 +162,10 @@ def _problem(args):
         raise aj.ParameterError("--replica-noise", args.replica_noise, f"one of {', '.join(REPLICA_NOISE)}")
     if not (np.isfinite(args.temperature) and args.temperature > 0):
         raise aj.ParameterError("--temperature", args.temperature, "a temperature > 0 K")
+    if args.q_effective is not None and not (np.isfinite(args.q_effective) and args.q_effective > 0):
+        raise aj.ParameterError("--q-effective", args.q_effective, "an effective quality factor > 0")
     return make_problem(preset=args.preset, surfaces=surfaces, form=args.controller, estimator=args.estimator,
-                        periods=args.periods, dt=args.dt_ns * 1e-9)  # fmt: skip
+                        periods=args.periods, dt=args.dt_ns * 1e-9, q_effective=args.q_effective)  # fmt: skip
 
 
 def _tune(args) -> int:
@@ -183,7 +194,7 @@ def _tune(args) -> int:
 
     if args.gradient not in GRADIENTS:
         raise aj.ParameterError("--gradient", args.gradient, f"one of {', '.join(GRADIENTS)}")
-    if "grad" in methods and not (isinstance(args.steps, int) and args.steps >= 1):
+    if {"grad", "grad-q"} & set(methods) and not (isinstance(args.steps, int) and args.steps >= 1):
         raise aj.ParameterError("--steps", args.steps, "at least 1 gradient iteration (or leave grad out of --methods)")
     if not (np.isfinite(args.learning_rate) and args.learning_rate > 0):
         raise aj.ParameterError("--learning-rate", args.learning_rate, "a finite step > 0")
@@ -226,16 +237,20 @@ def _problem_dict(problem, args):
 
 def _print_row(entry, surfaces):
     if not hasattr(_print_row, "header"):
-        columns = " ".join(f"{s + ' ISE':>11} {'RMSE nm':>8}" for s in surfaces)
-        print(f"{'method':10} {'Kp':>9} {'Ki [1/s]':>10} {'objective +- se':>21} {columns} {'evals':>6} {'wall s':>7}")
-        print(f"{'':53}" + " ".join(f"{'[nm^2 s]':>11} {'topogr.':>8}" for _ in surfaces))
+        columns = " ".join(f"{s + ' ISE':>11} {'x ZN':>5}" for s in surfaces)
+        print(f"{'method':10} {'Kp':>8} {'Ki [1/s]':>9} {'f_c kHz':>7} {'Q_eff':>5} {'objective +- se':>20} "
+              f"{'x ZN [95 % CI]':>18} {columns} {'Gsteps':>6} {'wall s':>6}")  # fmt: skip
         _print_row.header = True
     g = entry["gains"]
-    per = " ".join(f"{entry['surfaces'][s]['ise_nm2_s']:11.4g} {entry['surfaces'][s]['topography_rmse_nm']:8.4f}"
+    per = " ".join(f"{entry['surfaces'][s]['ise_nm2_s']:11.4g} {entry['surfaces'][s].get('ratio_to_zn', np.nan):5.2f}"
                    for s in surfaces)  # fmt: skip
-    obj = f"{entry['objective']:10.4g} +- {entry['objective_se']:<7.2g}"
-    print(f"{entry['method']:10} {g.get('kp', 0):9.4g} {g.get('ki', 0):10.4g} {obj} {per} "
-          f"{entry['evaluations']:6d} {entry['wall_s']:7.1f}", flush=True)  # fmt: skip
+    obj = f"{entry['objective']:9.4g} +- {entry['objective_se']:<7.2g}"
+    ci = entry.get("ratio_to_zn_ci95", (np.nan, np.nan))
+    ratio = f"{entry.get('ratio_to_zn', np.nan):5.2f} [{ci[0]:4.2f}, {ci[1]:4.2f}]"
+    bw = g.get("lockin_bandwidth", np.nan) / 1e3
+    q = g.get("q_effective", np.nan)
+    print(f"{entry['method']:10} {g.get('kp', 0):8.4g} {g.get('ki', 0):9.4g} {bw:7.3g} {q:5.3g} {obj} {ratio:>18} "
+          f"{per} {entry['trajectory_steps'] / 1e9:6.3g} {entry['wall_s']:6.1f}", flush=True)  # fmt: skip
 
 
 def _sweep(args) -> int:

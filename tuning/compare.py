@@ -22,12 +22,15 @@ import numpy as np
 
 import afmjax as aj
 
-from .objective import combine, surface_metrics, with_gains
+from .objective import combine, configure, surface_metrics
 from .problem import Prepared, Problem, prepare, replicate
+from .stats import paired_ratio
 
-__all__ = ["METHODS", "Comparison", "compare", "evaluate"]
+__all__ = ["METHODS", "DEFAULT_METHODS", "Comparison", "Judged", "compare", "evaluate"]
 
-METHODS = ("zn", "zn-thesis", "simc", "grid", "grad")
+METHODS = ("zn", "zn-thesis", "simc", "grid", "grad", "grad-q", "cma", "cma-4x")
+# CMA-ES at 4x the gradient tuner's budget costs ~5 min on 2 cores: asked for by name
+DEFAULT_METHODS = ("zn", "zn-thesis", "simc", "grid", "grad", "grad-q")
 
 
 class Comparison(NamedTuple):
@@ -41,29 +44,42 @@ class Comparison(NamedTuple):
     judge: Prepared
 
 
-def evaluate(prep: Prepared, gains: dict, *, traces: bool = False):
-    """Exact-mode metrics (surfaces x `METRICS`, replica means) of ``gains`` {name: SI value},
-    their standard errors, and optionally the first replica's estimated amplitude per record."""
+class Judged(NamedTuple):
+    """Exact-mode judgement of one gain set: ``metrics`` (surfaces, `METRICS`) replica means,
+    ``se`` their standard errors, ``traces`` the first replica's estimated amplitude per record
+    [nm] (or None), ``runs`` (surfaces, replicas, `METRICS`) every run's own metrics."""
+
+    metrics: np.ndarray
+    se: np.ndarray
+    traces: np.ndarray | None
+    runs: np.ndarray
+
+
+def evaluate(prep: Prepared, gains: dict, *, traces: bool = False) -> Judged:
+    """Judge ``gains`` {name: SI value} (loop settings, or `INSTRUMENT` ones, see
+    `tuning.objective.configure`) on ``prep``'s exact-mode runs."""
     names = tuple(gains)
-    control = with_gains(prep.control, names, [float(gains[n]) for n in names])
-    metrics, se = (np.asarray(a, dtype=float) for a in surface_metrics(prep, control, spread=True))
+    params, control = configure(prep, names, [float(gains[n]) for n in names])
+    runs = np.asarray(surface_metrics(prep, control, params=params, per_replica=True), dtype=float)
+    metrics = runs.mean(axis=1)
+    se = runs.std(axis=1) / np.sqrt(max(prep.replicas - 1, 1))
     if not traces:
-        return metrics, se, None
+        return Judged(metrics, se, None, runs)
 
     def one(surface, y0, key=None):
-        return aj.simulate(prep.params, surface, prep.run, initial=y0, control=control, key=key).trace.estimate
+        return aj.simulate(params, surface, prep.run, initial=y0, control=control, key=key).trace.estimate
 
     first = slice(None, None, prep.replicas)
     single = jax.tree.map(lambda a: a[first], prep.surfaces)
     keys = () if prep.keys is None else (jnp.asarray(prep.keys[first]),)
     est = np.asarray(jax.vmap(one)(single, prep.initial[first], *keys), dtype=float)
-    return metrics, se, est
+    return Judged(metrics, se, est, runs)
 
 
 def compare(
     problem: Problem,
     *,
-    methods=METHODS,
+    methods=DEFAULT_METHODS,
     replicas: int = 8,
     robust: str = "mean",
     grid: int = 12,
@@ -100,10 +116,11 @@ def compare(
             raise aj.ParameterError("methods", m, f"from {', '.join(METHODS)}")
     if robust not in ("mean", "worst"):
         raise aj.ParameterError("robust", robust, "mean or worst")
-    start = {"kp": 1.0, "ki": 1e4} if start is None else dict(start)
+    start = dict(DEFAULT_START) if start is None else dict(start)
     exact = prepare(problem)
     noise = dict(noise=replica_noise, temperature=temperature)
-    judge = replicate(exact, replicas, **noise)
+    judges = {problem.q_effective: replicate(exact, replicas, **noise)}
+    judge = judges[problem.q_effective]
     # methods that pick gains by the exact objective (grid, gradient) pick on runs disjoint from
     # the judging ones: otherwise the luck of the judging runs would be selected for
     select = replicate(exact, replicas, offset=replicas, **noise)
@@ -113,6 +130,8 @@ def compare(
                 "learning_rate": learning_rate, "truncate": truncate, "traces": traces, "replica_noise": replica_noise,
                 "temperature": temperature if replica_noise == "thermal" else None, "gradient": gradient}  # fmt: skip
     keep = _Kept(out, settings) if out is not None else None
+    run_steps = exact.run.n_steps
+    n_surfaces = len(problem.surfaces)
     bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:
         bar.set_postfix_str(method)
@@ -124,26 +143,51 @@ def compare(
         t1 = time.perf_counter()
         parts = {}
         # ZN and the dissertation's variant share the ultimate-gain search (steps 1-2 of the latter)
-        if method == "zn":
-            r = zn(exact, problem.form, ultimate=extra.get("ultimate"))
-            parts["ultimate"] = r.pop("ultimate")
-        elif method == "zn-thesis":
-            r = zn_thesis(exact, problem.form, ultimate=extra.get("ultimate"))
-            parts["ultimate"] = r.pop("ultimate")
-        elif method == "simc":
-            r = simc(exact, problem.form)
+        if method in ("zn", "zn-thesis", "simc"):
+            if method == "zn":
+                r = zn(exact, problem.form, ultimate=extra.get("ultimate"))
+            elif method == "zn-thesis":
+                r = zn_thesis(exact, problem.form, ultimate=extra.get("ultimate"))
+            else:
+                r = simc(exact, problem.form)
+            if "ultimate" in r:
+                parts["ultimate"] = r.pop("ultimate")
+            work = r["evaluations"] * step_run_steps(exact)  # one trajectory per step experiment
         elif method == "grid":
             single = replicate(exact, 1, offset=replicas, **noise)
             r = grid_best(single, kp=kp_range, ki=ki_range, n=grid, robust=robust, progress=progress, out=grid_out)
             parts["grid"] = r.pop("grid")
+            work = r["evaluations"] * n_surfaces * run_steps
+        elif method in ("cma", "cma-4x"):
+            from .cmaes import cma_tune
+
+            # CMA-ES searches grad-q's vector with grad-q's budget of exact evaluations (or 4x it)
+            budget = extra.get("grad_q_evaluations", steps + -(-steps // 3) + 1) * (4 if method == "cma-4x" else 1)
+            found = cma_tune(select, dict(start) | {"q_effective": Q_START}, evaluations=int(budget), robust=robust,
+                             progress=progress)  # fmt: skip
+            r = {"gains": found.gains, "evaluations": found.evaluations}
+            parts["cma_history"] = found.history
+            work = found.evaluations * n_surfaces * replicas * run_steps
         else:
             smooth = prepare(problem, mode="smooth")
-            tuned = autotune(smooth, select, start, steps=steps, learning_rate=learning_rate, robust=robust,
+            begin = dict(start) | ({"q_effective": Q_START} if method == "grad-q" else {})
+            tuned = autotune(smooth, select, begin, steps=steps, learning_rate=learning_rate, robust=robust,
                              progress=progress, truncate=truncate, gradient=gradient)  # fmt: skip
-            r = {"gains": tuned.gains, "evaluations": tuned.evaluations["gradients"] + tuned.evaluations["exact"]}
-            parts["history"] = tuned.history
+            n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
+            r = {"gains": tuned.gains, "evaluations": n_eval}
+            parts["history" if method == "grad" else "history_q"] = tuned.history
+            if method == "grad-q":
+                parts["grad_q_evaluations"] = n_eval
+            work = n_eval * n_surfaces * replicas * run_steps
         gains = {k: float(v) for k, v in r["gains"].items()}
-        metrics, se, est = evaluate(judge, gains, traces=traces)
+        # a tuned Q-control is judged on its own instrument, engaged at its Q_eff (same replicas)
+        q = gains.pop("q_effective", problem.q_effective)
+        if q not in judges:
+            judges[q] = replicate(prepare(dataclasses.replace(problem, q_effective=q)), replicas, **noise)
+        judged = evaluate(judges[q], gains, traces=traces)
+        if q is not None:
+            gains["q_effective"] = q
+        metrics, se = judged.metrics, judged.se
         # the standard error of the robust objective: of the mean over surfaces, or of the worst one
         worst = int(np.argmax(metrics[:, 0]))
         objective_se = se[worst, 0] if robust == "worst" else float(np.sqrt(np.sum(se[:, 0] ** 2))) / len(se)
@@ -163,17 +207,51 @@ def compare(
                 for name, m, e in zip(problem.surfaces, metrics, se, strict=True)
             },
             "evaluations": int(r["evaluations"]),
+            "trajectory_steps": int(work),
             "wall_s": time.perf_counter() - t1,
         }
         entry |= {k: v for k, v in r.items() if k not in ("gains", "evaluations")}
-        if est is not None:
-            parts["trace"] = est
+        parts["runs"] = judged.runs[:, :, 0]  # every judged run's ISE, for the paired comparison
+        if judged.traces is not None:
+            parts["trace"] = judged.traces
+        _ratio_to_zn(entry, parts["runs"], extra, robust, problem.surfaces)
         if keep is not None:
             keep.save(method, entry, parts)
         _add(results, extra, method, entry, parts, on_result)
         bar.update(1)
     bar.close()
+    for entry in results:  # ZN came after some methods: their ratios now
+        if "ratio_to_zn" not in entry:
+            _ratio_to_zn(entry, extra.get("runs", {}).get(entry["method"]), extra, robust, problem.surfaces)
     return Comparison(results, extra, judge)
+
+
+DEFAULT_START = {"kp": 1.0, "ki": 1e4, "lockin_bandwidth": 20e3}
+Q_START = 50.0  # grad-q's starting Q_eff: half the tapping cantilever's Q
+
+
+def step_run_steps(prep: Prepared) -> int:
+    """Steps of one step-response experiment of the ZN-type baselines."""
+    from .baselines import _step_periods
+
+    f_drive = float(np.asarray(prep.params.drive_frequency)[0])
+    return int(round(_step_periods(prep) / (f_drive * prep.problem.dt)))
+
+
+def _ratio_to_zn(entry, runs, extra, robust, surfaces):
+    """``entry``'s paired ratio to ZN-PI (robust and per surface, with bootstrap 95 % intervals),
+    once ZN's judged runs are known."""
+    zn_runs = extra.get("runs", {}).get("zn")
+    if entry["method"] == "zn":
+        zn_runs = runs
+    if zn_runs is None or runs is None or np.shape(runs) != np.shape(zn_runs) or np.shape(runs)[1] < 2:
+        return
+    r = paired_ratio(runs, zn_runs, robust=robust)
+    entry["ratio_to_zn"] = r["robust"]
+    entry["ratio_to_zn_ci95"] = list(r["robust_ci"])
+    for name, ratio, ci in zip(surfaces, r["surfaces"], r["surfaces_ci"], strict=True):
+        entry["surfaces"][name]["ratio_to_zn"] = ratio
+        entry["surfaces"][name]["ratio_to_zn_ci95"] = list(ci)
 
 
 def _add(results, extra, method, entry, parts, on_result):
@@ -181,6 +259,8 @@ def _add(results, extra, method, entry, parts, on_result):
     for key, value in parts.items():
         if key == "trace":
             extra.setdefault("traces", {})[method] = value
+        elif key == "runs":
+            extra.setdefault("runs", {})[method] = value
         else:
             extra[key] = value
     if on_result is not None:

@@ -17,9 +17,12 @@ import afmjax as aj
 
 from .problem import Prepared, loop_metrics, loop_sums
 
-__all__ = ["METRICS", "with_gains", "surface_metrics", "combine", "objective"]
+__all__ = ["METRICS", "INSTRUMENT", "with_gains", "configure", "surface_metrics", "combine", "objective"]
 
 METRICS = ("ise_nm2_s", "topography_rmse_nm", "probe_loss_fraction", "peak_force_nN", "late_error_std_nm")
+# tunable settings of the instrument rather than of the loop: Q-control's effective Q_1 (the drive
+# rescaled so that A_f and A_r stay the problem's, `afmjax.q_controlled`)
+INSTRUMENT = ("q_effective",)
 
 
 def with_gains(control, names, values):
@@ -27,13 +30,31 @@ def with_gains(control, names, values):
     return dataclasses.replace(control, **{n: values[i] for i, n in enumerate(names)})
 
 
-def _truncated_run(prep: Prepared, control, surface, y0, truncate: float, key=None):
+def configure(prep: Prepared, names, values):
+    """(params, control) of ``prep`` with the settings ``names`` = ``values`` (SI; traced values
+    welcome): `afmjax.Control` fields, and `INSTRUMENT` settings ('q_effective', applied to the
+    problem's instrument before Q-control, ``prep.plain``)."""
+    loop = [n for n in names if n not in INSTRUMENT]
+    fields = {f.name for f in dataclasses.fields(aj.Control)}
+    for n in loop:
+        if n not in fields:
+            raise aj.ParameterError("tuned setting", n, f"a field of afmjax.Control or {', '.join(INSTRUMENT)}")
+    control = with_gains(prep.control, loop, [values[names.index(n)] for n in loop])
+    params = prep.params
+    if "q_effective" in names:
+        plain = prep.plain if prep.plain is not None else prep.params
+        params = aj.q_controlled(plain, values[names.index("q_effective")])
+        control = dataclasses.replace(control, free_amplitude=jnp.asarray(plain.drive_amplitude)[0])
+    return params, control
+
+
+def _truncated_run(prep: Prepared, params, control, surface, y0, truncate: float, key=None):
     """The tracking run as segments of ``truncate`` periods, the state passed on between them with
     its gradient stopped (truncated backpropagation: the forward values are the whole run's)."""
     n_seg = int(round(prep.problem.periods / truncate))
     if n_seg < 1 or abs(n_seg * truncate - prep.problem.periods) > 1e-6 * prep.problem.periods:
         raise aj.ParameterError("truncate", truncate, f"a divisor of the run's {prep.problem.periods} periods")
-    run = aj.make_run(prep.params, dt=prep.run.dt, periods=truncate, window=truncate, mode=prep.mode,
+    run = aj.make_run(params, dt=prep.run.dt, periods=truncate, window=truncate, mode=prep.mode,
                       impact=prep.run.impact, loop=prep.spec, records=1, observe="loop",
                       noise=prep.run.noise)  # fmt: skip
     seg_time = run.n_steps * run.dt
@@ -42,8 +63,8 @@ def _truncated_run(prep: Prepared, control, surface, y0, truncate: float, key=No
         y, sums = carry
         moved = dataclasses.replace(surface, x_start=surface.x_start + surface.scan_speed * seg_time * k)
         seg_key = None if key is None else jax.random.fold_in(key, k.astype(jnp.int32))  # a stream per segment
-        result = aj.simulate(prep.params, moved, run, initial=jax.lax.stop_gradient(y), control=control, key=seg_key)
-        s = loop_sums(result, prep.params)
+        result = aj.simulate(params, moved, run, initial=jax.lax.stop_gradient(y), control=control, key=seg_key)
+        s = loop_sums(result, params)
         sums = jnp.concatenate([sums[:4] + s[:4], jnp.maximum(sums[4:], s[4:])])
         return (result.state, sums), result.trace.estimate[-1]
 
@@ -54,26 +75,32 @@ def _truncated_run(prep: Prepared, control, surface, y0, truncate: float, key=No
     return jnp.stack([ise, jnp.sqrt(topo_sq / count), lost / count, force, jnp.std(late)])
 
 
-def surface_metrics(prep: Prepared, control, *, spread: bool = False, truncate: float | None = None):
+def surface_metrics(prep: Prepared, control, *, params=None, spread: bool = False, truncate: float | None = None,
+                    per_replica: bool = False):  # fmt: skip
     """(surfaces, len(METRICS)) metrics of ``control`` on every surface of ``prep`` (the mean over
     its replicas, `tuning.problem.replicate`); the last, the standard deviation of the loop's
     amplitude estimate over the last fifth of the run, separates a settled loop from one that
-    still oscillates. ``spread``: also return the replicas' standard error of each mean.
-    ``truncate``: run in segments of that many periods with the gradient stopped between them
-    (the late spread is then read once per segment)."""
+    still oscillates. ``params``: the instrument (default ``prep.params``; see `configure`).
+    ``spread``: also return the replicas' standard error of each mean. ``per_replica``: return
+    (surfaces, replicas, METRICS) instead, every run's own metrics. ``truncate``: run in segments
+    of that many periods with the gradient stopped between them (the late spread is then read
+    once per segment)."""
+    params = prep.params if params is None else params
 
     def one(surface, y0, key=None):
-        result = aj.simulate(prep.params, surface, prep.run, initial=y0, control=control, key=key)
+        result = aj.simulate(params, surface, prep.run, initial=y0, control=control, key=key)
         estimate = result.trace.estimate
         late = estimate[-max(2, estimate.shape[0] // 5) :]
-        return jnp.stack([*loop_metrics(result, prep.params), jnp.std(late)])
+        return jnp.stack([*loop_metrics(result, params), jnp.std(late)])
 
     args = (prep.surfaces, prep.initial) + (() if prep.keys is None else (jnp.asarray(prep.keys),))
     if truncate is not None and truncate < prep.problem.periods:
-        runs = jax.vmap(lambda s, y0, *key: _truncated_run(prep, control, s, y0, truncate, *key))(*args)
+        runs = jax.vmap(lambda s, y0, *key: _truncated_run(prep, params, control, s, y0, truncate, *key))(*args)
     else:
         runs = jax.vmap(one)(*args)
     runs = runs.reshape(-1, prep.replicas, runs.shape[-1])
+    if per_replica:
+        return runs
     mean = jnp.mean(runs, axis=1)
     if not spread:
         return mean
@@ -94,5 +121,6 @@ def combine(metrics, *, robust: str = "mean", weights=(0.0, 0.0, 0.0)):
 def objective(prep: Prepared, names, values, *, robust: str = "mean", weights=(0.0, 0.0, 0.0), truncate=None):
     """The robust objective of the gains ``names`` = ``values`` (SI) on ``prep`` (``truncate``: see
     `surface_metrics`)."""
-    metrics = surface_metrics(prep, with_gains(prep.control, names, values), truncate=truncate)
+    params, control = configure(prep, tuple(names), values)
+    metrics = surface_metrics(prep, control, params=params, truncate=truncate)
     return combine(metrics, robust=robust, weights=weights)

@@ -31,7 +31,9 @@ CALIBRATION = ("flat", "ramp", "square", "step")
 class Problem:
     """``preset``; calibration ``surfaces`` (`CALIBRATION`); controller ``form`` and ``estimator``;
     ``setpoint`` A_r / A_f; ``lockin_bandwidth`` [Hz]; ``dt`` [s]; ``periods`` of each tracking run
-    and ``warm_periods`` of the engaging run; ``scan_speed`` [m/s]."""
+    and ``warm_periods`` of the engaging run; ``scan_speed`` [m/s]; ``q_effective``: Q-control
+    at that effective Q_1 with the free amplitude kept (`afmjax.q_controlled`; None: off, the
+    instrument as the preset has it)."""
 
     preset: str = "tapping"
     surfaces: tuple = ("flat", "ramp", "square")
@@ -45,6 +47,7 @@ class Problem:
     scan_speed: float = 1e-6 / 1e-3
     smooth_contact_time: float | None = 200e-9
     smooth_restitution: float | None = 0.3
+    q_effective: float | None = None
 
 
 def make_problem(**kw) -> Problem:
@@ -58,6 +61,8 @@ def make_problem(**kw) -> Problem:
         raise aj.ParameterError("surfaces", "", "at least one surface")
     make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
                  lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
+    if problem.q_effective is not None and not (np.isfinite(problem.q_effective) and problem.q_effective > 0):
+        raise aj.ParameterError("q_effective", problem.q_effective, "an effective quality factor > 0 (or None: off)")
     for name in ("dt", "periods", "warm_periods", "scan_speed"):
         value = getattr(problem, name)
         if not (np.isfinite(value) and value > 0):
@@ -108,6 +113,7 @@ class Prepared(NamedTuple):
     replica_offset: int = 0  # the first replica's perturbation, in REPLICA_DZ_NM (or its stream)
     noise: str = "offset"  # what makes replicas differ: `REPLICA_NOISE`
     keys: np.ndarray | None = None  # (surfaces x replicas, 2) raw uint32 keys of the thermal streams
+    plain: aj.Params | None = None  # ``params`` before Q-control (what a tuned Q_eff is applied to)
 
 
 def tracking_run(problem: Problem, params: aj.Params, spec: LoopSpec, *, mode: str = "exact") -> aj.Run:
@@ -128,12 +134,17 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
         params = aj.replace(params, contact_time=contact)
         if problem.smooth_restitution is not None:
             params = aj.replace(params, restitution=problem.smooth_restitution)
+    plain = params
+    free = 0.0
+    if problem.q_effective is not None:  # the drive raised so that A_f, and so A_r, stay the problem's
+        params = aj.q_controlled(plain, float(problem.q_effective))
+        free = float(np.asarray(plain.drive_amplitude)[0])
     control, spec = make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
-                                 lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
+                                 lockin_bandwidth=problem.lockin_bandwidth, free_amplitude=free)  # fmt: skip
     # the engaging run uses the tuned form with a gentle integral gain only: it just has to settle,
     # and it leaves the loop's state (estimator included) in the layout the tuned runs continue
     warm_control, warm_spec = make_control(problem.form, ki=5e3, setpoint=problem.setpoint,
-                                           estimator=problem.estimator,
+                                           estimator=problem.estimator, free_amplitude=free,
                                            lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
     impact = preset.impact
     warm_run = aj.make_run(params, dt=problem.dt, periods=problem.warm_periods, window=1.0, mode=mode,
@@ -148,7 +159,7 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     heights = [float(aj.surfaces.height(s, jnp.asarray(s.x_start))) / NM for s in surfaces]
     initial = jnp.stack([translate_state(state, params, run, h) for h in heights])
     stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)
-    return Prepared(problem, params, run, spec, control, stacked, initial, mode)
+    return Prepared(problem, params, run, spec, control, stacked, initial, mode, plain=plain)
 
 
 REPLICA_DZ_NM = 1e-3

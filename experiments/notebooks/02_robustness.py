@@ -37,7 +37,7 @@ judge = tuning.replicate(prep, 4)
 table = {}
 for label, k in choices.items():
     gains = dict(zip(names, values[k].tolist(), strict=True))
-    m, se, _ = tuning.evaluate(judge, gains)
+    m, se = tuning.evaluate(judge, gains)[:2]
     table[label] = (gains, m[:, 0], se[:, 0])
 header = " ".join(f"{s + ' ISE':>18}" for s in problem.surfaces)
 print(f"{'gains':16} {'Kp':>7} {'Ki [1/s]':>9} {header} {'mean':>9} {'worst':>9}")
