@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
 from . import surfaces as surf
@@ -19,7 +20,7 @@ from .loop import Control, LoopSpec
 from .params import Params
 from .simulation import make_run, simulate, translate_state
 
-__all__ = ["engage", "start_height", "GENTLE_KI", "ENGAGE_PERIODS"]
+__all__ = ["engage", "moved_to", "start_height", "GENTLE_KI", "ENGAGE_PERIODS"]
 
 GENTLE_KI = 5e3  # [1/s]: settles the default cantilevers within a few hundred periods, no overshoot
 ENGAGE_PERIODS = 800.0  # the tuning problem's engaging run
@@ -39,10 +40,10 @@ def engage(
     progress: bool = False,
 ):
     """The engaged state (internal units) for a closed-loop run whose sample starts at ``height``
-    [m] under the tip. ``params`` are the run's own: the controller's offset b0 is
-    ``params.base`` (the loop's integral is kept relative to it), and engaging starts from it over
-    the flat; the settled state does not depend on that start. ``dt`` [s]; ``periods`` of the
-    lowest drive tone. Pass the result as
+    [m] under the tip (a sequence of heights: one state per height, stacked). ``params`` are the
+    run's own: the controller's offset b0 is ``params.base`` (the loop's integral is kept
+    relative to it), and engaging starts from it over the flat; the settled state does not
+    depend on that start. ``dt`` [s]; ``periods`` of the lowest drive tone. Pass the result as
     ``simulate(..., initial=...)`` with a run of the same ``spec``, ``mode`` and ``x64``;
     ``progress``: as `make_run`'s."""
     warm_control = control
@@ -53,7 +54,16 @@ def engage(
                    start="free", loop=spec, records=1, x64=x64,
                    progress=progress)  # fmt: skip
     warm = simulate(params, surf.flat(0.0), run, control=warm_control, throw=True)
-    return translate_state(warm.state, params, run, float(height) / units.LENGTH)
+    return moved_to(warm.state, params, run, height)
+
+
+def moved_to(state, params: Params, run, height):
+    """``state``, engaged over a flat at 0, moved onto the sample height ``height`` [m] (a float:
+    one state; a sequence: one per height, stacked): the one engage-and-translate step that
+    tuning and imaging share."""
+    if np.ndim(height) == 0:
+        return translate_state(state, params, run, float(height) / units.LENGTH)
+    return jax.vmap(lambda h: translate_state(state, params, run, h / units.LENGTH))(np.asarray(height))
 
 
 def start_height(surface: surf.Surface) -> float:

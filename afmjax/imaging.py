@@ -26,13 +26,13 @@ import jax
 import numpy as np
 
 from . import surfaces as surf
-from . import units
+from .engage import moved_to
 from .errors import ParameterError
 from .loop import Control, LoopSpec, free_amplitude_nm
 from .loop import setpoint_nm as loop_setpoint_nm
 from .observables import check_finite
 from .params import Params
-from .simulation import make_run, simulate, tracking, translate_state
+from .simulation import make_run, simulate, tracking
 
 __all__ = ["Sample", "SAMPLES", "sample", "sample_names", "line_surfaces", "Image", "image_runs", "scan_image"]
 
@@ -226,7 +226,7 @@ def scan_image(
     ys = (np.arange(lines) + 0.5) * smp.size / lines
     stacked = line_surfaces(smp, ys, scan_speed=scan_speed, lead=lead, e_base=float(params.E_sample))
     first = np.array([smp.height(np.zeros(1), np.full(1, y))[0] for y in ys])
-    initial = jax.vmap(lambda h: translate_state(warm.state, params, warm_run, h / units.LENGTH))(first)
+    initial = moved_to(warm.state, params, warm_run, first)
     with _tracking(line_bar):
         result = jax.vmap(lambda s, y0: simulate(params, s, run, initial=y0, control=control))(stacked, initial)
         result = jax.block_until_ready(result)

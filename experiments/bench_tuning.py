@@ -62,7 +62,7 @@ def _closed_part(arg: str) -> dict:
 
     def one(kp):
         result = aj.simulate(prep.params, surface, run, initial=y0, control=dataclasses.replace(prep.control, kp=kp))
-        return tuning.problem.loop_sums(result, prep.params)
+        return tuning.objective.loop_sums(result, prep.params)
 
     kps = jnp.geomspace(1.0, 20.0, batch).astype(jnp.float32)
     f = jax.jit(jax.vmap(one))
@@ -99,7 +99,7 @@ def _grad_part() -> dict:
 
 def _tune_part() -> dict:
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "tuning.autotune", "--json"], check=True, capture_output=True)
+    subprocess.run([sys.executable, "-m", "tuning", "tune", "--json"], check=True, capture_output=True)
     return {"afmjax_tune_default_s": time.perf_counter() - t0}
 
 

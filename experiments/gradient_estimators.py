@@ -62,10 +62,11 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "gradient_estimators.json"))
     args = ap.parse_args(argv)
 
-    import tuning
     from machine import machine_info
+
+    import tuning
     from tuning.autotune import value_and_gradient
-    from tuning.objective import combine, configure, surface_metrics
+    from tuning.objective import configure, surface_metrics
 
     problem = tuning.make_problem(periods=args.periods)
     exact = tuning.replicate(tuning.prepare(problem), args.replicas, offset=1000)  # runs no tuner selected on

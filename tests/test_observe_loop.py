@@ -11,7 +11,7 @@ import pytest
 import afmjax as aj
 import tuning
 from afmjax.reductions import Acc
-from tuning.problem import loop_sums
+from tuning.objective import loop_sums
 
 
 @pytest.fixture(scope="module")

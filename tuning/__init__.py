@@ -1,9 +1,21 @@
 """Automatic Z-feedback gain tuning for afmjax (imports afmjax; afmjax never imports it)."""
 
-from .cmaes import cma_tune
+from .autotune import GRADIENTS, TuneResult, autotune, value_and_gradient
+from .cmaes import CMAResult, cma_tune
 from .compare import DEFAULT_METHODS, METHODS, Comparison, Judged, compare, evaluate
-from .objective import INSTRUMENT, METRICS, combine, configure, objective, surface_metrics, with_gains
-from .problem import CALIBRATION, Prepared, Problem, calibration_surface, loop_metrics, make_problem, prepare, replicate
+from .methods import REGISTRY, Context, MethodResult, register
+from .objective import (
+    INSTRUMENT,
+    METRICS,
+    combine,
+    configure,
+    loop_metrics,
+    loop_sums,
+    objective,
+    surface_metrics,
+    with_gains,
+)
+from .problem import CALIBRATION, Prepared, Problem, calibration_surface, make_problem, prepare, replicate
 from .stats import paired_ratio
 from .sweep import REGIMES, log_grid, regimes, sweep
 from .zn import Ultimate, decay_ratio, oscillation_period, ultimate_gain, zn_rules
@@ -13,6 +25,15 @@ __all__ = [
     "DEFAULT_METHODS",
     "Judged",
     "cma_tune",
+    "CMAResult",
+    "autotune",
+    "TuneResult",
+    "value_and_gradient",
+    "GRADIENTS",
+    "REGISTRY",
+    "Context",
+    "MethodResult",
+    "register",
     "paired_ratio",
     "Comparison",
     "compare",
@@ -29,6 +50,7 @@ __all__ = [
     "Problem",
     "calibration_surface",
     "loop_metrics",
+    "loop_sums",
     "make_problem",
     "prepare",
     "replicate",

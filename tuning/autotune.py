@@ -8,13 +8,10 @@ gradient is truncated) or made it non-finite, halving the step size and resettin
 moments. Every ``eval_every`` iterations the current gains are evaluated on the exact
 hybrid model, and the best exact-mode gains seen are kept; the tuner stops after ``steps``
 iterations or when ``patience`` exact evaluations in a row brought no improvement.
-
-Also runnable as ``python -m tuning.autotune`` (the ``afmjax tune`` command).
 """
 
 from __future__ import annotations
 
-import sys
 import time
 from typing import NamedTuple
 
@@ -28,7 +25,7 @@ import afmjax as aj
 from .objective import combine, configure, surface_metrics
 from .problem import Prepared
 
-__all__ = ["TuneResult", "autotune", "value_and_gradient", "GRADIENTS", "main"]
+__all__ = ["TuneResult", "autotune", "value_and_gradient", "GRADIENTS"]
 
 GRADIENTS = ("reverse", "forward")
 
@@ -145,13 +142,3 @@ def autotune(
     if best[1] is None:
         raise aj.ParameterError("start", start, "gains whose exact-mode runs stay finite")
     return TuneResult(best[1], best[0], history, {"gradients": n_grad, "exact": n_exact}, time.perf_counter() - t0)
-
-
-def main(argv=None) -> int:
-    from .cli import main as cli_main
-
-    return cli_main(["tune", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -22,13 +22,13 @@ import numpy as np
 
 import afmjax as aj
 
+from .methods import DEFAULT_START, METHODS, REGISTRY, Context
 from .objective import combine, configure, surface_metrics
 from .problem import Prepared, Problem, prepare, replicate
 from .stats import paired_ratio
 
 __all__ = ["METHODS", "DEFAULT_METHODS", "Comparison", "Judged", "compare", "evaluate"]
 
-METHODS = ("zn", "zn-thesis", "simc", "grid", "grad", "grad-q", "cma", "cma-4x")
 # CMA-ES at 4x the gradient tuner's budget costs ~5 min on 2 cores: asked for by name
 DEFAULT_METHODS = ("zn", "zn-thesis", "simc", "grid", "grad", "grad-q")
 
@@ -108,9 +108,6 @@ def compare(
     ``on_result`` is called with each entry as soon as it is done (the CLI prints it). ``out``:
     a folder where each finished method is kept (``methods/NAME.pkl``, written atomically); a
     rerun with the same settings loads those instead of recomputing them."""
-    from .autotune import autotune
-    from .baselines import grid_best, simc, zn, zn_thesis
-
     for m in methods:
         if m not in METHODS:
             raise aj.ParameterError("methods", m, f"from {', '.join(METHODS)}")
@@ -130,8 +127,9 @@ def compare(
                 "learning_rate": learning_rate, "truncate": truncate, "traces": traces, "replica_noise": replica_noise,
                 "temperature": temperature if replica_noise == "thermal" else None, "gradient": gradient}  # fmt: skip
     keep = _Kept(out, settings) if out is not None else None
-    run_steps = exact.run.n_steps
-    n_surfaces = len(problem.surfaces)
+    options = dict(grid=grid, kp_range=kp_range, ki_range=ki_range, grid_out=grid_out, start=start, steps=steps,
+                   learning_rate=learning_rate, truncate=truncate, gradient=gradient)  # fmt: skip
+    ctx = Context(problem, exact, select, noise, replicas, robust, options, progress, extra)
     bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:
         bar.set_postfix_str(method)
@@ -141,45 +139,9 @@ def compare(
             bar.update(1)
             continue
         t1 = time.perf_counter()
-        parts = {}
-        # ZN and the dissertation's variant share the ultimate-gain search (steps 1-2 of the latter)
-        if method in ("zn", "zn-thesis", "simc"):
-            if method == "zn":
-                r = zn(exact, problem.form, ultimate=extra.get("ultimate"))
-            elif method == "zn-thesis":
-                r = zn_thesis(exact, problem.form, ultimate=extra.get("ultimate"))
-            else:
-                r = simc(exact, problem.form)
-            if "ultimate" in r:
-                parts["ultimate"] = r.pop("ultimate")
-            work = r["evaluations"] * step_run_steps(exact)  # one trajectory per step experiment
-        elif method == "grid":
-            single = replicate(exact, 1, offset=replicas, **noise)
-            r = grid_best(single, kp=kp_range, ki=ki_range, n=grid, robust=robust, progress=progress, out=grid_out)
-            parts["grid"] = r.pop("grid")
-            work = r["evaluations"] * n_surfaces * run_steps
-        elif method in ("cma", "cma-4x"):
-            from .cmaes import cma_tune
-
-            # CMA-ES searches grad-q's vector with grad-q's budget of exact evaluations (or 4x it)
-            budget = extra.get("grad_q_evaluations", steps + -(-steps // 3) + 1) * (4 if method == "cma-4x" else 1)
-            found = cma_tune(select, dict(start) | {"q_effective": Q_START}, evaluations=int(budget), robust=robust,
-                             progress=progress)  # fmt: skip
-            r = {"gains": found.gains, "evaluations": found.evaluations}
-            parts["cma_history"] = found.history
-            work = found.evaluations * n_surfaces * replicas * run_steps
-        else:
-            smooth = prepare(problem, mode="smooth")
-            begin = dict(start) | ({"q_effective": Q_START} if method == "grad-q" else {})
-            tuned = autotune(smooth, select, begin, steps=steps, learning_rate=learning_rate, robust=robust,
-                             progress=progress, truncate=truncate, gradient=gradient)  # fmt: skip
-            n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
-            r = {"gains": tuned.gains, "evaluations": n_eval}
-            parts["history" if method == "grad" else "history_q"] = tuned.history
-            if method == "grad-q":
-                parts["grad_q_evaluations"] = n_eval
-            work = n_eval * n_surfaces * replicas * run_steps
-        gains = {k: float(v) for k, v in r["gains"].items()}
+        r = REGISTRY[method](ctx)
+        parts = dict(r.parts)
+        gains = {k: float(v) for k, v in r.gains.items()}
         # a tuned Q-control is judged on its own instrument, engaged at its Q_eff (same replicas)
         q = gains.pop("q_effective", problem.q_effective)
         if q not in judges:
@@ -206,11 +168,10 @@ def compare(
                 }
                 for name, m, e in zip(problem.surfaces, metrics, se, strict=True)
             },
-            "evaluations": int(r["evaluations"]),
-            "trajectory_steps": int(work),
+            "evaluations": int(r.evaluations),
+            "trajectory_steps": int(r.trajectory_steps),
             "wall_s": time.perf_counter() - t1,
-        }
-        entry |= {k: v for k, v in r.items() if k not in ("gains", "evaluations")}
+        } | r.info
         parts["runs"] = judged.runs[:, :, 0]  # every judged run's ISE, for the paired comparison
         if judged.traces is not None:
             parts["trace"] = judged.traces
@@ -224,18 +185,6 @@ def compare(
         if "ratio_to_zn" not in entry:
             _ratio_to_zn(entry, extra.get("runs", {}).get(entry["method"]), extra, robust, problem.surfaces)
     return Comparison(results, extra, judge)
-
-
-DEFAULT_START = {"kp": 1.0, "ki": 1e4, "lockin_bandwidth": 20e3}
-Q_START = 50.0  # grad-q's starting Q_eff: half the tapping cantilever's Q
-
-
-def step_run_steps(prep: Prepared) -> int:
-    """Steps of one step-response experiment of the ZN-type baselines."""
-    from .baselines import _step_periods
-
-    f_drive = float(np.asarray(prep.params.drive_frequency)[0])
-    return int(round(_step_periods(prep) / (f_drive * prep.problem.dt)))
 
 
 def _ratio_to_zn(entry, runs, extra, robust, surfaces):

@@ -1,5 +1,6 @@
 """Objectives over a prepared problem: every calibration surface at once under vmap.
 
+`loop_sums` and `loop_metrics` read one run's closed-loop window sums (differentiable);
 `surface_metrics(prep, control)` runs the tracking runs and returns, per surface, the closed-loop
 metrics (`METRICS`); `objective(prep, names, values, ...)` turns gain values into one number:
 the integrated squared amplitude error (ISE, nm^2 s) plus optional weights on topography RMSE,
@@ -14,10 +15,12 @@ import jax
 import jax.numpy as jnp
 
 import afmjax as aj
+from afmjax.reductions import Acc
 
-from .problem import Prepared, loop_metrics, loop_sums
+from .problem import Prepared
 
-__all__ = ["METRICS", "INSTRUMENT", "with_gains", "configure", "surface_metrics", "combine", "objective"]
+__all__ = ["METRICS", "INSTRUMENT", "with_gains", "configure", "loop_sums", "loop_metrics", "surface_metrics",
+           "combine", "objective"]  # fmt: skip
 
 METRICS = ("ise_nm2_s", "topography_rmse_nm", "probe_loss_fraction", "peak_force_nN", "late_error_std_nm")
 # tunable settings of the instrument rather than of the loop: Q-control's effective Q_1 (the drive
@@ -46,6 +49,23 @@ def configure(prep: Prepared, names, values):
         params = aj.q_controlled(plain, values[names.index("q_effective")])
         control = dataclasses.replace(control, free_amplitude=jnp.asarray(plain.drive_amplitude)[0])
     return params, control
+
+
+def loop_sums(result: aj.Result, params: aj.Params):
+    """(ISE [nm^2 s], sum of squared topography error [nm^2], steps with the probe lost, steps,
+    peak force [nN]) of one run's window: sums, so that segments of a run add up."""
+    A = Acc(params.n_modes, params.n_tones, True)
+    block = result.acc[A.block("loop")]
+    return jnp.stack([block[A.LOOP.index("ise")] * aj.units.TIME, block[A.LOOP.index("topo_sq")],
+                      block[A.LOOP.index("probe_lost")], result.acc[A.index("count")],
+                      result.acc[A.index("max_force")]])  # fmt: skip
+
+
+def loop_metrics(result: aj.Result, params: aj.Params):
+    """(ISE [nm^2 s], topography RMSE [nm], probe-loss fraction, peak force [nN]) of one run's
+    window, as jax scalars (differentiable where the run is)."""
+    ise, topo_sq, lost, count, force = loop_sums(result, params)
+    return ise, jnp.sqrt(topo_sq / count), lost / count, force
 
 
 def _truncated_run(prep: Prepared, params, control, surface, y0, truncate: float, key=None):

@@ -1,9 +1,9 @@
 """A tuning problem: a cantilever, a loop and calibration surfaces, each run from the engaged state.
 
 `make_problem` validates the choices; `prepare` engages the loop once over a flat at 0 (the
-cantilever oscillating at the set-point), moves that state onto each surface's starting height
-and stacks the surfaces, so that an objective runs every surface at once under `vmap` and
-measures tracking, not start-up. `loop_metrics` reads a run's closed-loop sums (differentiable).
+cantilever oscillating at the set-point, `afmjax.engage`), moves that state onto each surface's
+starting height and stacks the surfaces, so that an objective runs every surface at once under
+`vmap` and measures tracking, not start-up.
 """
 
 from __future__ import annotations
@@ -17,11 +17,9 @@ import numpy as np
 
 import afmjax as aj
 from afmjax.loop import Control, LoopSpec, make_control
-from afmjax.reductions import Acc
-from afmjax.simulation import translate_state
 
-__all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "replicate", "loop_sums", "loop_metrics",
-           "calibration_surface", "REPLICA_DZ_NM", "REPLICA_NOISE"]  # fmt: skip
+__all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "replicate", "calibration_surface",
+           "REPLICA_DZ_NM", "REPLICA_NOISE"]  # fmt: skip
 
 NM = 1e-9
 CALIBRATION = ("flat", "ramp", "square", "step")
@@ -141,23 +139,17 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
         free = float(np.asarray(plain.drive_amplitude)[0])
     control, spec = make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
                                  lockin_bandwidth=problem.lockin_bandwidth, free_amplitude=free)  # fmt: skip
-    # the engaging run uses the tuned form with a gentle integral gain only: it just has to settle,
-    # and it leaves the loop's state (estimator included) in the layout the tuned runs continue
-    warm_control, warm_spec = make_control(problem.form, ki=5e3, setpoint=problem.setpoint,
-                                           estimator=problem.estimator, free_amplitude=free,
-                                           lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
-    impact = preset.impact
-    warm_run = aj.make_run(params, dt=problem.dt, periods=problem.warm_periods, window=1.0, mode=mode,
-                           impact=impact, start="free", loop=warm_spec, records=1)  # fmt: skip
-    warm = aj.simulate(params, aj.flat(0.0), warm_run, control=warm_control, throw=True)
-    state = warm.state
     f_low = float(np.min(params.drive_frequency))
     duration = problem.periods / f_low
     length = problem.scan_speed * duration
     surfaces = [calibration_surface(n, length, problem.scan_speed) for n in problem.surfaces]
     run = tracking_run(problem, params, spec, mode=mode)
-    heights = [float(aj.surfaces.height(s, jnp.asarray(s.x_start))) / NM for s in surfaces]
-    initial = jnp.stack([translate_state(state, params, run, h) for h in heights])
+    # engaged once over a flat with a gentle integral gain (it just has to settle, and it leaves
+    # the loop's state, estimator included, in the layout the tuned runs continue), then moved
+    # onto each surface's starting height
+    heights = [aj.start_height(s) for s in surfaces]
+    initial = aj.engage(params, control, spec, dt=problem.dt, height=heights, periods=problem.warm_periods,
+                        mode=mode, impact=preset.impact)  # fmt: skip
     stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)
     return Prepared(problem, params, run, spec, control, stacked, initial, mode, plain=plain)
 
@@ -208,20 +200,3 @@ def replicate(prep: Prepared, replicas: int, *, offset: int = 0, noise: str | No
     run = dataclasses.replace(prep.run, noise=sources)
     return prep._replace(surfaces=surfaces, initial=initial, replicas=replicas, replica_offset=offset, noise=noise,
                          keys=keys, params=params, run=run)  # fmt: skip
-
-
-def loop_sums(result: aj.Result, params: aj.Params):
-    """(ISE [nm^2 s], sum of squared topography error [nm^2], steps with the probe lost, steps,
-    peak force [nN]) of one run's window: sums, so that segments of a run add up."""
-    A = Acc(params.n_modes, params.n_tones, True)
-    block = result.acc[A.block("loop")]
-    return jnp.stack([block[A.LOOP.index("ise")] * aj.units.TIME, block[A.LOOP.index("topo_sq")],
-                      block[A.LOOP.index("probe_lost")], result.acc[A.index("count")],
-                      result.acc[A.index("max_force")]])  # fmt: skip
-
-
-def loop_metrics(result: aj.Result, params: aj.Params):
-    """(ISE [nm^2 s], topography RMSE [nm], probe-loss fraction, peak force [nN]) of one run's
-    window, as jax scalars (differentiable where the run is)."""
-    ise, topo_sq, lost, count, force = loop_sums(result, params)
-    return ise, jnp.sqrt(topo_sq / count), lost / count, force

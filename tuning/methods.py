@@ -1,0 +1,157 @@
+"""The tuning methods `compare` runs, as a registry of functions with one result type.
+
+Each method is a function ``(Context) -> MethodResult`` registered under its name; `METHODS`
+lists them in the order `compare` runs them by default. A method picks gains only: judging is
+`compare`'s, the same for every method.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+from .autotune import autotune
+from .baselines import _step_periods, grid_best, simc, zn, zn_thesis
+from .cmaes import cma_tune
+from .problem import Prepared, Problem, prepare, replicate
+
+__all__ = ["Context", "MethodResult", "REGISTRY", "METHODS", "register", "DEFAULT_START", "Q_START",
+           "step_run_steps"]  # fmt: skip
+
+DEFAULT_START = {"kp": 1.0, "ki": 1e4, "lockin_bandwidth": 20e3}
+Q_START = 50.0  # grad-q's starting Q_eff: half the tapping cantilever's Q
+
+
+class Context(NamedTuple):
+    """What every method may use: the ``problem``, its engaged ``exact`` runs (one per surface),
+    the ``select`` runs (replicated, disjoint from the judging ones), the replicas' ``noise``
+    settings (for `replicate`), ``replicas`` and ``robust``, the method ``options`` (grid, ranges,
+    start, steps, learning_rate, truncate, gradient, grid_out), ``progress`` and ``shared``:
+    what earlier methods left for later ones (ZN's ultimate-gain search, grad-q's budget)."""
+
+    problem: Problem
+    exact: Prepared
+    select: Prepared
+    noise: dict
+    replicas: int
+    robust: str
+    options: dict
+    progress: bool
+    shared: dict
+
+
+class MethodResult(NamedTuple):
+    """``gains`` {name: SI value}; ``evaluations`` the objective or step-response evaluations it
+    made; ``trajectory_steps`` the exact-model simulation work they cost (trajectories x steps);
+    ``info``: JSON-able extras for the result (ZN's Ku, Tu); ``parts``: what plots and later
+    methods need (the grid, the tuner's history, ZN's search)."""
+
+    gains: dict
+    evaluations: int
+    trajectory_steps: int
+    info: dict
+    parts: dict
+
+
+REGISTRY: dict[str, Callable[[Context], MethodResult]] = {}
+
+
+def register(name: str):
+    """Register the decorated ``(Context) -> MethodResult`` under ``name``."""
+
+    def add(fn):
+        REGISTRY[name] = fn
+        return fn
+
+    return add
+
+
+def step_run_steps(prep: Prepared) -> int:
+    """Steps of one step-response experiment of the ZN-type baselines."""
+    f_drive = float(np.asarray(prep.params.drive_frequency)[0])
+    return int(round(_step_periods(prep) / (f_drive * prep.problem.dt)))
+
+
+def _evaluation_steps(ctx: Context, replicas: int) -> int:
+    return len(ctx.problem.surfaces) * replicas * ctx.exact.run.n_steps
+
+
+def _baseline(ctx: Context, r: dict, keys=()) -> MethodResult:
+    parts = {"ultimate": r["ultimate"]} if "ultimate" in r else {}
+    info = {k: r[k] for k in keys}
+    # one trajectory per step experiment
+    return MethodResult(r["gains"], r["evaluations"], r["evaluations"] * step_run_steps(ctx.exact), info, parts)
+
+
+@register("zn")
+def _zn(ctx: Context) -> MethodResult:
+    return _baseline(ctx, zn(ctx.exact, ctx.problem.form, ultimate=ctx.shared.get("ultimate")), ("ku", "tu_s"))
+
+
+@register("zn-thesis")
+def _zn_thesis(ctx: Context) -> MethodResult:
+    # shares ZN's ultimate-gain search (steps 1-2 of the dissertation's variant)
+    r = zn_thesis(ctx.exact, ctx.problem.form, ultimate=ctx.shared.get("ultimate"))
+    return _baseline(ctx, r, ("ku", "tu_s"))
+
+
+@register("simc")
+def _simc(ctx: Context) -> MethodResult:
+    r = simc(ctx.exact, ctx.problem.form)
+    return _baseline(ctx, r, tuple(k for k in r if k not in ("gains", "evaluations")))
+
+
+@register("grid")
+def _grid(ctx: Context) -> MethodResult:
+    o = ctx.options
+    single = replicate(ctx.exact, 1, offset=ctx.replicas, **ctx.noise)
+    r = grid_best(single, kp=o["kp_range"], ki=o["ki_range"], n=o["grid"], robust=ctx.robust, progress=ctx.progress,
+                  out=o["grid_out"])  # fmt: skip
+    return MethodResult(r["gains"], r["evaluations"], r["evaluations"] * _evaluation_steps(ctx, 1), {},
+                        {"grid": r["grid"]})  # fmt: skip
+
+
+def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
+    o = ctx.options
+    smooth = prepare(ctx.problem, mode="smooth")
+    tuned = autotune(smooth, ctx.select, start, steps=o["steps"], learning_rate=o["learning_rate"], robust=ctx.robust,
+                     progress=ctx.progress, truncate=o["truncate"], gradient=o["gradient"])  # fmt: skip
+    n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
+    work = n_eval * _evaluation_steps(ctx, ctx.replicas)
+    return MethodResult(tuned.gains, n_eval, work, {}, {history: tuned.history})
+
+
+@register("grad")
+def _grad(ctx: Context) -> MethodResult:
+    return _gradient(ctx, dict(ctx.options["start"]), "history")
+
+
+@register("grad-q")
+def _grad_q(ctx: Context) -> MethodResult:
+    r = _gradient(ctx, dict(ctx.options["start"]) | {"q_effective": Q_START}, "history_q")
+    return r._replace(parts=r.parts | {"grad_q_evaluations": r.evaluations})
+
+
+def _cma(ctx: Context, factor: int) -> MethodResult:
+    # CMA-ES searches grad-q's vector with grad-q's budget of exact evaluations (or a multiple)
+    steps = ctx.options["steps"]
+    budget = ctx.shared.get("grad_q_evaluations", steps + -(-steps // 3) + 1) * factor
+    found = cma_tune(ctx.select, dict(ctx.options["start"]) | {"q_effective": Q_START}, evaluations=int(budget),
+                     robust=ctx.robust, progress=ctx.progress)  # fmt: skip
+    work = found.evaluations * _evaluation_steps(ctx, ctx.replicas)
+    return MethodResult(found.gains, found.evaluations, work, {}, {f"cma_history_{factor}x": found.history})
+
+
+@register("cma")
+def _cma_1x(ctx: Context) -> MethodResult:
+    return _cma(ctx, 1)
+
+
+@register("cma-4x")
+def _cma_4x(ctx: Context) -> MethodResult:
+    return _cma(ctx, 4)
+
+
+METHODS = tuple(REGISTRY)
