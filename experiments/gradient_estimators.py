@@ -133,7 +133,7 @@ def main(argv=None):
                      "magnitude_ratio": 1.0, "seconds": t_cd, "gradient": g_ref.tolist(),
                      "standard_error": ref_se.tolist(), "objective": f0, "blend_alpha": alpha})  # fmt: skip
         print(f"\n{label}: exact objective {f0:.3e}, reference |g| {np.linalg.norm(g_ref):.3e} "
-              f"(se per entry {np.array2string(ref_se, precision=2)}), blend alpha {alpha:.2f}")  # fmt: skip
+              f"(se per entry {' '.join(f'{v:.1e}' for v in ref_se)}), blend alpha {alpha:.2f}")  # fmt: skip
         print(f"{'estimator':34} {'cosine':>7} {'|g|/|ref|':>10} {'seconds':>8}")
         for r in rows:
             if r["point"] == label:

@@ -25,9 +25,9 @@ import afmjax as aj
 from .objective import combine, configure, surface_metrics
 from .problem import Prepared
 
-__all__ = ["TuneResult", "autotune", "value_and_gradient", "GRADIENTS"]
+__all__ = ["TuneResult", "autotune", "value_and_gradient", "smoothed_gradient", "GRADIENTS"]
 
-GRADIENTS = ("reverse", "forward")
+GRADIENTS = ("reverse", "forward", "smoothing")
 
 
 def value_and_gradient(f, mode: str = "forward"):
@@ -37,11 +37,28 @@ def value_and_gradient(f, mode: str = "forward"):
     if mode == "reverse":
         return jax.value_and_grad(f)
     if mode != "forward":
-        raise aj.ParameterError("gradient", mode, f"one of {', '.join(GRADIENTS)}")
+        raise aj.ParameterError("gradient", mode, "reverse or forward (smoothing: `smoothed_gradient`)")
 
     def both(x):
         values, derivs = jax.vmap(lambda t: jax.jvp(f, (x,), (t,)))(jnp.eye(x.shape[0], dtype=x.dtype))
         return values[0], derivs
+
+    return both
+
+
+def smoothed_gradient(f, *, directions: int, sigma: float):
+    """``(x, key) -> (f(x), g)``: antithetic Gaussian smoothing of a scalar ``f`` of a small
+    vector, g = mean_k u_k (f(x + s u_k) - f(x - s u_k)) / (2 s) over ``directions`` normal
+    directions u_k drawn from ``key``, s = ``sigma``. The gradient of f smoothed by a Gaussian of
+    width s: it needs values only, so ``f`` may be the exact (impacting) objective itself; all
+    2 K + 1 evaluations are one vmapped call."""
+
+    def both(x, key):
+        u = jax.random.normal(key, (directions, x.shape[0]), x.dtype)
+        probes = jnp.concatenate([x[None], x + sigma * u, x - sigma * u])
+        values = jax.vmap(f)(probes)
+        diff = (values[1 : 1 + directions] - values[1 + directions :]) / (2.0 * sigma)
+        return values[0], jnp.mean(diff[:, None] * u, axis=0)
 
     return both
 
@@ -72,6 +89,9 @@ def autotune(
     weights=(0.0, 0.0, 0.0),
     truncate: float | None = 20.0,
     gradient: str = "reverse",
+    directions: int = 4,
+    sigma: float = 0.1,
+    seed: int = 0,
     progress: bool = True,
 ) -> TuneResult:
     """Tune the gains named in ``start`` ({name: positive SI value}) on ``smooth`` (the surrogate,
@@ -82,7 +102,15 @@ def autotune(
     ``gradient``: `GRADIENTS` -- 'reverse' (`jax.value_and_grad` through the checkpointed scan, the
     default) or 'forward' (one jvp per tuned gain, batched: no reverse pass, ~2x faster); one
     derivative, evaluated in two orders whose float32 rounding an impacting orbit can amplify
-    (`experiments/gradient_modes.py`)."""
+    (`experiments/gradient_modes.py`); or 'smoothing' (`smoothed_gradient` of the exact objective
+    on ``exact`` itself, ``directions`` antithetic pairs of width ``sigma`` in log units, drawn
+    from ``seed``: no surrogate, and every iteration's value is an exact evaluation)."""
+    if gradient not in GRADIENTS:
+        raise aj.ParameterError("gradient", gradient, f"one of {', '.join(GRADIENTS)}")
+    if gradient == "smoothing" and not (isinstance(directions, int) and directions >= 1):
+        raise aj.ParameterError("directions", directions, "at least 1 direction")
+    if gradient == "smoothing" and not (np.isfinite(sigma) and sigma > 0):
+        raise aj.ParameterError("sigma", sigma, "a smoothing width > 0 (log units)")
     names = tuple(start)
     for name, value in start.items():
         if not (np.isfinite(value) and value > 0):
@@ -95,8 +123,14 @@ def autotune(
         return combine(metrics, robust=robust, weights=weights)
 
     # the objective is normalised by its starting value: Adam is scale-free, but clipping is not
-    value_and_grad = jax.jit(value_and_gradient(lambda lg: loss(jnp.exp(lg), smooth, truncate), gradient))
     exact_loss = jax.jit(lambda values: loss(values, exact))
+    root = jax.random.key(seed)
+    if gradient == "smoothing":
+        smoothed = jax.jit(smoothed_gradient(lambda lg: loss(jnp.exp(lg), exact), directions=directions, sigma=sigma))
+        value_and_grad = lambda lg, it=0: smoothed(lg, jax.random.fold_in(root, it))  # noqa: E731
+    else:
+        ad = jax.jit(value_and_gradient(lambda lg: loss(jnp.exp(lg), smooth, truncate), gradient))
+        value_and_grad = lambda lg, it=0: ad(lg)  # noqa: E731
     log_g = jnp.log(jnp.asarray([start[n] for n in names], dtype=smooth.initial.dtype))
     v0, _ = value_and_grad(log_g)
     scale = float(v0) if np.isfinite(float(v0)) and float(v0) > 0 else 1.0
@@ -108,12 +142,18 @@ def autotune(
     best_smooth, step_scale = float("inf"), 1.0
     bar = aj.progress.bar(steps, desc="gradient tuner", unit="iteration", quiet=not progress)
     for it in range(steps):
-        value, grad = value_and_grad(log_g)
+        value, grad = value_and_grad(log_g, it)
         n_grad += 1
         gains = dict(zip(names, np.exp(np.asarray(log_g, dtype=float)).tolist(), strict=True))
         finite = bool(np.isfinite(float(value)) and jnp.all(jnp.isfinite(grad)))
         row = {"iteration": it, "smooth_objective": float(value), "gains": gains, "exact_objective": None}
-        if finite and (it % eval_every == 0 or it == steps - 1):
+        if gradient == "smoothing" and finite:  # the value is already the exact one, on the same runs
+            row["exact_objective"] = float(value)
+            if float(value) < best[0]:
+                best, stale = (float(value), gains), 0
+            elif it % eval_every == 0:
+                stale += 1
+        elif finite and (it % eval_every == 0 or it == steps - 1):
             exact_value = float(exact_loss(jnp.exp(log_g)))
             n_exact += 1
             row["exact_objective"] = exact_value
@@ -141,4 +181,7 @@ def autotune(
     bar.close()
     if best[1] is None:
         raise aj.ParameterError("start", start, "gains whose exact-mode runs stay finite")
-    return TuneResult(best[1], best[0], history, {"gradients": n_grad, "exact": n_exact}, time.perf_counter() - t0)
+    evaluations = {"gradients": n_grad, "exact": n_exact}
+    if gradient == "smoothing":  # no surrogate gradients: each iteration is 2 K + 1 exact evaluations
+        evaluations = {"gradients": 0, "exact": n_grad * (2 * directions + 1)}
+    return TuneResult(best[1], best[0], history, evaluations, time.perf_counter() - t0)

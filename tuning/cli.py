@@ -81,8 +81,17 @@ def build_parser():
     )
     tune.add_argument(
         "--gradient",
-        default="reverse",
-        help="the gradient tuner's derivative: reverse mode (default) or forward (a jvp per gain, ~2x faster)",
+        default="smoothing",
+        help="the gradient tuners' derivative: smoothing (default: antithetic Gaussian smoothing of the exact "
+        "objective, 4 directions of 0.1 in log units), reverse or forward (AD through the smooth surrogate, "
+        "truncated; forward: a jvp per setting)",
+    )
+    tune.add_argument(
+        "--select-replicas",
+        type=int,
+        default=8,
+        help="runs per surface that the grid-free tuners (grad, grad-q, cma) select on, disjoint from the judging "
+        "ones (default 8)",
     )
     tune.add_argument("--out", help="folder for the plots and results.json; finished methods are kept there and a "
                       "rerun of the same command resumes")  # fmt: skip
@@ -190,6 +199,8 @@ def _tune(args) -> int:
         os.makedirs(args.out, exist_ok=True)
     if not (isinstance(args.replicas, int) and 1 <= args.replicas <= 64):
         raise aj.ParameterError("--replicas", args.replicas, "1 to 64")
+    if not (isinstance(args.select_replicas, int) and 1 <= args.select_replicas <= 64):
+        raise aj.ParameterError("--select-replicas", args.select_replicas, "1 to 64")
     from .autotune import GRADIENTS
 
     if args.gradient not in GRADIENTS:
@@ -207,7 +218,7 @@ def _tune(args) -> int:
                    truncate=args.truncate_periods or None, traces=bool(args.out), progress=not args.quiet,
                    on_result=None if args.json else (lambda e: _print_row(e, problem.surfaces)),
                    out=args.out, replica_noise=args.replica_noise, temperature=args.temperature,
-                   gradient=args.gradient)  # fmt: skip
+                   gradient=args.gradient, select_replicas=args.select_replicas)  # fmt: skip
     out = {"problem": _problem_dict(problem, args), "results": comp.results, "wall_s": time.perf_counter() - t0,
            "provenance": aj.provenance.provenance(argv=args.argv, params=comp.judge.params)}  # fmt: skip
     if args.out:
@@ -341,9 +352,13 @@ def _tune_dry_run(args, problem, methods):
     if "grid" in parts:
         g = parts["grid"]
         print(f"  grid: {args.grid}^2 points, {g['trajectories']} trajectories, ~{g['seconds']:.3g} s")
-    if "grad" in methods:
-        print(f"  gradient: up to {args.steps} iterations, each a value and gradient (measured ~75x a forward "
-              "evaluation) and, every third, an exact evaluation")  # fmt: skip
+    if {"grad", "grad-q"} & set(methods):
+        if args.gradient == "smoothing":
+            print(f"  gradient tuners: up to {args.steps} iterations, each 9 exact evaluations on "
+                  f"{args.select_replicas} replicas per surface (one vmapped call)")  # fmt: skip
+        else:
+            print(f"  gradient tuners: up to {args.steps} iterations, each a value and gradient (measured 5-10x a "
+                  "forward evaluation) and, every third, an exact evaluation")  # fmt: skip
     return 0
 
 

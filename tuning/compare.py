@@ -80,7 +80,8 @@ def compare(
     problem: Problem,
     *,
     methods=DEFAULT_METHODS,
-    replicas: int = 8,
+    replicas: int = 32,
+    select_replicas: int = 8,
     robust: str = "mean",
     grid: int = 12,
     kp_range=(0.1, 30.0),
@@ -96,12 +97,12 @@ def compare(
     out: str | None = None,
     replica_noise: str = "offset",
     temperature: float = 300.0,
-    gradient: str = "reverse",
+    gradient: str = "smoothing",
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` (from `METHODS`) and judge every result on the
-    same exact-mode runs, ``replicas`` per surface (mean and standard error); the grid and the
-    gradient tuner select their gains on other runs (a single one per surface for the grid,
-    ``replicas`` for the tuner's exact evaluations). ``grid``: points
+    same exact-mode runs, ``replicas`` per surface (mean, standard error, paired ratio to ZN);
+    the grid, the gradient tuners and CMA-ES select their gains on other runs (a single one per
+    surface for the grid, ``select_replicas`` for the others' exact evaluations). ``grid``: points
     per axis of the log grid over ``kp_range`` x ``ki_range`` [-, 1/s] (``grid_out``: a folder
     to keep and resume its chunks); ``start``, ``steps``, ``learning_rate``, ``truncate``
     [periods]: the gradient tuner's (start {name: SI value}, default Kp = 1, Ki = 1e4 /s).
@@ -120,9 +121,10 @@ def compare(
     judge = judges[problem.q_effective]
     # methods that pick gains by the exact objective (grid, gradient) pick on runs disjoint from
     # the judging ones: otherwise the luck of the judging runs would be selected for
-    select = replicate(exact, replicas, offset=replicas, **noise)
+    select = replicate(exact, select_replicas, offset=replicas, **noise)
     results, extra = [], {}
-    settings = {"problem": dataclasses.asdict(problem), "replicas": replicas, "robust": robust, "grid": grid,
+    settings = {"problem": dataclasses.asdict(problem), "replicas": replicas, "select_replicas": select_replicas,
+                "robust": robust, "grid": grid,
                 "kp_range": list(kp_range), "ki_range": list(ki_range), "start": start, "steps": steps,
                 "learning_rate": learning_rate, "truncate": truncate, "traces": traces, "replica_noise": replica_noise,
                 "temperature": temperature if replica_noise == "thermal" else None, "gradient": gradient}  # fmt: skip

@@ -119,7 +119,7 @@ def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
     tuned = autotune(smooth, ctx.select, start, steps=o["steps"], learning_rate=o["learning_rate"], robust=ctx.robust,
                      progress=ctx.progress, truncate=o["truncate"], gradient=o["gradient"])  # fmt: skip
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
-    work = n_eval * _evaluation_steps(ctx, ctx.replicas)
+    work = n_eval * _evaluation_steps(ctx, ctx.select.replicas)
     return MethodResult(tuned.gains, n_eval, work, {}, {history: tuned.history})
 
 
@@ -140,7 +140,7 @@ def _cma(ctx: Context, factor: int) -> MethodResult:
     budget = ctx.shared.get("grad_q_evaluations", steps + -(-steps // 3) + 1) * factor
     found = cma_tune(ctx.select, dict(ctx.options["start"]) | {"q_effective": Q_START}, evaluations=int(budget),
                      robust=ctx.robust, progress=ctx.progress)  # fmt: skip
-    work = found.evaluations * _evaluation_steps(ctx, ctx.replicas)
+    work = found.evaluations * _evaluation_steps(ctx, ctx.select.replicas)
     return MethodResult(found.gains, found.evaluations, work, {}, {f"cma_history_{factor}x": found.history})
 
 

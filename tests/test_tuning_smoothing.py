@@ -1,0 +1,42 @@
+"""The Gaussian-smoothing gradient (tuning.autotune.smoothed_gradient) and the tuner that uses it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import afmjax as aj
+import tuning
+from tuning.autotune import smoothed_gradient
+
+
+def test_smoothing_of_a_quadratic_is_its_gradient():
+    # f = x^T A x / 2 + b x: an antithetic difference is exactly u . grad f (the even terms
+    # cancel), so the estimate is mean_k u_k u_k^T grad f, unbiased, with relative error
+    # ~ sqrt(d / K) = 3 % at K = 4000 directions in d = 4; central differences give grad f exactly
+    A = jnp.array([[3.0, 1.0, 0.0, 0.0], [1.0, 2.0, 0.5, 0.0], [0.0, 0.5, 1.0, 0.0], [0.0, 0.0, 0.0, 4.0]])
+    b = jnp.array([1.0, -2.0, 0.5, 0.3])
+    f = lambda x: 0.5 * x @ A @ x + b @ x  # noqa: E731
+    x = jnp.array([0.3, -0.1, 0.7, 0.2])
+    h = 1e-3
+    central = np.array([(f(x + h * e) - f(x - h * e)) / (2 * h) for e in np.eye(4)])
+    value, g = smoothed_gradient(f, directions=4000, sigma=0.5)(x, jax.random.key(0))
+    assert float(value) == pytest.approx(float(f(x)))
+    g = np.asarray(g)
+    assert g @ central / (np.linalg.norm(g) * np.linalg.norm(central)) > 0.998
+    assert np.linalg.norm(g - central) < 0.1 * np.linalg.norm(central)
+
+
+def test_smoothing_tuner_judges_every_iteration_on_the_exact_runs():
+    problem = tuning.make_problem(surfaces=("flat", "ramp"), periods=20.0, warm_periods=100.0)
+    exact = tuning.replicate(tuning.prepare(problem), 2)
+    start = {"kp": 1.0, "ki": 1e4}
+    tuned = tuning.autotune(exact, exact, start, steps=3, gradient="smoothing", directions=2, progress=False)
+    # no surrogate: each iteration is 2 K + 1 exact evaluations, and its value is the exact objective
+    assert tuned.evaluations == {"gradients": 0, "exact": 4 * 5}
+    assert all(row["exact_objective"] == row["smooth_objective"] for row in tuned.history)
+    first = float(tuning.objective(exact, ("kp", "ki"), [1.0, 1e4]))
+    assert tuned.history[0]["exact_objective"] == pytest.approx(first, rel=2e-3)  # two compilations' rounding
+    assert tuned.objective <= tuned.history[0]["exact_objective"]
+    with pytest.raises(aj.ParameterError, match="directions"):
+        tuning.autotune(exact, exact, start, steps=1, gradient="smoothing", directions=0, progress=False)
