@@ -22,7 +22,7 @@ import optax
 
 import afmjax as aj
 
-from .objective import combine, configure, surface_metrics
+from .objective import combine, configure, log_bounds, surface_metrics
 from .problem import Prepared
 
 __all__ = ["TuneResult", "autotune", "value_and_gradient", "smoothed_gradient", "GRADIENTS"]
@@ -115,6 +115,8 @@ def autotune(
     for name, value in start.items():
         if not (np.isfinite(value) and value > 0):
             raise aj.ParameterError(name, value, "a positive starting gain (the tuner works on log gains)")
+    lower, upper = log_bounds(names)
+    lower, upper = jnp.asarray(lower, smooth.initial.dtype), jnp.asarray(upper, smooth.initial.dtype)
     t0 = time.perf_counter()
 
     def loss(values, prep, truncate=None):
@@ -132,6 +134,7 @@ def autotune(
         ad = jax.jit(value_and_gradient(lambda lg: loss(jnp.exp(lg), smooth, truncate), gradient))
         value_and_grad = lambda lg, it=0: ad(lg)  # noqa: E731
     log_g = jnp.log(jnp.asarray([start[n] for n in names], dtype=smooth.initial.dtype))
+    log_g = jnp.clip(log_g, lower, upper)
     v0, _ = value_and_grad(log_g)
     scale = float(v0) if np.isfinite(float(v0)) and float(v0) > 0 else 1.0
     optimiser = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
@@ -178,6 +181,7 @@ def autotune(
         best_smooth, previous = float(value), log_g
         updates, state = optimiser.update(grad / scale, state, log_g)
         log_g = optax.apply_updates(log_g, step_scale * updates)  # updates: one array, like log_g
+        log_g = jnp.clip(log_g, lower, upper)  # `tuning.objective.BOUNDS`
     bar.close()
     if best[1] is None:
         raise aj.ParameterError("start", start, "gains whose exact-mode runs stay finite")

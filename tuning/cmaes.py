@@ -18,7 +18,7 @@ import numpy as np
 
 import afmjax as aj
 
-from .objective import combine, configure, surface_metrics
+from .objective import combine, configure, log_bounds, surface_metrics
 from .problem import Prepared
 
 __all__ = ["CMAResult", "cma_tune", "have_cma"]
@@ -66,8 +66,12 @@ def cma_tune(exact: Prepared, start: dict, *, evaluations: int, sigma: float = 0
         return combine(surface_metrics(exact, control, params=params), robust=robust)
 
     batch = jax.jit(jax.vmap(loss))
-    x0 = np.log([start[n] for n in names])
-    options = {"seed": seed + 1, "verbose": -9, "maxfevals": evaluations}  # cma reads seed 0 as "from the clock"
+    x0 = np.clip(np.log([start[n] for n in names]), *log_bounds(names))
+    lower, upper = log_bounds(names)
+    # cma reads seed 0 as "from the clock"; bounds: `tuning.objective.BOUNDS` (None: unbounded)
+    options = {"seed": seed + 1, "verbose": -9, "maxfevals": evaluations,
+               "bounds": [[None if not np.isfinite(v) else float(v) for v in lower],
+                          [None if not np.isfinite(v) else float(v) for v in upper]]}  # fmt: skip
     if popsize is not None:
         options["popsize"] = popsize
     es = cma.CMAEvolutionStrategy(x0, sigma, options)

@@ -13,19 +13,40 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import afmjax as aj
 from afmjax.reductions import Acc
 
 from .problem import Prepared
 
-__all__ = ["METRICS", "INSTRUMENT", "with_gains", "configure", "loop_sums", "loop_metrics", "surface_metrics",
-           "combine", "objective"]  # fmt: skip
+__all__ = ["METRICS", "INSTRUMENT", "BOUNDS", "log_bounds", "with_gains", "configure", "loop_sums", "loop_metrics",
+           "surface_metrics", "combine", "objective"]  # fmt: skip
 
 METRICS = ("ise_nm2_s", "topography_rmse_nm", "probe_loss_fraction", "peak_force_nN", "late_error_std_nm")
 # tunable settings of the instrument rather than of the loop: Q-control's effective Q_1 (the drive
 # rescaled so that A_f and A_r stay the problem's, `afmjax.q_controlled`)
 INSTRUMENT = ("q_effective",)
+# where the tuners may go (SI; tuned in log space, so positive): wide enough for any loop that
+# tracks, narrow enough to stay an AFM. A Q_eff below 2 is no longer a resonator (critical damping
+# is Q = 0.5), and a lock-in corner above 100 kHz passes the 2 w_d ripple of a 285 kHz drive.
+BOUNDS = {
+    "kp": (1e-3, 1e3),
+    "ki": (1.0, 1e8),
+    "kii": (1.0, 1e14),
+    "kd": (1e-12, 1e-3),
+    "lockin_bandwidth": (1e3, 1e5),
+    "derivative_tau": (1e-9, 1e-3),
+    "q_effective": (2.0, 1e3),
+}
+
+
+def log_bounds(names):
+    """(lower, upper) arrays of natural-log bounds of the settings ``names`` (`BOUNDS`; a setting
+    not listed is unbounded)."""
+    lo = [np.log(BOUNDS[n][0]) if n in BOUNDS else -np.inf for n in names]
+    hi = [np.log(BOUNDS[n][1]) if n in BOUNDS else np.inf for n in names]
+    return np.asarray(lo), np.asarray(hi)
 
 
 def with_gains(control, names, values):

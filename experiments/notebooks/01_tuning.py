@@ -1,12 +1,15 @@
 # %% [markdown]
-# # Tuning the Z loop: Ziegler-Nichols, the dissertation's variant, SIMC, a grid and the gradient
+# # Tuning the Z loop: Ziegler-Nichols, the dissertation's variant, SIMC, a grid and the gradient tuners
 #
 # The default problem of `afmjax tune` (preset `tapping`, lock-in PI, set-point 0.9 A_f, 8 ns
 # steps, 600-period runs over the flat, the 10 nm ramp and the 5 nm square wave, each from the
-# engaged steady state), with fewer judging replicas (2), a coarser grid (4 x 4) and fewer
-# gradient iterations (6, at a larger step of 0.5 in log gain) so that the notebook runs in
-# under two minutes. Every method is judged
-# on the same exact-mode runs. `afmjax tune --out DIR` runs the full comparison.
+# engaged steady state), with fewer judging replicas (6, where `afmjax tune` uses 32), fewer
+# selecting ones (2), a coarser grid (4 x 4) and fewer gradient iterations (6, at a larger step
+# of 0.5 in log units) so that the notebook runs in a few minutes. Every method is judged on the
+# same exact-mode runs, and its ratio to ZN-PI on those runs carries a paired bootstrap 95 %
+# interval. `grad` tunes Kp, Ki and the lock-in bandwidth; `grad-q` also Q-control's effective
+# Q_1 (the drive raised so that A_f and A_r stay). Both follow the Gaussian-smoothed gradient of
+# the exact objective. `afmjax tune --out DIR` runs the full comparison.
 
 # %%
 import matplotlib.pyplot as plt
@@ -17,7 +20,8 @@ import tuning
 from tuning.plots import plot_history, plot_responses, plot_sweep
 
 problem = tuning.make_problem(periods=600.0)
-comparison = tuning.compare(problem, replicas=2, grid=4, steps=6, learning_rate=0.5, traces=True, progress=False)
+comparison = tuning.compare(problem, replicas=6, select_replicas=2, grid=4, steps=6, learning_rate=0.5, traces=True,
+                            progress=False)  # fmt: skip
 results = {r["method"]: r for r in comparison.results}
 
 # %% [markdown]
@@ -26,14 +30,33 @@ results = {r["method"]: r for r in comparison.results}
 # proportional gain copies every fluctuation of the impacting orbit's amplitude into the base.
 
 # %%
-columns = " ".join(f"{s + ' ISE':>11} {'RMSE':>6}" for s in problem.surfaces)
-print(f"{'method':10} {'Kp':>7} {'Ki [1/s]':>9} {'robust ISE [nm^2 s]':>22} {columns} {'evals':>6} {'wall [s]':>8}")
+columns = " ".join(f"{s + ' x ZN':>12}" for s in problem.surfaces)
+print(f"{'method':10} {'Kp':>6} {'Ki [1/s]':>9} {'f_c kHz':>7} {'Q_eff':>5} {'robust ISE':>10} {'x ZN [95 % CI]':>18} "
+      f"{columns} {'wall [s]':>8}")  # fmt: skip
 for name, r in results.items():
     g = r["gains"]
-    per = " ".join(f"{r['surfaces'][s]['ise_nm2_s']:11.2e} {r['surfaces'][s]['topography_rmse_nm']:6.2f}"
-                   for s in problem.surfaces)  # fmt: skip
-    print(f"{name:10} {g['kp']:7.3g} {g['ki']:9.3g} {r['objective']:12.3e} +- {r['objective_se']:.1e} {per} "
-          f"{r['evaluations']:6d} {r['wall_s']:8.1f}")  # fmt: skip
+    ci = r.get("ratio_to_zn_ci95", (np.nan, np.nan))
+    per = " ".join(f"{r['surfaces'][s].get('ratio_to_zn', np.nan):12.2f}" for s in problem.surfaces)
+    print(f"{name:10} {g['kp']:6.3g} {g['ki']:9.3g} {g.get('lockin_bandwidth', 2e4) / 1e3:7.3g} "
+          f"{g.get('q_effective', np.nan):5.3g} {r['objective']:10.3e} {r.get('ratio_to_zn', np.nan):5.2f} "
+          f"[{ci[0]:4.2f}, {ci[1]:4.2f}] {per} {r['wall_s']:8.1f}")  # fmt: skip
+
+# %% [markdown]
+# The same comparison as a picture: each method's robust ratio to ZN-PI with its paired interval
+# (log scale; left of 1 is better than ZN).
+
+# %%
+fig, ax = plt.subplots(figsize=(6, 3))
+names = [n for n in results if "ratio_to_zn" in results[n]]
+for k, n in enumerate(names):
+    lo, hi = results[n]["ratio_to_zn_ci95"]
+    ax.errorbar(results[n]["ratio_to_zn"], k, xerr=[[results[n]["ratio_to_zn"] - lo], [hi - results[n]["ratio_to_zn"]]],
+                fmt="o", capsize=3)  # fmt: skip
+ax.axvline(1.0, color="0.5", lw=0.8)
+ax.set_xscale("log")
+ax.set_yticks(range(len(names)), names)
+ax.set_xlabel("robust ISE / ZN-PI's on the same runs")
+fig.tight_layout()
 
 # %% [markdown]
 # ## Error responses
@@ -62,15 +85,16 @@ for k, (name, r) in enumerate(results.items()):
 a.legend(fontsize=7, loc="lower left")
 
 # %% [markdown]
-# ## The gradient tuner's path
+# ## The gradient tuners' paths
 #
-# The smooth-mode objective it follows (penalty contact of 200 ns, r = 0.3) and the exact-mode
-# objective it is judged by, every third iteration.
+# With the smoothing gradient every iteration's value is the exact objective on the selecting
+# runs; the tuner keeps the best one.
 
 # %%
-history = comparison.extra["history"]
-plot_history(history)
-ex = [(h["iteration"], h["exact_objective"]) for h in history if h["exact_objective"] is not None]
-ratio = [e / history[i]["smooth_objective"] for i, e in ex]
-print("exact / smooth objective at the exact evaluations:", np.round(ratio, 1).tolist())
+for key, label in (("history", "grad"), ("history_q", "grad-q")):
+    history = comparison.extra[key]
+    plot_history(history)
+    plt.title(label)
+    best = min(h["exact_objective"] for h in history if h["exact_objective"] is not None)
+    print(f"{label}: first {history[0]['exact_objective']:.3e}, best {best:.3e} in {len(history)} iterations")
 plt.show()
