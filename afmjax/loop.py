@@ -37,7 +37,8 @@ from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak, sync
 from .params import Params
 
 __all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "setpoint_nm", "free_amplitude_nm", "loop_consts",
-           "loop_size", "loop_init", "loop_step", "loop_amplitude", "loop_shifted_slots", "piezo_step"]  # fmt: skip
+           "loop_size", "loop_init", "loop_step", "loop_amplitude", "measured_amplitude", "REFERENCE_BANDWIDTH",
+           "loop_shifted_slots", "piezo_step"]  # fmt: skip
 
 
 @jax.tree_util.register_dataclass
@@ -75,7 +76,10 @@ class Control:
 class LoopSpec:
     """Static loop choices: controller ``form`` (`controllers.FORMS`), ``estimator``
     (`estimators.ESTIMATORS`), ``lockin_order``, ``anti_windup``, controller sample period
-    ``every`` [steps], ``piezo``: second-order actuator dynamics on or off."""
+    ``every`` [steps], ``piezo``: second-order actuator dynamics on or off; ``reference``: a
+    second, fixed lock-in (`REFERENCE_BANDWIDTH`, `REFERENCE_ORDER`) on the same input, which the
+    loop never reads and the window's error sums (ISE, IAE, ITAE, probe loss) are taken from, so
+    that loops whose own detectors differ are measured alike."""
 
     form: str = "pi"
     estimator: str = "lockin"
@@ -83,6 +87,11 @@ class LoopSpec:
     anti_windup: bool = True
     every: int = 1
     piezo: bool = False
+    reference: bool = False
+
+
+REFERENCE_BANDWIDTH = 20e3  # [Hz] the reference detector: the default loop's own lock-in
+REFERENCE_ORDER = 2
 
 
 def make_control(
@@ -109,6 +118,7 @@ def make_control(
     piezo_frequency: float = 0.0,
     piezo_damping: float = 0.7,
     free_amplitude: float = 0.0,
+    reference: bool = False,
 ) -> tuple[Control, LoopSpec]:
     """Validated (`Control`, `LoopSpec`); `ParameterError` names the offending setting.
 
@@ -141,7 +151,7 @@ def make_control(
         raise ParameterError("free_amplitude", free_amplitude, "0 (the drive amplitude) or a free amplitude > 0 m")
     control = Control(kp, ki, kii, kd, setpoint, lockin_bandwidth, derivative_tau, b_min, b_max, kp2, ki2, kii2, kd2,
                       loss_ratio, piezo_frequency, piezo_damping, free_amplitude)  # fmt: skip
-    spec = LoopSpec(form, estimator, lockin_order, bool(anti_windup), int(every), piezo_frequency > 0)
+    spec = LoopSpec(form, estimator, lockin_order, bool(anti_windup), int(every), piezo_frequency > 0, bool(reference))
     return control, spec
 
 
@@ -160,6 +170,7 @@ class LoopConsts(NamedTuple):
     free_amplitude: jnp.ndarray  # A_f [nm]
     piezo_omega: jnp.ndarray  # [rad/us]
     piezo_damping: jnp.ndarray
+    reference_bandwidth: jnp.ndarray  # [1/us]
 
 
 def _free_amplitude_m(params: Params, control: Control | None):
@@ -202,6 +213,7 @@ def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
         c(a_free),
         c(2.0 * jnp.pi * control.piezo_frequency * T),
         c(control.piezo_damping),
+        c(REFERENCE_BANDWIDTH * T),
     )
 
 
@@ -226,9 +238,17 @@ def _est_start(spec: LoopSpec) -> int:
     return _HEAD + (2 if spec.piezo else 0)  # the piezo's command and rate follow the head
 
 
+def _reference_start(spec: LoopSpec) -> int:
+    return _est_start(spec) + _estimator_size(spec)  # the reference lock-in follows the estimator
+
+
 def loop_size(spec: LoopSpec) -> int:
     """Slots of the loop state in the packed vector (see the module docstring)."""
-    return _est_start(spec) + _estimator_size(spec)
+    return _reference_start(spec) + (2 * REFERENCE_ORDER if spec.reference else 0)
+
+
+def _reference(consts: LoopConsts, dt):
+    return lockin(bandwidth=consts.reference_bandwidth, dt=dt, order=REFERENCE_ORDER)
 
 
 def loop_shifted_slots(spec: LoopSpec) -> tuple:
@@ -264,10 +284,15 @@ def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, sigma0=0.0, free
         est_state = [jnp.asarray(free_response[i % 2], dtype) for i in range(len(est_state))]
     if spec.estimator == "sync" and free_response is not None:
         est_state[3:5] = [jnp.asarray(free_response[0], dtype), jnp.asarray(free_response[1], dtype)]
+    ref_state = []
+    if spec.reference:
+        ref_state = list(_reference(consts, dt).init(dtype))
+        if free_response is not None:
+            ref_state = [jnp.asarray(free_response[i % 2], dtype) for i in range(len(ref_state))]
     a0 = _amplitude_of(spec, est_state, consts.b0, jnp.asarray(sigma0, dtype))
     head = [*_controller(spec, consts).init(a0, dtype), jnp.zeros((), dtype)]
     piezo = [consts.b0, jnp.zeros((), dtype)] if spec.piezo else []
-    return jnp.stack([jnp.asarray(x, dtype) for x in head + piezo + est_state])
+    return jnp.stack([jnp.asarray(x, dtype) for x in head + piezo + est_state + ref_state])
 
 
 def _amplitude_of(spec: LoopSpec, est_state, b, sigma):
@@ -282,8 +307,17 @@ def _amplitude_of(spec: LoopSpec, est_state, b, sigma):
 
 def loop_amplitude(spec: LoopSpec, ctrl, sigma):
     """The estimated amplitude held in a loop state vector ``ctrl`` (the slots `loop_size` describes)."""
-    start = _est_start(spec)
-    return _amplitude_of(spec, [ctrl[i] for i in range(start, ctrl.shape[-1])], ctrl[0], sigma)
+    start, stop = _est_start(spec), _reference_start(spec)
+    return _amplitude_of(spec, [ctrl[i] for i in range(start, stop)], ctrl[0], sigma)
+
+
+def measured_amplitude(spec: LoopSpec, ctrl, sigma):
+    """The amplitude the window's error sums are taken from: the reference lock-in's where
+    `LoopSpec.reference`, else the loop's own estimate (`loop_amplitude`)."""
+    if not spec.reference:
+        return loop_amplitude(spec, ctrl, sigma)
+    start = _reference_start(spec)
+    return 2.0 * jnp.hypot(ctrl[start + 2 * REFERENCE_ORDER - 2], ctrl[start + 2 * REFERENCE_ORDER - 1])
 
 
 def _gains_of(consts: LoopConsts, lost):
@@ -298,7 +332,11 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, s
     b = ctrl[0]
     start = _est_start(spec)
     est = _estimator(spec, consts, dt)
-    est_state, (amplitude, _) = est.update(tuple(ctrl[start:]), EstimatorInputs(z_tip, b, sigma, cos0, sin0))
+    inputs = EstimatorInputs(z_tip, b, sigma, cos0, sin0)
+    est_state, (amplitude, _) = est.update(tuple(ctrl[start : _reference_start(spec)]), inputs)
+    ref_state = []
+    if spec.reference:
+        ref_state, _ = _reference(consts, dt).update(tuple(ctrl[_reference_start(spec) :]), inputs)
     pid_state = PIDState(*ctrl[:STATE])
     if spec.piezo:  # the controller's held output is the piezo command, not the base itself
         pid_state = pid_state._replace(b=ctrl[_HEAD])
@@ -325,4 +363,4 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, s
         command = new_pid.b
         b_new, rate = piezo_step(b, ctrl[_HEAD + 1], command, consts.piezo_omega, consts.piezo_damping, dt)
         head = [b_new, *head[1:], command, rate]
-    return head + list(est_state)
+    return head + list(est_state) + list(ref_state)

@@ -15,7 +15,7 @@ import numpy as np
 
 from .forces import contact_damping
 from .integrator import Layout, interaction
-from .loop import loop_amplitude
+from .loop import measured_amplitude
 from .model import Model
 
 if TYPE_CHECKING:
@@ -147,10 +147,10 @@ def step_terms(
 
 def loop_terms(run: Run, layout: Layout, consts, y0, n, dt):
     """The closed-loop terms of the step from ``y0`` (order of `Acc.LOOP`, unweighted): from the
-    step's input, as the loop reads it."""
+    step's input, as the loop reads it (or as the reference detector does, `LoopSpec.reference`)."""
     sigma = y0[layout.sigma]
     b = y0[layout.loop.start]
-    amplitude = loop_amplitude(run.loop, y0[layout.loop], sigma)
+    amplitude = measured_amplitude(run.loop, y0[layout.loop], sigma)
     e = consts.setpoint - amplitude
     topo = b - consts.setpoint - sigma
     lost = (amplitude > 0.5 * (consts.setpoint + consts.free_amplitude)).astype(dt.dtype)

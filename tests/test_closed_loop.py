@@ -245,3 +245,24 @@ def test_anti_windup_on_the_afm_recovers_after_a_saturated_retract():
     # limit with the tip off the sample (A at A_f = 50 nm) for the rest of the run: the overshoot
     assert np.all(b_no == pytest.approx(55.0)) and np.mean(a_no > 47.5) > 0.8
     assert recovered(t, a_no) > 2.5
+
+
+def test_reference_detector_measures_without_touching_the_loop():
+    # a second, fixed 20 kHz lock-in that only the error sums read: with the loop's own lock-in at
+    # the same settings both see the same error (same input, same filter), the motion is
+    # unchanged bit for bit; with a 5 kHz loop lock-in, whose smoothed estimate hides part of the
+    # error, the reference reads more (measured: 2.8e-3 against 2.1e-3 nm^2 s over 200 periods)
+    from tuning.objective import loop_sums
+
+    p = aj.replace(aj.get_preset("tapping").params, base=B0)
+    sums, bases = {}, {}
+    for reference in (False, True):
+        for bw in (20e3, 5e3):
+            c, spec = make_control("pi", kp=3.0, ki=2e4, lockin_bandwidth=bw, reference=reference)
+            run = aj.make_run(p, dt=8e-9, periods=200, window=100, start="free", loop=spec, observe="loop", records=50)
+            r = aj.simulate(p, aj.flat(0.0), run, control=c)
+            sums[reference, bw], bases[reference, bw] = np.asarray(loop_sums(r, p)), np.asarray(r.trace.base)
+    for bw in (20e3, 5e3):
+        np.testing.assert_array_equal(bases[True, bw], bases[False, bw])
+    assert sums[True, 20e3][0] == pytest.approx(sums[False, 20e3][0], rel=1e-5)  # Kahan sums of equal terms
+    assert sums[True, 5e3][0] > 1.2 * sums[False, 5e3][0]

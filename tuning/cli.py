@@ -45,6 +45,10 @@ def _problem_flags(p):
     p.add_argument("--q-effective", type=float, default=None,
                    help="Q-control at this effective Q_1 for every method, the drive raised so that A_f and A_r "
                    "stay (default: off; method grad-q tunes it)")  # fmt: skip
+    p.add_argument("--own-estimate", action="store_true",
+                   help="take the error (ISE) from each loop's own amplitude estimate, not from the fixed 20 kHz "
+                   "reference lock-in (the default: a loop cannot lower its measured error by smoothing its "
+                   "estimate)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bars (stderr)")
 
 
@@ -174,7 +178,8 @@ def _problem(args):
     if args.q_effective is not None and not (np.isfinite(args.q_effective) and args.q_effective > 0):
         raise aj.ParameterError("--q-effective", args.q_effective, "an effective quality factor > 0")
     return make_problem(preset=args.preset, surfaces=surfaces, form=args.controller, estimator=args.estimator,
-                        periods=args.periods, dt=args.dt_ns * 1e-9, q_effective=args.q_effective)  # fmt: skip
+                        periods=args.periods, dt=args.dt_ns * 1e-9, q_effective=args.q_effective,
+                        reference=not args.own_estimate)  # fmt: skip
 
 
 def _tune(args) -> int:

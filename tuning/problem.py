@@ -31,7 +31,10 @@ class Problem:
     ``setpoint`` A_r / A_f; ``lockin_bandwidth`` [Hz]; ``dt`` [s]; ``periods`` of each tracking run
     and ``warm_periods`` of the engaging run; ``scan_speed`` [m/s]; ``q_effective``: Q-control
     at that effective Q_1 with the free amplitude kept (`afmjax.q_controlled`; None: off, the
-    instrument as the preset has it)."""
+    instrument as the preset has it); ``reference``: take the error sums from a fixed reference
+    lock-in (`afmjax.loop.REFERENCE_BANDWIDTH`, the default loop's own) instead of the loop's own
+    estimate, so that loops with other detectors (a tuned lock-in bandwidth, ``sync``) are
+    measured alike (a loop can otherwise lower its measured error by smoothing its estimate)."""
 
     preset: str = "tapping"
     surfaces: tuple = ("flat", "ramp", "square")
@@ -46,6 +49,7 @@ class Problem:
     smooth_contact_time: float | None = 200e-9
     smooth_restitution: float | None = 0.3
     q_effective: float | None = None
+    reference: bool = True
 
 
 def make_problem(**kw) -> Problem:
@@ -58,7 +62,7 @@ def make_problem(**kw) -> Problem:
     if not problem.surfaces:
         raise aj.ParameterError("surfaces", "", "at least one surface")
     make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
-                 lockin_bandwidth=problem.lockin_bandwidth)  # fmt: skip
+                 lockin_bandwidth=problem.lockin_bandwidth, reference=problem.reference)  # fmt: skip
     if problem.q_effective is not None and not (np.isfinite(problem.q_effective) and problem.q_effective > 0):
         raise aj.ParameterError("q_effective", problem.q_effective, "an effective quality factor > 0 (or None: off)")
     for name in ("dt", "periods", "warm_periods", "scan_speed"):
@@ -138,7 +142,8 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
         params = aj.q_controlled(plain, float(problem.q_effective))
         free = float(np.asarray(plain.drive_amplitude)[0])
     control, spec = make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
-                                 lockin_bandwidth=problem.lockin_bandwidth, free_amplitude=free)  # fmt: skip
+                                 lockin_bandwidth=problem.lockin_bandwidth, free_amplitude=free,
+                                 reference=problem.reference)  # fmt: skip
     f_low = float(np.min(params.drive_frequency))
     duration = problem.periods / f_low
     length = problem.scan_speed * duration
