@@ -23,7 +23,6 @@ cost; writes results/gradient_estimators.json with the machine and versions.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -62,7 +61,7 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "gradient_estimators.json"))
     args = ap.parse_args(argv)
 
-    from machine import machine_info
+    from machine import machine_info, save_record
 
     import tuning
     from tuning.autotune import value_and_gradient
@@ -139,9 +138,7 @@ def main(argv=None):
             if r["point"] == label:
                 print(f"{r['estimator']:34} {r['cosine']:7.3f} {r['magnitude_ratio']:10.3g} {r['seconds']:8.2f}")
     record = {"machine": machine_info("optax"), "settings": vars(args), "names": NAMES, "rows": rows}
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(record, fh, indent=2, default=float)
+    save_record(args.out, record)
     print(f"\nwritten: {args.out}")
     return 0
 

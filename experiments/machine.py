@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import json
 import os
 import platform
 import time
@@ -21,3 +22,10 @@ def machine_info(*modules: str) -> dict:
     for name in ("jax", "numpy", "afmjax", *modules):
         info[name] = importlib.import_module(name).__version__
     return info
+
+
+def save_record(path: str, record: dict) -> None:
+    """Write an experiment's ``record`` (its numbers, settings and `machine_info`) as JSON."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(record, fh, indent=2, default=float)

@@ -13,7 +13,6 @@ machine and versions. CMA-ES gets grad-q's budget of exact evaluations (``cma``)
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -29,7 +28,7 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "tuner_comparison.json"))
     args = ap.parse_args(argv)
 
-    from machine import machine_info
+    from machine import machine_info, save_record
 
     import tuning
 
@@ -48,9 +47,7 @@ def main(argv=None):
         print(f"{r['method']:8} {settings:58} {ratio:>24} {r['evaluations']:6d} {r['trajectory_steps'] / 1e9:7.3g} "
               f"{r['wall_s']:7.1f} {topo:>34}")  # fmt: skip
     record = {"machine": machine_info("optax", "cma"), "settings": vars(args), "wall_s": wall, "results": comp.results}
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as fh:
-        json.dump(record, fh, indent=2, default=float)
+    save_record(args.out, record)
     print(f"\nwritten: {args.out} ({wall:.0f} s)")
     return 0
 
