@@ -6,7 +6,7 @@ at the start of the step and the controller (every ``every`` steps, zero-order h
 sets the base for the next step: one sample of delay, as in a digital controller. The loop's
 state rides at the end of the packed state vector:
 [b, int Ki e, int Kii e, int int Kii e, filtered A, 3 integral compensations, probe lost,
-estimator state...].
+(piezo command, rate,) estimator state..., (reference lock-in state...)].
 
 Z actuator: with ``piezo_frequency`` > 0 the base follows the controller's command through a
 second-order piezo, b'' = w_p^2 (b_cmd - b) - 2 zeta w_p b' (two more slots: command, rate),
