@@ -133,9 +133,22 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
                    for i, (rows, block, file) in enumerate(todo)}  # fmt: skip
         for future in as_completed(futures):
             finished(futures[future], future.result())
+        if out is not None:
+            _remove_debris(out)
     if isinstance(progress, bool):
         bar.close()
     return results, stats
+
+
+def _remove_debris(out: str) -> None:
+    """Remove the temporary files of chunk writes that a killed worker left (every chunk is done,
+    each rewritten by the task's retry: no write is in progress)."""
+    for name in os.listdir(out):
+        if name.startswith("chunk_") and ".npz.tmp" in name:
+            try:
+                os.remove(os.path.join(out, name))
+            except FileNotFoundError:
+                pass
 
 
 _EVALUATORS = {}  # compiled chunk evaluators of this process, by sweep
