@@ -32,7 +32,7 @@ from .problem import Prepared, calibration_surface
 from .sweep import log_grid, sweep
 from .zn import decay_ratio, half_cycles, ultimate_gain, zn_rules
 
-__all__ = ["zn", "zn_thesis", "simc", "grid_best", "disturbance_trace"]
+__all__ = ["zn", "zn_thesis", "simc", "grid_best", "disturbance_trace", "step_run_steps"]
 
 STEP_NM = 5.0  # the calibration step's height
 # The step experiments last at least this many drive periods, whatever the tracking horizon: the
@@ -44,6 +44,12 @@ _STEP_TEXT = "max(periods, 600)"
 
 def _step_periods(prep: Prepared) -> float:
     return max(float(prep.problem.periods), MIN_STEP_PERIODS)
+
+
+def step_run_steps(prep: Prepared) -> int:
+    """Steps of one step-response experiment of the ZN-type baselines (one trajectory each)."""
+    f_drive = float(np.asarray(prep.params.drive_frequency)[0])
+    return int(round(_step_periods(prep) / (f_drive * prep.problem.dt)))
 
 
 def _step_surface(prep: Prepared):

@@ -10,15 +10,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
-import numpy as np
-
 from .autotune import autotune
-from .baselines import _step_periods, grid_best, simc, zn, zn_thesis
+from .baselines import grid_best, simc, step_run_steps, zn, zn_thesis
 from .cmaes import cma_tune
 from .problem import Prepared, Problem, prepare, replicate
 
-__all__ = ["Context", "MethodResult", "REGISTRY", "METHODS", "register", "DEFAULT_START", "Q_START",
-           "step_run_steps"]  # fmt: skip
+__all__ = ["Context", "MethodResult", "REGISTRY", "METHODS", "register", "DEFAULT_START", "Q_START"]
 
 DEFAULT_START = {"kp": 1.0, "ki": 1e4, "lockin_bandwidth": 20e3}
 Q_START = 50.0  # grad-q's starting Q_eff: half the tapping cantilever's Q
@@ -66,12 +63,6 @@ def register(name: str):
         return fn
 
     return add
-
-
-def step_run_steps(prep: Prepared) -> int:
-    """Steps of one step-response experiment of the ZN-type baselines."""
-    f_drive = float(np.asarray(prep.params.drive_frequency)[0])
-    return int(round(_step_periods(prep) / (f_drive * prep.problem.dt)))
 
 
 def _evaluation_steps(ctx: Context, replicas: int) -> int:
