@@ -170,8 +170,9 @@ def _unpack(y, layout: Layout, model: Model) -> _State:
     )  # fmt: skip
 
 
-def _pack(st: _State):
-    return jnp.stack([*st.z, *st.v, *st.cz, *st.cv, *st.c, *st.s, *st.cc, *st.cs, st.sigma, st.rate, *(st.loop or [])])
+def _pack(st: _State, *, slots: bool = False):
+    items = (*st.z, *st.v, *st.cz, *st.cv, *st.c, *st.s, *st.cc, *st.cs, st.sigma, st.rate, *(st.loop or []))
+    return tuple(items) if slots else jnp.stack(items)
 
 
 def _forces(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str):
@@ -274,7 +275,11 @@ def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str,
     height (a table look-up for a profile) feeds every slot of the state through the impact law:
     batched, the look-up ran ~6 times per step. Carried one step ahead in the scan, it is
     computed once, into the carry. ``record``: also return the step's impact record
-    (`impact_record`), for scans that observe inside the step."""
+    (`impact_record`), for scans that observe inside the step. ``y``: the packed state vector,
+    or its slots as a tuple of scalars (``tuple(y)``), returned as a tuple too: a scan that
+    carries the tuple keeps each slot in a buffer of its own, so that under vmap every slot is one
+    contiguous vector over the batch (measured 2-3x faster batched than the packed (batch, slots)
+    matrix, whose slots are strided columns and whose repacking is a kernel of its own)."""
     st0 = _unpack(y, layout, model)
     thermal, detector = _noise_parts(noise, layout)
     st, acc, l, rate_mid = _advance(model, surface, st0, n, mode=mode, impact=impact, force_model=force_model,
@@ -293,7 +298,7 @@ def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str,
         read = sum(st0.z) if detector is None else sum(st0.z) + model.detector_std * detector
         new = loop_step(spec, consts, st0.loop, n, read, st0.sigma, st0.c[0], st0.s[0], model.dt)
         st = st._replace(loop=new)
-    out = (_pack(st), sample_ahead(surface, n + 1, model.dt))
+    out = (_pack(st, slots=isinstance(y, tuple)), sample_ahead(surface, n + 1, model.dt))
     return out + (rec,) if record else out
 
 

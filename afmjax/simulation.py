@@ -75,7 +75,9 @@ class Run:
     which window reductions the run keeps (`OBSERVE`, see `make_run`); ``progress``: report the
     steps done to the bar of `tracking` after each chunk (a host callback, for the command line;
     ``observe='full'`` runs only); ``noise``: the random sources compiled in (`NOISE`; a run with
-    any needs a key); ``viscous``: the viscous contact force is compiled in.
+    any needs a key); ``viscous``: the viscous contact force is compiled in; ``batched``: the
+    run will be vmapped, so its step loop carries each state slot as a buffer of its own (see
+    `make_run`).
     """
 
     dt: float
@@ -95,6 +97,7 @@ class Run:
     progress: bool = False
     noise: tuple = ()
     viscous: bool = False
+    batched: bool = False
 
     @property
     def dtype(self):
@@ -163,6 +166,7 @@ def make_run(
     progress: bool = False,
     noise: tuple | None = None,
     viscous: bool | None = None,
+    batched: bool = False,
 ) -> Run:
     """Validate the run settings against ``params`` and build a `Run`.
 
@@ -182,7 +186,11 @@ def make_run(
     detector_noise > 0). A source not compiled is off whatever the parameters passed to
     `simulate` later (vmapped over temperature from 0, say: name it here); ``viscous``: compile
     the viscous contact force (None: if ``params.eta`` > 0; like the noise, a run compiled without
-    it ignores eta, and the elastic step stays exactly the elastic one).
+    it ignores eta, and the elastic step stays exactly the elastic one); ``batched``: the run
+    is meant for `vmap` over many trajectories: the step loop then
+    carries each state slot as a vector of its own over the batch instead of one packed
+    (batch, slots) matrix, measured ~2x faster per trajectory-step batched and ~1.3x slower for
+    a single trajectory; results are the same either way.
     """
     if viscous is None:
         viscous = bool(np.any(np.asarray(params.eta) > 0))
@@ -255,6 +263,7 @@ def make_run(
         progress=bool(progress),
         noise=tuple(name for name in NOISE if name in noise),
         viscous=bool(viscous),
+        batched=bool(batched),
     )
 
 
@@ -355,8 +364,12 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         n0 = counters[0].astype(jax.dtypes.canonicalize_dtype(np.int64))  # int32 unless x64
         ahead = sample_ahead(surface, n0, model.dt)
         xs = step_noise(n0, length)
-        (y_end, _, _), ys = _steps(one_step, (y, n0, ahead), length, run.unroll, y.size * y.dtype.itemsize,
-                                   controlled, xs)  # fmt: skip
+        if run.batched:  # each slot a buffer of its own (see `step_ahead`), stacked once per chunk
+            (y_end, _, _), ys = jax.lax.scan(one_step, (tuple(y), n0, ahead), xs, length=length)
+            y_end, ys = jnp.stack(y_end), jnp.stack(ys, axis=1)
+        else:
+            (y_end, _, _), ys = _steps(one_step, (y, n0, ahead), length, run.unroll, y.size * y.dtype.itemsize,
+                                       controlled, xs)  # fmt: skip
         n = (counters[0] + jnp.arange(length, dtype=jnp.int32)).astype(jnp.int32)
         prev = jnp.concatenate([y[None], ys[:-1]])
         if xs is None:
@@ -488,7 +501,10 @@ def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, const
     def block(carry, length):
         (y, n, ahead, peak), totals, comps = carry
         xs = step_noise(n, length)
+        # batched, the steps carry the state as a tuple of slots (see `step_ahead`), packed per record
+        y = tuple(y) if run.batched else y
         (y, n, ahead, sums, peak), _ = jax.lax.scan(one_step, (y, n, ahead, zeros, peak), xs, length=length)
+        y = jnp.stack(y) if run.batched else y
         added = [kahan_add(a, q, c) for a, q, c in zip(totals, sums, comps, strict=True)]
         return ((y, n, ahead, peak), tuple(a for a, _ in added), tuple(c for _, c in added))
 

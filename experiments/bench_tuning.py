@@ -52,6 +52,7 @@ def _closed_part(arg: str) -> dict:
 
     import afmjax as aj
     import tuning
+    from tuning.objective import loop_sums
 
     batch, observe = arg.split(":")
     batch = int(batch)
@@ -62,7 +63,7 @@ def _closed_part(arg: str) -> dict:
 
     def one(kp):
         result = aj.simulate(prep.params, surface, run, initial=y0, control=dataclasses.replace(prep.control, kp=kp))
-        return tuning.objective.loop_sums(result, prep.params)
+        return loop_sums(result, prep.params)
 
     kps = jnp.geomspace(1.0, 20.0, batch).astype(jnp.float32)
     f = jax.jit(jax.vmap(one))

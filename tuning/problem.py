@@ -122,7 +122,7 @@ def tracking_run(problem: Problem, params: aj.Params, spec: LoopSpec, *, mode: s
     """The run every surface of ``problem`` is tracked with (observed as the tuner reads it)."""
     impact = aj.get_preset(problem.preset).impact
     return aj.make_run(params, dt=problem.dt, periods=problem.periods, window=problem.periods, mode=mode,
-                       impact=impact, loop=spec, records=200, observe="loop")  # fmt: skip
+                       impact=impact, loop=spec, records=200, observe="loop", batched=True)  # fmt: skip
 
 
 def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
