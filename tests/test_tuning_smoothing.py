@@ -33,7 +33,8 @@ def test_smoothing_tuner_judges_every_iteration_on_the_exact_runs():
     start = {"kp": 1.0, "ki": 1e4}
     tuned = tuning.autotune(exact, exact, start, steps=3, gradient="smoothing", directions=2, progress=False)
     # no surrogate: each iteration is 2 K + 1 exact evaluations, and its value is the exact objective
-    assert tuned.evaluations == {"gradients": 0, "exact": 4 * 5}
+    # (the first iteration's evaluation also gives the objective's scale: 3 evaluations, not 4)
+    assert tuned.evaluations == {"gradients": 0, "exact": 3 * 5}
     assert all(row["exact_objective"] == row["smooth_objective"] for row in tuned.history)
     first = float(tuning.objective(exact, ("kp", "ki"), [1.0, 1e4]))
     assert tuned.history[0]["exact_objective"] == pytest.approx(first, rel=2e-3)  # two compilations' rounding

@@ -51,12 +51,12 @@ def smoothed_gradient(f, *, directions: int, sigma: float):
     vector, g = mean_k u_k (f(x + s u_k) - f(x - s u_k)) / (2 s) over ``directions`` normal
     directions u_k drawn from ``key``, s = ``sigma``. The gradient of f smoothed by a Gaussian of
     width s: it needs values only, so ``f`` may be the exact (impacting) objective itself; all
-    2 K + 1 evaluations are one vmapped call."""
+    2 K + 1 evaluations are one vmapped call, split over the devices (`afmjax.devices`)."""
 
     def both(x, key):
         u = jax.random.normal(key, (directions, x.shape[0]), x.dtype)
         probes = jnp.concatenate([x[None], x + sigma * u, x - sigma * u])
-        values = jax.vmap(f)(probes)
+        values = aj.devices.spread_vmap(f)(probes)  # the probes split over the devices
         diff = (values[1 : 1 + directions] - values[1 + directions :]) / (2.0 * sigma)
         return values[0], jnp.mean(diff[:, None] * u, axis=0)
 
@@ -135,7 +135,8 @@ def autotune(
         value_and_grad = lambda lg, it=0: ad(lg)  # noqa: E731
     log_g = jnp.log(jnp.asarray([start[n] for n in names], dtype=smooth.initial.dtype))
     log_g = jnp.clip(log_g, lower, upper)
-    v0, _ = value_and_grad(log_g)
+    first = value_and_grad(log_g, 0)  # the first iteration's evaluation, its value the scale
+    v0 = first[0]
     scale = float(v0) if np.isfinite(float(v0)) and float(v0) > 0 else 1.0
     optimiser = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
     state = optimiser.init(log_g)
@@ -145,8 +146,8 @@ def autotune(
     best_smooth, step_scale = float("inf"), 1.0
     bar = aj.progress.bar(steps, desc="gradient tuner", unit="iteration", quiet=not progress)
     for it in range(steps):
-        value, grad = value_and_grad(log_g, it)
-        n_grad += 1
+        value, grad = first if it == 0 else value_and_grad(log_g, it)
+        n_grad += it > 0
         gains = dict(zip(names, np.exp(np.asarray(log_g, dtype=float)).tolist(), strict=True))
         finite = bool(np.isfinite(float(value)) and jnp.all(jnp.isfinite(grad)))
         row = {"iteration": it, "smooth_objective": float(value), "gains": gains, "exact_objective": None}

@@ -323,7 +323,9 @@ def _sweep(args) -> int:
 
 def entry() -> None:
     """The ``afmjax`` console script: after an interruption the process ends at once (JAX's
-    threads may still be running a computation that interpreter shutdown would wait on)."""
+    threads may still be running a computation that interpreter shutdown would wait on). JAX's
+    CPU backend gets one device per core, which the tuner's batches are split over."""
+    aj.devices.use_host_cores()
     code = main()
     if code == aj.interrupt.EXIT_INTERRUPTED:
         sys.stdout.flush()

@@ -65,7 +65,7 @@ def cma_tune(exact: Prepared, start: dict, *, evaluations: int, sigma: float = 0
         params, control = configure(exact, names, jnp.exp(log_values))
         return combine(surface_metrics(exact, control, params=params), robust=robust)
 
-    batch = jax.jit(jax.vmap(loss))
+    batch = jax.jit(aj.devices.spread_vmap(loss))  # the population split over the devices
     x0 = np.clip(np.log([start[n] for n in names]), *log_bounds(names))
     lower, upper = log_bounds(names)
     # cma reads seed 0 as "from the clock"; bounds: `tuning.objective.BOUNDS` (None: unbounded)
