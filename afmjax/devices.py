@@ -42,23 +42,24 @@ def use_host_cores(n: int | None = None) -> int:
     return len(jax.devices())
 
 
-def spread_vmap(fun):
-    """``jax.vmap(fun)`` over the leading axis of every argument, the batch split evenly over all
-    devices (`jax.shard_map`; the batch padded with copies of its last element to a multiple of
-    the device count, the padding dropped from the result). Each device runs ``fun`` on its
-    share as vmap would on one device: the results equal those on one device."""
+def spread_vmap(fun, *, devices=None):
+    """``jax.vmap(fun)`` over the leading axis of every argument, the batch split evenly over
+    ``devices`` (default all, `jax.devices()`; with `jax.shard_map`, the batch padded with copies
+    of its last element to a multiple of the device count, the padding dropped from the result).
+    Each device runs ``fun`` on its share as vmap would on one device: the results equal those
+    on one device."""
     batched = jax.vmap(fun)
 
     def call(*args):
-        devices = jax.devices()
-        n = len(devices)
+        use = list(jax.devices() if devices is None else devices)
+        n = len(use)
         if n < 2:
             return batched(*args)
         size = jax.tree.leaves(args)[0].shape[0]
         pad = -size % n
         if pad:
             args = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), args)
-        mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+        mesh = jax.sharding.Mesh(np.asarray(use), ("batch",))
         rows = jax.sharding.PartitionSpec("batch")
         out = jax.shard_map(batched, mesh=mesh, in_specs=rows, out_specs=rows, check_vma=False)(*args)
         return jax.tree.map(lambda a: a[:size], out)

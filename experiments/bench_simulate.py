@@ -95,10 +95,14 @@ def _impact_error(times_us, T_ref):
     return float(np.max(np.abs(np.asarray(times_us[:n]) - T_ref[:n])))
 
 
-def _afmjax_rows(x64, batch, quick, T_ref):
+def _afmjax_rows(x64, batch, quick, T_ref, cores=False):
     """afmjax timings in this process. float32 runs with jax_enable_x64 off: with it on, XLA's
     CPU runtime splits the step loop into concurrently dispatched kernels (measured ~10x
-    slower), so each precision is measured in its own process."""
+    slower), so each precision is measured in its own process. ``cores``: only the batch, split
+    over one CPU device per core (`afmjax.devices`)."""
+    import afmjax as aj
+
+    devices = aj.devices.use_host_cores() if cores else 1
     import jax
 
     jax.config.update("jax_enable_x64", x64)
@@ -106,12 +110,10 @@ def _afmjax_rows(x64, batch, quick, T_ref):
 
     import jax.numpy as jnp
 
-    import afmjax as aj
-
     p, _ = _constants()
     periods = 10
     rows = []
-    if True:
+    if not cores:
         run = aj.make_run(p, dt=1e-9, periods=periods, window=5, x64=x64)
         sim = jax.jit(lambda q, run=run: aj.simulate(q, aj.flat(6e-9), run))
         wall = _timeit(lambda: jax.block_until_ready(sim(p)))
@@ -124,25 +126,24 @@ def _afmjax_rows(x64, batch, quick, T_ref):
                 wall_s=wall,
             )
         )
-        brun = aj.make_run(p, dt=1e-9, periods=2 if quick else periods, window=1, x64=x64, chunk=64)
-        bases = jnp.linspace(40e-9, 50e-9, batch)
-        bsim = jax.jit(
-            jax.vmap(
-                lambda b, brun=brun: aj.tone_lockin(
-                    aj.simulate(dataclasses.replace(p, base=b), aj.flat(6e-9), brun), p
-                )[0]
-            )
+    brun = aj.make_run(p, dt=1e-9, periods=2 if quick else periods, window=1, x64=x64, chunk=64, batched=True)
+    bases = jnp.linspace(40e-9, 50e-9, batch)
+    bsim = jax.jit(
+        aj.devices.spread_vmap(
+            lambda b, brun=brun: aj.tone_lockin(aj.simulate(dataclasses.replace(p, base=b), aj.flat(6e-9), brun), p)[0]
         )
-        bwall = _timeit(lambda: jax.block_until_ready(bsim(bases)), repeat=1)
-        rows.append(
-            dict(
-                method=f"afmjax vmap batch {batch} ({'f64' if x64 else 'f32'})",
-                ns_per_step=bwall / brun.n_steps / batch * 1e9,
-                impact_time_error_us=None,
-                wall_s=bwall,
-            )
+    )
+    bwall = _timeit(lambda: jax.block_until_ready(bsim(bases)))
+    on = f", {devices} devices" if cores else ""
+    rows.append(
+        dict(
+            method=f"afmjax vmap batch {batch} ({'f64' if x64 else 'f32'}{on})",
+            ns_per_step=bwall / brun.n_steps / batch * 1e9,
+            impact_time_error_us=None,
+            wall_s=bwall,
         )
-        # the same batch with the thermal force at 300 K (a key per trajectory)
+    )
+    if not cores:  # the same batch with the thermal force at 300 K (a key per trajectory)
         hot = dataclasses.replace(p, temperature=300.0)
         hrun = dataclasses.replace(brun, noise=("thermal",))
         keys = jax.random.split(jax.random.key(0), batch)
@@ -153,7 +154,7 @@ def _afmjax_rows(x64, batch, quick, T_ref):
                 )[0]
             )
         )
-        hwall = _timeit(lambda: jax.block_until_ready(hsim(bases, keys)), repeat=1)
+        hwall = _timeit(lambda: jax.block_until_ready(hsim(bases, keys)))
         rows.append(
             dict(
                 method=f"afmjax vmap batch {batch} + thermal 300 K ({'f64' if x64 else 'f32'})",
@@ -168,7 +169,7 @@ def _afmjax_rows(x64, batch, quick, T_ref):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="smaller batch and fewer steps (smoke run)")
-    ap.add_argument("--part", choices=["f32", "f64"], help=argparse.SUPPRESS)
+    ap.add_argument("--part", choices=["f32", "f64", "f32-cores"], help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     import subprocess
 
@@ -178,10 +179,11 @@ def main(argv=None):
     batch = 64 if args.quick else 1024
     T_ref, _, _ = ref.solve(c, 40.0, rtol=1e-12, atol=1e-12)
     if args.part:
-        print(json.dumps(_afmjax_rows(args.part == "f64", batch, args.quick, T_ref)))
+        rows = _afmjax_rows(args.part == "f64", batch, args.quick, T_ref, cores=args.part == "f32-cores")
+        print(json.dumps(rows))
         return
     rows = []
-    for part in ("f32", "f64"):
+    for part in ("f32", "f32-cores", "f64"):
         cmd = [sys.executable, __file__, "--part", part] + (["--quick"] if args.quick else [])
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         rows += json.loads(out.strip().splitlines()[-1])

@@ -1,16 +1,24 @@
-"""Benchmark of the tuning workload: sweep throughput against batch size, gradient evaluations,
-peak memory.
+"""Benchmark of the tuning workload: the closed-loop batch, sweeps, the gradient, the default tune.
 
-Run: python experiments/bench_tuning.py [--quick]. Each part runs in its own process (so that
-its peak resident memory is its own) and the table is printed and written to
-results/bench_tuning.json with the machine and versions.
+Run: python experiments/bench_tuning.py [--quick] [--tune] [--big]. Each part runs in its own
+process (its peak resident memory its own, and its CPU device count set before JAX starts: 1,
+or one per core as the command line runs) and the table is printed and written to
+results/bench_tuning.json with the machine and versions. Every time is the best of several
+repeats after a compiling call (this machine is shared and noisy).
 
-- sweep: gain evaluations per second of `tuning.sweep` in float32 (every point runs the three
-  calibration surfaces), at batch (chunk) sizes 64 to 4096, on a 60-period horizon (a tenth of
-  the default problem's; evaluations per second scale inversely with the horizon);
-- gradient: value-and-gradient evaluations per second of the autotuner's smooth objective on the
-  default problem (600 periods, 3 surfaces), and its peak memory.
-The full default `afmjax tune` is timed by running it (`--tune`, a few minutes).
+- closed: ns per trajectory-step of the tuner's tracking run (lock-in PI on `tapping`, 8 ns
+  steps, 60 periods over the ramp), vmapped over Kp, at batch 1, 256 and 1024, on 1 device and
+  split over the cores (`afmjax.devices.spread_vmap`);
+- sweep: `tuning.sweep` in float32 (every point runs the three calibration surfaces) at a
+  batch (chunk) of 1024 points, 60-period horizon, 1 device and all cores;
+- cli sweep: ``afmjax sweep --grid 16 --replicas 2 --chunk 512`` at 300 and 60 periods, the
+  wall difference over the step difference (compilation cancels);
+- gradient: the default objective (600 periods, 3 surfaces, 8 replicas) alone, and value and
+  gradient by the tuner's default estimator (Gaussian smoothing, 4 directions: 9 exact
+  evaluations) and by reverse mode through the smooth surrogate (20-period segments), each per
+  trajectory-step of one objective;
+- ``--big``: ``afmjax sweep --grid 32 --replicas 8`` at 600 periods (24576 runs);
+- ``--tune``: the full default ``afmjax tune``.
 """
 
 from __future__ import annotations
@@ -21,43 +29,55 @@ import os
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 
+REPEAT = 3
 
-def _sweep_part(batch: int) -> dict:
+
+def _best(fn, repeat=REPEAT):
+    import jax
+
+    jax.block_until_ready(fn())  # compile
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _sweep_part(arg: str) -> dict:
+    batch, devices = (int(a) for a in arg.split(":"))
+    import afmjax as aj
+
+    devices = aj.devices.use_host_cores(devices)
     import tuning
 
     prep = tuning.prepare(tuning.make_problem(periods=60.0, warm_periods=400.0))
     names, values = tuning.log_grid(kp=(0.1, 30.0, batch // 32), ki=(1e3, 1e6, 32))
-    tuning.sweep(prep, names, values[:batch], chunk=batch, progress=False)  # compile
-    t0 = time.perf_counter()
-    tuning.sweep(prep, names, values[:batch], chunk=batch, progress=False)
-    wall = time.perf_counter() - t0
+    wall = _best(lambda: tuning.sweep(prep, names, values[:batch], chunk=batch, progress=False)[0], repeat=2)
     steps = prep.run.n_steps * 3 * batch
-    return {
-        "batch": batch,
-        "wall_s": wall,
-        "evaluations_per_s": batch / wall,
-        "ns_per_trajectory_step": wall / steps * 1e9,
-    }
+    return {"batch": batch, "devices": devices, "wall_s": wall, "evaluations_per_s": batch / wall,
+            "ns_per_trajectory_step": wall / steps * 1e9}  # fmt: skip
 
 
 def _closed_part(arg: str) -> dict:
-    """ns per trajectory-step of the tuner's tracking run (lock-in PI on `tapping`, 8 ns steps,
-    60 periods over the ramp), vmapped over Kp at ``batch``, with the run's ``observe`` mode."""
+    batch, observe, devices = arg.split(":")
+    import afmjax as aj
+
+    devices = aj.devices.use_host_cores(int(devices))
     import dataclasses
 
     import jax
     import jax.numpy as jnp
 
-    import afmjax as aj
     import tuning
     from tuning.objective import loop_sums
 
-    batch, observe = arg.split(":")
     batch = int(batch)
     prep = tuning.prepare(tuning.make_problem(periods=60.0, warm_periods=400.0))
-    run = dataclasses.replace(prep.run, observe=observe)
+    run = dataclasses.replace(prep.run, observe=observe, batched=batch > 1)
     surface = jax.tree.map(lambda a: jnp.asarray(a)[1], prep.surfaces)
     y0 = prep.initial[1]
 
@@ -66,96 +86,139 @@ def _closed_part(arg: str) -> dict:
         return loop_sums(result, prep.params)
 
     kps = jnp.geomspace(1.0, 20.0, batch).astype(jnp.float32)
-    f = jax.jit(jax.vmap(one))
-    jax.block_until_ready(f(kps))
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(kps))
-    wall = time.perf_counter() - t0
-    return {
-        "batch": batch,
-        "observe": observe,
-        "wall_s": wall,
-        "ns_per_trajectory_step": wall / (run.n_steps * batch) * 1e9,
-    }
+    f = jax.jit(aj.devices.spread_vmap(one))
+    wall = _best(lambda: f(kps))
+    return {"batch": batch, "observe": observe, "devices": devices, "wall_s": wall,
+            "ns_per_trajectory_step": wall / (run.n_steps * batch) * 1e9}  # fmt: skip
 
 
-def _grad_part() -> dict:
+def _grad_part(arg: str) -> dict:
+    import afmjax as aj
+
+    devices = aj.devices.use_host_cores(int(arg))
     import jax
     import jax.numpy as jnp
 
     import tuning
-    from tuning.objective import objective
+    from tuning.autotune import smoothed_gradient, value_and_gradient
+    from tuning.objective import combine, configure, surface_metrics
 
-    prep = tuning.prepare(tuning.make_problem(), mode="smooth")
-    f = jax.jit(jax.value_and_grad(lambda lg: objective(prep, ("kp", "ki"), jnp.exp(lg))))
-    x = jnp.log(jnp.asarray([3.0, 2e4], jnp.float32))
-    jax.block_until_ready(f(x))
-    t0 = time.perf_counter()
-    n = 3
-    for i in range(n):
-        jax.block_until_ready(f(x + 0.01 * i))
-    wall = (time.perf_counter() - t0) / n
-    return {"wall_s_per_gradient": wall, "gradients_per_s": 1.0 / wall, "steps": prep.run.n_steps * 3}
+    names = ("kp", "ki", "lockin_bandwidth")
+    x = jnp.log(jnp.asarray([1.0, 1e4, 2e4], jnp.float32))
+    out = {"devices": devices}
+    for label, mode in (("exact", "exact"), ("smooth", "smooth")):
+        prep = tuning.replicate(tuning.prepare(tuning.make_problem(periods=600.0), mode=mode), 8)
+        steps = prep.run.n_steps * prep.initial.shape[0]
+
+        def loss(lg, prep=prep, truncate=None):
+            params, control = configure(prep, names, jnp.exp(lg))
+            return combine(surface_metrics(prep, control, params=params, truncate=truncate))
+
+        forward = jax.jit(loss)
+        out[f"forward_{label}_s"] = _best(lambda f=forward: f(x), repeat=2)
+        out[f"forward_{label}_ns_per_trajectory_step"] = out[f"forward_{label}_s"] / steps * 1e9
+        if mode == "exact":
+            smoothed = jax.jit(smoothed_gradient(loss, directions=4, sigma=0.1))
+            out["smoothing_s"] = _best(lambda f=smoothed: f(x, jax.random.key(0)), repeat=2)
+            out["smoothing_ns_per_trajectory_step"] = out["smoothing_s"] / steps * 1e9
+        else:
+            for ad in ("reverse", "forward"):
+                f = jax.jit(value_and_gradient(lambda lg, loss=loss: loss(lg, truncate=20.0), ad))
+                out[f"{ad}_s"] = _best(lambda f=f: f(x), repeat=2)
+                out[f"{ad}_ns_per_trajectory_step"] = out[f"{ad}_s"] / steps * 1e9
+    return out
 
 
-def _tune_part() -> dict:
+def _cli_sweep(grid: int, replicas: int, periods: float, chunk: int) -> float:
+    with tempfile.TemporaryDirectory() as folder:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "tuning", "sweep", "--grid", str(grid), "--replicas", str(replicas),
+                        "--periods", str(periods), "--chunk", str(chunk), "--out", folder, "--quiet", "--json"],
+                       check=True, capture_output=True)  # fmt: skip
+        return time.perf_counter() - t0
+
+
+def _cli_part(arg: str) -> dict:
+    if arg == "big":
+        wall = _cli_sweep(32, 8, 600.0, 512)
+        return {"grid": 32, "replicas": 8, "periods": 600.0, "wall_s": wall}
+    walls = {p: _cli_sweep(16, 2, p, 512) for p in (60.0, 300.0)}
+    steps_per_period = 1.0 / (8e-9 * 228e3)  # `tapping`: 8 ns steps, 228 kHz drive
+    runs = 16 * 16 * 2 * 3
+    d_steps = runs * (300.0 - 60.0) * steps_per_period
+    return {"wall_60_s": walls[60.0], "wall_300_s": walls[300.0],
+            "ns_per_trajectory_step": (walls[300.0] - walls[60.0]) / d_steps * 1e9}  # fmt: skip
+
+
+def _tune_part(arg: str) -> dict:
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "tuning", "tune", "--json"], check=True, capture_output=True)
     return {"afmjax_tune_default_s": time.perf_counter() - t0}
 
 
 def _child(part: str, arg: str) -> None:
-    out = {"sweep": lambda: _sweep_part(int(arg)), "closed": lambda: _closed_part(arg), "grad": _grad_part,
-           "tune": _tune_part}[part]()  # fmt: skip
+    parts = {"sweep": _sweep_part, "closed": _closed_part, "grad": _grad_part, "cli": _cli_part, "tune": _tune_part}
+    out = parts[part](arg)
     out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps(out))
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="batches 64 and 256 only")
-    ap.add_argument("--tune", action="store_true", help="also time the full default afmjax tune")
+    ap.add_argument("--quick", action="store_true", help="the closed-loop batch and the sweep only")
+    ap.add_argument("--tune", action="store_true", help="also time the full default afmjax tune (~2 min)")
+    ap.add_argument("--big", action="store_true", help="also the 32 x 32 x 8-replica sweep (~3 min)")
     ap.add_argument("--out", default="results", help="output folder")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
         _child(*args.child)
         return
+    sys.path.insert(0, os.path.dirname(__file__))
+    from machine import machine_info, save_record
 
-    def run(part, arg=""):
-        cmd = [sys.executable, __file__, "--child", part, arg or "-"]
+    def run(part, arg):
+        cmd = [sys.executable, __file__, "--child", part, arg]
         return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
 
-    batches = (64, 256) if args.quick else (64, 256, 1024, 4096)
+    cores = os.cpu_count() or 1
     rows = []
-    print(f"{'part':24} {'wall s':>8} {'per second':>12} {'ns/traj-step':>13} {'peak MiB':>9}")
-    for b in batches:
-        r = run("sweep", str(b))
-        rows.append({"part": f"sweep batch {b}"} | r)
-        print(f"{'sweep batch ' + str(b):24} {r['wall_s']:8.2f} {r['evaluations_per_s']:12.2f} "
-              f"{r['ns_per_trajectory_step']:13.1f} {r['peak_rss_mib']:9.0f}")  # fmt: skip
-    print(f"{'closed-loop step':24} {'batch':>8} {'observe':>12} {'ns/traj-step':>13} {'peak MiB':>9}")
-    for b in (1, 256) if args.quick else (1, 256, 1024):
-        for observe in ("full", "loop"):
-            r = run("closed", f"{b}:{observe}")
-            rows.append({"part": f"closed-loop step batch {b} observe {observe}"} | r)
-            print(f"{'closed-loop step':24} {b:8d} {observe:>12} {r['ns_per_trajectory_step']:13.1f} "
-                  f"{r['peak_rss_mib']:9.0f}")  # fmt: skip
-    r = run("grad")
-    rows.append({"part": "gradient"} | r)
-    print(f"{'gradient (600 periods)':24} {r['wall_s_per_gradient']:8.2f} {r['gradients_per_s']:12.3f} "
-          f"{r['wall_s_per_gradient'] / r['steps'] * 1e9:13.1f} {r['peak_rss_mib']:9.0f}")  # fmt: skip
-    if args.tune:
-        r = run("tune")
-        rows.append({"part": "afmjax tune (default)"} | r)
-        print(f"{'afmjax tune (default)':24} {r['afmjax_tune_default_s']:8.1f}")
-    from machine import machine_info
+    print(f"{'what':52} {'devices':>7} {'wall s':>8} {'ns/traj-step':>13} {'peak MiB':>9}")
 
-    meta = machine_info()
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "bench_tuning.json"), "w") as fh:
-        json.dump({"meta": meta, "rows": rows}, fh, indent=2)
-    print(f"written: {args.out}/bench_tuning.json")
+    def show(label, r, ns_key="ns_per_trajectory_step"):
+        rows.append({"part": label} | r)
+        ns = f"{r[ns_key]:13.1f}" if ns_key in r else f"{'':13}"
+        print(f"{label:52} {r.get('devices', ''):>7} {r.get('wall_s', float('nan')):8.2f} {ns} "
+              f"{r['peak_rss_mib']:9.0f}")  # fmt: skip
+
+    for batch in (1, 256, 1024):
+        for devices in (1, cores) if batch > 1 else (1,):
+            show(f"closed-loop step, batch {batch}, observe loop", run("closed", f"{batch}:loop:{devices}"))
+    if not args.quick:
+        show("closed-loop step, batch 1, observe full", run("closed", "1:full:1"))
+    for devices in (1, cores):
+        show("sweep step, batch 1024 (x 3 surfaces)", run("sweep", f"1024:{devices}"))
+    if not args.quick:
+        r = run("cli", "small")
+        show("afmjax sweep --grid 16 --replicas 2, 300 - 60 periods", r | {"wall_s": r["wall_300_s"]})
+        for devices in (1, cores):
+            r = run("grad", str(devices))
+            for what, key in (("objective, exact", "forward_exact"), ("objective, smooth", "forward_smooth"),
+                              ("value + gradient, smoothing (4 directions)", "smoothing"),
+                              ("value + gradient, reverse mode (smooth, 20 periods)", "reverse"),
+                              ("value + gradient, forward mode (smooth, 20 periods)", "forward")):  # fmt: skip
+                row = {"devices": devices, "wall_s": r[f"{key}_s"], "peak_rss_mib": r["peak_rss_mib"],
+                       "ns_per_trajectory_step": r[f"{key}_ns_per_trajectory_step"]}  # fmt: skip
+                show(f"{what} (600 periods x 24 runs)", row)
+    if args.big:
+        r = run("cli", "big")
+        show("afmjax sweep --grid 32 --replicas 8, 600 periods", r | {"devices": cores})
+    if args.tune:
+        r = run("tune", "-")
+        show("afmjax tune (default)", r | {"devices": cores, "wall_s": r["afmjax_tune_default_s"]})
+    path = os.path.join(args.out, "bench_tuning.json")
+    save_record(path, {"meta": machine_info(), "rows": rows})
+    print(f"written: {path}")
 
 
 if __name__ == "__main__":

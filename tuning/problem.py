@@ -119,10 +119,14 @@ class Prepared(NamedTuple):
 
 
 def tracking_run(problem: Problem, params: aj.Params, spec: LoopSpec, *, mode: str = "exact") -> aj.Run:
-    """The run every surface of ``problem`` is tracked with (observed as the tuner reads it)."""
+    """The run every surface of ``problem`` is tracked with (observed as the tuner reads it).
+
+    Exact-mode runs are laid out for vmap (`afmjax.make_run`'s ``batched``); the smooth ones,
+    which reverse mode differentiates, keep the packed state: the scan's transpose with one
+    carry per slot is a much larger program (its compilation crashed once in a full test run)."""
     impact = aj.get_preset(problem.preset).impact
     return aj.make_run(params, dt=problem.dt, periods=problem.periods, window=problem.periods, mode=mode,
-                       impact=impact, loop=spec, records=200, observe="loop", batched=True)  # fmt: skip
+                       impact=impact, loop=spec, records=200, observe="loop", batched=mode == "exact")  # fmt: skip
 
 
 def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:

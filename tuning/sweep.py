@@ -2,11 +2,12 @@
 
 `log_grid` builds the default log-spaced grid. `sweep` evaluates `surface_metrics` for every grid
 point in chunks of ``chunk`` points (one compiled function serves every chunk: the last is padded),
-sharding each chunk across all `jax.devices()`. With ``out`` it writes ``meta.json`` (problem,
-grid, versions) first and each chunk as ``chunk_NNNNN.npz`` atomically (temporary file, then
-rename): an interrupted sweep rerun with the same ``out`` loads the finished chunks and computes
-only the rest; a folder holding another sweep is refused. A progress bar goes to stderr.
-`regimes` labels each point settled, oscillating, probe loss or diverged.
+splitting each chunk's points over all `jax.devices()` (`afmjax.devices.spread_vmap`). With
+``out`` it writes ``meta.json`` (problem, grid, versions) first and each chunk as
+``chunk_NNNNN.npz`` atomically (temporary file, then rename): an interrupted sweep rerun with
+the same ``out`` loads the finished chunks and computes only the rest; a folder holding another
+sweep is refused. A progress bar goes to stderr. `regimes` labels each point settled,
+oscillating, probe loss or diverged.
 """
 
 from __future__ import annotations
@@ -70,7 +71,7 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
     if values.ndim != 2 or values.shape[1] != len(names):
         raise aj.ParameterError("values", values.shape, f"(points, {len(names)})")
     devices = list(jax.devices() if devices is None else devices)
-    chunk = max(len(devices), int(chunk) // len(devices) * len(devices))  # whole shards per device
+    chunk = max(1, int(chunk))  # the unit of work and of the files, whatever the devices
     n_chunks = -(-values.shape[0] // chunk)
     meta = json.loads(json.dumps(_meta(prep, names, values) | {"chunk": chunk}))  # as it reads back
     if out is not None:
@@ -167,11 +168,10 @@ def run_chunk(prep: Prepared, names, block, n_valid: int, file: str | None = Non
     key = (token, tuple(names), len(devices))
     if key not in _EVALUATORS:
         _EVALUATORS.clear()  # one sweep at a time keeps its function
-        _EVALUATORS[key] = jax.jit(jax.vmap(lambda v: surface_metrics(prep, with_gains(prep.control, names, v))))
+        # the chunk's points split over the devices (padded to a multiple of their number)
+        one = lambda v: surface_metrics(prep, with_gains(prep.control, names, v))  # noqa: E731
+        _EVALUATORS[key] = jax.jit(aj.devices.spread_vmap(one, devices=devices))
     x = jnp.asarray(block, dtype=prep.initial.dtype)
-    if len(devices) > 1:
-        mesh = jax.sharding.Mesh(np.asarray(devices), ("points",))
-        x = jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("points")))
     metrics = np.asarray(_EVALUATORS[key](x), dtype=float)[:n_valid]
     if file is not None:
         buf = io.BytesIO()
