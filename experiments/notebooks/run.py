@@ -7,7 +7,7 @@ run in the notebook's own folder; a failing cell stops it), writes the executed 
 ``OUT/<name>.ipynb`` and every figure it shows as ``OUT/<name>-<cell>-<k>.png``, and exits 1 if
 any notebook failed. Files are numbered (``01_tuning.py`` ...) in reading order.
 
-    python experiments/notebooks/run.py [NAME ...] [--out DIR] [--timeout S]
+    python experiments/notebooks/run.py [NAME ...] [--out DIR] [--timeout S] [--jobs N]
 """
 
 from __future__ import annotations
@@ -69,12 +69,32 @@ def execute(name: str, out: str, timeout: float) -> tuple[int, str]:
     return status, message
 
 
+def _in_parallel(names, out, timeout, jobs):
+    """Each notebook by this script in a process of its own, ``jobs`` at a time: (name, status, wall)."""
+    import subprocess
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(name):
+        t0 = time.perf_counter()
+        cmd = [sys.executable, os.path.abspath(__file__), name, "--out", out, "--timeout", str(timeout)]
+        rc = subprocess.run(cmd).returncode
+        return name, rc, time.perf_counter() - t0
+
+    with ThreadPoolExecutor(jobs) as pool:
+        return list(pool.map(one, names))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("names", nargs="*", help=f"notebooks to run (default all: {', '.join(NOTEBOOKS)})")
     parser.add_argument("--out", default=os.path.join("results", "notebooks"), help="folder for notebooks and figures")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds per cell (default 600)")
+    parser.add_argument("--jobs", type=int, default=1, help="notebooks run at once, each in its own process "
+                        "(default 1)")  # fmt: skip
     args = parser.parse_args(argv)
+    if args.jobs < 1:
+        print(f"run.py: error: --jobs {args.jobs}: at least 1", file=sys.stderr)
+        return 2
     names = args.names or list(NOTEBOOKS)
     unknown = [n for n in names if n not in NOTEBOOKS]
     if unknown:
@@ -87,11 +107,14 @@ def main(argv=None) -> int:
         print(f'run.py: error: {exc.name} is missing: pip install -e ".[notebooks]"', file=sys.stderr)
         return 2
     out = os.path.abspath(args.out)
-    rows = []
-    for name in names:
-        t0 = time.perf_counter()
-        status, _ = execute(name, out, args.timeout)
-        rows.append((name, status, time.perf_counter() - t0))
+    if args.jobs > 1:
+        rows = _in_parallel(names, out, args.timeout, args.jobs)
+    else:
+        rows = []
+        for name in names:
+            t0 = time.perf_counter()
+            status, _ = execute(name, out, args.timeout)
+            rows.append((name, status, time.perf_counter() - t0))
     print(f"\n{'notebook':12} {'status':>8} {'wall [s]':>9}")
     for name, status, wall in rows:
         print(f"{name:12} {'ok' if status == 0 else f'rc {status}':>8} {wall:9.1f}")
