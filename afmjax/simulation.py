@@ -187,10 +187,11 @@ def make_run(
     `simulate` later (vmapped over temperature from 0, say: name it here); ``viscous``: compile
     the viscous contact force (None: if ``params.eta`` > 0; like the noise, a run compiled without
     it ignores eta, and the elastic step stays exactly the elastic one); ``batched``: the run
-    is meant for `vmap` over many trajectories: the step loop then
-    carries each state slot as a vector of its own over the batch instead of one packed
-    (batch, slots) matrix, measured ~2x faster per trajectory-step batched and ~1.3x slower for
-    a single trajectory; results are the same either way.
+    is meant for `vmap` over many trajectories: the step loop then carries each state slot as a
+    vector of its own over the batch instead of one packed (batch, slots) matrix, measured 2-3x
+    faster per trajectory-step batched and ~1.3x slower for one trajectory. The numbers agree:
+    bit for bit with ``observe='loop'``, to float32 rounding with 'full' (XLA fuses the emitting
+    step differently).
     """
     if viscous is None:
         viscous = bool(np.any(np.asarray(params.eta) > 0))
