@@ -142,10 +142,13 @@ def _cli_part(arg: str) -> dict:
     if arg == "big":
         wall = _cli_sweep(32, 8, 600.0, 512)
         return {"grid": 32, "replicas": 8, "periods": 600.0, "wall_s": wall}
+    import afmjax as aj
+
     walls = {p: _cli_sweep(16, 2, p, 512) for p in (60.0, 300.0)}
-    steps_per_period = 1.0 / (8e-9 * 228e3)  # `tapping`: 8 ns steps, 228 kHz drive
+    params = aj.get_preset("tapping").params  # the CLI's default problem: 8 ns steps
+    steps = {p: aj.make_run(params, dt=8e-9, periods=p, window=p).n_steps for p in walls}
     runs = 16 * 16 * 2 * 3
-    d_steps = runs * (300.0 - 60.0) * steps_per_period
+    d_steps = runs * (steps[300.0] - steps[60.0])
     return {"wall_60_s": walls[60.0], "wall_300_s": walls[300.0],
             "ns_per_trajectory_step": (walls[300.0] - walls[60.0]) / d_steps * 1e9}  # fmt: skip
 
