@@ -5,7 +5,7 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 """
 
 from . import controllers, devices, dynamics, estimators, interrupt, progress, provenance, units
-from .engage import engage, start_height
+from .engage import engage, engaging_run, start_height
 from .errors import ParameterError, SimulationDiverged
 from .forces import effective_modulus, interaction_force
 from .loop import Control, LoopSpec, free_amplitude_nm, make_control, setpoint_nm
@@ -48,6 +48,7 @@ __all__ = [
     "provenance",
     "units",
     "engage",
+    "engaging_run",
     "start_height",
     "ParameterError",
     "SimulationDiverged",

@@ -20,10 +20,28 @@ from .loop import Control, LoopSpec
 from .params import Params
 from .simulation import make_run, simulate, translate_state
 
-__all__ = ["engage", "moved_to", "start_height", "GENTLE_KI", "ENGAGE_PERIODS"]
+__all__ = ["engage", "engaging_run", "moved_to", "start_height", "GENTLE_KI", "ENGAGE_PERIODS"]
 
 GENTLE_KI = 5e3  # [1/s]: settles the default cantilevers within a few hundred periods, no overshoot
 ENGAGE_PERIODS = 800.0  # the tuning problem's engaging run
+
+
+def engaging_run(
+    params: Params,
+    spec: LoopSpec,
+    *,
+    dt: float,
+    periods: float = ENGAGE_PERIODS,
+    mode: str = "exact",
+    impact: str = "reset",
+    x64: bool = False,
+    progress: bool = False,
+):
+    """The `Run` that `engage` runs: from the free oscillation, ``periods`` of the lowest drive
+    tone, one record. Built from concrete ``params``; the same run serves any params that share
+    their frequencies and switches (Q-control's gain and drive, say, traced)."""
+    return make_run(params, dt=dt, periods=max(float(periods), 1.0), window=1.0, mode=mode, impact=impact,
+                    start="free", loop=spec, records=1, x64=x64, progress=progress)  # fmt: skip
 
 
 def engage(
@@ -38,6 +56,7 @@ def engage(
     impact: str = "reset",
     x64: bool = False,
     progress: bool = False,
+    run=None,
 ):
     """The engaged state (internal units) for a closed-loop run whose sample starts at ``height``
     [m] under the tip (a sequence of heights: one state per height, stacked). ``params`` are the
@@ -45,15 +64,18 @@ def engage(
     relative to it), and engaging starts from it over the flat; the settled state does not
     depend on that start. ``dt`` [s]; ``periods`` of the lowest drive tone. Pass the result as
     ``simulate(..., initial=...)`` with a run of the same ``spec``, ``mode`` and ``x64``;
-    ``progress``: as `make_run`'s."""
+    ``progress``: as `make_run`'s. ``run``: an `engaging_run` built beforehand (then ``dt``,
+    ``periods``, ``mode``, ``impact``, ``x64`` and ``progress`` are its own), which lets
+    ``params`` be traced: engaging inside an objective of Q-control's gain, say."""
     warm_control = control
     if "ki" in FORMS[spec.form]:
         warm_control = dataclasses.replace(control, kp=0.0, ki=GENTLE_KI, kii=0.0, kd=0.0, kp2=0.0, ki2=GENTLE_KI,
                                            kii2=0.0, kd2=0.0)  # fmt: skip
-    run = make_run(params, dt=dt, periods=max(float(periods), 1.0), window=1.0, mode=mode, impact=impact,
-                   start="free", loop=spec, records=1, x64=x64,
-                   progress=progress)  # fmt: skip
-    warm = simulate(params, surf.flat(0.0), run, control=warm_control, throw=True)
+    traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((params, control)))
+    if run is None:
+        run = engaging_run(params, spec, dt=dt, periods=periods, mode=mode, impact=impact, x64=x64, progress=progress)
+    # a traced run cannot raise on divergence here: its caller reads the state it gets
+    warm = simulate(params, surf.flat(0.0), run, control=warm_control, throw=not traced)
     return moved_to(warm.state, params, run, height)
 
 

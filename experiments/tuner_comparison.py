@@ -1,13 +1,15 @@
 """The gradient tuner against CMA-ES on the default tuning problem, judged on paired replicas.
 
-    python experiments/tuner_comparison.py [--methods zn,grad-q,cma,cma-4x] [--replicas 32]
+    python experiments/tuner_comparison.py [--methods zn,grad-q,cma,cma-4x] [--replicas 32] [--out DIR]
 
-Runs `tuning.compare` (what ``afmjax tune`` runs) with the methods named, prints per method the
-tuned settings, the robust ratio to ZN-PI with its paired bootstrap 95 % interval, the exact
-evaluations and trajectory-steps used, the wall time and the topography RMSE (which the ISE, read
-from the loop's own estimate, does not see); writes results/tuner_comparison.json with the
-machine and versions. CMA-ES gets grad-q's budget of exact evaluations (``cma``) and 4x it
-(``cma-4x``): run grad-q before them.
+Runs `tuning.compare` (what ``afmjax tune`` runs, one CPU device per core) with the methods
+named, prints per method the tuned settings, the robust ratio to ZN-PI with its paired bootstrap
+95 % interval, the same paired ratio to the best derivative-free method run (``cma-4x``, else
+``cma``), the exact evaluations and trajectory-steps used, the wall time and the topography RMSE
+(which the ISE does not see), then the same as the README's markdown table; writes
+results/tuner_comparison.json with the machine and versions. CMA-ES gets grad-q's budget of exact
+evaluations (``cma``) and 4x it (``cma-4x``): run grad-q before them. ``--out``: keep each finished
+method there (`tuning.compare`'s), so that a rerun recomputes only what is missing.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import os
 import sys
 import time
 
+import numpy as np
+
 sys.path.insert(0, os.path.dirname(__file__))
 
 
@@ -25,18 +29,28 @@ def main(argv=None):
     ap.add_argument("--methods", default="zn,grad-q,cma,cma-4x")
     ap.add_argument("--replicas", type=int, default=32, help="judging replicas per surface (default 32)")
     ap.add_argument("--periods", type=float, default=600.0)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "tuner_comparison.json"))
+    ap.add_argument("--record", default=os.path.join(os.path.dirname(__file__), "results", "tuner_comparison.json"))
+    ap.add_argument("--out", default=None, help="folder keeping each finished method (resume)")
     args = ap.parse_args(argv)
 
     from machine import machine_info, save_record
 
+    import afmjax as aj
+
+    aj.devices.use_host_cores()  # as the `afmjax` console script: one CPU device per core
     import tuning
 
     methods = [m for m in args.methods.split(",") if m]
     problem = tuning.make_problem(periods=args.periods)
     t0 = time.perf_counter()
-    comp = tuning.compare(problem, methods=methods, replicas=args.replicas, progress=True)
+    comp = tuning.compare(problem, methods=methods, replicas=args.replicas, progress=True, out=args.out)
     wall = time.perf_counter() - t0
+    runs = comp.extra.get("runs", {})
+    ref = next((m for m in ("cma-4x", "cma") if m in runs), None)
+    for r in comp.results:  # paired against the best derivative-free method, on the same judging runs
+        if ref is not None and r["method"] != ref and np.shape(runs[r["method"]]) == np.shape(runs[ref]):
+            pr = tuning.paired_ratio(runs[r["method"]], runs[ref])
+            r[f"ratio_to_{ref}"], r[f"ratio_to_{ref}_ci95"] = pr["robust"], list(pr["robust_ci"])
     print(f"\n{'method':8} {'settings':58} {'x ZN [95 % CI]':>24} {'evals':>6} {'Gsteps':>7} {'wall s':>7} "
           f"{'topography RMSE nm (per surface)':>34}")  # fmt: skip
     for r in comp.results:
@@ -46,10 +60,41 @@ def main(argv=None):
         topo = " / ".join(f"{v['topography_rmse_nm']:.2f}" for v in r["surfaces"].values())
         print(f"{r['method']:8} {settings:58} {ratio:>24} {r['evaluations']:6d} {r['trajectory_steps'] / 1e9:7.3g} "
               f"{r['wall_s']:7.1f} {topo:>34}")  # fmt: skip
+        if ref is not None and f"ratio_to_{ref}" in r:
+            lo, hi = r[f"ratio_to_{ref}_ci95"]
+            print(f"{'':8} x {ref} on the same runs: {r[f'ratio_to_{ref}']:.3g} [{lo:.3g}, {hi:.3g}]")
+    print()
+    print(markdown(comp.results, ref))
     record = {"machine": machine_info("optax", "cma"), "settings": vars(args), "wall_s": wall, "results": comp.results}
-    save_record(args.out, record)
-    print(f"\nwritten: {args.out} ({wall:.0f} s)")
+    save_record(args.record, record)
+    print(f"\nwritten: {args.record} ({wall:.0f} s)")
     return 0
+
+
+def markdown(results, ref) -> str:
+    """The README's table: settings, ratio to ZN-PI and to ``ref`` with paired 95 % intervals."""
+
+    def ci(r, key):
+        if key not in r:
+            return "-"
+        lo, hi = r[f"{key}_ci95"]
+        return f"{r[key]:.3g} [{lo:.3g}, {hi:.3g}]"
+
+    head = ["method", "Kp", "Ki [1/s]", "f_c [kHz]", "Q_eff", "robust ISE [nm^2 s]", "x ZN [95 % CI]"]
+    head += [f"x {ref} [95 % CI]"] if ref else []
+    head += ["flat / ramp / square x ZN", "topography RMSE [nm]", "exact evaluations", "wall [s]"]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        g = r["gains"]
+        cells = [r["method"], f"{g['kp']:.3g}", f"{g['ki']:.3g}", f"{g.get('lockin_bandwidth', 20e3) / 1e3:.3g}",
+                 f"{g['q_effective']:.3g}" if "q_effective" in g else "off", f"{r['objective']:.3g}",
+                 ci(r, "ratio_to_zn")]  # fmt: skip
+        cells += [ci(r, f"ratio_to_{ref}")] if ref else []
+        cells += [" / ".join(f"{s.get('ratio_to_zn', float('nan')):.3g}" for s in r["surfaces"].values()),
+                  " / ".join(f"{s['topography_rmse_nm']:.2f}" for s in r["surfaces"].values()),
+                  str(r["evaluations"]), f"{r['wall_s']:.0f}"]  # fmt: skip
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows)
 
 
 if __name__ == "__main__":

@@ -22,12 +22,13 @@ import optax
 
 import afmjax as aj
 
-from .objective import combine, configure, log_bounds, surface_metrics
+from .objective import combine, configured, log_bounds, surface_metrics
 from .problem import Prepared
 
 __all__ = ["TuneResult", "autotune", "value_and_gradient", "smoothed_gradient", "GRADIENTS"]
 
 GRADIENTS = ("reverse", "forward", "smoothing")
+SMOOTHING_DIRECTIONS = 4  # antithetic pairs: 9 evaluations per iteration, one vmapped call
 
 
 def value_and_gradient(f, mode: str = "forward"):
@@ -89,7 +90,7 @@ def autotune(
     weights=(0.0, 0.0, 0.0),
     truncate: float | None = 20.0,
     gradient: str = "reverse",
-    directions: int = 4,
+    directions: int = SMOOTHING_DIRECTIONS,
     sigma: float = 0.1,
     seed: int = 0,
     progress: bool = True,
@@ -120,9 +121,8 @@ def autotune(
     t0 = time.perf_counter()
 
     def loss(values, prep, truncate=None):
-        params, control = configure(prep, names, values)
-        metrics = surface_metrics(prep, control, params=params, truncate=truncate)
-        return combine(metrics, robust=robust, weights=weights)
+        tuned, control = configured(prep, names, values)
+        return combine(surface_metrics(tuned, control, truncate=truncate), robust=robust, weights=weights)
 
     # the objective is normalised by its starting value: Adam is scale-free, but clipping is not
     exact_loss = jax.jit(lambda values: loss(values, exact))

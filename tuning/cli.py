@@ -62,8 +62,8 @@ def build_parser():
     tune.add_argument("--grid", type=int, default=12, help="grid points per axis for 'grid' (default 12)")
     tune.add_argument("--kp-range", default="0.1,30", help="Kp range of the grid MIN,MAX (default 0.1,30)")
     tune.add_argument("--ki-range", default="1e3,1e6", help="Ki range of the grid MIN,MAX [1/s] (default 1e3,1e6)")
-    tune.add_argument("--steps", type=int, default=12, help="gradient iterations at most (default 12)")
-    tune.add_argument("--learning-rate", type=float, default=0.3, help="Adam step on log gains (default 0.3)")
+    tune.add_argument("--steps", type=int, default=24, help="gradient iterations at most (default 24)")
+    tune.add_argument("--learning-rate", type=float, default=0.5, help="Adam step on log gains (default 0.5)")
     tune.add_argument(
         "--start",
         default="kp=1,ki=1e4,lockin_bandwidth=2e4",

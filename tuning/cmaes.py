@@ -18,7 +18,7 @@ import numpy as np
 
 import afmjax as aj
 
-from .objective import combine, configure, log_bounds, surface_metrics
+from .objective import combine, configured, log_bounds, surface_metrics
 from .problem import Prepared
 
 __all__ = ["CMAResult", "cma_tune", "have_cma"]
@@ -62,8 +62,8 @@ def cma_tune(exact: Prepared, start: dict, *, evaluations: int, sigma: float = 0
     t0 = time.perf_counter()
 
     def loss(log_values):
-        params, control = configure(exact, names, jnp.exp(log_values))
-        return combine(surface_metrics(exact, control, params=params), robust=robust)
+        tuned, control = configured(exact, names, jnp.exp(log_values))
+        return combine(surface_metrics(tuned, control), robust=robust)
 
     batch = jax.jit(aj.devices.spread_vmap(loss))  # the population split over the devices
     x0 = np.clip(np.log([start[n] for n in names]), *log_bounds(names))

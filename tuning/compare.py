@@ -23,7 +23,7 @@ import numpy as np
 import afmjax as aj
 
 from .methods import DEFAULT_START, METHODS, REGISTRY, Context
-from .objective import combine, configure, surface_metrics
+from .objective import combine, configured, surface_metrics
 from .problem import Prepared, Problem, prepare, replicate
 from .stats import paired_ratio
 
@@ -59,8 +59,9 @@ def evaluate(prep: Prepared, gains: dict, *, traces: bool = False) -> Judged:
     """Judge ``gains`` {name: SI value} (loop settings, or `INSTRUMENT` ones, see
     `tuning.objective.configure`) on ``prep``'s exact-mode runs."""
     names = tuple(gains)
-    params, control = configure(prep, names, [float(gains[n]) for n in names])
-    runs = np.asarray(surface_metrics(prep, control, params=params, per_replica=True), dtype=float)
+    prep, control = configured(prep, names, [float(gains[n]) for n in names])
+    params = prep.params
+    runs = np.asarray(surface_metrics(prep, control, per_replica=True), dtype=float)
     metrics = runs.mean(axis=1)
     se = runs.std(axis=1) / np.sqrt(max(prep.replicas - 1, 1))
     if not traces:
@@ -88,8 +89,8 @@ def compare(
     ki_range=(1e3, 1e6),
     grid_out: str | None = None,
     start: dict | None = None,
-    steps: int = 12,
-    learning_rate: float = 0.3,
+    steps: int = 24,
+    learning_rate: float = 0.5,
     truncate: float | None = 20.0,
     traces: bool = False,
     progress: bool = True,

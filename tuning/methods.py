@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
-from .autotune import autotune
+from .autotune import SMOOTHING_DIRECTIONS, autotune
 from .baselines import grid_best, simc, step_run_steps, zn, zn_thesis
 from .cmaes import cma_tune
 from .problem import Prepared, Problem, prepare, replicate
@@ -65,8 +65,13 @@ def register(name: str):
     return add
 
 
-def _evaluation_steps(ctx: Context, replicas: int) -> int:
-    return len(ctx.problem.surfaces) * replicas * ctx.exact.run.n_steps
+def _evaluation_steps(ctx: Context, replicas: int, instrument: bool = False) -> int:
+    """Trajectory-steps of one exact evaluation; ``instrument``: a tuned Q_eff, which re-engages
+    once per evaluation (`tuning.objective.configured`)."""
+    steps = len(ctx.problem.surfaces) * replicas * ctx.exact.run.n_steps
+    if instrument:
+        steps += int(round(ctx.exact.run.n_steps * ctx.problem.warm_periods / ctx.problem.periods))
+    return steps
 
 
 def _baseline(ctx: Context, r: dict, keys=()) -> MethodResult:
@@ -110,7 +115,7 @@ def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
     tuned = autotune(smooth, ctx.select, start, steps=o["steps"], learning_rate=o["learning_rate"], robust=ctx.robust,
                      progress=ctx.progress, truncate=o["truncate"], gradient=o["gradient"])  # fmt: skip
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
-    work = n_eval * _evaluation_steps(ctx, ctx.select.replicas)
+    work = n_eval * _evaluation_steps(ctx, ctx.select.replicas, instrument="q_effective" in start)
     return MethodResult(tuned.gains, n_eval, work, {}, {history: tuned.history})
 
 
@@ -128,10 +133,13 @@ def _grad_q(ctx: Context) -> MethodResult:
 def _cma(ctx: Context, factor: int) -> MethodResult:
     # CMA-ES searches grad-q's vector with grad-q's budget of exact evaluations (or a multiple)
     steps = ctx.options["steps"]
-    budget = ctx.shared.get("grad_q_evaluations", steps + -(-steps // 3) + 1) * factor
+    # grad-q's count when it ran; otherwise what it would use at most (smoothing: 2 K + 1 per iteration)
+    per = 2 * SMOOTHING_DIRECTIONS + 1 if ctx.options["gradient"] == "smoothing" else None
+    fallback = steps * per if per else steps + -(-steps // 3) + 1
+    budget = ctx.shared.get("grad_q_evaluations", fallback) * factor
     found = cma_tune(ctx.select, dict(ctx.options["start"]) | {"q_effective": Q_START}, evaluations=int(budget),
                      robust=ctx.robust, progress=ctx.progress)  # fmt: skip
-    work = found.evaluations * _evaluation_steps(ctx, ctx.select.replicas)
+    work = found.evaluations * _evaluation_steps(ctx, ctx.select.replicas, instrument=True)
     return MethodResult(found.gains, found.evaluations, work, {}, {f"cma_history_{factor}x": found.history})
 
 

@@ -18,10 +18,10 @@ import numpy as np
 import afmjax as aj
 from afmjax.reductions import Acc
 
-from .problem import Prepared
+from .problem import Prepared, engaged_initial
 
-__all__ = ["METRICS", "INSTRUMENT", "BOUNDS", "log_bounds", "with_gains", "configure", "loop_sums", "loop_metrics",
-           "surface_metrics", "combine", "objective"]  # fmt: skip
+__all__ = ["METRICS", "INSTRUMENT", "BOUNDS", "log_bounds", "with_gains", "configure", "configured", "loop_sums",
+           "loop_metrics", "surface_metrics", "combine", "objective"]  # fmt: skip
 
 METRICS = ("ise_nm2_s", "topography_rmse_nm", "probe_loss_fraction", "peak_force_nN", "late_error_std_nm")
 # tunable settings of the instrument rather than of the loop: Q-control's effective Q_1 (the drive
@@ -70,6 +70,18 @@ def configure(prep: Prepared, names, values):
         params = aj.q_controlled(plain, values[names.index("q_effective")])
         control = dataclasses.replace(control, free_amplitude=jnp.asarray(plain.drive_amplitude)[0])
     return params, control
+
+
+def configured(prep: Prepared, names, values) -> tuple[Prepared, object]:
+    """(``prep`` on the instrument, control) with the settings ``names`` = ``values`` (SI; traced
+    values welcome), as `configure`; a tuned `INSTRUMENT` setting also re-engages the runs on that
+    instrument (`tuning.problem.engaged_initial`: one engaging trajectory per evaluation, ~6 % of
+    the default problem's work), so that a candidate is selected from the state it is judged from."""
+    params, control = configure(prep, names, values)
+    if not any(n in INSTRUMENT for n in names):
+        return prep._replace(params=params), control
+    template = dataclasses.replace(prep.control, free_amplitude=control.free_amplitude)
+    return prep._replace(params=params, initial=engaged_initial(prep, params, template)), control
 
 
 def loop_sums(result: aj.Result, params: aj.Params):
@@ -162,6 +174,5 @@ def combine(metrics, *, robust: str = "mean", weights=(0.0, 0.0, 0.0)):
 def objective(prep: Prepared, names, values, *, robust: str = "mean", weights=(0.0, 0.0, 0.0), truncate=None):
     """The robust objective of the gains ``names`` = ``values`` (SI) on ``prep`` (``truncate``: see
     `surface_metrics`)."""
-    params, control = configure(prep, tuple(names), values)
-    metrics = surface_metrics(prep, control, params=params, truncate=truncate)
-    return combine(metrics, robust=robust, weights=weights)
+    tuned, control = configured(prep, tuple(names), values)
+    return combine(surface_metrics(tuned, control, truncate=truncate), robust=robust, weights=weights)

@@ -19,7 +19,7 @@ import afmjax as aj
 from afmjax.loop import Control, LoopSpec, make_control
 
 __all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "replicate", "calibration_surface",
-           "REPLICA_DZ_NM", "REPLICA_NOISE"]  # fmt: skip
+           "REPLICA_DZ_NM", "REPLICA_NOISE", "engaged_initial", "start_heights"]  # fmt: skip
 
 NM = 1e-9
 CALIBRATION = ("flat", "ramp", "square", "step")
@@ -156,7 +156,7 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     # engaged once over a flat with a gentle integral gain (it just has to settle, and it leaves
     # the loop's state, estimator included, in the layout the tuned runs continue), then moved
     # onto each surface's starting height
-    heights = [aj.start_height(s) for s in surfaces]
+    heights = [aj.start_height(s) for s in surfaces]  # `start_heights`
     initial = aj.engage(params, control, spec, dt=problem.dt, height=heights, periods=problem.warm_periods,
                         mode=mode, impact=preset.impact)  # fmt: skip
     stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)
@@ -192,20 +192,58 @@ def replicate(prep: Prepared, replicas: int, *, offset: int = 0, noise: str | No
     if prep.noise == "offset":
         base = base.at[:, 0].add(-prep.replica_offset * REPLICA_DZ_NM)  # back to the engaged state
     n_surfaces = base.shape[0]
+    initial = _replicated(base, replicas, offset, noise)
     if noise == "offset":
-        k = (offset + jnp.arange(replicas, dtype=base.dtype)) * REPLICA_DZ_NM
-        initial = (base[:, None, :].repeat(replicas, axis=1)).at[:, :, 0].add(k[None, :])
-        params, keys, sources = aj.replace(prep.params, temperature=0.0), None, ()
+        temperature, keys, sources = 0.0, None, ()
     else:
-        initial = base[:, None, :].repeat(replicas, axis=1)
-        params, sources = aj.replace(prep.params, temperature=float(temperature)), ("thermal",)
+        sources = ("thermal",)
         root = jax.random.key(seed)
         keys = np.stack([np.asarray(jax.random.key_data(jax.random.fold_in(jax.random.fold_in(root, s), offset + k)))
                          for s in range(n_surfaces) for k in range(replicas)])  # fmt: skip
-    initial = initial.reshape(-1, base.shape[-1])
+    # the instrument before Q-control too: a tuned Q_eff is applied to it (`tuning.objective.configure`)
+    params = aj.replace(prep.params, temperature=float(temperature))
+    plain = None if prep.plain is None else aj.replace(prep.plain, temperature=float(temperature))
     single = jax.tree.map(lambda a: np.asarray(a).reshape(n_surfaces, prep.replicas, *np.shape(a)[1:])[:, 0],
                           prep.surfaces)  # fmt: skip
     surfaces = jax.tree.map(lambda a: np.repeat(a, replicas, axis=0), single)
     run = dataclasses.replace(prep.run, noise=sources)
     return prep._replace(surfaces=surfaces, initial=initial, replicas=replicas, replica_offset=offset, noise=noise,
-                         keys=keys, params=params, run=run)  # fmt: skip
+                         keys=keys, params=params, run=run, plain=plain)  # fmt: skip
+
+
+def _replicated(base, replicas: int, offset: int, noise: str):
+    """(surfaces x replicas, state) from one engaged state per surface: replica k's deflection
+    moved by (``offset`` + k) x `REPLICA_DZ_NM` ('offset'), or the same state for every replica
+    ('thermal': the replicas' streams differ instead)."""
+    initial = jnp.repeat(base[:, None, :], replicas, axis=1)
+    if noise == "offset":
+        k = (offset + jnp.arange(replicas, dtype=base.dtype)) * REPLICA_DZ_NM
+        initial = initial.at[:, :, 0].add(k[None, :])
+    return initial.reshape(-1, base.shape[-1])
+
+
+def start_heights(prep: Prepared) -> list:
+    """The sample height [m] under the tip at the start of each of ``prep``'s surfaces."""
+    first = jax.tree.map(lambda a: np.asarray(a)[:: prep.replicas], prep.surfaces)
+    n = len(prep.problem.surfaces)
+    with jax.ensure_compile_time_eval():  # the profiles are constants, also inside a traced objective
+        return [aj.start_height(jax.tree.map(lambda a, i=i: a[i], first)) for i in range(n)]
+
+
+def engaged_initial(prep: Prepared, params: aj.Params, control):
+    """``prep``'s initial states as `prepare` and `replicate` would have built them for the
+    instrument ``params`` (traced values welcome: a tuned Q_eff, say): engaged over a flat with
+    ``control``'s detector and set-point (the gentle engaging gains, `afmjax.engage`), moved onto
+    each surface's start and replicated. A candidate instrument is so selected from the state it
+    will be judged from (selecting from the state engaged without Q-control picked, at 4x CMA's
+    budget, a loop that looked 450x better on the selecting runs than from its own engaged
+    state). The engaged state is a start, not a tuned quantity: gradients stop at it."""
+    problem = prep.problem
+    preset = aj.get_preset(problem.preset)
+    concrete = prep.plain if prep.plain is not None else prep.params
+    # noiseless, as `prepare` engages: a run compiled without the thermal force ignores it
+    run = aj.engaging_run(aj.replace(concrete, temperature=0.0), prep.spec, dt=problem.dt,
+                          periods=problem.warm_periods, mode=prep.mode, impact=preset.impact)  # fmt: skip
+    quiet = aj.replace(params, temperature=0.0)
+    base = aj.engage(quiet, control, prep.spec, height=start_heights(prep), dt=problem.dt, run=run)
+    return _replicated(jax.lax.stop_gradient(base), prep.replicas, prep.replica_offset, prep.noise)
