@@ -6,7 +6,9 @@ Runs `tuning.compare` (what ``afmjax tune`` runs, one CPU device per core) with 
 named, prints per method the tuned settings, the robust ratio to ZN-PI with its paired bootstrap
 95 % interval, the same paired ratio to the best derivative-free method run (``cma-4x``, else
 ``cma``), the exact evaluations and trajectory-steps used, the wall time and the topography RMSE
-(which the ISE does not see), then the same as the README's markdown table; writes
+(which the ISE does not see), the same picks judged on a held-out problem (the surfaces run over
+``--holdout-periods``, so that their features pass twice as fast at 300), then the same as the
+README's markdown table; writes
 results/tuner_comparison.json with the machine and versions. CMA-ES gets grad-q's budget of exact
 evaluations (``cma``) and 4x it (``cma-4x``): run grad-q before them. ``--out``: keep each finished
 method there (`tuning.compare`'s), so that a rerun recomputes only what is missing.
@@ -31,6 +33,9 @@ def main(argv=None):
     ap.add_argument("--periods", type=float, default=600.0)
     ap.add_argument("--record", default=os.path.join(os.path.dirname(__file__), "results", "tuner_comparison.json"))
     ap.add_argument("--out", default=None, help="folder keeping each finished method (resume)")
+    ap.add_argument("--holdout-periods", type=float, default=300.0,
+                    help="also judge every pick on the same surfaces run over this many periods (their features "
+                         "twice as fast in time at 300), paired to ZN there; 0: off")  # fmt: skip
     args = ap.parse_args(argv)
 
     from machine import machine_info, save_record
@@ -51,6 +56,8 @@ def main(argv=None):
         if ref is not None and r["method"] != ref and np.shape(runs[r["method"]]) == np.shape(runs[ref]):
             pr = tuning.paired_ratio(runs[r["method"]], runs[ref])
             r[f"ratio_to_{ref}"], r[f"ratio_to_{ref}_ci95"] = pr["robust"], list(pr["robust_ci"])
+    if args.holdout_periods > 0:
+        holdout(comp.results, tuning, args.holdout_periods, args.replicas)
     print(f"\n{'method':8} {'settings':58} {'x ZN [95 % CI]':>24} {'evals':>6} {'Gsteps':>7} {'wall s':>7} "
           f"{'topography RMSE nm (per surface)':>34}")  # fmt: skip
     for r in comp.results:
@@ -63,12 +70,36 @@ def main(argv=None):
         if ref is not None and f"ratio_to_{ref}" in r:
             lo, hi = r[f"ratio_to_{ref}_ci95"]
             print(f"{'':8} x {ref} on the same runs: {r[f'ratio_to_{ref}']:.3g} [{lo:.3g}, {hi:.3g}]")
+        if "holdout" in r:
+            h = r["holdout"]
+            per = " / ".join(f"{v:.3g}" for v in h["surfaces_ratio_to_zn"])
+            lo, hi = h["ratio_to_zn_ci95"]
+            print(f"{'':8} held out ({h['periods']:g} periods): {h['ratio_to_zn']:.3g} [{lo:.3g}, {hi:.3g}] x ZN; "
+                  f"flat / ramp / square {per}")  # fmt: skip
     print()
     print(markdown(comp.results, ref))
     record = {"machine": machine_info("optax", "cma"), "settings": vars(args), "wall_s": wall, "results": comp.results}
     save_record(args.record, record)
     print(f"\nwritten: {args.record} ({wall:.0f} s)")
     return 0
+
+
+def holdout(results, tuning, periods: float, replicas: int) -> None:
+    """Judge every result's settings on the problem run over ``periods`` instead (the same
+    surfaces, so their features pass in a different time: a check that a pick is not tuned to
+    one problem's timing), on ``replicas`` paired runs; adds ``holdout`` to each result."""
+    judge = tuning.replicate(tuning.prepare(tuning.make_problem(periods=periods)), replicas)
+    runs = {r["method"]: tuning.evaluate(judge, r["gains"]).runs[:, :, 0] for r in results}
+    zn = runs.get("zn")
+    for r in results:
+        ise = runs[r["method"]].mean(axis=1)
+        r["holdout"] = {"periods": periods, "replicas": replicas, "ise_nm2_s": ise.tolist(),
+                        "objective": float(ise.mean())}  # fmt: skip
+        if zn is not None:
+            pr = tuning.paired_ratio(runs[r["method"]], zn)
+            r["holdout"] |= {"ratio_to_zn": pr["robust"], "ratio_to_zn_ci95": list(pr["robust_ci"]),
+                             "surfaces_ratio_to_zn": list(pr["surfaces"]),
+                             "surfaces_ratio_to_zn_ci95": [list(c) for c in pr["surfaces_ci"]]}  # fmt: skip
 
 
 def markdown(results, ref) -> str:
@@ -82,7 +113,10 @@ def markdown(results, ref) -> str:
 
     head = ["method", "Kp", "Ki [1/s]", "f_c [kHz]", "Q_eff", "robust ISE [nm^2 s]", "x ZN [95 % CI]"]
     head += [f"x {ref} [95 % CI]"] if ref else []
-    head += ["flat / ramp / square x ZN", "topography RMSE [nm]", "exact evaluations", "wall [s]"]
+    head += ["flat / ramp / square x ZN", "topography RMSE [nm]"]
+    held = next((r["holdout"]["periods"] for r in results if "ratio_to_zn" in r.get("holdout", {})), None)
+    head += [f"held out, {held:g} periods: x ZN [95 % CI]"] if held else []
+    head += ["exact evaluations", "wall [s]"]
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
         g = r["gains"]
@@ -91,8 +125,9 @@ def markdown(results, ref) -> str:
                  ci(r, "ratio_to_zn")]  # fmt: skip
         cells += [ci(r, f"ratio_to_{ref}")] if ref else []
         cells += [" / ".join(f"{s.get('ratio_to_zn', float('nan')):.3g}" for s in r["surfaces"].values()),
-                  " / ".join(f"{s['topography_rmse_nm']:.2f}" for s in r["surfaces"].values()),
-                  str(r["evaluations"]), f"{r['wall_s']:.0f}"]  # fmt: skip
+                  " / ".join(f"{s['topography_rmse_nm']:.2f}" for s in r["surfaces"].values())]  # fmt: skip
+        cells += [ci(r["holdout"], "ratio_to_zn")] if held else []
+        cells += [str(r["evaluations"]), f"{r['wall_s']:.0f}"]
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows)
 

@@ -41,3 +41,22 @@ def test_smoothing_tuner_judges_every_iteration_on_the_exact_runs():
     assert tuned.objective <= tuned.history[0]["exact_objective"]
     with pytest.raises(aj.ParameterError, match="directions"):
         tuning.autotune(exact, exact, start, steps=1, gradient="smoothing", directions=0, progress=False)
+
+
+def test_raced_chains_continue_the_best_and_count_every_evaluation():
+    # two chains race a third of 6 steps (2 iterations each, their own smoothing directions); the
+    # better one goes on from its best point for the other 4, so the work is (2 x 2 + 4) x (2 K + 1)
+    problem = tuning.make_problem(surfaces=("flat", "ramp"), periods=20.0, warm_periods=100.0)
+    exact = tuning.replicate(tuning.prepare(problem), 2)
+    start = {"kp": 1.0, "ki": 1e4}
+    raced = tuning.raced(exact, exact, start, starts=2, steps=6, gradient="smoothing", directions=2, progress=False)
+    assert len(raced.chains) == 2 and raced.chains[0] != raced.chains[1]  # different directions, different paths
+    assert raced.evaluations == {"gradients": 0, "exact": (2 * 2 + 4) * 5}
+    winner = int(np.argmin(raced.chains))
+    assert all(row["chain"] == winner for row in raced.history[:2])
+    assert all(row["chain"] == "continued" for row in raced.history[2:])
+    assert raced.history[2]["exact_objective"] == pytest.approx(min(raced.chains), rel=1e-6)  # same point, same runs
+    assert raced.objective <= min(raced.chains)
+    assert [row["iteration"] for row in raced.history] == list(range(len(raced.history)))
+    with pytest.raises(aj.ParameterError, match="starts"):
+        tuning.raced(exact, exact, start, starts=0, steps=3, gradient="smoothing", progress=False)

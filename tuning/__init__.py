@@ -1,6 +1,6 @@
 """Automatic Z-feedback gain tuning for afmjax (imports afmjax; afmjax never imports it)."""
 
-from .autotune import GRADIENTS, TuneResult, autotune, value_and_gradient
+from .autotune import GRADIENTS, TuneResult, autotune, raced, value_and_gradient
 from .cmaes import CMAResult, cma_tune
 from .compare import DEFAULT_METHODS, METHODS, Comparison, Judged, compare, evaluate
 from .methods import REGISTRY, Context, MethodResult, register
@@ -28,6 +28,7 @@ __all__ = [
     "cma_tune",
     "CMAResult",
     "autotune",
+    "raced",
     "TuneResult",
     "value_and_gradient",
     "GRADIENTS",

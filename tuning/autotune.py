@@ -12,6 +12,7 @@ iterations or when ``patience`` exact evaluations in a row brought no improvemen
 
 from __future__ import annotations
 
+import inspect
 import time
 from typing import NamedTuple
 
@@ -25,7 +26,7 @@ import afmjax as aj
 from .objective import combine, configured, log_bounds, surface_metrics
 from .problem import Prepared
 
-__all__ = ["TuneResult", "autotune", "value_and_gradient", "smoothed_gradient", "GRADIENTS"]
+__all__ = ["TuneResult", "autotune", "raced", "value_and_gradient", "smoothed_gradient", "GRADIENTS"]
 
 GRADIENTS = ("reverse", "forward", "smoothing")
 SMOOTHING_DIRECTIONS = 4  # antithetic pairs: 9 evaluations per iteration, one vmapped call
@@ -67,13 +68,15 @@ def smoothed_gradient(f, *, directions: int, sigma: float):
 class TuneResult(NamedTuple):
     """``gains`` {name: SI value} (best in exact mode); ``objective`` its exact robust objective;
     ``history`` one dict per iteration (smooth objective, exact objective where evaluated, gains);
-    ``evaluations`` (smooth gradients, exact runs); ``wall_s``."""
+    ``evaluations`` (smooth gradients, exact runs); ``wall_s``; ``chains``: from `raced`, the
+    best objective each raced chain reached (empty for one chain)."""
 
     gains: dict
     objective: float
     history: list
     evaluations: dict
     wall_s: float
+    chains: tuple = ()
 
 
 def autotune(
@@ -94,6 +97,7 @@ def autotune(
     sigma: float = 0.1,
     seed: int = 0,
     progress: bool = True,
+    evaluators=None,
 ) -> TuneResult:
     """Tune the gains named in ``start`` ({name: positive SI value}) on ``smooth`` (the surrogate,
     `prepare(..., mode='smooth')`), keeping the best in ``exact``. ``truncate``: backpropagate
@@ -105,7 +109,9 @@ def autotune(
     derivative, evaluated in two orders whose float32 rounding an impacting orbit can amplify
     (`experiments/gradient_modes.py`); or 'smoothing' (`smoothed_gradient` of the exact objective
     on ``exact`` itself, ``directions`` antithetic pairs of width ``sigma`` in log units, drawn
-    from ``seed``: no surrogate, and every iteration's value is an exact evaluation)."""
+    from ``seed``: no surrogate, and every iteration's value is an exact evaluation).
+    ``evaluators``: `evaluators`' compiled pair for these settings, shared by `raced`'s chains
+    (built here when None)."""
     if gradient not in GRADIENTS:
         raise aj.ParameterError("gradient", gradient, f"one of {', '.join(GRADIENTS)}")
     if gradient == "smoothing" and not (isinstance(directions, int) and directions >= 1):
@@ -119,20 +125,13 @@ def autotune(
     lower, upper = log_bounds(names)
     lower, upper = jnp.asarray(lower, smooth.initial.dtype), jnp.asarray(upper, smooth.initial.dtype)
     t0 = time.perf_counter()
-
-    def loss(values, prep, truncate=None):
-        tuned, control = configured(prep, names, values)
-        return combine(surface_metrics(tuned, control, truncate=truncate), robust=robust, weights=weights)
-
-    # the objective is normalised by its starting value: Adam is scale-free, but clipping is not
-    exact_loss = jax.jit(lambda values: loss(values, exact))
+    if evaluators is None:
+        evaluators = _evaluators(smooth, exact, names, robust=robust, weights=weights, truncate=truncate,
+                                 gradient=gradient, directions=directions, sigma=sigma)  # fmt: skip
+    exact_loss, both = evaluators
     root = jax.random.key(seed)
-    if gradient == "smoothing":
-        smoothed = jax.jit(smoothed_gradient(lambda lg: loss(jnp.exp(lg), exact), directions=directions, sigma=sigma))
-        value_and_grad = lambda lg, it=0: smoothed(lg, jax.random.fold_in(root, it))  # noqa: E731
-    else:
-        ad = jax.jit(value_and_gradient(lambda lg: loss(jnp.exp(lg), smooth, truncate), gradient))
-        value_and_grad = lambda lg, it=0: ad(lg)  # noqa: E731
+    value_and_grad = lambda lg, it=0: both(lg, jax.random.fold_in(root, it))  # noqa: E731
+    # the objective is normalised by its starting value: Adam is scale-free, but clipping is not
     log_g = jnp.log(jnp.asarray([start[n] for n in names], dtype=smooth.initial.dtype))
     log_g = jnp.clip(log_g, lower, upper)
     first = value_and_grad(log_g, 0)  # the first iteration's evaluation, its value the scale
@@ -190,3 +189,66 @@ def autotune(
     if gradient == "smoothing":  # no surrogate gradients: each iteration is 2 K + 1 exact evaluations
         evaluations = {"gradients": 0, "exact": n_grad * (2 * directions + 1)}
     return TuneResult(best[1], best[0], history, evaluations, time.perf_counter() - t0)
+
+
+def raced(smooth: Prepared, exact: Prepared, start: dict, *, starts: int = 1, steps: int = 30, seed: int = 0,
+          race_fraction: float = 1 / 3, progress: bool = True, **options) -> TuneResult:  # fmt: skip
+    """`autotune` from ``starts`` independent chains: each runs ``race_fraction`` of ``steps``
+    with its own smoothing directions (seeds ``seed``, ``seed`` + 1, ...), the one with the best
+    exact objective on ``exact`` continues from its best point for the rest (a fresh seed). One
+    chain of the smoothing tuner is a sample of a random search path: on the default problem with
+    Q_eff tuned, single chains from the same start ended at 0.03-0.05 x ZN for some seeds and at
+    0.86-1.2 x ZN for others (a basin at Q_eff ~ 40), and the basins part within the first third
+    of the iterations. A race needs 2 iterations per chain (the first is the common start), so
+    below that (fewer than 6 ``steps`` at a third) one chain runs. ``options``: `autotune`'s.
+    Evaluations add up over every chain."""
+    if not (isinstance(starts, int) and starts >= 1):
+        raise aj.ParameterError("starts", starts, "a whole number of tuner chains >= 1")
+    if not (0.0 < race_fraction <= 1.0):
+        raise aj.ParameterError("race_fraction", race_fraction, "a fraction of the steps in (0, 1]")
+    race = race_length(steps, starts, race_fraction)
+    if race == 0:
+        return autotune(smooth, exact, start, steps=steps, seed=seed, progress=progress, **options)
+    t0 = time.perf_counter()
+    # one compilation for every chain (each would otherwise trace and compile its own objective)
+    defaults = {k: v.default for k, v in inspect.signature(autotune).parameters.items()}
+    chosen = {k: options.get(k, defaults[k]) for k in ("robust", "weights", "truncate", "gradient", "directions",
+                                                       "sigma")}  # fmt: skip
+    options = dict(options, evaluators=_evaluators(smooth, exact, tuple(start), **chosen))
+    chains = [autotune(smooth, exact, start, steps=race, seed=seed + k, progress=progress, **options)
+              for k in range(starts)]  # fmt: skip
+    winner = min(chains, key=lambda r: r.objective)
+    parts, history = list(chains), [dict(row, chain=chains.index(winner)) for row in winner.history]
+    best = winner
+    if steps > race:
+        rest = autotune(smooth, exact, winner.gains, steps=steps - race, seed=seed + starts, progress=progress,
+                        **options)  # fmt: skip
+        parts.append(rest)
+        history += [dict(row, iteration=row["iteration"] + len(history), chain="continued") for row in rest.history]
+        best = min((winner, rest), key=lambda r: r.objective)
+    evaluations = {k: sum(r.evaluations[k] for r in parts) for k in winner.evaluations}
+    return TuneResult(best.gains, best.objective, history, evaluations, time.perf_counter() - t0,
+                      tuple(r.objective for r in chains))  # fmt: skip
+
+
+def _evaluators(smooth: Prepared, exact: Prepared, names: tuple, *, robust, weights, truncate, gradient, directions,
+                sigma):  # fmt: skip
+    """(exact objective of SI values, (log values, key) -> (value, gradient)), jitted: what an
+    `autotune` chain evaluates (see its arguments)."""
+
+    def loss(values, prep, truncate=None):
+        tuned, control = configured(prep, names, values)
+        return combine(surface_metrics(tuned, control, truncate=truncate), robust=robust, weights=weights)
+
+    exact_loss = jax.jit(lambda values: loss(values, exact))
+    if gradient == "smoothing":
+        smoothed = jax.jit(smoothed_gradient(lambda lg: loss(jnp.exp(lg), exact), directions=directions, sigma=sigma))
+        return exact_loss, smoothed
+    ad = jax.jit(value_and_gradient(lambda lg: loss(jnp.exp(lg), smooth, truncate), gradient))
+    return exact_loss, lambda lg, key: ad(lg)
+
+
+def race_length(steps: int, starts: int, race_fraction: float = 1 / 3) -> int:
+    """Iterations each of `raced`'s ``starts`` chains runs before the best goes on (0: one chain)."""
+    race = int(round(steps * race_fraction))
+    return race if starts > 1 and race >= 2 else 0

@@ -63,7 +63,13 @@ def build_parser():
     tune.add_argument("--kp-range", default="0.1,30", help="Kp range of the grid MIN,MAX (default 0.1,30)")
     tune.add_argument("--ki-range", default="1e3,1e6", help="Ki range of the grid MIN,MAX [1/s] (default 1e3,1e6)")
     tune.add_argument("--steps", type=int, default=24, help="gradient iterations at most (default 24)")
-    tune.add_argument("--learning-rate", type=float, default=0.5, help="Adam step on log gains (default 0.5)")
+    tune.add_argument("--learning-rate", type=float, default=1.0, help="Adam step on log gains (default 1.0)")
+    tune.add_argument(
+        "--starts",
+        type=int,
+        default=2,
+        help="gradient tuner chains racing a third of --steps; the best goes on (default 2)",
+    )
     tune.add_argument(
         "--start",
         default="kp=1,ki=1e4,lockin_bandwidth=2e4",
@@ -214,12 +220,14 @@ def _tune(args) -> int:
         raise aj.ParameterError("--steps", args.steps, "at least 1 gradient iteration (or leave grad out of --methods)")
     if not (np.isfinite(args.learning_rate) and args.learning_rate > 0):
         raise aj.ParameterError("--learning-rate", args.learning_rate, "a finite step > 0")
+    if not (isinstance(args.starts, int) and 1 <= args.starts <= 16):
+        raise aj.ParameterError("--starts", args.starts, "1 to 16 gradient tuner chains")
     if args.dry_run:
         return _tune_dry_run(args, problem, methods)
     t0 = time.perf_counter()
     comp = compare(problem, methods=methods, replicas=args.replicas, robust=args.robust, grid=args.grid,
                    kp_range=kp_range, ki_range=ki_range, grid_out=os.path.join(args.out, "grid") if args.out else None,
-                   start=start, steps=args.steps, learning_rate=args.learning_rate,
+                   start=start, steps=args.steps, learning_rate=args.learning_rate, starts=args.starts,
                    truncate=args.truncate_periods or None, traces=bool(args.out), progress=not args.quiet,
                    on_result=None if args.json else (lambda e: _print_row(e, problem.surfaces)),
                    out=args.out, replica_noise=args.replica_noise, temperature=args.temperature,
@@ -361,8 +369,13 @@ def _tune_dry_run(args, problem, methods):
         print(f"  grid: {args.grid}^2 points, {g['trajectories']} trajectories, ~{g['seconds']:.3g} s")
     if {"grad", "grad-q"} & set(methods):
         if args.gradient == "smoothing":
-            print(f"  gradient tuners: up to {args.steps} iterations, each 9 exact evaluations on "
-                  f"{args.select_replicas} replicas per surface (one vmapped call)")  # fmt: skip
+            from .autotune import race_length
+
+            race = race_length(args.steps, args.starts)
+            total = args.starts * race + args.steps - race if race else args.steps
+            print(f"  gradient tuners: up to {total} iterations ({args.starts} chains race {race}, the best goes on "
+                  f"to {args.steps}), each 9 exact evaluations on {args.select_replicas} replicas per surface "
+                  "(one vmapped call)")  # fmt: skip
         else:
             print(f"  gradient tuners: up to {args.steps} iterations, each a value and gradient (measured 5-10x a "
                   "forward evaluation) and, every third, an exact evaluation")  # fmt: skip

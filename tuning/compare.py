@@ -90,7 +90,8 @@ def compare(
     grid_out: str | None = None,
     start: dict | None = None,
     steps: int = 24,
-    learning_rate: float = 0.5,
+    learning_rate: float = 1.0,
+    starts: int = 2,
     truncate: float | None = 20.0,
     traces: bool = False,
     progress: bool = True,
@@ -105,8 +106,9 @@ def compare(
     the grid, the gradient tuners and CMA-ES select their gains on other runs (a single one per
     surface for the grid, ``select_replicas`` for the others' exact evaluations). ``grid``: points
     per axis of the log grid over ``kp_range`` x ``ki_range`` [-, 1/s] (``grid_out``: a folder
-    to keep and resume its chunks); ``start``, ``steps``, ``learning_rate``, ``truncate``
-    [periods]: the gradient tuner's (start {name: SI value}, default Kp = 1, Ki = 1e4 /s).
+    to keep and resume its chunks); ``start``, ``steps``, ``learning_rate``, ``starts``,
+    ``truncate`` [periods]: the gradient tuner's (start {name: SI value}, default Kp = 1,
+    Ki = 1e4 /s; ``starts`` chains race, `tuning.autotune.raced`).
     ``on_result`` is called with each entry as soon as it is done (the CLI prints it). ``out``:
     a folder where each finished method is kept (``methods/NAME.pkl``, written atomically); a
     rerun with the same settings loads those instead of recomputing them."""
@@ -127,11 +129,12 @@ def compare(
     settings = {"problem": dataclasses.asdict(problem), "replicas": replicas, "select_replicas": select_replicas,
                 "robust": robust, "grid": grid,
                 "kp_range": list(kp_range), "ki_range": list(ki_range), "start": start, "steps": steps,
-                "learning_rate": learning_rate, "truncate": truncate, "traces": traces, "replica_noise": replica_noise,
+                "learning_rate": learning_rate, "starts": starts, "truncate": truncate, "traces": traces,
+                "replica_noise": replica_noise,
                 "temperature": temperature if replica_noise == "thermal" else None, "gradient": gradient}  # fmt: skip
     keep = _Kept(out, settings) if out is not None else None
     options = dict(grid=grid, kp_range=kp_range, ki_range=ki_range, grid_out=grid_out, start=start, steps=steps,
-                   learning_rate=learning_rate, truncate=truncate, gradient=gradient)  # fmt: skip
+                   learning_rate=learning_rate, starts=starts, truncate=truncate, gradient=gradient)  # fmt: skip
     ctx = Context(problem, exact, select, noise, replicas, robust, options, progress, extra)
     bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
-from .autotune import SMOOTHING_DIRECTIONS, autotune
+from .autotune import SMOOTHING_DIRECTIONS, race_length, raced
 from .baselines import grid_best, simc, step_run_steps, zn, zn_thesis
 from .cmaes import cma_tune
 from .problem import Prepared, Problem, prepare, replicate
@@ -112,11 +112,12 @@ def _grid(ctx: Context) -> MethodResult:
 def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
     o = ctx.options
     smooth = prepare(ctx.problem, mode="smooth")
-    tuned = autotune(smooth, ctx.select, start, steps=o["steps"], learning_rate=o["learning_rate"], robust=ctx.robust,
-                     progress=ctx.progress, truncate=o["truncate"], gradient=o["gradient"])  # fmt: skip
+    tuned = raced(smooth, ctx.select, start, starts=o["starts"], steps=o["steps"], learning_rate=o["learning_rate"],
+                  robust=ctx.robust, progress=ctx.progress, truncate=o["truncate"], gradient=o["gradient"])  # fmt: skip
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
     work = n_eval * _evaluation_steps(ctx, ctx.select.replicas, instrument="q_effective" in start)
-    return MethodResult(tuned.gains, n_eval, work, {}, {history: tuned.history})
+    info = {"chains": list(tuned.chains)} if tuned.chains else {}  # each raced chain's best, for the record
+    return MethodResult(tuned.gains, n_eval, work, info, {history: tuned.history})
 
 
 @register("grad")
@@ -132,10 +133,11 @@ def _grad_q(ctx: Context) -> MethodResult:
 
 def _cma(ctx: Context, factor: int) -> MethodResult:
     # CMA-ES searches grad-q's vector with grad-q's budget of exact evaluations (or a multiple)
-    steps = ctx.options["steps"]
+    steps, race = ctx.options["steps"], race_length(ctx.options["steps"], ctx.options["starts"])
     # grad-q's count when it ran; otherwise what it would use at most (smoothing: 2 K + 1 per iteration)
+    iterations = steps + (ctx.options["starts"] - 1) * race
     per = 2 * SMOOTHING_DIRECTIONS + 1 if ctx.options["gradient"] == "smoothing" else None
-    fallback = steps * per if per else steps + -(-steps // 3) + 1
+    fallback = iterations * per if per else iterations + -(-iterations // 3) + 1
     budget = ctx.shared.get("grad_q_evaluations", fallback) * factor
     found = cma_tune(ctx.select, dict(ctx.options["start"]) | {"q_effective": Q_START}, evaluations=int(budget),
                      robust=ctx.robust, progress=ctx.progress)  # fmt: skip

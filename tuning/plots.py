@@ -87,6 +87,9 @@ def plot_history(history, path=None):
                 label="smooth (followed)")  # fmt: skip
     ex = [(r["iteration"], r["exact_objective"]) for r in history if r["exact_objective"] is not None]
     ax.semilogy(*zip(*ex, strict=True), "s-", label="exact (judged)")
+    went_on = next((r for r in history if r.get("chain") == "continued"), None)
+    if went_on is not None:  # `tuning.raced`: the race's winner goes on from here
+        ax.axvline(went_on["iteration"] - 0.5, color="0.5", ls=":", label=f"chain {history[0]['chain']} won the race")
     ax.set_xlabel("iteration")
     ax.set_ylabel("robust objective [nm^2 s]")
     ax.legend()

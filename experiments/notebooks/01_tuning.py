@@ -4,12 +4,13 @@
 # The default problem of `afmjax tune` (preset `tapping`, lock-in PI, set-point 0.9 A_f, 8 ns
 # steps, 600-period runs over the flat, the 10 nm ramp and the 5 nm square wave, each from the
 # engaged steady state), with fewer judging replicas (6, where `afmjax tune` uses 32), fewer
-# selecting ones (2), a coarser grid (4 x 4) and fewer gradient iterations (6, at a larger step
-# of 0.5 in log units) so that the notebook runs in a few minutes. Every method is judged on the
-# same exact-mode runs, and its ratio to ZN-PI on those runs carries a paired bootstrap 95 %
-# interval. `grad` tunes Kp, Ki and the lock-in bandwidth; `grad-q` also Q-control's effective
-# Q_1 (the drive raised so that A_f and A_r stay). Both follow the Gaussian-smoothed gradient of
-# the exact objective. `afmjax tune --out DIR` runs the full comparison.
+# selecting ones (2), a coarser grid (4 x 4) and fewer gradient iterations (6 where the default
+# is 24; two chains race the first 2, as by default) so that the notebook runs in a few
+# minutes. Every method is judged on the same exact-mode runs, and its ratio to ZN-PI on
+# those runs carries a paired bootstrap 95 % interval. `grad` tunes Kp, Ki and the lock-in
+# bandwidth; `grad-q` also Q-control's effective Q_1 (the drive raised so that A_f and A_r
+# stay). Both follow the Gaussian-smoothed gradient of the exact objective. `afmjax tune --out
+# DIR` runs the full comparison.
 
 # %%
 import matplotlib.pyplot as plt
@@ -20,7 +21,7 @@ import tuning
 from tuning.plots import plot_history, plot_responses, plot_sweep
 
 problem = tuning.make_problem(periods=600.0)
-comparison = tuning.compare(problem, replicas=6, select_replicas=2, grid=4, steps=6, learning_rate=0.5, traces=True,
+comparison = tuning.compare(problem, replicas=6, select_replicas=2, grid=4, steps=6, traces=True,
                             progress=False)  # fmt: skip
 results = {r["method"]: r for r in comparison.results}
 
