@@ -65,6 +65,7 @@ def test_sweep_resumes_from_its_folder(capsys, tmp_path):
         (["sweep", "--out", "x", "--grid", "0"], "--grid"),
         (["tune", "--robust", "median"], "--robust"),
         (["tune", "--steps", "0"], "--steps"),  # refused at once, not blamed on the start gains later
+        (["tune", "--starts", "0"], "--starts"),
         (["sweep", "--out", "x", "--chunk", "0"], "--chunk"),
         (["sweep", "--out", "x", "--scheduler", "tcp://127.0.0.1:9", "--grid", "2"], "--scheduler"),
     ],
