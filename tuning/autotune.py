@@ -110,8 +110,8 @@ def autotune(
     (`experiments/gradient_modes.py`); or 'smoothing' (`smoothed_gradient` of the exact objective
     on ``exact`` itself, ``directions`` antithetic pairs of width ``sigma`` in log units, drawn
     from ``seed``: no surrogate, and every iteration's value is an exact evaluation).
-    ``evaluators``: `evaluators`' compiled pair for these settings, shared by `raced`'s chains
-    (built here when None)."""
+    ``evaluators``: the compiled (objective, value-and-gradient) pair for these settings, which
+    `raced`'s chains share (built here when None)."""
     if gradient not in GRADIENTS:
         raise aj.ParameterError("gradient", gradient, f"one of {', '.join(GRADIENTS)}")
     if gradient == "smoothing" and not (isinstance(directions, int) and directions >= 1):
@@ -197,7 +197,7 @@ def raced(smooth: Prepared, exact: Prepared, start: dict, *, starts: int = 1, st
     with its own smoothing directions (seeds ``seed``, ``seed`` + 1, ...), the one with the best
     exact objective on ``exact`` continues from its best point for the rest (a fresh seed). One
     chain of the smoothing tuner is a sample of a random search path: on the default problem with
-    Q_eff tuned, single chains from the same start ended at 0.03-0.05 x ZN for some seeds and at
+    Q_eff tuned, single chains from the same start ended at 0.02-0.05 x ZN for some seeds and at
     0.86-1.2 x ZN for others (a basin at Q_eff ~ 40), and the basins part within the first third
     of the iterations. A race needs 2 iterations per chain (the first is the common start), so
     below that (fewer than 6 ``steps`` at a third) one chain runs. ``options``: `autotune`'s.
@@ -252,3 +252,8 @@ def race_length(steps: int, starts: int, race_fraction: float = 1 / 3) -> int:
     """Iterations each of `raced`'s ``starts`` chains runs before the best goes on (0: one chain)."""
     race = int(round(steps * race_fraction))
     return race if starts > 1 and race >= 2 else 0
+
+
+def raced_iterations(steps: int, starts: int, race_fraction: float = 1 / 3) -> int:
+    """Iterations `raced` runs in all, every chain counted."""
+    return steps + (starts - 1) * race_length(steps, starts, race_fraction)

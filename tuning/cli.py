@@ -369,10 +369,9 @@ def _tune_dry_run(args, problem, methods):
         print(f"  grid: {args.grid}^2 points, {g['trajectories']} trajectories, ~{g['seconds']:.3g} s")
     if {"grad", "grad-q"} & set(methods):
         if args.gradient == "smoothing":
-            from .autotune import race_length
+            from .autotune import race_length, raced_iterations
 
-            race = race_length(args.steps, args.starts)
-            total = args.starts * race + args.steps - race if race else args.steps
+            race, total = race_length(args.steps, args.starts), raced_iterations(args.steps, args.starts)
             print(f"  gradient tuners: up to {total} iterations ({args.starts} chains race {race}, the best goes on "
                   f"to {args.steps}), each 9 exact evaluations on {args.select_replicas} replicas per surface "
                   "(one vmapped call)")  # fmt: skip

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
-from .autotune import SMOOTHING_DIRECTIONS, race_length, raced
+from .autotune import SMOOTHING_DIRECTIONS, raced, raced_iterations
 from .baselines import grid_best, simc, step_run_steps, zn, zn_thesis
 from .cmaes import cma_tune
 from .problem import Prepared, Problem, prepare, replicate
@@ -133,9 +133,8 @@ def _grad_q(ctx: Context) -> MethodResult:
 
 def _cma(ctx: Context, factor: int) -> MethodResult:
     # CMA-ES searches grad-q's vector with grad-q's budget of exact evaluations (or a multiple)
-    steps, race = ctx.options["steps"], race_length(ctx.options["steps"], ctx.options["starts"])
     # grad-q's count when it ran; otherwise what it would use at most (smoothing: 2 K + 1 per iteration)
-    iterations = steps + (ctx.options["starts"] - 1) * race
+    iterations = raced_iterations(ctx.options["steps"], ctx.options["starts"])
     per = 2 * SMOOTHING_DIRECTIONS + 1 if ctx.options["gradient"] == "smoothing" else None
     fallback = iterations * per if per else iterations + -(-iterations // 3) + 1
     budget = ctx.shared.get("grad_q_evaluations", fallback) * factor
