@@ -263,17 +263,18 @@ def _print_row(entry, surfaces):
     if not hasattr(_print_row, "header"):
         columns = " ".join(f"{s + ' ISE':>11} {'x ZN':>5}" for s in surfaces)
         print(f"{'method':10} {'Kp':>8} {'Ki [1/s]':>9} {'f_c kHz':>7} {'Q_eff':>5} {'objective +- se':>20} "
-              f"{'x ZN [95 % CI]':>18} {columns} {'Gsteps':>6} {'wall s':>6}")  # fmt: skip
+              f"{'x ZN [95 % CI]':>24} {columns} {'Gsteps':>6} {'wall s':>6}")  # fmt: skip
         _print_row.header = True
     g = entry["gains"]
-    per = " ".join(f"{entry['surfaces'][s]['ise_nm2_s']:11.4g} {entry['surfaces'][s].get('ratio_to_zn', np.nan):5.2f}"
+    # 3 significant digits: a ratio of 0.0188 is not 0.02
+    per = " ".join(f"{entry['surfaces'][s]['ise_nm2_s']:11.4g} {entry['surfaces'][s].get('ratio_to_zn', np.nan):5.3g}"
                    for s in surfaces)  # fmt: skip
     obj = f"{entry['objective']:9.4g} +- {entry['objective_se']:<7.2g}"
     ci = entry.get("ratio_to_zn_ci95", (np.nan, np.nan))
-    ratio = f"{entry.get('ratio_to_zn', np.nan):5.2f} [{ci[0]:4.2f}, {ci[1]:4.2f}]"
+    ratio = f"{entry.get('ratio_to_zn', np.nan):5.3g} [{ci[0]:.3g}, {ci[1]:.3g}]"
     bw = g.get("lockin_bandwidth", np.nan) / 1e3
     q = g.get("q_effective", np.nan)
-    print(f"{entry['method']:10} {g.get('kp', 0):8.4g} {g.get('ki', 0):9.4g} {bw:7.3g} {q:5.3g} {obj} {ratio:>18} "
+    print(f"{entry['method']:10} {g.get('kp', 0):8.4g} {g.get('ki', 0):9.4g} {bw:7.3g} {q:5.3g} {obj} {ratio:>24} "
           f"{per} {entry['trajectory_steps'] / 1e9:6.3g} {entry['wall_s']:6.1f}", flush=True)  # fmt: skip
 
 
