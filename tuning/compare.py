@@ -29,7 +29,7 @@ from .stats import paired_ratio
 
 __all__ = ["METHODS", "DEFAULT_METHODS", "Comparison", "Judged", "compare", "evaluate"]
 
-# CMA-ES at 4x grad-q's budget took 202 s here, as long as the rest of the default tune: asked for by name
+# CMA-ES at 4x grad-q's budget took 256 s here, longer than the rest of the default tune (149 s): asked for by name
 DEFAULT_METHODS = ("zn", "zn-thesis", "simc", "grid", "grad", "grad-q")
 
 
