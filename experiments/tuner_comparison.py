@@ -8,10 +8,10 @@ named, prints per method the tuned settings, the robust ratio to ZN-PI with its 
 ``cma``), the exact evaluations and trajectory-steps used, the wall time and the topography RMSE
 (which the ISE does not see), the same picks judged on a held-out problem (the surfaces run over
 ``--holdout-periods``, so that their features pass twice as fast at 300), then the same as the
-README's markdown table; writes
-results/tuner_comparison.json with the machine and versions. CMA-ES gets grad-q's budget of exact
-evaluations (``cma``) and 4x it (``cma-4x``): run grad-q before them. ``--out``: keep each finished
-method there (`tuning.compare`'s), so that a rerun recomputes only what is missing.
+README's markdown table; writes results/tuner_comparison.json with the machine and versions.
+CMA-ES gets grad-q's budget of exact evaluations (``cma``) and 4x it (``cma-4x``): run grad-q
+before them. ``--out``: keep each finished method there (`tuning.compare`'s), so that a rerun
+recomputes only what is missing.
 """
 
 from __future__ import annotations
