@@ -4,7 +4,7 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 -> `observables`. See "The model" in the README for units and conventions.
 """
 
-from . import controllers, devices, dynamics, estimators, interrupt, progress, provenance, units
+from . import cache, controllers, devices, dynamics, estimators, interrupt, progress, provenance, units
 from .engage import engage, engaging_run, start_height
 from .errors import ParameterError, SimulationDiverged
 from .forces import effective_modulus, interaction_force
@@ -39,6 +39,7 @@ from .surfaces import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "cache",
     "controllers",
     "devices",
     "dynamics",

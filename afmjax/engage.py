@@ -36,12 +36,17 @@ def engaging_run(
     impact: str = "reset",
     x64: bool = False,
     progress: bool = False,
+    batched: bool = False,
 ):
     """The `Run` that `engage` runs: from the free oscillation, ``periods`` of the lowest drive
     tone, one record. Built from concrete ``params``; the same run serves any params that share
-    their frequencies and switches (Q-control's gain and drive, say, traced)."""
+    their frequencies and switches (Q-control's gain and drive, say, traced). ``batched``: laid
+    out for `vmap` and observed as a loop (only the final state is read), measured 3.3x faster
+    engaging 9 instruments at once on 2 devices; its states differ from the packed run's by
+    float32 rounding, which 800 impacting periods amplify to ~3e-4 nm."""
     return make_run(params, dt=dt, periods=max(float(periods), 1.0), window=1.0, mode=mode, impact=impact,
-                    start="free", loop=spec, records=1, x64=x64, progress=progress)  # fmt: skip
+                    start="free", loop=spec, records=1, x64=x64, progress=progress,
+                    observe="loop" if batched else "full", batched=batched)  # fmt: skip
 
 
 def engage(

@@ -100,8 +100,9 @@ def autotune(
     evaluators=None,
 ) -> TuneResult:
     """Tune the gains named in ``start`` ({name: positive SI value}) on ``smooth`` (the surrogate,
-    `prepare(..., mode='smooth')`), keeping the best in ``exact``. ``truncate``: backpropagate
-    through segments of that many periods only (None: the whole run). Measured on the default
+    `prepare(..., mode='smooth')`; None with the 'smoothing' gradient, which needs none), keeping
+    the best in ``exact``. ``truncate``: backpropagate through segments of that many periods only
+    (None: the whole run). Measured on the default
     problem at Kp = 9.8, Ki = 4e4: |dJ/dlog Kp| = 5e-5 (10 periods), 1.5e-3 (30), 850 (100),
     1e15 (300), 6e33 (600, float32 overflow beyond); at Kp = 3, Ki = 2e4 every horizon agrees.
     ``gradient``: `GRADIENTS` -- 'reverse' (`jax.value_and_grad` through the checkpointed scan, the
@@ -118,21 +119,26 @@ def autotune(
         raise aj.ParameterError("directions", directions, "at least 1 direction")
     if gradient == "smoothing" and not (np.isfinite(sigma) and sigma > 0):
         raise aj.ParameterError("sigma", sigma, "a smoothing width > 0 (log units)")
+    if smooth is None and gradient != "smoothing":
+        raise aj.ParameterError("smooth", smooth, f"a smooth-mode Prepared for the {gradient} gradient")
     names = tuple(start)
     for name, value in start.items():
         if not (np.isfinite(value) and value > 0):
             raise aj.ParameterError(name, value, "a positive starting gain (the tuner works on log gains)")
     lower, upper = log_bounds(names)
-    lower, upper = jnp.asarray(lower, smooth.initial.dtype), jnp.asarray(upper, smooth.initial.dtype)
+    dtype = exact.initial.dtype
+    lower, upper = jnp.asarray(lower, dtype), jnp.asarray(upper, dtype)
     t0 = time.perf_counter()
     if evaluators is None:
         evaluators = _evaluators(smooth, exact, names, robust=robust, weights=weights, truncate=truncate,
                                  gradient=gradient, directions=directions, sigma=sigma)  # fmt: skip
     exact_loss, both = evaluators
     root = jax.random.key(seed)
-    value_and_grad = lambda lg, it=0: both(lg, jax.random.fold_in(root, it))  # noqa: E731
+    # the point goes in as a host array: the optimiser's output lives on the devices' mesh, and a
+    # changed input sharding would compile the objective a second time (measured 4.4 s each)
+    value_and_grad = lambda lg, it=0: both(np.asarray(lg), jax.random.fold_in(root, it))  # noqa: E731
     # the objective is normalised by its starting value: Adam is scale-free, but clipping is not
-    log_g = jnp.log(jnp.asarray([start[n] for n in names], dtype=smooth.initial.dtype))
+    log_g = jnp.log(jnp.asarray([start[n] for n in names], dtype=dtype))
     log_g = jnp.clip(log_g, lower, upper)
     first = value_and_grad(log_g, 0)  # the first iteration's evaluation, its value the scale
     v0 = first[0]

@@ -333,8 +333,10 @@ def _sweep(args) -> int:
 def entry() -> None:
     """The ``afmjax`` console script: after an interruption the process ends at once (JAX's
     threads may still be running a computation that interpreter shutdown would wait on). JAX's
-    CPU backend gets one device per core, which the tuner's batches are split over."""
+    CPU backend gets one device per core, which the tuner's batches are split over, and compiled
+    programs are kept for the next run (`afmjax.cache`)."""
     aj.devices.use_host_cores()
+    aj.cache.use_compile_cache()
     code = main()
     if code == aj.interrupt.EXIT_INTERRUPTED:
         sys.stdout.flush()

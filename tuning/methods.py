@@ -111,7 +111,8 @@ def _grid(ctx: Context) -> MethodResult:
 
 def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
     o = ctx.options
-    smooth = prepare(ctx.problem, mode="smooth")
+    # the smoothing gradient runs the exact model only: no surrogate to engage (~4 s)
+    smooth = None if o["gradient"] == "smoothing" else prepare(ctx.problem, mode="smooth")
     tuned = raced(smooth, ctx.select, start, starts=o["starts"], steps=o["steps"], learning_rate=o["learning_rate"],
                   robust=ctx.robust, progress=ctx.progress, truncate=o["truncate"], gradient=o["gradient"])  # fmt: skip
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]

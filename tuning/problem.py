@@ -157,8 +157,8 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     # the loop's state, estimator included, in the layout the tuned runs continue), then moved
     # onto each surface's starting height
     heights = [aj.start_height(s) for s in surfaces]  # `start_heights`
-    initial = aj.engage(params, control, spec, dt=problem.dt, height=heights, periods=problem.warm_periods,
-                        mode=mode, impact=preset.impact)  # fmt: skip
+    run_in = _engaging_run(problem, plain, spec, mode, batched=mode == "exact" and problem.q_effective is not None)
+    initial = aj.engage(params, control, spec, dt=problem.dt, height=heights, run=run_in)
     stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)
     return Prepared(problem, params, run, spec, control, stacked, initial, mode, plain=plain)
 
@@ -230,6 +230,20 @@ def start_heights(prep: Prepared) -> list:
         return [aj.start_height(jax.tree.map(lambda a, i=i: a[i], first)) for i in range(n)]
 
 
+def _engaging_run(problem: Problem, plain: aj.Params, spec: LoopSpec, mode: str, *, batched: bool) -> aj.Run:
+    """The engaging run of `prepare` and `engaged_initial`, noiseless (a run compiled without the
+    thermal force ignores it). A Q-controlled instrument (exact mode) engages with the batched
+    layout, the one that `engaged_initial` vmaps over candidates inside an objective (measured
+    3.3x faster for 9 candidates on 2 devices), so that a tuned Q_eff is judged from the very
+    state it was selected from. The instrument without Q-control keeps the packed run: its
+    states differ from the batched run's by float32 rounding that 800 impacting periods amplify
+    to ~3e-4 nm, and the automated ZN search reads a single run from that state (its Ku moved
+    from 31 to 55 on that change; see `tuning.baselines.zn`)."""
+    impact = aj.get_preset(problem.preset).impact
+    return aj.engaging_run(aj.replace(plain, temperature=0.0), spec, dt=problem.dt, periods=problem.warm_periods,
+                           mode=mode, impact=impact, batched=batched)  # fmt: skip
+
+
 def engaged_initial(prep: Prepared, params: aj.Params, control):
     """``prep``'s initial states as `prepare` and `replicate` would have built them for the
     instrument ``params`` (traced values welcome: a tuned Q_eff, say): engaged over a flat with
@@ -238,12 +252,8 @@ def engaged_initial(prep: Prepared, params: aj.Params, control):
     will be judged from (selecting from the state engaged without Q-control picked, at 4x CMA's
     budget, a loop that looked 450x better on the selecting runs than from its own engaged
     state). The engaged state is a start, not a tuned quantity: gradients stop at it."""
-    problem = prep.problem
-    preset = aj.get_preset(problem.preset)
     concrete = prep.plain if prep.plain is not None else prep.params
-    # noiseless, as `prepare` engages: a run compiled without the thermal force ignores it
-    run = aj.engaging_run(aj.replace(concrete, temperature=0.0), prep.spec, dt=problem.dt,
-                          periods=problem.warm_periods, mode=prep.mode, impact=preset.impact)  # fmt: skip
+    run = _engaging_run(prep.problem, concrete, prep.spec, prep.mode, batched=prep.mode == "exact")
     quiet = aj.replace(params, temperature=0.0)
-    base = aj.engage(quiet, control, prep.spec, height=start_heights(prep), dt=problem.dt, run=run)
+    base = aj.engage(quiet, control, prep.spec, height=start_heights(prep), dt=prep.problem.dt, run=run)
     return _replicated(jax.lax.stop_gradient(base), prep.replicas, prep.replica_offset, prep.noise)
