@@ -31,9 +31,10 @@ def test_smoothing_tuner_judges_every_iteration_on_the_exact_runs():
     problem = tuning.make_problem(surfaces=("flat", "ramp"), periods=20.0, warm_periods=100.0)
     exact = tuning.replicate(tuning.prepare(problem), 2)
     start = {"kp": 1.0, "ki": 1e4}
-    tuned = tuning.autotune(exact, exact, start, steps=3, gradient="smoothing", directions=2, progress=False)
-    # no surrogate: each iteration is 2 K + 1 exact evaluations, and its value is the exact objective
-    # (the first iteration's evaluation also gives the objective's scale: 3 evaluations, not 4)
+    tuned = tuning.autotune(None, exact, start, steps=3, gradient="smoothing", directions=2, progress=False)
+    # no surrogate (None: none is prepared): each iteration is 2 K + 1 exact evaluations, and its
+    # value is the exact objective (the first iteration's evaluation also gives the objective's
+    # scale: 3 evaluations, not 4)
     assert tuned.evaluations == {"gradients": 0, "exact": 3 * 5}
     assert all(row["exact_objective"] == row["smooth_objective"] for row in tuned.history)
     first = float(tuning.objective(exact, ("kp", "ki"), [1.0, 1e4]))
@@ -41,6 +42,8 @@ def test_smoothing_tuner_judges_every_iteration_on_the_exact_runs():
     assert tuned.objective <= tuned.history[0]["exact_objective"]
     with pytest.raises(aj.ParameterError, match="directions"):
         tuning.autotune(exact, exact, start, steps=1, gradient="smoothing", directions=0, progress=False)
+    with pytest.raises(aj.ParameterError, match="smooth"):  # the AD gradients follow the surrogate
+        tuning.autotune(None, exact, start, steps=1, gradient="reverse", progress=False)
 
 
 def test_raced_chains_continue_the_best_and_count_every_evaluation():
@@ -49,7 +52,7 @@ def test_raced_chains_continue_the_best_and_count_every_evaluation():
     problem = tuning.make_problem(surfaces=("flat", "ramp"), periods=20.0, warm_periods=100.0)
     exact = tuning.replicate(tuning.prepare(problem), 2)
     start = {"kp": 1.0, "ki": 1e4}
-    raced = tuning.raced(exact, exact, start, starts=2, steps=6, gradient="smoothing", directions=2, progress=False)
+    raced = tuning.raced(None, exact, start, starts=2, steps=6, gradient="smoothing", directions=2, progress=False)
     assert len(raced.chains) == 2 and raced.chains[0] != raced.chains[1]  # different directions, different paths
     assert raced.evaluations == {"gradients": 0, "exact": (2 * 2 + 4) * 5}
     winner = int(np.argmin(raced.chains))
