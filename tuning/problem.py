@@ -156,7 +156,7 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     # engaged once over a flat with a gentle integral gain (it just has to settle, and it leaves
     # the loop's state, estimator included, in the layout the tuned runs continue), then moved
     # onto each surface's starting height
-    heights = [aj.start_height(s) for s in surfaces]  # `start_heights`
+    heights = _heights(surfaces)
     run_in = _engaging_run(problem, plain, spec, mode, batched=mode == "exact" and problem.q_effective is not None)
     initial = aj.engage(params, control, spec, dt=problem.dt, height=heights, run=run_in)
     stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)
@@ -225,9 +225,13 @@ def _replicated(base, replicas: int, offset: int, noise: str):
 def start_heights(prep: Prepared) -> list:
     """The sample height [m] under the tip at the start of each of ``prep``'s surfaces."""
     first = jax.tree.map(lambda a: np.asarray(a)[:: prep.replicas], prep.surfaces)
-    n = len(prep.problem.surfaces)
+    return _heights([jax.tree.map(lambda a, i=i: a[i], first) for i in range(len(prep.problem.surfaces))])
+
+
+def _heights(surfaces) -> list:
+    """The sample height [m] under the tip at the start of each of ``surfaces``."""
     with jax.ensure_compile_time_eval():  # the profiles are constants, also inside a traced objective
-        return [aj.start_height(jax.tree.map(lambda a, i=i: a[i], first)) for i in range(n)]
+        return [aj.start_height(s) for s in surfaces]
 
 
 def _engaging_run(problem: Problem, plain: aj.Params, spec: LoopSpec, mode: str, *, batched: bool) -> aj.Run:
