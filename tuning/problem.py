@@ -242,7 +242,7 @@ def _engaging_run(problem: Problem, plain: aj.Params, spec: LoopSpec, mode: str,
     state it was selected from. The instrument without Q-control keeps the packed run: its
     states differ from the batched run's by float32 rounding that 800 impacting periods amplify
     to ~3e-4 nm, and the automated ZN search reads a single run from that state (its Ku moved
-    from 31 to 55 on that change; see `tuning.baselines.zn`)."""
+    from 31 to 55 on that change; experiments/zn_sensitivity.py measures how much it moves)."""
     impact = aj.get_preset(problem.preset).impact
     return aj.engaging_run(aj.replace(plain, temperature=0.0), spec, dt=problem.dt, periods=problem.warm_periods,
                            mode=mode, impact=impact, batched=batched)  # fmt: skip
