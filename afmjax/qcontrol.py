@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 
 from .errors import ParameterError
@@ -51,4 +52,9 @@ def q_controlled(params: Params, q_effective) -> Params:
     scale = jnp.hypot(detune, w * wd / q_effective) / jnp.hypot(detune, w * wd / Q)
     drive = jnp.asarray(params.drive_amplitude)
     drive = drive.at[0].multiply(scale)
-    return dataclasses.replace(params, q_gain=q_gain_for(params, q_effective), drive_amplitude=drive)
+    gain = q_gain_for(params, q_effective)
+    if not isinstance(gain, jax.core.Tracer):
+        # a concrete gain stays a Python scalar, like the preset's 0.0, so that runs at a fixed
+        # Q_eff share the compiled programs of runs without Q-control (same float32 value)
+        gain = float(gain)
+    return dataclasses.replace(params, q_gain=gain, drive_amplitude=drive)

@@ -1,5 +1,6 @@
 """Far from the sample the cantilever is a linear oscillator: amplitude and phase are analytic."""
 
+import jax
 import numpy as np
 import pytest
 from helpers import linear_response, run_summary
@@ -96,6 +97,20 @@ def test_q_controlled_keeps_the_free_amplitude_and_shortens_the_ring_up():
     assert np.max(np.abs(z - ref)) < 2e-3 * 50.0
     # and the Q = 100 ring-up (drive unchanged) is a different curve: the check can tell them apart
     assert np.max(np.abs(ref - _ring_up(t, w, 100.0, wd, 50e-9 * w * wd / 100.0) * 1e9)) > 10.0
+
+
+def test_q_controlled_params_share_the_plain_params_compiled_program():
+    # a concrete Q_eff gives a Python-scalar gain like the preset's 0.0, so that a run at a fixed
+    # Q_eff reuses the program compiled for the instrument without Q-control; a traced Q_eff
+    # (tuned) stays traced
+    p0 = aj.get_preset("tapping").params
+    p = aj.q_controlled(p0, 25.0)
+    assert isinstance(p.q_gain, float)
+    assert p.q_gain == pytest.approx(1 / 25 - 1 / float(p0.Q[0]), rel=1e-6)  # float32's rounding
+    f = jax.jit(lambda params: params.q_gain * params.drive_amplitude[0])
+    assert f.lower(p).as_text() == f.lower(p0).as_text()  # one program for both
+    traced = jax.jit(lambda q: aj.q_controlled(p0, q).q_gain)(25.0)
+    assert float(traced) == pytest.approx(p.q_gain, rel=1e-6)
 
 
 @pytest.mark.parametrize("delay_fraction", [0.25, 0.125])

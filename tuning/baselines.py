@@ -95,7 +95,9 @@ def _disturbance_trace(prep: Prepared):
     t = np.arange(1, n + 1) * run.record_every * problem.dt
 
     def trace(kp, ki=0.0, kd=0.0):
-        return t, setpoint - np.asarray(estimate(kp, ki, kd), dtype=float)
+        # Python scalars for every gain: a NumPy scalar (the bisection's midpoints) would be a
+        # strongly typed argument and compile the same run a second time (~2 s)
+        return t, setpoint - np.asarray(estimate(float(kp), float(ki), float(kd)), dtype=float)
 
     return trace, setpoint
 
