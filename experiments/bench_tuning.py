@@ -18,7 +18,8 @@ repeats after a compiling call (this machine is shared and noisy).
   evaluations) and by reverse mode through the smooth surrogate (20-period segments), each per
   trajectory-step of one objective;
 - ``--big``: ``afmjax sweep --grid 32 --replicas 8`` at 600 periods (24576 runs);
-- ``--tune``: the full default ``afmjax tune``.
+- ``--tune``: the full default ``afmjax tune``, and the default before the tuning issue widened it
+  (12 steps of 0.3, one chain), each first with an empty compile cache, then with it warm.
 """
 
 from __future__ import annotations
@@ -153,10 +154,25 @@ def _cli_part(arg: str) -> dict:
             "ns_per_trajectory_step": (walls[300.0] - walls[60.0]) / d_steps * 1e9}  # fmt: skip
 
 
+# the default afmjax tune before the tuning issue widened it: 12 steps of 0.3, one chain
+TUNE_CONFIGS = {"default": [], "before": ["--steps", "12", "--learning-rate", "0.3", "--starts", "1"]}
+
+
 def _tune_part(arg: str) -> dict:
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "tuning", "tune", "--json"], check=True, capture_output=True)
-    return {"afmjax_tune_default_s": time.perf_counter() - t0}
+    """``afmjax tune`` in configuration ``arg`` (`TUNE_CONFIGS`), twice on one new compile-cache
+    folder: first with nothing compiled (as on a new machine), then with every program kept."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    out = {"config": arg, "flags": TUNE_CONFIGS[arg]}
+    with tempfile.TemporaryDirectory() as cache:
+        env["AFMJAX_COMPILE_CACHE"] = cache
+        for label in ("cold", "warm"):
+            t0 = time.perf_counter()
+            done = subprocess.run([sys.executable, "-m", "tuning", "tune", "--json", *TUNE_CONFIGS[arg]], check=True,
+                                  capture_output=True, text=True, env=env)  # fmt: skip
+            out[f"{label}_s"] = time.perf_counter() - t0
+            result = json.loads(done.stdout)
+            out[f"{label}_ratio_to_zn"] = {r["method"]: r.get("ratio_to_zn") for r in result["results"]}
+    return out
 
 
 def _child(part: str, arg: str) -> None:
@@ -169,7 +185,7 @@ def _child(part: str, arg: str) -> None:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the closed-loop batch and the sweep only")
-    ap.add_argument("--tune", action="store_true", help="also time the full default afmjax tune (~2 min)")
+    ap.add_argument("--tune", action="store_true", help="also time afmjax tune, 2 setups, cold and warm (~7 min)")
     ap.add_argument("--big", action="store_true", help="also the 32 x 32 x 8-replica sweep (~3 min)")
     ap.add_argument("--out", default="results", help="output folder")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
@@ -217,8 +233,11 @@ def main(argv=None):
         r = run("cli", "big")
         show("afmjax sweep --grid 32 --replicas 8, 600 periods", r | {"devices": cores})
     if args.tune:
-        r = run("tune", "-")
-        show("afmjax tune (default)", r | {"devices": cores, "wall_s": r["afmjax_tune_default_s"]})
+        for config in TUNE_CONFIGS:
+            r = run("tune", config)
+            for label in ("cold", "warm"):
+                what = "default" if config == "default" else "default before the tuning issue"
+                show(f"afmjax tune ({what}), {label} compile cache", r | {"devices": cores, "wall_s": r[f"{label}_s"]})
     path = os.path.join(args.out, "bench_tuning.json")
     save_record(path, {"meta": machine_info(), "rows": rows})
     print(f"written: {path}")

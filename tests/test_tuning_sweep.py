@@ -45,6 +45,21 @@ def test_interrupted_sweep_resumes_without_recomputing(prep, tmp_path):
         tuning.sweep(prep, names, values * 2, chunk=2, out=out, progress=False)
 
 
+def test_a_sweep_of_one_chunk_runs_its_own_points_only(prep, monkeypatch):
+    # a grid smaller than the chunk is not padded to the chunk's size (that ran up to twice the
+    # work); the values equal the chunked sweep's (the batched runs do not depend on the batch)
+    names, values = tuning.log_grid(ki=(2e3, 2e4, 5))
+    module = sys.modules["tuning.sweep"]
+    blocks, run_chunk = [], module.run_chunk
+    monkeypatch.setattr(module, "run_chunk", lambda p, n, block, *a, **k: blocks.append(block.shape) or
+                        run_chunk(p, n, block, *a, **k))  # fmt: skip
+    one, stats = tuning.sweep(prep, names, values, chunk=64, progress=False)
+    assert stats == {"computed": 1, "loaded": 0} and blocks == [(5, 1)]
+    chunked, _ = tuning.sweep(prep, names, values, chunk=2, progress=False)
+    assert blocks[1:] == [(2, 1)] * 3  # several chunks: the last one padded to the chunk's size
+    assert np.array_equal(one, chunked)
+
+
 def test_replicated_sweep_gives_replica_means_per_surface(prep):
     # replicas multiply the runs, not the surfaces: each point's metrics are the replicas' mean,
     # the same numbers the judging evaluation gives for that point

@@ -386,8 +386,8 @@ def _tune_dry_run(args, problem, methods):
 
 def _sweep_dry_run(args, problem):
     per_point = len(problem.surfaces) * args.replicas
-    chunk = _tracking_estimate(problem, args.chunk * per_point)
     points = args.grid**2
+    chunk = _tracking_estimate(problem, min(args.chunk, points) * per_point)  # one chunk: its points only
     est = chunk._replace(trajectories=points * per_point, seconds=chunk.seconds * -(-points // args.chunk))
     if args.json:
         print(json.dumps({"dry_run": est.as_dict() | {"memory_bytes_per_chunk": chunk.memory_bytes}}))

@@ -96,6 +96,10 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
     bar = progress if not isinstance(progress, bool) else aj.progress.bar(n_chunks, desc="sweep", unit="chunk",
                                                                          quiet=not progress)  # fmt: skip
     todo = []
+    # the last chunk is padded to the chunk's size so that every chunk runs one compiled shape;
+    # a sweep of one chunk has no other shape to share, so it runs its own points only (a
+    # 256-point grid at --chunk 512 ran twice its work; the values do not depend on the batch)
+    size = chunk if n_chunks > 1 else values.shape[0]
     for i in range(n_chunks):
         rows = slice(i * chunk, min((i + 1) * chunk, values.shape[0]))
         file = os.path.join(out, f"chunk_{i:05d}.npz") if out is not None else None
@@ -104,7 +108,7 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
             stats["loaded"] += 1
             bar.update(1)
         else:
-            block = np.zeros((chunk, len(names)))
+            block = np.zeros((size, len(names)))
             block[: rows.stop - rows.start] = values[rows]
             block[rows.stop - rows.start :] = values[rows.start]  # padding: a valid point, dropped
             todo.append((rows, block, file))
