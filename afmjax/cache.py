@@ -1,7 +1,7 @@
 """A persistent cache of compiled programs for the ``afmjax`` command, shared between its runs.
 
 JAX compiles every new program shape, and a tuning or imaging command compiles many: the default
-``afmjax tune`` spends ~30 s of its ~3 min compiling (measured on 2 cores: 172 s, then 140 s
+``afmjax tune`` spends ~25 s of its ~2.5 min compiling (measured on 2 cores: 143 s, then 117 s
 with the programs kept). JAX can keep compiled programs on disk, keyed by the program, the JAX
 version and the flags, so a later run of the same command loads them instead. The console
 script turns that on in a folder of the user's cache; ``AFMJAX_COMPILE_CACHE`` names another
