@@ -5,7 +5,10 @@ thread for minutes. `watch` therefore also listens on the signal's wake-up file 
 a helper thread: if the main thread has not answered the interrupt after ``grace`` seconds, the
 helper prints the same line and ends the process. Every file the commands keep is written
 atomically (a temporary file, then a rename), so ending at any instant loses only unfinished work.
-Commands say what an interruption would keep with `saving`.
+Commands say what an interruption would keep with `saving`. A Ctrl-C that lands in a callback
+Python cannot raise from (a garbage-collection callback, such as JAX's) is dropped there, and
+Python would print it as an "Exception ignored" traceback; inside `watch` it is dropped quietly,
+and the helper thread, which saw the signal, ends the process as above.
 """
 
 from __future__ import annotations
@@ -86,11 +89,20 @@ def watch(prog: str = "afmjax", *, grace: float = 1.5):
                 report(prog)
                 os._exit(EXIT_INTERRUPTED)
 
+    hook = sys.unraisablehook
+
+    def unraisable(unraisable_info):
+        if issubclass(unraisable_info.exc_type, KeyboardInterrupt):
+            return  # raising from here is impossible too; the helper ends the process after `grace`
+        hook(unraisable_info)
+
     thread = threading.Thread(target=helper, name="afmjax-interrupt", daemon=True)
     thread.start()
+    sys.unraisablehook = unraisable
     try:
         yield
     finally:
+        sys.unraisablehook = hook
         signal.set_wakeup_fd(previous)
         w.close()
         r.close()

@@ -81,3 +81,29 @@ def test_interrupted_reproduce_exits_130_and_resumes(tmp_path):
     # the ideal estimator reads b - sigma: with Ki = 3.5 /us its error ends centred near zero
     assert abs(data["figures"]["fig4_10"]["square"]["thesis"]["final_error_nm"]) < 0.5
     assert data["figures"]["fig4_1"]["thesis"]["impacts"] > 0
+
+
+def test_an_interrupt_inside_a_collection_callback_still_stops_the_command():
+    # Ctrl-C can land in a garbage-collection callback (JAX registers one), where Python cannot
+    # raise: it printed "Exception ignored ... Traceback" and went on. Inside `watch` it is dropped
+    # quietly, and the helper thread, which saw the signal, stops the process with the one line.
+    script = (
+        "import os, signal, sys, time\n"
+        "from afmjax import interrupt\n"
+        "class Collected:\n"
+        "    def __del__(self):\n"
+        "        os.kill(os.getpid(), signal.SIGINT)\n"
+        "        for _ in range(10000):\n"
+        "            pass\n"
+        "try:\n"
+        "    with interrupt.watch('t', grace=0.5):\n"
+        "        Collected()\n"
+        "        for _ in range(500):\n"
+        "            time.sleep(0.01)\n"
+        "except KeyboardInterrupt:\n"
+        "    sys.exit(interrupt.report('t'))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 130, done.stderr
+    assert "Traceback" not in done.stderr and "Exception ignored" not in done.stderr
+    assert done.stderr.strip().splitlines()[-1] == "t: interrupted; nothing was saved"
