@@ -45,17 +45,18 @@ def main(argv=None):
     t0 = time.perf_counter()
     bar = aj.progress.bar(args.offsets, desc="ZN searches", unit="start")
     for k in range(args.offsets):
-        bar.update(1)
         moved = prep._replace(initial=prep.initial.at[:, 0].add(k * REPLICA_DZ_NM))
         row = {"offset_nm": k * REPLICA_DZ_NM}
         try:
             found = tuning.baselines.zn(moved)
         except aj.ParameterError as exc:  # the search found no bracket: no ZN gains from this start
             rows.append(row | {"error": str(exc)})
+            bar.update(1)
             continue
         gains = {n: float(v) for n, v in found["gains"].items()}
         runs[k] = tuning.evaluate(judge, gains).runs[:, :, 0]
         rows.append(row | {"ku": float(found["ku"]), "tu_s": float(found["tu_s"]), "gains": gains})
+        bar.update(1)  # after the start's work, so that the bar counts finished starts
     bar.close()
     for k, row in enumerate(rows):
         if k in runs and 0 in runs:
