@@ -4,7 +4,9 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 -> `observables`. See "The model" in the README for units and conventions.
 """
 
-from . import cache, controllers, devices, dynamics, estimators, interrupt, progress, provenance, units
+# xla_loops sets an XLA option on import; no module here starts JAX's backend on import, which
+# reads the option once (tests/test_xla_loops.py).
+from . import cache, controllers, devices, dynamics, estimators, interrupt, progress, provenance, units, xla_loops
 from .engage import engage, engaging_run, start_height
 from .errors import ParameterError, SimulationDiverged
 from .forces import effective_modulus, interaction_force
@@ -48,6 +50,7 @@ __all__ = [
     "progress",
     "provenance",
     "units",
+    "xla_loops",
     "engage",
     "engaging_run",
     "start_height",

@@ -396,10 +396,15 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
             sums, extrema = window_terms(sums, extrema, prev, ys, records, n)
 
         hit = events[:, 0] > 0
-        rank = counters[1] + jnp.cumsum(hit, dtype=jnp.int32) - 1
-        slot = jnp.where(hit & (rank < run.max_impacts), rank, run.max_impacts)
+        seen = jnp.cumsum(hit, dtype=jnp.int32)
         rows = jnp.stack([n.astype(dtype), events[:, 1], events[:, 2]], axis=1)
-        ibuf = ibuf.at[slot].set(rows, mode="drop")
+        # buffer slot j takes this chunk's (j - counters[1])-th hit, found by binary search: a
+        # gather, not a scatter, which would keep XLA from compiling the chunk loop whole
+        # (`afmjax.xla_loops`); the same rows as writing each hit at its rank
+        nth = jnp.arange(run.max_impacts, dtype=jnp.int32) - counters[1]
+        step = jnp.searchsorted(seen, nth + 1, side="left", method="scan")
+        new = (nth >= 0) & (nth < seen[-1])
+        ibuf = jnp.where(new[:, None], rows[jnp.clip(step, 0, length - 1)], ibuf)
         z_tip = jnp.sum(ys[:, layout.z], axis=1)
         bad = ~jnp.isfinite(z_tip) | (jnp.abs(z_tip) > _RUNAWAY_NM)
         if controlled:  # a NaN base leaves the tip's force finite (no contact): flag it itself

@@ -11,10 +11,11 @@ import time
 import pytest
 
 CLI = [sys.executable, "-m", "tuning.cli"]
-# the sweep's problem: one surface, 20-period runs after a 100-period engagement, 1 point a chunk;
-# 9 chunks, so that the signal lands mid-sweep however fast a chunk runs (4 could all finish
-# between the first chunk file and the signal's arrival)
-SWEEP = ["sweep", "--surfaces", "flat", "--periods", "20", "--grid", "3", "--chunk", "1", "--quiet"]
+# the sweep's problem: one surface, 200-period runs after a 100-period engagement, 1 point a
+# chunk; 9 chunks, so that the signal lands mid-sweep however fast a chunk runs (4 could all
+# finish between the first chunk file and the signal's arrival; with the loops compiled whole,
+# `afmjax.xla_loops`, all 9 of 20-period chunks did)
+SWEEP = ["sweep", "--surfaces", "flat", "--periods", "200", "--grid", "3", "--chunk", "1", "--quiet"]
 N_CHUNKS = 9
 
 
