@@ -15,7 +15,7 @@ program: the same trajectory then differed by an ulp between program variants th
 guarantees to agree bit for bit (the tuner's observation and the full one, the batched and the
 packed layouts, a run with and without the reference detector). The instruction set is
 therefore capped at AVX (x86-64), which has no FMA: every multiply and add rounds as written,
-whatever the program around it and whatever the machine. The cap costs the batched sweep step
+whatever the program around it. The cap costs the batched sweep step
 ~1.6x on one core (it leans on AVX2's vector gathers), less on the command line's one device
 per core.
 
@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import os
 import platform
+import warnings
 
 __all__ = ["hoist_loops", "options", "ENV", "BYTE_THRESHOLD"]
 
@@ -76,4 +77,16 @@ def hoist_loops(environ=None, machine: str | None = None) -> bool:
     return True
 
 
-hoist_loops()
+def _on_import() -> None:
+    env = os.environ
+    if hoist_loops(env) or not options():
+        return
+    flags = env.get("XLA_FLAGS", "")
+    if env.get(ENV, "").strip().lower() in _OFF or "xla_backend_extra_options" in flags or "xla_cpu_max_isa" in flags:
+        return  # the user's choice
+    warnings.warn("JAX's backend started before afmjax was imported, so afmjax's XLA options are not in effect "
+                  "(afmjax.xla_loops: loops run several times slower, and numbers can differ in the last bits); "
+                  "import afmjax before the first JAX computation", RuntimeWarning, stacklevel=3)  # fmt: skip
+
+
+_on_import()

@@ -5,6 +5,8 @@ results/bench_simulate.json with the machine and versions. Needs the `bench` ext
 scipy). The trajectory is thesis-single (Table 4.1, 100 kHz drive, 6 nm flat sample, b = 45 nm,
 from rest): clean impacts at 0.03-0.05 m/s, so accuracy is measured on the first 8 impact
 times against a tight-tolerance SciPy solution (rtol 1e-12), not on the irregular late orbit.
+Every afmjax row runs twice, side by side: with the XLA options afmjax sets (`afmjax.xla_loops`)
+and with XLA's own defaults (``AFMJAX_XLA_LOOPS=off``).
 """
 
 from __future__ import annotations
@@ -166,6 +168,10 @@ def _afmjax_rows(x64, batch, quick, T_ref, cores=False):
     return rows
 
 
+# afmjax's XLA options (loops compiled whole, no FMA), then XLA's defaults
+XLA_SETTINGS = ("afmjax", "xla-default")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="smaller batch and fewer steps (smoke run)")
@@ -184,9 +190,11 @@ def main(argv=None):
         return
     rows = []
     for part in ("f32", "f32-cores", "f64"):
-        cmd = [sys.executable, __file__, "--part", part] + (["--quick"] if args.quick else [])
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-        rows += json.loads(out.strip().splitlines()[-1])
+        for xla in XLA_SETTINGS:
+            cmd = [sys.executable, __file__, "--part", part] + (["--quick"] if args.quick else [])
+            env = os.environ | {"AFMJAX_XLA_LOOPS": "on" if xla == "afmjax" else "off"}
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
+            rows += [r | {"xla": xla} for r in json.loads(out.strip().splitlines()[-1])]
     impact_error = lambda t: _impact_error(t, T_ref)  # noqa: E731
 
     try:
@@ -242,14 +250,14 @@ def main(argv=None):
         )
     )
 
-    print(f"{'method':44s} {'ns/step':>10s} {'impact t err [us]':>18s} {'wall [s]':>9s}")
+    print(f"{'method':44s} {'XLA options':>12s} {'ns/step':>10s} {'impact t err [us]':>18s} {'wall [s]':>9s}")
     for r in rows:
         ns = f"{r['ns_per_step']:.1f}" if r["ns_per_step"] is not None else "n/a"
         err = f"{r['impact_time_error_us']:.2e}" if r["impact_time_error_us"] is not None else "-"
         wall = f"{r['wall_s']:.3f}" if r["wall_s"] is not None else "-"
-        print(f"{r['method']:44s} {ns:>10s} {err:>18s} {wall:>9s}")
+        print(f"{r['method']:44s} {r.get('xla', '-'):>12s} {ns:>10s} {err:>18s} {wall:>9s}")
     scipy_ns = rows[-1]["ns_per_step"]
-    batch_ns = rows[1]["ns_per_step"]
+    batch_ns = next(r["ns_per_step"] for r in rows if r.get("xla") == "afmjax" and "vmap batch" in r["method"])
     print(f"batch (f32) vs looping SciPy at matched accuracy: {scipy_ns / batch_ns:.0f}x faster per trajectory")
     from machine import machine_info
 

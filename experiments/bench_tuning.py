@@ -20,6 +20,9 @@ repeats after a compiling call (this machine is shared and noisy).
 - ``--big``: ``afmjax sweep --grid 32 --replicas 8`` at 600 periods (24576 runs);
 - ``--tune``: the full default ``afmjax tune``, and the default before the tuning issue widened it
   (12 steps of 0.3, one chain), each first with an empty compile cache, then with it warm.
+
+Every row runs twice, side by side: with the XLA options afmjax sets (`afmjax.xla_loops`: loops
+compiled whole, no FMA) and with XLA's own defaults (``AFMJAX_XLA_LOOPS=off``).
 """
 
 from __future__ import annotations
@@ -155,6 +158,8 @@ def _cli_part(arg: str) -> dict:
 
 
 # the default afmjax tune before the tuning issue widened it: 12 steps of 0.3, one chain
+# afmjax's XLA options (loops compiled whole, no FMA), then XLA's defaults
+XLA_SETTINGS = ("afmjax", "xla-default")
 TUNE_CONFIGS = {"default": [], "before": ["--steps", "12", "--learning-rate", "0.3", "--starts", "1"]}
 
 
@@ -185,8 +190,8 @@ def _child(part: str, arg: str) -> None:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the closed-loop batch and the sweep only")
-    ap.add_argument("--tune", action="store_true", help="also time afmjax tune, 2 setups, cold and warm (~7 min)")
-    ap.add_argument("--big", action="store_true", help="also the 32 x 32 x 8-replica sweep (~3 min)")
+    ap.add_argument("--tune", action="store_true", help="also time afmjax tune, 2 setups x 2 XLA settings, cold and warm (~10 min)")
+    ap.add_argument("--big", action="store_true", help="also the 32 x 32 x 8-replica sweep, both XLA settings (~5 min)")
     ap.add_argument("--out", default="results", help="output folder")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -196,45 +201,52 @@ def main(argv=None):
     sys.path.insert(0, os.path.dirname(__file__))
     from machine import machine_info, save_record
 
-    def run(part, arg):
+    def run(part, arg, xla):
         cmd = [sys.executable, __file__, "--child", part, arg]
-        return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
+        env = os.environ | {"AFMJAX_XLA_LOOPS": "on" if xla == "afmjax" else "off"}
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
+        return json.loads(out.splitlines()[-1]) | {"xla": xla}
 
     cores = os.cpu_count() or 1
     rows = []
-    print(f"{'what':52} {'devices':>7} {'wall s':>8} {'ns/traj-step':>13} {'peak MiB':>9}")
+    print(f"{'what':52} {'XLA options':>12} {'devices':>7} {'wall s':>8} {'ns/traj-step':>13} {'peak MiB':>9}")
 
     def show(label, r, ns_key="ns_per_trajectory_step"):
         rows.append({"part": label} | r)
         ns = f"{r[ns_key]:13.1f}" if ns_key in r else f"{'':13}"
-        print(f"{label:52} {r.get('devices', ''):>7} {r.get('wall_s', float('nan')):8.2f} {ns} "
-              f"{r['peak_rss_mib']:9.0f}")  # fmt: skip
+        print(f"{label:52} {r['xla']:>12} {r.get('devices', ''):>7} {r.get('wall_s', float('nan')):8.2f} {ns} "
+              f"{r['peak_rss_mib']:9.0f}", flush=True)  # fmt: skip
 
     for batch in (1, 256, 1024):
         for devices in (1, cores) if batch > 1 else (1,):
-            show(f"closed-loop step, batch {batch}, observe loop", run("closed", f"{batch}:loop:{devices}"))
+            for xla in XLA_SETTINGS:
+                show(f"closed-loop step, batch {batch}, observe loop", run("closed", f"{batch}:loop:{devices}", xla))
     if not args.quick:
-        show("closed-loop step, batch 1, observe full", run("closed", "1:full:1"))
+        for xla in XLA_SETTINGS:
+            show("closed-loop step, batch 1, observe full", run("closed", "1:full:1", xla))
     for devices in (1, cores):
-        show("sweep step, batch 1024 (x 3 surfaces)", run("sweep", f"1024:{devices}"))
+        for xla in XLA_SETTINGS:
+            show("sweep step, batch 1024 (x 3 surfaces)", run("sweep", f"1024:{devices}", xla))
     if not args.quick:
-        r = run("cli", "small")
-        show("afmjax sweep --grid 16 --replicas 2, 300 - 60 periods", r | {"wall_s": r["wall_300_s"]})
-        for devices in (1, cores):
-            r = run("grad", str(devices))
+        for xla in XLA_SETTINGS:
+            r = run("cli", "small", xla)
+            show("afmjax sweep --grid 16 --replicas 2, 300 - 60 periods", r | {"wall_s": r["wall_300_s"]})
+        for devices, xla in ((d, x) for d in (1, cores) for x in XLA_SETTINGS):
+            r = run("grad", str(devices), xla)
             for what, key in (("objective, exact", "forward_exact"), ("objective, smooth", "forward_smooth"),
                               ("value + gradient, smoothing (4 directions)", "smoothing"),
                               ("value + gradient, reverse mode (smooth, 20 periods)", "reverse"),
                               ("value + gradient, forward mode (smooth, 20 periods)", "forward")):  # fmt: skip
-                row = {"devices": devices, "wall_s": r[f"{key}_s"], "peak_rss_mib": r["peak_rss_mib"],
+                row = {"devices": devices, "wall_s": r[f"{key}_s"], "peak_rss_mib": r["peak_rss_mib"], "xla": xla,
                        "ns_per_trajectory_step": r[f"{key}_ns_per_trajectory_step"]}  # fmt: skip
                 show(f"{what} (600 periods x 24 runs)", row)
     if args.big:
-        r = run("cli", "big")
-        show("afmjax sweep --grid 32 --replicas 8, 600 periods", r | {"devices": cores})
+        for xla in XLA_SETTINGS:
+            r = run("cli", "big", xla)
+            show("afmjax sweep --grid 32 --replicas 8, 600 periods", r | {"devices": cores})
     if args.tune:
-        for config in TUNE_CONFIGS:
-            r = run("tune", config)
+        for config, xla in ((c, x) for c in TUNE_CONFIGS for x in XLA_SETTINGS):
+            r = run("tune", config, xla)
             for label in ("cold", "warm"):
                 what = "default" if config == "default" else "default before the tuning issue"
                 show(f"afmjax tune ({what}), {label} compile cache", r | {"devices": cores, "wall_s": r[f"{label}_s"]})

@@ -21,6 +21,7 @@ def machine_info(*modules: str) -> dict:
     )
     for name in ("jax", "numpy", "afmjax", *modules):
         info[name] = importlib.import_module(name).__version__
+    info["xla_flags"] = os.environ.get("XLA_FLAGS", "")  # afmjax's own options once it is imported
     return info
 
 

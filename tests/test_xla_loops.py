@@ -61,3 +61,14 @@ def test_options_only_on_x86_and_never_on_a_started_backend():
     assert xla_loops.hoist_loops(env, machine="x86_64") is False
     assert env == {"XLA_FLAGS": "--xla_dump_to=/nowhere"}
     assert xla_loops.hoist_loops({"XLA_FLAGS": " ".join(xla_loops.options("x86_64"))}, machine="x86_64") is True
+
+
+@pytest.mark.skipif(not X86, reason="the options are set on x86-64 only")
+@pytest.mark.parametrize("off", [False, True])
+def test_importing_after_the_backend_started_warns_unless_turned_off(off):
+    code = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready(); import afmjax"
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", xla_loops.ENV)}
+    env = base | ({xla_loops.ENV: "off"} if off else {})
+    err = subprocess.run([sys.executable, "-W", "always", "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stderr  # fmt: skip
+    assert ("RuntimeWarning" in err and "import afmjax before the first JAX computation" in err) is not off
