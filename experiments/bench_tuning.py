@@ -11,7 +11,7 @@ repeats after a compiling call (this machine is shared and noisy).
   split over the cores (`afmjax.devices.spread_vmap`);
 - sweep: `tuning.sweep` in float32 (every point runs the three calibration surfaces) at a
   batch (chunk) of 1024 points, 60-period horizon, 1 device and all cores;
-- cli sweep: ``afmjax sweep --grid 16 --replicas 2 --chunk 512`` at 300 and 60 periods, the
+- cli sweep: ``afmjax sweep --grid 16 --replicas 2 --chunk 512`` at 600 and 60 periods, the
   wall difference over the step difference (compilation cancels);
 - gradient: the default objective (600 periods, 3 surfaces, 8 replicas) alone, and value and
   gradient by the tuner's default estimator (Gaussian smoothing, 4 directions: 9 exact
@@ -148,13 +148,15 @@ def _cli_part(arg: str) -> dict:
         return {"grid": 32, "replicas": 8, "periods": 600.0, "wall_s": wall}
     import afmjax as aj
 
-    walls = {p: _cli_sweep(16, 2, p, 512) for p in (60.0, 300.0)}
+    # 600 periods, not 300: with the loops compiled whole 300 - 60 periods was ~1 s, inside the
+    # noise of the two runs' fixed costs (it once came out negative)
+    walls = {p: _cli_sweep(16, 2, p, 512) for p in (60.0, 600.0)}
     params = aj.get_preset("tapping").params  # the CLI's default problem: 8 ns steps
     steps = {p: aj.make_run(params, dt=8e-9, periods=p, window=p).n_steps for p in walls}
     runs = 16 * 16 * 2 * 3
-    d_steps = runs * (steps[300.0] - steps[60.0])
-    return {"wall_60_s": walls[60.0], "wall_300_s": walls[300.0],
-            "ns_per_trajectory_step": (walls[300.0] - walls[60.0]) / d_steps * 1e9}  # fmt: skip
+    d_steps = runs * (steps[600.0] - steps[60.0])
+    return {"wall_60_s": walls[60.0], "wall_600_s": walls[600.0],
+            "ns_per_trajectory_step": (walls[600.0] - walls[60.0]) / d_steps * 1e9}  # fmt: skip
 
 
 # the default afmjax tune before the tuning issue widened it: 12 steps of 0.3, one chain
@@ -190,8 +192,9 @@ def _child(part: str, arg: str) -> None:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the closed-loop batch and the sweep only")
-    ap.add_argument("--tune", action="store_true", help="also time afmjax tune, 2 setups x 2 XLA settings, cold and warm (~10 min)")
+    ap.add_argument("--tune", action="store_true", help="also afmjax tune: 2 setups, 2 XLA settings, cold, warm")
     ap.add_argument("--big", action="store_true", help="also the 32 x 32 x 8-replica sweep, both XLA settings (~5 min)")
+    ap.add_argument("--cli-only", action="store_true", help="only the afmjax sweep row (bench_tuning_cli.json)")
     ap.add_argument("--out", default="results", help="output folder")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -217,6 +220,14 @@ def main(argv=None):
         print(f"{label:52} {r['xla']:>12} {r.get('devices', ''):>7} {r.get('wall_s', float('nan')):8.2f} {ns} "
               f"{r['peak_rss_mib']:9.0f}", flush=True)  # fmt: skip
 
+    if args.cli_only:
+        for xla in XLA_SETTINGS:
+            r = run("cli", "small", xla)
+            show("afmjax sweep --grid 16 --replicas 2, 600 - 60 periods", r | {"wall_s": r["wall_600_s"]})
+        path = os.path.join(args.out, "bench_tuning_cli.json")
+        save_record(path, {"meta": machine_info(), "rows": rows})
+        print(f"written: {path}")
+        return
     for batch in (1, 256, 1024):
         for devices in (1, cores) if batch > 1 else (1,):
             for xla in XLA_SETTINGS:
@@ -230,7 +241,7 @@ def main(argv=None):
     if not args.quick:
         for xla in XLA_SETTINGS:
             r = run("cli", "small", xla)
-            show("afmjax sweep --grid 16 --replicas 2, 300 - 60 periods", r | {"wall_s": r["wall_300_s"]})
+            show("afmjax sweep --grid 16 --replicas 2, 600 - 60 periods", r | {"wall_s": r["wall_600_s"]})
         for devices, xla in ((d, x) for d in (1, cores) for x in XLA_SETTINGS):
             r = run("grad", str(devices), xla)
             for what, key in (("objective, exact", "forward_exact"), ("objective, smooth", "forward_smooth"),

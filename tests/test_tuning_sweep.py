@@ -5,11 +5,13 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
 import afmjax as aj
 import tuning
+from afmjax import xla_loops
 
 # a short problem: 2 surfaces, runs of 40 periods after a 150-period engagement
 SMALL = dict(surfaces=("flat", "step"), periods=40.0, warm_periods=150.0)
@@ -73,6 +75,33 @@ def test_replicated_sweep_gives_replica_means_per_surface(prep):
     # 5e4 apart, so 2e-3 still tells a mean per surface from a mix of surfaces or replicas
     assert direct[1, 0] > 1e3 * direct[0, 0]
     assert np.allclose(metrics[1], direct, rtol=2e-3, atol=1e-12)
+
+
+def test_surface_by_surface_gives_the_batched_surfaces_numbers(prep):
+    # the sweep's layout (each surface a constant of its replicas' vmap) and the tuner's (every
+    # run vmapped with its surface) are two programs: without FMA (`afmjax.xla_loops`) they give
+    # the same bits; thermal replicas, so that the keys are split with the states
+    rep = tuning.replicate(prep, 2, noise="thermal")
+    from tuning.objective import surface_metrics, with_gains
+
+    kis = np.array([[2e3], [2e4]], dtype=np.float32)
+    per = lambda by: jax.jit(jax.vmap(lambda v: surface_metrics(rep, with_gains(rep.control, ("ki",), v),  # noqa: E731
+                                                              per_replica=True, by_surface=by)))(kis)  # fmt: skip
+    a, b = np.asarray(per(False)), np.asarray(per(True))
+    assert a.shape == (2, 2, 2, len(tuning.METRICS)) and np.all(np.isfinite(a[..., 0]))
+    assert not np.array_equal(a[:, :, 0], a[:, :, 1])  # the replicas differ
+    if xla_loops.options():
+        np.testing.assert_array_equal(b, a)
+    else:  # with FMA, where it falls depends on the program: float32 rounding, amplified
+        np.testing.assert_allclose(b, a, rtol=2e-3, atol=1e-12)
+
+
+def test_a_chunk_of_one_point_runs_as_in_a_batch(prep):
+    # XLA compiles a batch of one as scalars, another program: the chunk is padded to 2 points
+    names, values = tuning.log_grid(ki=(2e3, 2e4, 2))
+    ones, _ = tuning.sweep(prep, names, values, chunk=1, progress=False)
+    both, _ = tuning.sweep(prep, names, values, chunk=2, progress=False)
+    np.testing.assert_array_equal(ones, both)
 
 
 def test_replica_sets_with_an_offset_are_disjoint(prep):

@@ -173,9 +173,14 @@ def run_chunk(prep: Prepared, names, block, n_valid: int, file: str | None = Non
     if key not in _EVALUATORS:
         _EVALUATORS.clear()  # one sweep at a time keeps its function
         # the chunk's points split over the devices (padded to a multiple of their number)
-        one = lambda v: surface_metrics(prep, with_gains(prep.control, names, v))  # noqa: E731
+        one = lambda v: surface_metrics(prep, with_gains(prep.control, names, v), by_surface=True)  # noqa: E731
         _EVALUATORS[key] = jax.jit(aj.devices.spread_vmap(one, devices=devices))
     x = jnp.asarray(block, dtype=prep.initial.dtype)
+    # at least 2 points per device: XLA compiles a batch of one as scalars, a program of its own
+    # (measured: ~2e-4 relative apart from the same point in a batch, amplified by the orbit)
+    short = 2 * len(devices) - x.shape[0]
+    if short > 0:
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], short, axis=0)])
     metrics = np.asarray(_EVALUATORS[key](x), dtype=float)[:n_valid]
     if file is not None:
         buf = io.BytesIO()
