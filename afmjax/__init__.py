@@ -4,8 +4,8 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 -> `observables`. See "The model" in the README for units and conventions.
 """
 
-# xla_loops sets an XLA option on import; no module here starts JAX's backend on import, which
-# reads the option once (tests/test_xla_loops.py).
+# xla_loops sets XLA options on import; no module here starts JAX's backend on import, which
+# reads them once (tests/test_xla_loops.py).
 from . import cache, controllers, devices, dynamics, estimators, interrupt, progress, provenance, units, xla_loops
 from .engage import engage, engaging_run, start_height
 from .errors import ParameterError, SimulationDiverged

@@ -5,8 +5,8 @@ XLA's CPU runtime runs a while loop (every `simulate` is one) as a sequence of s
 dispatched kernels per step, ~20 ns each, unless the loop moves fewer bytes than a small
 threshold: such a loop is compiled into one function that runs its steps back to back. A
 simulation step is a few dozen small kernels, so the dispatch is most of its time: with every
-loop compiled whole, one closed-loop trajectory measured ~790 -> ~78 ns per step and the
-tuner's batch of 256 27 -> 14 ns per trajectory-step (2-core machine,
+loop compiled whole, one closed-loop trajectory measured 808 -> 82 ns per step and the
+tuner's batch of 256 27.6 -> 14.0 ns per trajectory-step (2-core machine,
 `experiments/bench_tuning.py`).
 
 Compiled whole, LLVM fuses a multiply into a following add (one rounding instead of two)
@@ -15,9 +15,9 @@ program: the same trajectory then differed by an ulp between program variants th
 guarantees to agree bit for bit (the tuner's observation and the full one, the batched and the
 packed layouts, a run with and without the reference detector). The instruction set is
 therefore capped at AVX (x86-64), which has no FMA: every multiply and add rounds as written,
-whatever the program around it. The cap costs the batched sweep step
-~1.6x on one core (it leans on AVX2's vector gathers), less on the command line's one device
-per core.
+whatever the program around it. The cap cost the sweep 1.7x while each of its runs gathered
+its own surface (AVX2 has vector gathers, AVX not); the sweep now holds each surface constant
+over its points (`tuning.surface_metrics(..., by_surface=True)`).
 
 The options are entries of ``XLA_FLAGS``, which XLA reads once, when JAX starts its backend
 (the first computation). `hoist_loops` appends them there, and does nothing where the backend has
@@ -40,7 +40,7 @@ ENV = "AFMJAX_XLA_LOOPS"
 # compiled whole.
 BYTE_THRESHOLD = 10**15
 _OFF = ("0", "off", "no", "false")
-_X86 = ("x86_64", "amd64", "i386", "i686")
+_X86 = ("x86_64", "amd64")
 
 
 def options(machine: str | None = None) -> list[str]:
@@ -65,9 +65,7 @@ def hoist_loops(environ=None, machine: str | None = None) -> bool:
         return False
     if all(o in flags.split() for o in want):
         return True
-    if env.get(ENV, "").strip().lower() in _OFF:
-        return False
-    if "xla_backend_extra_options" in flags or "xla_cpu_max_isa" in flags:
+    if _declined(env):
         return False
     from jax._src import xla_bridge
 
@@ -77,13 +75,16 @@ def hoist_loops(environ=None, machine: str | None = None) -> bool:
     return True
 
 
-def _on_import() -> None:
-    env = os.environ
-    if hoist_loops(env) or not options():
-        return
+def _declined(env) -> bool:
+    """The user turned the options off, or set these XLA options themselves."""
     flags = env.get("XLA_FLAGS", "")
-    if env.get(ENV, "").strip().lower() in _OFF or "xla_backend_extra_options" in flags or "xla_cpu_max_isa" in flags:
-        return  # the user's choice
+    off = env.get(ENV, "").strip().lower() in _OFF
+    return off or "xla_backend_extra_options" in flags or "xla_cpu_max_isa" in flags
+
+
+def _on_import() -> None:
+    if hoist_loops() or not options() or _declined(os.environ):
+        return
     warnings.warn("JAX's backend started before afmjax was imported, so afmjax's XLA options are not in effect "
                   "(afmjax.xla_loops: loops run several times slower, and numbers can differ in the last bits); "
                   "import afmjax before the first JAX computation", RuntimeWarning, stacklevel=3)  # fmt: skip
