@@ -33,7 +33,7 @@ import os
 import platform
 import warnings
 
-__all__ = ["hoist_loops", "options", "ENV", "BYTE_THRESHOLD"]
+__all__ = ["hoist_loops", "in_effect", "options", "ENV", "BYTE_THRESHOLD"]
 
 ENV = "AFMJAX_XLA_LOOPS"
 # 1 PB: no loop that fits one machine moves as much, so every loop without an Eigen call is
@@ -73,6 +73,14 @@ def hoist_loops(environ=None, machine: str | None = None) -> bool:
         return False
     env["XLA_FLAGS"] = " ".join([flags, *want]).strip()
     return True
+
+
+def in_effect(environ=None) -> bool:
+    """Whether every one of `options` is in ``XLA_FLAGS`` (set on import, or by the user); False
+    where there are none (off x86-64)."""
+    env = os.environ if environ is None else environ
+    want, flags = options(), env.get("XLA_FLAGS", "").split()
+    return bool(want) and all(o in flags for o in want)
 
 
 def _declined(env) -> bool:

@@ -168,10 +168,6 @@ def _afmjax_rows(x64, batch, quick, T_ref, cores=False):
     return rows
 
 
-# afmjax's XLA options (loops compiled whole, no FMA), then XLA's defaults
-XLA_SETTINGS = ("afmjax", "xla-default")
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="smaller batch and fewer steps (smoke run)")
@@ -180,6 +176,7 @@ def main(argv=None):
     import subprocess
 
     import reference as ref
+    from machine import XLA_SETTINGS, xla_env
 
     _, c = _constants()
     batch = 64 if args.quick else 1024
@@ -192,8 +189,7 @@ def main(argv=None):
     for part in ("f32", "f32-cores", "f64"):
         for xla in XLA_SETTINGS:
             cmd = [sys.executable, __file__, "--part", part] + (["--quick"] if args.quick else [])
-            env = os.environ | {"AFMJAX_XLA_LOOPS": "on" if xla == "afmjax" else "off"}
-            out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=xla_env(xla)).stdout
             rows += [r | {"xla": xla} for r in json.loads(out.strip().splitlines()[-1])]
     impact_error = lambda t: _impact_error(t, T_ref)  # noqa: E731
 

@@ -160,8 +160,6 @@ def _cli_part(arg: str) -> dict:
 
 
 # the default afmjax tune before the tuning issue widened it: 12 steps of 0.3, one chain
-# afmjax's XLA options (loops compiled whole, no FMA), then XLA's defaults
-XLA_SETTINGS = ("afmjax", "xla-default")
 TUNE_CONFIGS = {"default": [], "before": ["--steps", "12", "--learning-rate", "0.3", "--starts", "1"]}
 
 
@@ -202,12 +200,11 @@ def main(argv=None):
         _child(*args.child)
         return
     sys.path.insert(0, os.path.dirname(__file__))
-    from machine import machine_info, save_record
+    from machine import XLA_SETTINGS, machine_info, save_record, xla_env
 
     def run(part, arg, xla):
         cmd = [sys.executable, __file__, "--child", part, arg]
-        env = os.environ | {"AFMJAX_XLA_LOOPS": "on" if xla == "afmjax" else "off"}
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=xla_env(xla)).stdout
         return json.loads(out.splitlines()[-1]) | {"xla": xla}
 
     cores = os.cpu_count() or 1
@@ -220,10 +217,13 @@ def main(argv=None):
         print(f"{label:52} {r['xla']:>12} {r.get('devices', ''):>7} {r.get('wall_s', float('nan')):8.2f} {ns} "
               f"{r['peak_rss_mib']:9.0f}", flush=True)  # fmt: skip
 
-    if args.cli_only:
+    def cli_rows():
         for xla in XLA_SETTINGS:
             r = run("cli", "small", xla)
             show("afmjax sweep --grid 16 --replicas 2, 600 - 60 periods", r | {"wall_s": r["wall_600_s"]})
+
+    if args.cli_only:
+        cli_rows()
         path = os.path.join(args.out, "bench_tuning_cli.json")
         save_record(path, {"meta": machine_info(), "rows": rows})
         print(f"written: {path}")
@@ -239,9 +239,7 @@ def main(argv=None):
         for xla in XLA_SETTINGS:
             show("sweep step, batch 1024 (x 3 surfaces)", run("sweep", f"1024:{devices}", xla))
     if not args.quick:
-        for xla in XLA_SETTINGS:
-            r = run("cli", "small", xla)
-            show("afmjax sweep --grid 16 --replicas 2, 600 - 60 periods", r | {"wall_s": r["wall_600_s"]})
+        cli_rows()
         for devices, xla in ((d, x) for d in (1, cores) for x in XLA_SETTINGS):
             r = run("grad", str(devices), xla)
             for what, key in (("objective, exact", "forward_exact"), ("objective, smooth", "forward_smooth"),

@@ -25,6 +25,17 @@ def machine_info(*modules: str) -> dict:
     return info
 
 
+# afmjax's XLA options (`afmjax.xla_loops`: loops compiled whole, no FMA), then XLA's defaults
+XLA_SETTINGS = ("afmjax", "xla-default")
+
+
+def xla_env(setting: str) -> dict:
+    """This process's environment for a child benchmark run under ``setting`` (`XLA_SETTINGS`)."""
+    if setting not in XLA_SETTINGS:
+        raise ValueError(f"XLA setting {setting!r}: one of {', '.join(XLA_SETTINGS)}")
+    return os.environ | {"AFMJAX_XLA_LOOPS": "on" if setting == "afmjax" else "off"}
+
+
 def save_record(path: str, record: dict) -> None:
     """Write an experiment's ``record`` (its numbers, settings and `machine_info`) as JSON."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)

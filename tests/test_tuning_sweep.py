@@ -90,7 +90,7 @@ def test_surface_by_surface_gives_the_batched_surfaces_numbers(prep):
     a, b = np.asarray(per(False)), np.asarray(per(True))
     assert a.shape == (2, 2, 2, len(tuning.METRICS)) and np.all(np.isfinite(a[..., 0]))
     assert not np.array_equal(a[:, :, 0], a[:, :, 1])  # the replicas differ
-    if xla_loops.options():
+    if xla_loops.in_effect():
         np.testing.assert_array_equal(b, a)
     else:  # with FMA, where it falls depends on the program: float32 rounding, amplified
         np.testing.assert_allclose(b, a, rtol=2e-3, atol=1e-12)

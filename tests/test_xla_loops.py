@@ -61,6 +61,8 @@ def test_options_only_on_x86_and_never_on_a_started_backend():
     assert xla_loops.hoist_loops(env, machine="x86_64") is False
     assert env == {"XLA_FLAGS": "--xla_dump_to=/nowhere"}
     assert xla_loops.hoist_loops({"XLA_FLAGS": " ".join(xla_loops.options("x86_64"))}, machine="x86_64") is True
+    assert xla_loops.in_effect({"XLA_FLAGS": " ".join(xla_loops.options())}) is bool(xla_loops.options())
+    assert xla_loops.in_effect({"XLA_FLAGS": "--xla_cpu_max_isa=AVX"}) is False
 
 
 @pytest.mark.skipif(not X86, reason="the options are set on x86-64 only")
