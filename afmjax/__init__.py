@@ -1,13 +1,14 @@
 """afmjax: a JAX differentiable simulator of tapping-mode and bimodal AFM.
 
 Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulate` -> `Result`
--> `observables`. See "The model" in the README for units and conventions.
+-> `observables`. The docs (``docs/model.md``) give the model, its units and conventions.
 """
 
-# xla_loops sets XLA options on import; no module here starts JAX's backend on import, which
-# reads them once (tests/test_xla_loops.py).
+# Importing afmjax sets nothing global: the XLA options are `configure_xla()`, the CPU devices
+# `devices.use_host_cores()`, the compile cache `cache.use_compile_cache()`, each called by the
+# console script (tests/test_xla_loops.py checks that no import starts JAX's backend).
 from . import cache, controllers, devices, dynamics, estimators, interrupt, progress, provenance, units, xla_loops
-from .engage import engage, engaging_run, start_height
+from .engage import engage, engaged_state, engaging_run, simulate_engaged, start_height
 from .errors import ParameterError, SimulationDiverged
 from .forces import effective_modulus, interaction_force
 from .loop import Control, LoopSpec, free_amplitude_nm, make_control, setpoint_nm
@@ -25,7 +26,10 @@ from .observables import (
 from .params import Params, apply_overrides, modal_mass, params_to_dict, replace, validate_params
 from .presets import PRESETS, Preset, get_preset, place_base, preset_names
 from .qcontrol import q_controlled
-from .simulation import Result, Run, Trace, make_run, simulate
+from .reductions import LoopSums, Window
+from .result import Result, Trace
+from .run import Run, make_run
+from .simulation import simulate
 from .surfaces import (
     Surface,
     flat,
@@ -37,6 +41,7 @@ from .surfaces import (
     step,
     with_material,
 )
+from .xla_loops import configure_xla
 
 __version__ = "0.1.0"
 
@@ -51,7 +56,10 @@ __all__ = [
     "provenance",
     "units",
     "xla_loops",
+    "configure_xla",
     "engage",
+    "engaged_state",
+    "simulate_engaged",
     "engaging_run",
     "start_height",
     "ParameterError",
@@ -88,6 +96,8 @@ __all__ = [
     "preset_names",
     "Result",
     "Trace",
+    "Window",
+    "LoopSums",
     "Run",
     "make_run",
     "simulate",

@@ -86,8 +86,9 @@ class PIDState(NamedTuple):
 STATE = len(PIDState._fields)  # slots of a controller state
 
 
-def pid(*, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, anti_windup=True,
-        terms=Gains._fields) -> Controller:  # fmt: skip
+def pid(
+    *, setpoint, offset, limits=(-math.inf, math.inf), derivative_tau=0.0, anti_windup=True, terms=Gains._fields
+) -> Controller:
     """The eq. 2.3 controller. ``setpoint`` A_r, ``offset`` b0, ``limits`` (b_min, b_max),
     ``derivative_tau`` filter time constant of the measured amplitude (0: unfiltered);
     ``terms``: the gains that may be non-zero (static, e.g. ``FORMS[form]``): the state of a

@@ -3,8 +3,7 @@
 XLA's CPU runtime runs one computation's step loop on one core (a batched step is a few dozen
 small kernels, too small to split). Declaring one CPU device per core (`use_host_cores`, before
 JAX starts its backend) and splitting a batch over them (`spread_vmap`) runs the shares side by
-side: the tuner's smoothed gradient (9 probes x 24 runs) measured 2.2x faster on 2 cores, its
-value and gradient equal to one device's. The command line does this; a library user calls
+side, with results equal to one device's. The command line does this; a library user calls
 `use_host_cores` first thing.
 """
 
@@ -32,9 +31,9 @@ def use_host_cores(n: int | None = None) -> int:
 
     Only before JAX has started its backend (the first computation): afterwards the device
     count is fixed and this returns the devices there are. Returns the number of devices."""
-    from jax._src import xla_bridge
+    from .xla_loops import backend_started
 
-    if xla_bridge.backends_are_initialized():
+    if backend_started():
         return len(jax.devices())
     n = host_cores() if n is None else int(n)
     if n > 1:

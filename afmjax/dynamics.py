@@ -25,7 +25,8 @@ from .integrator import Layout, initial_state, step
 from .model import build_model
 from .observables import summary
 from .params import Params, replace
-from .simulation import MODES, make_run, simulate
+from .run import MODES, make_run
+from .simulation import simulate
 
 __all__ = [
     "REGIMES",
@@ -63,8 +64,10 @@ def phase_dissipation(params: Params, amplitude_m, phase_rad) -> float:
     al. 1998, in this project's phase convention, phi = -90 deg free at resonance):
     E = pi F0 A (-sin phi) - pi m w0 w A^2 / Q for mode 1 and tone 1, F0 the drive force
     amplitude. Exact for drive work; counts the damping of the first harmonic only."""
-    first = (float(np.asarray(x).ravel()[0]) for x in (params.k, params.f, params.Q, params.drive_frequency,
-                                                       params.drive_amplitude))  # fmt: skip
+    first = (
+        float(np.asarray(x).ravel()[0])
+        for x in (params.k, params.f, params.Q, params.drive_frequency, params.drive_amplitude)
+    )
     k, f0, Q, fd, a_free = first
     w0, w = 2 * math.pi * f0, 2 * math.pi * fd
     m = k / w0**2
@@ -320,8 +323,9 @@ def _with_value(params: Params, control, name: str, value: float):
 def _points(params, control, surface, name, values, *, continued, progress, loop=None, **opts):
     """Steady states at each value of ``name`` (see `continuation`)."""
     params_list, controls = zip(*(_with_value(params, control, name, v) for v in values), strict=True)
-    return continuation(params_list, surface, continued=continued, controls=controls, loop=loop,
-                        progress=progress, **opts)  # fmt: skip
+    return continuation(
+        params_list, surface, continued=continued, controls=controls, loop=loop, progress=progress, **opts
+    )
 
 
 def bifurcation(
@@ -349,8 +353,22 @@ def bifurcation(
     values = [float(v) for v in values]
     if not values:
         raise ParameterError("values", [], "at least one value")
-    steady = _points(params, control, surface, name, values, continued=continued, progress=progress, dt=dt,
-                     periods=periods, window=window, mode=mode, impact=impact, x64=x64, loop=loop)  # fmt: skip
+    steady = _points(
+        params,
+        control,
+        surface,
+        name,
+        values,
+        continued=continued,
+        progress=progress,
+        dt=dt,
+        periods=periods,
+        window=window,
+        mode=mode,
+        impact=impact,
+        x64=x64,
+        loop=loop,
+    )
     return {
         "parameter": name,
         "values": values,
@@ -388,8 +406,24 @@ def regime_map(
     for j, v in enumerate(yv):
         p, c = _with_value(params, control, yn, v)
         tick = None if progress is None else (lambda i, st, j=j: progress(j * len(xv) + i, st))
-        rows.append(_points(p, c, surface, xn, xv, continued=False, progress=tick, dt=dt, periods=periods,
-                            window=window, mode=mode, impact=impact, x64=x64, loop=loop))  # fmt: skip
+        rows.append(
+            _points(
+                p,
+                c,
+                surface,
+                xn,
+                xv,
+                continued=False,
+                progress=tick,
+                dt=dt,
+                periods=periods,
+                window=window,
+                mode=mode,
+                impact=impact,
+                x64=x64,
+                loop=loop,
+            )
+        )
     return {
         "x": xn,
         "y": yn,

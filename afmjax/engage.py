@@ -16,11 +16,22 @@ import numpy as np
 from . import surfaces as surf
 from . import units
 from .controllers import FORMS
+from .errors import ParameterError
 from .loop import Control, LoopSpec
 from .params import Params
-from .simulation import make_run, simulate, translate_state
+from .run import make_run
+from .simulation import simulate, translate_state
 
-__all__ = ["engage", "engaging_run", "moved_to", "start_height", "GENTLE_KI", "ENGAGE_PERIODS"]
+__all__ = [
+    "engage",
+    "engaged_state",
+    "simulate_engaged",
+    "engaging_run",
+    "moved_to",
+    "start_height",
+    "GENTLE_KI",
+    "ENGAGE_PERIODS",
+]
 
 GENTLE_KI = 5e3  # [1/s]: settles the default cantilevers within a few hundred periods, no overshoot
 ENGAGE_PERIODS = 800.0  # the tuning problem's engaging run
@@ -44,9 +55,21 @@ def engaging_run(
     out for `vmap` and observed as a loop (only the final state is read), measured 3.3x faster
     engaging 9 instruments at once on 2 devices; its states differ from the packed run's by
     float32 rounding, which 800 impacting periods amplify to ~3e-4 nm."""
-    return make_run(params, dt=dt, periods=max(float(periods), 1.0), window=1.0, mode=mode, impact=impact,
-                    start="free", loop=spec, records=1, x64=x64, progress=progress,
-                    observe="loop" if batched else "full", batched=batched)  # fmt: skip
+    return make_run(
+        params,
+        dt=dt,
+        periods=max(float(periods), 1.0),
+        window=1.0,
+        mode=mode,
+        impact=impact,
+        start="free",
+        loop=spec,
+        records=1,
+        x64=x64,
+        progress=progress,
+        observe="loop" if batched else "full",
+        batched=batched,
+    )
 
 
 def engage(
@@ -74,14 +97,42 @@ def engage(
     ``params`` be traced: engaging inside an objective of Q-control's gain, say."""
     warm_control = control
     if "ki" in FORMS[spec.form]:
-        warm_control = dataclasses.replace(control, kp=0.0, ki=GENTLE_KI, kii=0.0, kd=0.0, kp2=0.0, ki2=GENTLE_KI,
-                                           kii2=0.0, kd2=0.0)  # fmt: skip
+        warm_control = dataclasses.replace(
+            control, kp=0.0, ki=GENTLE_KI, kii=0.0, kd=0.0, kp2=0.0, ki2=GENTLE_KI, kii2=0.0, kd2=0.0
+        )
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((params, control)))
     if run is None:
         run = engaging_run(params, spec, dt=dt, periods=periods, mode=mode, impact=impact, x64=x64, progress=progress)
     # a traced run cannot raise on divergence here: its caller reads the state it gets
     warm = simulate(params, surf.flat(0.0), run, control=warm_control, throw=not traced)
     return moved_to(warm.state, params, run, height)
+
+
+def engaged_state(params: Params, control: Control, surface: surf.Surface, run):
+    """The engaged start of the closed-loop ``run`` over ``surface``: `engage` with the run's own
+    step, contact mode, precision, progress reporting and loop (``run.loop``), moved onto the
+    sample height under the tip at the start. Pass it as ``simulate(..., initial=...)``."""
+    if run.loop is None:
+        raise ParameterError("run", run.loop, "a run with a feedback loop (make_run(..., loop=spec))")
+    return engage(
+        params,
+        control,
+        run.loop,
+        dt=run.dt,
+        height=start_height(surface),
+        mode=run.mode,
+        impact=run.impact,
+        x64=run.x64,
+        progress=run.progress,
+    )
+
+
+def simulate_engaged(params: Params, surface: surf.Surface, run, control: Control, *, key=None):
+    """`afmjax.simulate` of the closed-loop ``run`` from its engaged state (`engaged_state`), as
+    an instrument engages before it scans: what ``afmjax simulate --start engaged`` runs."""
+    return simulate(
+        params, surface, run, initial=engaged_state(params, control, surface, run), control=control, key=key
+    )
 
 
 def moved_to(state, params: Params, run, height):

@@ -15,7 +15,7 @@ from .errors import ParameterError
 from .integrator import Layout
 from .loop import loop_size
 from .reductions import Acc
-from .simulation import MAX_STEPS, Run
+from .run import MAX_STEPS, Run
 
 __all__ = ["Estimate", "estimate", "check", "available_memory", "MAX_STEPS"]
 
@@ -37,16 +37,23 @@ class Estimate(NamedTuple):
     def describe(self) -> str:
         gib = self.memory_bytes / 2**30
         total = self.steps * self.trajectories
-        return (f"{self.steps:,} steps x {self.trajectories} trajectories = {total:.3g} trajectory-steps, "
-                f"~{gib:.3g} GiB, ~{self.seconds:.3g} s on 2 cores (plus compiling)")  # fmt: skip
+        return (
+            f"{self.steps:,} steps x {self.trajectories} trajectories = {total:.3g} trajectory-steps, "
+            f"~{gib:.3g} GiB, ~{self.seconds:.3g} s on 2 cores (plus compiling)"
+        )
 
     def as_dict(self) -> dict:
-        return {"steps": self.steps, "trajectories": self.trajectories, "memory_bytes": self.memory_bytes,
-                "seconds": self.seconds}  # fmt: skip
+        return {
+            "steps": self.steps,
+            "trajectories": self.trajectories,
+            "memory_bytes": self.memory_bytes,
+            "seconds": self.seconds,
+        }
 
 
-def estimate(run: Run, n_modes: int, n_tones: int, *, trajectories: int = 1, extra_bytes: int = 0,
-             slowdown: float = 1.0) -> Estimate:  # fmt: skip
+def estimate(
+    run: Run, n_modes: int, n_tones: int, *, trajectories: int = 1, extra_bytes: int = 0, slowdown: float = 1.0
+) -> Estimate:
     """Cost of ``trajectories`` runs of ``run`` at once for a cantilever of ``n_modes`` modes
     driven at ``n_tones`` tones; ``extra_bytes`` for what the caller keeps besides; ``slowdown``
     of the step against a short profile (a 1024-point image line: 3, measured)."""
@@ -82,6 +89,8 @@ def check(est: Estimate, *, flags: str, what: str = "run") -> None:
     """Refuse ``est`` if it cannot fit: `ParameterError` naming ``flags`` (the ones to change)."""
     free = available_memory()
     if est.memory_bytes > 0.8 * free:
-        raise ParameterError(flags, f"{est.memory_bytes / 2**30:.3g} GiB",
-                             f"a {what} that fits in memory ({free / 2**30:.3g} GiB free): {est.describe()}; "
-                             "change these flags")  # fmt: skip
+        raise ParameterError(
+            flags,
+            f"{est.memory_bytes / 2**30:.3g} GiB",
+            f"a {what} that fits in memory ({free / 2**30:.3g} GiB free): {est.describe()}; change these flags",
+        )

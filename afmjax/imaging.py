@@ -32,7 +32,9 @@ from .loop import Control, LoopSpec, free_amplitude_nm
 from .loop import setpoint_nm as loop_setpoint_nm
 from .observables import check_finite
 from .params import Params
-from .simulation import make_run, simulate, tracking
+from .progress import tracking
+from .run import make_run
+from .simulation import simulate
 
 __all__ = ["Sample", "SAMPLES", "sample", "sample_names", "line_surfaces", "Image", "image_runs", "scan_image"]
 
@@ -170,9 +172,21 @@ def _tracking(bar):
     return contextlib.nullcontext() if bar is None else tracking(bar)
 
 
-def image_runs(params: Params, smp: Sample, spec: LoopSpec, *, dt: float, scan_speed: float, lines: int = 16,
-               pixels: int = 32, warm_periods: float = 600.0, lead_periods: float = 100.0, mode: str = "exact",
-               impact: str = "reset", progress: bool = False):  # fmt: skip
+def image_runs(
+    params: Params,
+    smp: Sample,
+    spec: LoopSpec,
+    *,
+    dt: float,
+    scan_speed: float,
+    lines: int = 16,
+    pixels: int = 32,
+    warm_periods: float = 600.0,
+    lead_periods: float = 100.0,
+    mode: str = "exact",
+    impact: str = "reset",
+    progress: bool = False,
+):
     """The runs `scan_image` makes, checked: (engaging run, line run, lead [m] before each line)."""
     for name, value in (("lines", lines), ("pixels", pixels)):
         if not (isinstance(value, int) and 1 <= value <= 4096):
@@ -183,8 +197,18 @@ def image_runs(params: Params, smp: Sample, spec: LoopSpec, *, dt: float, scan_s
         if not (np.isfinite(value) and value >= 0):
             raise ParameterError(name, value, "a number of periods >= 0")
     f_low = float(np.min(params.drive_frequency))
-    warm_run = make_run(params, dt=dt, periods=max(warm_periods, 1.0), window=1.0, mode=mode, impact=impact,
-                        start="free", loop=spec, records=1, progress=progress)  # fmt: skip
+    warm_run = make_run(
+        params,
+        dt=dt,
+        periods=max(warm_periods, 1.0),
+        window=1.0,
+        mode=mode,
+        impact=impact,
+        start="free",
+        loop=spec,
+        records=1,
+        progress=progress,
+    )
     lead = scan_speed * lead_periods / f_low
     line_time = (lead + smp.size) / scan_speed
     steps_per_pixel = smp.size / pixels / scan_speed / dt
@@ -193,8 +217,18 @@ def image_runs(params: Params, smp: Sample, spec: LoopSpec, *, dt: float, scan_s
     record = max(1, min(int(steps_per_pixel // 4), _MAX_RECORD))
     n_steps = int(round(line_time / dt))
     chunk = record * max(1, 1024 // record)  # whole records; short chunks cost ~5x per step
-    run = make_run(params, dt=dt, periods=line_time * f_low, window=1.0, mode=mode, impact=impact, loop=spec,
-                   records=max(1, n_steps // record), chunk=chunk, progress=progress)  # fmt: skip
+    run = make_run(
+        params,
+        dt=dt,
+        periods=line_time * f_low,
+        window=1.0,
+        mode=mode,
+        impact=impact,
+        loop=spec,
+        records=max(1, n_steps // record),
+        chunk=chunk,
+        progress=progress,
+    )
     return warm_run, run, lead
 
 
@@ -218,9 +252,20 @@ def scan_image(
     ``scan_speed`` [m/s], ``dt`` [s]; ``params.base`` is the engaged base above a flat at 0.
     ``progress``: None or a pair of bars over steps (engaging, lines), see `afmjax.progress.bar`."""
     warm_bar, line_bar = (None, None) if progress is None else progress
-    warm_run, run, lead = image_runs(params, smp, spec, dt=dt, scan_speed=scan_speed, lines=lines, pixels=pixels,
-                                     warm_periods=warm_periods, lead_periods=lead_periods, mode=mode, impact=impact,
-                                     progress=progress is not None)  # fmt: skip
+    warm_run, run, lead = image_runs(
+        params,
+        smp,
+        spec,
+        dt=dt,
+        scan_speed=scan_speed,
+        lines=lines,
+        pixels=pixels,
+        warm_periods=warm_periods,
+        lead_periods=lead_periods,
+        mode=mode,
+        impact=impact,
+        progress=progress is not None,
+    )
     with _tracking(warm_bar):
         warm = simulate(params, surf.flat(0.0), warm_run, control=control, throw=True)
     ys = (np.arange(lines) + 0.5) * smp.size / lines

@@ -163,11 +163,19 @@ def _unpack(y, layout: Layout, model: Model) -> _State:
     N, K = layout.n_modes, layout.n_tones
     comp, pcomp = items(layout.comp), items(layout.phasor_comp)
     return _State(
-        items(layout.z), items(layout.v), comp[:N], comp[N:],
-        items(layout.cos), items(layout.sin), pcomp[:K], pcomp[K:],
-        y[layout.sigma], y[layout.sigma_rate],
-        base_height(model, y, layout), items(layout.loop) if layout.n_loop else None,
-    )  # fmt: skip
+        items(layout.z),
+        items(layout.v),
+        comp[:N],
+        comp[N:],
+        items(layout.cos),
+        items(layout.sin),
+        pcomp[:K],
+        pcomp[K:],
+        y[layout.sigma],
+        y[layout.sigma_rate],
+        base_height(model, y, layout),
+        items(layout.loop) if layout.n_loop else None,
+    )
 
 
 def _pack(st: _State, *, slots: bool = False):
@@ -193,8 +201,19 @@ def interaction(model: Model, surface, y, n, *, layout: Layout, mode: str, impac
     return _forces(model, surface, _unpack(y, layout, model), n, mode=mode, impact=impact, force_model=force_model)
 
 
-def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, force_model: str, ahead=None,
-             noise=None, viscous: bool = False):  # fmt: skip
+def _advance(
+    model: Model,
+    surface,
+    st: _State,
+    n,
+    *,
+    mode: str,
+    impact: str,
+    force_model: str,
+    ahead=None,
+    noise=None,
+    viscous: bool = False,
+):
     """The step without the impact law: (new state, kick accelerations, l_n, the sample's mean
     rate over the step). ``ahead``: the sample (height, rate) at t_{n+1} if already known;
     ``noise``: the step's N standard normal draws for the thermal forces, or None; ``viscous``
@@ -238,8 +257,20 @@ def _advance(model: Model, surface, st: _State, n, *, mode: str, impact: str, fo
     return _State(z, v, cz, cv, c, s, cc, cs, sigma, rate, st.b, st.loop), acc, l, rate_mid
 
 
-def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str, loop=None,
-         noise=None, viscous: bool = False):  # fmt: skip
+def step(
+    model: Model,
+    surface,
+    y,
+    n,
+    *,
+    layout: Layout,
+    mode: str,
+    impact: str,
+    force_model: str,
+    loop=None,
+    noise=None,
+    viscous: bool = False,
+):
     """Advance ``y`` from t_n = n dt to t_{n+1}; returns the new packed state.
 
     ``mode``: 'exact' (reset law with located crossing) or 'smooth' (penalty contact);
@@ -256,8 +287,20 @@ def step(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str,
     reads ``model.detector_std`` times detector (a scalar). ``viscous`` (static): the Kelvin-Voigt
     contact's viscous force is compiled in (`Run.viscous`).
     """
-    return step_ahead(model, surface, y, n, None, layout=layout, mode=mode, impact=impact, force_model=force_model,
-                      loop=loop, noise=noise, viscous=viscous)[0]  # fmt: skip
+    return step_ahead(
+        model,
+        surface,
+        y,
+        n,
+        None,
+        layout=layout,
+        mode=mode,
+        impact=impact,
+        force_model=force_model,
+        loop=loop,
+        noise=noise,
+        viscous=viscous,
+    )[0]
 
 
 def sample_ahead(surface, n, dt):
@@ -266,8 +309,22 @@ def sample_ahead(surface, n, dt):
     return _sample(surface, n.astype(dt.dtype) * dt + dt)
 
 
-def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str, impact: str, force_model: str,
-               loop=None, record: bool = False, noise=None, viscous: bool = False):  # fmt: skip
+def step_ahead(
+    model: Model,
+    surface,
+    y,
+    n,
+    ahead,
+    *,
+    layout: Layout,
+    mode: str,
+    impact: str,
+    force_model: str,
+    loop=None,
+    record: bool = False,
+    noise=None,
+    viscous: bool = False,
+):
     """`step` with the sample at t_{n+1} passed in (``ahead``, from `sample_ahead`; None: computed
     here) and the sample at t_{n+2} returned: (new state, next ``ahead``[, impact record]).
 
@@ -282,8 +339,18 @@ def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str,
     matrix, whose slots are strided columns and whose repacking is a kernel of its own)."""
     st0 = _unpack(y, layout, model)
     thermal, detector = _noise_parts(noise, layout)
-    st, acc, l, rate_mid = _advance(model, surface, st0, n, mode=mode, impact=impact, force_model=force_model,
-                                    ahead=ahead, noise=thermal, viscous=viscous)  # fmt: skip
+    st, acc, l, rate_mid = _advance(
+        model,
+        surface,
+        st0,
+        n,
+        mode=mode,
+        impact=impact,
+        force_model=force_model,
+        ahead=ahead,
+        noise=thermal,
+        viscous=viscous,
+    )
     rec = None
     if impact == "reset" and mode == "exact":
         z, v, (hit, theta, speed) = _reset(model, l, st.z, st.v, acc, rate_mid, st.sigma, st.b)
@@ -302,8 +369,19 @@ def step_ahead(model: Model, surface, y, n, ahead, *, layout: Layout, mode: str,
     return out + (rec,) if record else out
 
 
-def impact_record(model: Model, surface, y, n, *, layout: Layout, mode: str, impact: str, force_model: str,
-                  noise=None, viscous: bool = False):  # fmt: skip
+def impact_record(
+    model: Model,
+    surface,
+    y,
+    n,
+    *,
+    layout: Layout,
+    mode: str,
+    impact: str,
+    force_model: str,
+    noise=None,
+    viscous: bool = False,
+):
     """The impact law's record of the step from ``y`` at t_n, recomputed with the step's own
     code (and its ``noise``, see `step`): (hit, theta, speed, dv) -- 1 if a non-resting impact
     happened, its crossing time as a fraction of the step, its approach speed [nm/us], and the

@@ -36,9 +36,23 @@ from .errors import ParameterError
 from .estimators import ESTIMATORS, EstimatorInputs, ideal, lockin, peak, sync
 from .params import Params
 
-__all__ = ["Control", "LoopSpec", "LoopConsts", "make_control", "setpoint_nm", "free_amplitude_nm", "loop_consts",
-           "loop_size", "loop_init", "loop_step", "loop_amplitude", "measured_amplitude", "REFERENCE_BANDWIDTH",
-           "loop_shifted_slots", "piezo_step"]  # fmt: skip
+__all__ = [
+    "Control",
+    "LoopSpec",
+    "LoopConsts",
+    "make_control",
+    "setpoint_nm",
+    "free_amplitude_nm",
+    "loop_consts",
+    "loop_size",
+    "loop_init",
+    "loop_step",
+    "loop_amplitude",
+    "measured_amplitude",
+    "REFERENCE_BANDWIDTH",
+    "loop_shifted_slots",
+    "piezo_step",
+]
 
 
 @jax.tree_util.register_dataclass
@@ -149,8 +163,25 @@ def make_control(
         raise ParameterError("piezo_damping", piezo_damping, "a damping ratio in (0, 2]")
     if not (math.isfinite(free_amplitude) and free_amplitude >= 0):
         raise ParameterError("free_amplitude", free_amplitude, "0 (the drive amplitude) or a free amplitude > 0 m")
-    control = Control(kp, ki, kii, kd, setpoint, lockin_bandwidth, derivative_tau, b_min, b_max, kp2, ki2, kii2, kd2,
-                      loss_ratio, piezo_frequency, piezo_damping, free_amplitude)  # fmt: skip
+    control = Control(
+        kp,
+        ki,
+        kii,
+        kd,
+        setpoint,
+        lockin_bandwidth,
+        derivative_tau,
+        b_min,
+        b_max,
+        kp2,
+        ki2,
+        kii2,
+        kd2,
+        loss_ratio,
+        piezo_frequency,
+        piezo_damping,
+        free_amplitude,
+    )
     spec = LoopSpec(form, estimator, lockin_order, bool(anti_windup), int(every), piezo_frequency > 0, bool(reference))
     return control, spec
 

@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import units
 from .params import Params
-from .reductions import Acc
-from .simulation import Result, Run, check_finite
+from .reductions import Acc, LoopSums, Window
+from .result import Result
+from .run import Run
+from .simulation import check_finite
 
 __all__ = [
     "tone_lockin",
@@ -30,11 +33,8 @@ __all__ = [
 ]
 
 
-def _acc(result: Result, params: Params) -> tuple[Acc, jnp.ndarray]:
-    A = Acc(params.n_modes, params.n_tones)
-    if result.acc.shape[0] != A.n_sums + len(A.EXTREMA):  # a closed-loop run carries loop metrics
-        A = Acc(params.n_modes, params.n_tones, True)
-    return A, result.acc
+def _window(result: Result, params: Params) -> Window:
+    return result.window(params.n_modes, params.n_tones)
 
 
 def _harmonic(s, c, count):
@@ -45,15 +45,15 @@ def _harmonic(s, c, count):
 
 def tone_lockin(result: Result, params: Params):
     """First harmonic of the tip deflection at every tone: (amplitude [nm], phase [rad]), (K,)."""
-    A, a = _acc(result, params)
-    return _harmonic(a[A.block("tone_sin")], a[A.block("tone_cos")], a[A.block("tone_count")])
+    w = _window(result, params)
+    return _harmonic(w.tone_sin, w.tone_cos, w.tone_count)
 
 
 def mode_lockin(result: Result, params: Params):
     """First harmonic of each modal coordinate at its own tone: (amplitude [nm], phase [rad]), (N,)."""
-    A, a = _acc(result, params)
-    count = a[A.block("tone_count")][A.own_tones()]
-    return _harmonic(a[A.block("mode_sin")], a[A.block("mode_cos")], count)
+    w = _window(result, params)
+    count = w.tone_count[Acc(params.n_modes, params.n_tones).own_tones()]
+    return _harmonic(w.mode_sin, w.mode_cos, count)
 
 
 def record_tones(result: Result, params: Params):
@@ -66,14 +66,14 @@ def record_tones(result: Result, params: Params):
 
 def half_peak_to_peak(result: Result, params: Params):
     """Half the peak-to-peak tip deflection in the window [nm]."""
-    A, a = _acc(result, params)
-    return 0.5 * (a[A.index("max_z")] + a[A.index("neg_min_z")])
+    w = _window(result, params)
+    return 0.5 * (w.max_z - w.min_z)
 
 
 def mean_deflection(result: Result, params: Params):
     """Mean tip deflection in the window [nm]."""
-    A, a = _acc(result, params)
-    return a[A.index("sum_z")] / a[A.index("count")]
+    w = _window(result, params)
+    return w.sum_z / w.count
 
 
 def impact_list(result: Result, run: Run):
@@ -95,9 +95,8 @@ def summary(result: Result, params: Params, run: Run, *, control=None) -> dict:
     metrics follow; pass its ``control`` to get ``settling_time_s`` too.
     """
     check_finite(result, run)
-    A, acc = _acc(result, params)
-    a = np.asarray(acc, dtype=float)
-    g = lambda name: float(a[A.index(name)])  # noqa: E731
+    w = jax.tree.map(lambda x: np.asarray(x, dtype=float), _window(result, params))
+    g = lambda name: float(getattr(w, name))  # noqa: E731
     dt_us = run.dt / units.TIME
     count = g("count")
     window_us = count * dt_us
@@ -109,12 +108,12 @@ def summary(result: Result, params: Params, run: Run, *, control=None) -> dict:
     y = np.asarray(result.state, dtype=float)
     N = params.n_modes
     times, speeds = impact_list(result, run)
-    loop = _loop_summary(A, a, y, result, params, run, count, control) if A.controlled else {}
+    loop = _loop_summary(w.loop, y, result, params, run, count, control) if w.loop is not None else {}
     return loop | {
         "dt_s": run.dt,
         "steps": run.n_steps,
         "window_periods": periods,
-        "amplitude_nm": 0.5 * (g("max_z") + g("neg_min_z")),
+        "amplitude_nm": 0.5 * (g("max_z") - g("min_z")),
         "tones": [
             {
                 "frequency_hz": float(params.drive_frequency[k]),
@@ -125,15 +124,15 @@ def summary(result: Result, params: Params, run: Run, *, control=None) -> dict:
         ],
         "modes": [{"amplitude_nm": float(mamp[i]), "phase_deg": math.degrees(float(mph[i]))} for i in range(N)],
         "mean_deflection_nm": g("sum_z") / count,
-        "min_distance_nm": -g("neg_min_l"),
+        "min_distance_nm": g("min_l"),
         "peak_force_nN": g("max_force"),
         "impacts_per_period": impacts / periods,
         "impact_speed_mean_m_s": (g("sum_speed") / impacts * units.VELOCITY) if impacts else 0.0,
         "dissipated_energy_aJ_per_period": g("dissipated") / periods,
-        "mode_energy_transfer_aJ_per_period": [float(x) / periods for x in a[A.block("transfer")]],
-        "mode_drive_work_aJ_per_period": [float(x) / periods for x in a[A.block("mode_drive")]],
-        "mode_damping_loss_aJ_per_period": [float(x) / periods for x in a[A.block("mode_damping")]],
-        "mode_energy_change_aJ": [float(x) for x in a[A.block("mode_energy")]],
+        "mode_energy_transfer_aJ_per_period": [float(x) / periods for x in w.transfer],
+        "mode_drive_work_aJ_per_period": [float(x) / periods for x in w.mode_drive],
+        "mode_damping_loss_aJ_per_period": [float(x) / periods for x in w.mode_damping],
+        "mode_energy_change_aJ": [float(x) for x in w.mode_energy],
         "virial_aJ": g("virial") / window_us,
         "drive_work_aJ_per_period": g("drive_work") / periods,
         "damping_loss_aJ_per_period": g("damping_loss") / periods,
@@ -143,7 +142,7 @@ def summary(result: Result, params: Params, run: Run, *, control=None) -> dict:
     }
 
 
-def _loop_summary(A: Acc, a, y, result: Result, params: Params, run: Run, count, control) -> dict:
+def _loop_summary(m: LoopSums, y, result: Result, params: Params, run: Run, count, control) -> dict:
     """Closed-loop metrics over the window, SI-named (ISE in nm^2 s, IAE in nm s, ITAE in nm s^2
     with t from the start of the run)."""
     from .integrator import Layout
@@ -151,7 +150,6 @@ def _loop_summary(A: Acc, a, y, result: Result, params: Params, run: Run, count,
 
     fixed = Layout(params.n_modes, params.n_tones)
     layout = Layout(params.n_modes, params.n_tones, y.shape[0] - fixed.size)
-    m = dict(zip(A.LOOP, a[A.block("loop")], strict=True))
     ctrl = y[layout.loop]
     amplitude = float(loop_amplitude(run.loop, jnp.asarray(ctrl), jnp.asarray(y[layout.sigma])))
     out = {}
@@ -164,10 +162,10 @@ def _loop_summary(A: Acc, a, y, result: Result, params: Params, run: Run, count,
     return out | {
         "base_final_nm": float(ctrl[0]),
         "amplitude_estimate_final_nm": amplitude,
-        "amplitude_error_ise_nm2_s": float(m["ise"]) * units.TIME,
-        "amplitude_error_iae_nm_s": float(m["iae"]) * units.TIME,
-        "amplitude_error_itae_nm_s2": float(m["itae"]) * units.TIME**2,
-        "topography_rmse_nm": math.sqrt(float(m["topo_sq"]) / count),
-        "topography_mean_error_nm": float(m["topo_sum"]) / count,
-        "probe_loss_fraction": float(m["probe_lost"]) / count,
+        "amplitude_error_ise_nm2_s": float(m.ise) * units.TIME,
+        "amplitude_error_iae_nm_s": float(m.iae) * units.TIME,
+        "amplitude_error_itae_nm_s2": float(m.itae) * units.TIME**2,
+        "topography_rmse_nm": math.sqrt(float(m.topo_sq) / count),
+        "topography_mean_error_nm": float(m.topo_sum) / count,
+        "probe_loss_fraction": float(m.probe_lost) / count,
     }

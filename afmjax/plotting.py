@@ -9,7 +9,8 @@ import numpy as np
 from . import units
 from .observables import impact_list
 from .params import Params
-from .simulation import Result, Run
+from .result import Result
+from .run import Run
 
 __all__ = ["plot_trajectory", "plot_image", "plot_approach", "plot_bifurcation", "plot_regime_map", "plot_thermal"]
 
@@ -52,8 +53,14 @@ def plot_trajectory(
     # left the whole run (a band: the tip swings hundreds of times), right the last 3 periods of
     # the lowest tone, where the taps on the sample can be seen
     rows = 2 if loop else 1
-    fig, axes = plt.subplots(rows, 2, figsize=(12, 6.4 if loop else 4.2), constrained_layout=True, squeeze=False,
-                             gridspec_kw=dict(width_ratios=(3, 1), height_ratios=(2, 1) if loop else (1,)))  # fmt: skip
+    fig, axes = plt.subplots(
+        rows,
+        2,
+        figsize=(12, 6.4 if loop else 4.2),
+        constrained_layout=True,
+        squeeze=False,
+        gridspec_kw=dict(width_ratios=(3, 1), height_ratios=(2, 1) if loop else (1,)),
+    )
     ax, zoom = axes[0]
     ax_e = axes[1, 0] if loop else None
     if loop:
@@ -129,8 +136,11 @@ def plot_approach(curves: dict, path: str | None = None, *, title: str = ""):
     (`afmjax.dynamics.approach_retract`): the bistable jump shows as two branches."""
     plt = _pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(6.5, 7.5), sharex=True)
-    keys = (("amplitude_nm", "amplitude A [nm]"), ("phase_deg", "phase [deg]"),
-            ("dissipated_energy_aJ_per_period", "dissipation [aJ/period]"))  # fmt: skip
+    keys = (
+        ("amplitude_nm", "amplitude A [nm]"),
+        ("phase_deg", "phase [deg]"),
+        ("dissipated_energy_aJ_per_period", "dissipation [aJ/period]"),
+    )
     for branch, style in (("approach", "o-"), ("retract", "s--")):
         rows = curves[branch]
         b = [r["base_nm"] for r in rows]
@@ -157,8 +167,15 @@ def plot_bifurcation(diagram: dict, path: str | None = None, *, title: str = "",
     return _finish(fig, path)
 
 
-REGIME_COLOURS = {"free": "#9ecae1", "period-1": "#31a354", "period-n": "#fdae6b", "chaotic": "#de2d26",
-                  "aperiodic": "#756bb1", "probe-loss": "#636363", "diverged": "#000000"}  # fmt: skip
+REGIME_COLOURS = {
+    "free": "#9ecae1",
+    "period-1": "#31a354",
+    "period-n": "#fdae6b",
+    "chaotic": "#de2d26",
+    "aperiodic": "#756bb1",
+    "probe-loss": "#636363",
+    "diverged": "#000000",
+}
 
 
 def plot_regime_map(regimes: dict, path: str | None = None, *, title: str = ""):
@@ -171,8 +188,15 @@ def plot_regime_map(regimes: dict, path: str | None = None, *, title: str = ""):
     grid = np.array([[names.index(r) for r in row] for row in regimes["regimes"]])
     fig, ax = plt.subplots(figsize=(6.5, 5))
     x, y = np.asarray(regimes["x_values"]), np.asarray(regimes["y_values"])
-    ax.pcolormesh(x, y, grid, cmap=ListedColormap(list(REGIME_COLOURS.values())), vmin=-0.5,
-                  vmax=len(names) - 0.5, shading="nearest")  # fmt: skip
+    ax.pcolormesh(
+        x,
+        y,
+        grid,
+        cmap=ListedColormap(list(REGIME_COLOURS.values())),
+        vmin=-0.5,
+        vmax=len(names) - 0.5,
+        shading="nearest",
+    )
     seen = sorted(set(grid.ravel().tolist()))
     ax.legend(handles=[Patch(color=REGIME_COLOURS[names[i]], label=names[i]) for i in seen], fontsize=8, loc="best")
     ax.set_xlabel(regimes["x"] + " (SI)")
@@ -200,8 +224,10 @@ def plot_thermal(spectrum, fits, path: str | None = None, *, title: str = ""):
         sel = (f >= lo) & (f <= hi)
         ax.semilogy(f[sel] / 1e3, asd[sel], ".", ms=2, color="0.4")
         ax.semilogy(fb / 1e3, np.sqrt(fit.curve(fb)) * 1e15, lw=1.4, color=f"C{i}")
-        ax.set_title(f"mode {i}: f {fit.frequency_hz / 1e3:.4g} kHz, Q {fit.quality_factor:.4g}, "
-                     f"k {fit.stiffness_n_m:.3g} N/m", fontsize=9)  # fmt: skip
+        ax.set_title(
+            f"mode {i}: f {fit.frequency_hz / 1e3:.4g} kHz, Q {fit.quality_factor:.4g}, k {fit.stiffness_n_m:.3g} N/m",
+            fontsize=9,
+        )
         ax.set_xlabel("frequency [kHz]")
         ax.set_ylabel("fm/sqrt(Hz)")
     top.set_xlabel("frequency [kHz]")

@@ -22,8 +22,13 @@ def versions() -> dict:
 
     from . import __version__
 
-    out = {"afmjax": __version__, "python": platform.python_version(), "jax": jax.__version__,
-           "jaxlib": jaxlib.__version__, "numpy": numpy.__version__}  # fmt: skip
+    out = {
+        "afmjax": __version__,
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": numpy.__version__,
+    }
     for name in ("optax", "matplotlib", "scipy"):
         module = sys.modules.get(name)
         if module is not None:

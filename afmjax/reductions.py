@@ -1,6 +1,7 @@
 """Window reductions: the running sums and extrema a run keeps over its observation window.
 
-`Acc` is their layout (names to positions in the packed vectors); `step_terms` gives one step's
+`Acc` is their layout (names to positions in the packed vectors) and `Window` the same values
+by name (`Acc.unpack`, `Result.window`): what readers of a result use; `step_terms` gives one step's
 contribution, `loop_terms` the closed loop's, `weights` the window masks and lock-in tapers that
 multiply them. The full observation computes these vectorised over a chunk's emitted states;
 the loop-only observation carries `loop_terms` through the step loop itself.
@@ -19,9 +20,9 @@ from .loop import measured_amplitude
 from .model import Model
 
 if TYPE_CHECKING:
-    from .simulation import Run
+    from .run import Run
 
-__all__ = ["Acc", "step_terms", "loop_terms", "weights", "BIG"]
+__all__ = ["Acc", "Window", "LoopSums", "step_terms", "loop_terms", "weights", "BIG"]
 
 BIG = 1e30  # the start of a running maximum
 
@@ -55,8 +56,19 @@ class Acc(NamedTuple):
     # Per mode: eq. 2.5's transfer, the lock-in sums at the mode's own tone, the drive's work, the
     # damping loss and the stored energy's change over the window (each mode's energy balance), the
     # sum of z_i^2 (a thermal run's variance)
-    BLOCKS = ("transfer", "mode_sin", "mode_cos", "mode_drive", "mode_damping", "mode_energy", "mode_sq",
-              "tone_count", "tone_sin", "tone_cos", "loop")  # fmt: skip
+    BLOCKS = (
+        "transfer",
+        "mode_sin",
+        "mode_cos",
+        "mode_drive",
+        "mode_damping",
+        "mode_energy",
+        "mode_sq",
+        "tone_count",
+        "tone_sin",
+        "tone_cos",
+        "loop",
+    )
     EXTREMA = ("max_z", "neg_min_z", "neg_min_l", "max_force")
     # closed-loop metrics in the "loop" block: ISE, IAE, ITAE of e = A_r - A, sums of the
     # topography error (b - A_r - sigma) squared and plain, steps with the probe lost
@@ -88,11 +100,93 @@ class Acc(NamedTuple):
         """Mode i is read at tone i (tone k is calibrated on mode k); modes beyond K at the last."""
         return np.minimum(np.arange(self.n_modes), self.n_tones - 1)
 
+    @classmethod
+    def of(cls, acc, n_modes: int, n_tones: int) -> Acc:
+        """The layout of a packed vector ``acc`` of a run with ``n_modes`` and ``n_tones``:
+        closed-loop when it holds the loop block."""
+        plain = cls(n_modes, n_tones)
+        return plain if acc.shape[-1] == plain.n_sums + len(cls.EXTREMA) else cls(n_modes, n_tones, True)
+
+    def unpack(self, acc) -> Window:
+        """The packed reductions ``acc`` (a leading batch axis is kept) as a `Window` by name;
+        the minima come back with their sign (``min_z``, ``min_l``)."""
+        scalars = {name: acc[..., self.index(name)] for name in self.SUMS}
+        blocks = {name: acc[..., self.block(name)] for name in self.BLOCKS if name != "loop"}
+        loop = None
+        if self.controlled:
+            block = acc[..., self.block("loop")]
+            loop = LoopSums(*(block[..., i] for i in range(len(self.LOOP))))
+        return Window(
+            **scalars,
+            **blocks,
+            loop=loop,
+            max_z=acc[..., self.index("max_z")],
+            min_z=-acc[..., self.index("neg_min_z")],
+            min_l=-acc[..., self.index("neg_min_l")],
+            max_force=acc[..., self.index("max_force")],
+        )
+
     def init(self, dtype):
         return jnp.zeros(self.n_sums, dtype), jnp.full(len(self.EXTREMA), -BIG, dtype)
 
     def pack(self, acc):
         return jnp.concatenate(acc)
+
+
+class LoopSums(NamedTuple):
+    """The closed loop's window sums (internal units: nm, us): ``ise``, ``iae``, ``itae`` of the
+    amplitude error e = A_r - A (nm^2 us, nm us, nm us^2); ``topo_sq`` and ``topo_sum`` of the
+    topography error b - A_r - sigma per step (nm^2, nm); ``probe_lost``: steps with the probe lost."""
+
+    ise: jnp.ndarray
+    iae: jnp.ndarray
+    itae: jnp.ndarray
+    topo_sq: jnp.ndarray
+    topo_sum: jnp.ndarray
+    probe_lost: jnp.ndarray
+
+
+class Window(NamedTuple):
+    """A run's window reductions by name (internal units: nm, us, nN, aJ), from `Acc.unpack`.
+
+    Scalars (sums over the window's steps): ``count`` steps, ``sum_z`` deflection, ``impacts``,
+    ``sum_speed`` of the impacts' approach speeds, ``dissipated`` energy taken from the tip by the
+    sample, ``virial`` (sum of F z dt), ``drive_work``, ``damping_loss``, ``viscous`` (the
+    viscous contact's dissipation), ``energy_start`` / ``energy_end`` (stored energy at the
+    window's ends). Per mode (N,): ``transfer`` (eq. 2.5), ``mode_sin`` / ``mode_cos`` (lock-in
+    sums at the mode's own tone), ``mode_drive``, ``mode_damping``, ``mode_energy`` (change
+    over the window), ``mode_sq`` (sum of z_i^2). Per tone (K,): ``tone_count``, ``tone_sin``,
+    ``tone_cos`` (tapered lock-in sums of the deflection). ``loop``: `LoopSums` for a
+    closed-loop run, else None. Extrema: ``max_z``, ``min_z``, ``min_l`` (tip-sample distance),
+    ``max_force``. With ``observe='loop'`` only ``count``, ``impacts``, ``loop`` and
+    ``max_force`` are computed; the rest are NaN."""
+
+    count: jnp.ndarray
+    sum_z: jnp.ndarray
+    impacts: jnp.ndarray
+    sum_speed: jnp.ndarray
+    dissipated: jnp.ndarray
+    virial: jnp.ndarray
+    drive_work: jnp.ndarray
+    damping_loss: jnp.ndarray
+    viscous: jnp.ndarray
+    energy_start: jnp.ndarray
+    energy_end: jnp.ndarray
+    transfer: jnp.ndarray
+    mode_sin: jnp.ndarray
+    mode_cos: jnp.ndarray
+    mode_drive: jnp.ndarray
+    mode_damping: jnp.ndarray
+    mode_energy: jnp.ndarray
+    mode_sq: jnp.ndarray
+    tone_count: jnp.ndarray
+    tone_sin: jnp.ndarray
+    tone_cos: jnp.ndarray
+    loop: LoopSums | None
+    max_z: jnp.ndarray
+    min_z: jnp.ndarray
+    min_l: jnp.ndarray
+    max_force: jnp.ndarray
 
 
 def step_terms(
@@ -137,8 +231,18 @@ def step_terms(
             energy,
         ]
     )
-    blocks = [-mode_work, z * sn[own], z * cs[own], drive * v_mid * dt, model.m * model.g * v_mid**2 * dt, mode_energy,
-              z * z, jnp.ones_like(sn), z_tip * sn, z_tip * cs]  # fmt: skip
+    blocks = [
+        -mode_work,
+        z * sn[own],
+        z * cs[own],
+        drive * v_mid * dt,
+        model.m * model.g * v_mid**2 * dt,
+        mode_energy,
+        z * z,
+        jnp.ones_like(sn),
+        z_tip * sn,
+        z_tip * cs,
+    ]
     if A.controlled:
         blocks.append(jnp.stack(loop_terms(run, layout, consts, y0, n, dt)))
     extrema = jnp.stack([z_tip, -z_tip, -l, force])

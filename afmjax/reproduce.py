@@ -22,7 +22,8 @@ from . import units
 from .loop import make_control
 from .observables import impact_list, record_tones, summary
 from .presets import get_preset
-from .simulation import make_run, simulate
+from .run import make_run
+from .simulation import simulate
 from .surfaces import height, named_surface
 
 __all__ = ["FIGURES", "reproduce", "experiment"]
@@ -51,16 +52,32 @@ def experiment(
     if kp is not None:
         control, spec = make_control("pi", kp=kp, ki=ki * KI_UNIT, estimator=estimator or pre.estimator)
     records = int(min(4000, duration / dt))
-    run = make_run(params, dt=dt, periods=periods, window=min(20.0, periods), impact=pre.impact, records=records,
-                   start=start, loop=spec)  # fmt: skip
+    run = make_run(
+        params,
+        dt=dt,
+        periods=periods,
+        window=min(20.0, periods),
+        impact=pre.impact,
+        records=records,
+        start=start,
+        loop=spec,
+    )
     res = simulate(params, smp, run, control=control)
     tr = res.trace
     t_us = np.arange(1, tr.base.shape[0] + 1) * run.record_every * dt / units.TIME
     # per-record harmonics need records of whole periods of the slowest tone: a second run with
     # one record per 2 periods (same dynamics, coarser trace)
-    coarse = make_run(params, dt=dt, periods=periods, window=min(20.0, periods), impact=pre.impact,
-                      records=max(1, int(periods / 2)), start=start, loop=spec,
-                      chunk=int(round(2.0 / float(np.min(params.drive_frequency)) / dt)))  # fmt: skip
+    coarse = make_run(
+        params,
+        dt=dt,
+        periods=periods,
+        window=min(20.0, periods),
+        impact=pre.impact,
+        records=max(1, int(periods / 2)),
+        start=start,
+        loop=spec,
+        chunk=int(round(2.0 / float(np.min(params.drive_frequency)) / dt)),
+    )
     res_c = simulate(params, smp, coarse, control=control)
     amp, _ = record_tones(res_c, params)
     t_tone = np.arange(1, amp.shape[0] + 1) * coarse.record_every * dt / units.TIME
@@ -117,9 +134,12 @@ def _numbers(e):
     out = {"amplitude_nm": s["amplitude_nm"], "impacts": s["impacts_total"], "label": e["label"]}
     if e["error_nm"] is not None:
         err = e["error_nm"]
-        out |= {"final_error_nm": float(np.mean(err[-max(1, err.size // 20) :])),
-                "max_abs_error_nm": float(np.max(np.abs(err))), "topography_rmse_nm": s["topography_rmse_nm"],
-                "probe_loss_fraction": s["probe_loss_fraction"]}  # fmt: skip
+        out |= {
+            "final_error_nm": float(np.mean(err[-max(1, err.size // 20) :])),
+            "max_abs_error_nm": float(np.max(np.abs(err))),
+            "topography_rmse_nm": s["topography_rmse_nm"],
+            "probe_loss_fraction": s["probe_loss_fraction"],
+        }
     return out
 
 
@@ -222,8 +242,11 @@ def reproduce(out_dir: str, *, figures=None, progress=None, provenance: dict | N
     done = {}
     if os.path.exists(index):
         with open(index) as fh:
-            done = {n: v for n, v in json.load(fh).get("figures", {}).items()
-                    if os.path.exists(os.path.join(out_dir, f"{n}.png"))}  # fmt: skip
+            done = {
+                n: v
+                for n, v in json.load(fh).get("figures", {}).items()
+                if os.path.exists(os.path.join(out_dir, f"{n}.png"))
+            }
     numbers = {n: done[n] for n in names if n in done}
     if progress is not None:
         progress.update(len(numbers))

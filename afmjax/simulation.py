@@ -1,4 +1,4 @@
-"""The simulation: `make_run` fixes the static run settings, `simulate` runs the scan.
+"""The simulation: `simulate` runs the scan of a `Run` (`afmjax.run`) and returns a `Result`.
 
 The scan is nested: an outer `lax.scan` over chunks of ``Run.chunk`` steps (each wrapped in
 `jax.checkpoint`, so reverse-mode memory grows with the number of chunks, not of steps) and an
@@ -10,11 +10,7 @@ never grows with the number of steps beyond the trace.
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
-import math
 import time
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +18,6 @@ import numpy as np
 
 from . import noise
 from . import surfaces as surf
-from .contact import MIN_CONTACT_STEPS
 from .errors import ParameterError, SimulationDiverged
 from .integrator import (
     Layout,
@@ -34,238 +29,17 @@ from .integrator import (
     step_ahead,
 )
 from .kahan import kahan_add
-from .loop import LoopSpec, loop_amplitude, loop_consts, loop_init, loop_shifted_slots, loop_size
+from .loop import loop_amplitude, loop_consts, loop_init, loop_shifted_slots, loop_size
 from .model import Model, build_model, free_lockin
 from .params import Params
+from .progress import report_steps
 from .reductions import BIG, Acc, loop_terms, step_terms, weights
+from .result import Result, Trace, empty_trace, join_traces
+from .run import NOISE, Run
 
-__all__ = [
-    "Run",
-    "Result",
-    "Trace",
-    "make_run",
-    "simulate",
-    "simulate_timed",
-    "check_finite",
-    "translate_state",
-    "MODES",
-    "IMPACTS",
-    "STARTS",
-    "OBSERVE",
-]
+__all__ = ["simulate", "simulate_timed", "check_finite", "translate_state"]
 
-MAX_STEPS = 2**31 - 1  # the step counter is int32
-MODES = ("exact", "smooth")
-IMPACTS = ("reset", "none")
-STARTS = ("rest", "free", "thermal")
-OBSERVE = ("full", "loop")
-NOISE = ("thermal", "detector")
-MAX_OMEGA_DT = 0.1  # >= 63 steps per period of the fastest mode or tone
 _RUNAWAY_NM = 1e6  # |deflection| beyond 1 mm means the integration blew up
-
-
-@dataclasses.dataclass(frozen=True)
-class Run:
-    """Static run settings (hashable: a new value compiles a new scan).
-
-    ``dt`` [s]; ``n_steps``; ``window_start``: first step of the observation window (whole
-    periods of the lowest tone); ``tone_window_start``: per tone, the first step of the longest
-    whole number of that tone's periods inside the window; ``record_every``: steps per trace row;
-    ``chunk``: steps per checkpointed chunk (a multiple of ``record_every``); ``observe``:
-    which window reductions the run keeps (`OBSERVE`, see `make_run`); ``progress``: report the
-    steps done to the bar of `tracking` after each chunk (a host callback, for the command line;
-    ``observe='full'`` runs only); ``noise``: the random sources compiled in (`NOISE`; a run with
-    any needs a key); ``viscous``: the viscous contact force is compiled in; ``batched``: the
-    run will be vmapped, so its step loop carries each state slot as a buffer of its own (see
-    `make_run`).
-    """
-
-    dt: float
-    n_steps: int
-    window_start: int
-    tone_window_start: tuple
-    record_every: int
-    mode: str = "exact"
-    impact: str = "reset"
-    start: str = "rest"
-    x64: bool = False
-    max_impacts: int = 256
-    unroll: int = 1
-    chunk: int = 256
-    loop: LoopSpec | None = None
-    observe: str = "full"
-    progress: bool = False
-    noise: tuple = ()
-    viscous: bool = False
-    batched: bool = False
-
-    @property
-    def dtype(self):
-        return jnp.float64 if self.x64 else jnp.float32
-
-
-class Trace(NamedTuple):
-    """One row per record of ``Run.record_every`` steps (internal units; a vmapped run adds a
-    leading batch axis to each field). At each record's end: ``deflection`` the tip deflection z
-    [nm], ``sample`` the sample height sigma [nm], ``base`` the base height b [nm], ``estimate``
-    the feedback loop's amplitude estimate [nm] (0 without a loop); ``impacts`` during the record;
-    ``harmonics`` (records, K, 2) per tone the record's Hann-tapered first harmonic of the
-    deflection (A cos phi, A sin phi) [nm], NaN when ``observe='loop'`` (read it with
-    `afmjax.observables.record_tones`)."""
-
-    deflection: jnp.ndarray
-    sample: jnp.ndarray
-    impacts: jnp.ndarray
-    base: jnp.ndarray
-    estimate: jnp.ndarray
-    harmonics: jnp.ndarray
-
-
-def _empty_trace(n_tones: int, dtype) -> Trace:
-    zero = jnp.zeros((0,), dtype)
-    return Trace(zero, zero, zero, zero, zero, jnp.zeros((0, n_tones, 2), dtype))
-
-
-def _join(traces) -> Trace:
-    return jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *traces)
-
-
-class Result(NamedTuple):
-    """Raw simulation output (internal units; see `afmjax.observables` for SI).
-
-    ``state`` final packed state; ``acc`` window reductions (layout `afmjax.reductions.Acc`);
-    ``impacts`` (M, 3) first M impacts as (step index, crossing fraction of that step, approach
-    speed [nm/us]); ``counters`` int32 (steps done, total impacts, first diverged step or -1);
-    ``trace`` the decimated record (`Trace`); ``model`` the internal-unit constants used.
-    """
-
-    state: jnp.ndarray
-    acc: jnp.ndarray
-    impacts: jnp.ndarray
-    counters: jnp.ndarray
-    trace: Trace
-    model: Model
-
-
-def make_run(
-    params: Params,
-    *,
-    dt: float,
-    periods: float,
-    window: float = 20.0,
-    mode: str = "exact",
-    impact: str = "reset",
-    start: str = "rest",
-    x64: bool = False,
-    records: int = 4000,
-    max_impacts: int = 256,
-    unroll: int = 1,
-    chunk: int = 256,
-    loop: LoopSpec | None = None,
-    observe: str = "full",
-    progress: bool = False,
-    noise: tuple | None = None,
-    viscous: bool | None = None,
-    batched: bool = False,
-) -> Run:
-    """Validate the run settings against ``params`` and build a `Run`.
-
-    ``dt`` [s]; ``periods`` run length and ``window`` observation window, both in periods of the
-    lowest drive tone; ``records``: about how many trace rows to keep (at least one per chunk);
-    ``max_impacts``: how many first impacts to keep; ``chunk``: steps per checkpointed chunk
-    (256 measured best on 2 cores, single and batched); ``unroll``: of the step loop (1: more
-    splits the loop body into separately dispatched kernels, slower on CPU); ``loop``: the
-    feedback loop's static choices (`afmjax.loop.LoopSpec`), None for a fixed base;
-    ``observe``: 'full' (every window reduction of `Acc`, the first impacts, the trace's
-    harmonics) or 'loop' (a closed-loop run's metrics only: the loop block of `Acc`, the step
-    count, impacts and peak force, accumulated inside the step loop; the other sums, the impact
-    list and the trace's harmonics are NaN / empty). 'loop' is what tuning reads, ~6x faster
-    batched (the full reductions are recomputed from every emitted state); ``progress``: see `Run`;
-    ``noise``: which random sources to compile, from `NOISE` ('thermal': the thermal force,
-    'detector': the detector noise); None: those that ``params`` switches on (temperature > 0,
-    detector_noise > 0). A source not compiled is off whatever the parameters passed to
-    `simulate` later (vmapped over temperature from 0, say: name it here); ``viscous``: compile
-    the viscous contact force (None: if ``params.eta`` > 0; like the noise, a run compiled without
-    it ignores eta, and the elastic step stays exactly the elastic one); ``batched``: the run
-    is meant for `vmap` over many trajectories: the step loop then carries each state slot as a
-    vector of its own over the batch instead of one packed (batch, slots) matrix, measured 2-3x
-    faster per trajectory-step batched and ~1.3x slower for one trajectory. The numbers agree:
-    bit for bit with ``observe='loop'``, to float32 rounding with 'full' (XLA fuses the emitting
-    step differently).
-    """
-    if viscous is None:
-        viscous = bool(np.any(np.asarray(params.eta) > 0))
-    if noise is None:  # the detector's noise only matters to a loop, which reads the deflection
-        on = {"thermal": np.any(np.asarray(params.temperature) > 0),
-              "detector": loop is not None and np.any(np.asarray(params.detector_noise) > 0)}  # fmt: skip
-        noise = tuple(name for name in NOISE if on[name])
-    noise = tuple(noise)
-    for name in noise:
-        if name not in NOISE:
-            raise ParameterError("noise", name, f"from {', '.join(NOISE)}")
-    for name, val, allowed in (("mode", mode, MODES), ("impact", impact, IMPACTS), ("start", start, STARTS),
-                               ("observe", observe, OBSERVE)):  # fmt: skip
-        if val not in allowed:
-            raise ParameterError(name, val, f"one of {', '.join(allowed)}")
-    if observe == "loop" and loop is None:
-        raise ParameterError("observe", observe, "'full' for a run without a feedback loop (loop=None)")
-    if not (np.isfinite(dt) and dt > 0):
-        raise ParameterError("dt", dt, "a finite time step > 0 s")
-    if not (np.isfinite(periods) and periods > 0):
-        raise ParameterError("periods", periods, "a run length > 0 periods")
-    if not (np.isfinite(window) and 0 < window <= periods):
-        raise ParameterError("window", window, f"between 0 and the run length ({periods} periods)")
-    if int(records) < 1:
-        raise ParameterError("records", records, "at least 1")
-    omega_max = 2 * math.pi * max(np.max(params.f), np.max(params.drive_frequency))
-    if omega_max * dt > MAX_OMEGA_DT:
-        raise ParameterError(
-            "dt", dt, f"must be <= {MAX_OMEGA_DT / omega_max:.4g} s (omega dt <= {MAX_OMEGA_DT} for the fastest mode)"
-        )
-    if mode == "smooth" and impact == "reset" and params.contact_time < MIN_CONTACT_STEPS * dt:
-        raise ParameterError(
-            "dt",
-            dt,
-            f"must be <= contact_time/{MIN_CONTACT_STEPS} = {params.contact_time / MIN_CONTACT_STEPS:.4g} s "
-            "so that the smooth contact is resolved",
-        )
-    f_low = float(np.min(params.drive_frequency))
-    n_steps = int(round(periods / f_low / dt))
-    # chunks of `chunk` steps hold a whole number of trace rows (at least one)
-    chunk = max(1, min(int(chunk), n_steps))
-    rows = max(1, chunk // max(1, n_steps // int(records)))
-    record_every = chunk // rows
-    chunk = rows * record_every
-    n_window = max(1, int(round(window / f_low / dt)))
-    if n_steps < 1:
-        raise ParameterError("periods", periods, "a run of at least one step")
-    if n_steps > MAX_STEPS:
-        raise ParameterError("periods", periods, f"at most {MAX_STEPS * dt * f_low:.4g} periods at dt = {dt:.3g} s "
-                             f"(the step counter holds {MAX_STEPS} steps)")  # fmt: skip
-    tone_start = []
-    for fk in np.asarray(params.drive_frequency, dtype=float):
-        whole = max(1, math.floor(window * fk / f_low + 1e-9))
-        tone_start.append(n_steps - min(n_steps, int(round(whole / fk / dt))))
-    return Run(
-        dt=float(dt),
-        n_steps=n_steps,
-        window_start=n_steps - min(n_window, n_steps),
-        tone_window_start=tuple(tone_start),
-        record_every=record_every,
-        mode=mode,
-        impact=impact,
-        start=start,
-        x64=bool(x64),
-        max_impacts=int(max_impacts),
-        unroll=int(unroll),
-        chunk=chunk,
-        loop=loop,
-        observe=observe,
-        progress=bool(progress),
-        noise=tuple(name for name in NOISE if name in noise),
-        viscous=bool(viscous),
-        batched=bool(batched),
-    )
 
 
 _SMALL_BUFFER = 512  # bytes: XLA's CPU runtime runs a loop body inline when all its buffers are this small
@@ -328,8 +102,12 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     consts = loop_consts(control, params, dtype) if controlled else None
     step_opts = dict(opts, loop=(run.loop, consts) if controlled else None)
     if key is None and (run.start == "thermal" or run.noise):
-        raise ParameterError("key", None, "a random key (simulate(..., key=jax.random.key(seed))) for a run with "
-                             f"noise {run.noise} or start 'thermal'")  # fmt: skip
+        raise ParameterError(
+            "key",
+            None,
+            "a random key (simulate(..., key=jax.random.key(seed))) for a run with "
+            f"noise {run.noise} or start 'thermal'",
+        )
     stream, init_key = noise.split(key) if key is not None else (None, None)
     thermal, detector = "thermal" in run.noise, "detector" in run.noise
     width = params.n_modes * thermal + detector
@@ -369,8 +147,9 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
             (y_end, _, _), ys = jax.lax.scan(one_step, (tuple(y), n0, ahead), xs, length=length)
             y_end, ys = jnp.stack(y_end), jnp.stack(ys, axis=1)
         else:
-            (y_end, _, _), ys = _steps(one_step, (y, n0, ahead), length, run.unroll, y.size * y.dtype.itemsize,
-                                       controlled, xs)  # fmt: skip
+            (y_end, _, _), ys = _steps(
+                one_step, (y, n0, ahead), length, run.unroll, y.size * y.dtype.itemsize, controlled, xs
+            )
         n = (counters[0] + jnp.arange(length, dtype=jnp.int32)).astype(jnp.int32)
         prev = jnp.concatenate([y[None], ys[:-1]])
         if xs is None:
@@ -416,12 +195,12 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         if index is not None:  # a host callback costs ~0.5 ms: report ~100 times per run
             every = max(1, run.n_steps // run.chunk // 100)
             steps = (index + 1) * run.chunk
-            jax.lax.cond(index % every == 0, lambda: jax.debug.callback(_tick, steps), lambda: None)
+            jax.lax.cond(index % every == 0, lambda: jax.debug.callback(report_steps, steps), lambda: None)
 
         k = run.record_every
         rec = length // k
         if rec == 0:  # a tail shorter than one record leaves no trace row
-            return (y_end, (sums, extrema), ibuf, counters), _empty_trace(params.n_tones, dtype)
+            return (y_end, (sums, extrema), ibuf, counters), empty_trace(params.n_tones, dtype)
         sub = ys[k - 1 : rec * k : k]
         hits = jnp.sum(events[: rec * k, 0].reshape(rec, k), axis=1)
         if controlled:
@@ -430,8 +209,14 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
         else:
             base = jnp.broadcast_to(model.base, hits.shape)
             estimate = jnp.zeros_like(hits)
-        trace = Trace(jnp.sum(sub[:, layout.z], axis=1), sub[:, layout.sigma], hits, base, estimate,
-                      _record_harmonics(ys[: rec * k], z_tip[: rec * k], layout, k))  # fmt: skip
+        trace = Trace(
+            jnp.sum(sub[:, layout.z], axis=1),
+            sub[:, layout.sigma],
+            hits,
+            base,
+            estimate,
+            _record_harmonics(ys[: rec * k], z_tip[: rec * k], layout, k),
+        )
         return (y_end, (sums, extrema), ibuf, counters), trace
 
     if initial is not None:
@@ -465,7 +250,7 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     if tail:
         carry, tail_trace = chunk(carry, tail)
         traces.append(tail_trace)
-    trace = _join(traces) if traces else _empty_trace(params.n_tones, dtype)
+    trace = join_traces(traces) if traces else empty_trace(params.n_tones, dtype)
     y, acc, ibuf, counters = carry
     return Result(y, A.pack(acc), ibuf, counters, trace, model)
 
@@ -477,8 +262,9 @@ def _parts(x, thermal: bool, detector: bool):
     return (x if thermal else None), (x[-1] if detector else None)
 
 
-def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, consts, y0, step_opts,
-                  step_noise, parts) -> Result:  # fmt: skip
+def _observe_loop(
+    model: Model, surface, run: Run, layout: Layout, A: Acc, consts, y0, step_opts, step_noise, parts
+) -> Result:
     """The ``observe='loop'`` scan: chunks (checkpointed) of trace records of steps, the loop's
     window sums carried through the step loop (no state is emitted but one per record).
 
@@ -495,8 +281,9 @@ def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, const
     def one_step(carry, x):
         y, n, ahead, sums, peak = carry
         y1, ahead, rec = step_ahead(model, surface, y, n, ahead, **step_opts, record=True, noise=parts(x))
-        force = interaction(model, surface, y, n, layout=layout, mode=run.mode, impact=run.impact,
-                            force_model=step_opts["force_model"])[0]  # fmt: skip
+        force = interaction(
+            model, surface, y, n, layout=layout, mode=run.mode, impact=run.impact, force_model=step_opts["force_model"]
+        )[0]
         inside = n >= run.window_start
         w = inside.astype(dtype)
         terms = (jnp.ones((), dtype), rec[0], *loop_terms(run, layout, consts, y, n, dt))
@@ -544,8 +331,14 @@ def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, const
     (y, _, _, peak), sums, _ = carry
     # impacts per record from the running count; the tone harmonics are not observed
     hits = jnp.diff(rows[:, 2], prepend=jnp.zeros((1,), dtype))
-    trace = Trace(rows[:, 0], rows[:, 1], hits, rows[:, 3], rows[:, 4],
-                  jnp.full((rows.shape[0], layout.n_tones, 2), jnp.nan, dtype))  # fmt: skip
+    trace = Trace(
+        rows[:, 0],
+        rows[:, 1],
+        hits,
+        rows[:, 3],
+        rows[:, 4],
+        jnp.full((rows.shape[0], layout.n_tones, 2), jnp.nan, dtype),
+    )
     acc = jnp.full(A.n_sums + len(A.EXTREMA), jnp.nan, dtype)
     acc = acc.at[A.index("count")].set(sums[0]).at[A.index("impacts")].set(sums[1])
     acc = acc.at[A.block("loop")].set(jnp.stack(sums[2:])).at[A.index("max_force")].set(peak)
@@ -560,28 +353,6 @@ def _observe_loop(model: Model, surface, run: Run, layout: Layout, A: Acc, const
 
 
 _simulate_jit = jax.jit(_simulate, static_argnames=("run",))
-
-_BARS = []  # the bar that runs made with progress=True report to (the innermost `tracking`)
-
-
-def _tick(steps):
-    if _BARS:
-        bar = _BARS[-1]
-        done = min(int(np.max(np.asarray(steps))), bar.total or 0)
-        if bar.n == 0:
-            bar.reset(bar.total)  # the clock starts with the first chunk, after compiling
-        if done > bar.n:
-            bar.update(done - bar.n)
-
-
-@contextlib.contextmanager
-def tracking(bar):
-    """Inside, runs made with ``progress=True`` move ``bar`` (a tqdm bar over steps) as they go."""
-    _BARS.append(bar)
-    try:
-        yield bar
-    finally:
-        _BARS.remove(bar)
 
 
 def translate_state(state, params: Params, run: Run, dh):
@@ -616,15 +387,20 @@ def _check_call(params: Params, run: Run, key):
         if source == "detector" and run.loop is None:
             continue
         if source not in run.noise and not isinstance(value, jax.core.Tracer) and np.any(np.asarray(value) > 0):
-            raise ParameterError("noise", run.noise, f"to include {source!r} when {name} > 0 (make_run(..., "
-                                 f"noise=...) or make the run from these params)")  # fmt: skip
+            raise ParameterError(
+                "noise",
+                run.noise,
+                f"to include {source!r} when {name} > 0 (make_run(..., noise=...) or make the run from these params)",
+            )
     if key is None and (run.noise or run.start == "thermal"):
-        raise ParameterError("key", None, "a random key (key=jax.random.key(seed)) for a run with noise or a thermal "
-                             "start")  # fmt: skip
+        raise ParameterError(
+            "key", None, "a random key (key=jax.random.key(seed)) for a run with noise or a thermal start"
+        )
     eta = params.eta
     if not run.viscous and not isinstance(eta, jax.core.Tracer) and np.any(np.asarray(eta) > 0):
-        raise ParameterError("viscous", False, "True when eta > 0 (make_run(..., viscous=True) or make the run "
-                             "from these params)")  # fmt: skip
+        raise ParameterError(
+            "viscous", False, "True when eta > 0 (make_run(..., viscous=True) or make the run from these params)"
+        )
 
 
 def simulate(

@@ -27,6 +27,7 @@ __all__ = [
     "square",
     "sinusoid",
     "profile",
+    "read_profile",
     "named_surface",
     "with_material",
     "to_internal",
@@ -258,3 +259,34 @@ def interp(x, xp, fp):
 def modulus(surface: Surface, x):
     """Sample Young's modulus at ``x`` from the material map (only if ``has_material``)."""
     return interp(x, surface.material_x, surface.material_E)[0]
+
+
+def read_profile(path: str, *, flag: str = "--surface profile") -> Surface:
+    """The surface of a two-column CSV x_m,h_m [m] (a header line and ``#`` comments allowed),
+    scanned at speed 0 (set ``scan_speed`` with `dataclasses.replace`). Bad files raise
+    `ParameterError` naming ``flag``."""
+    try:
+        with open(path) as fh:
+            lines = [line for line in fh if line.strip() and not line.lstrip().startswith("#")]
+    except OSError as exc:
+        raise ParameterError(flag, path, f"a readable CSV of x_m,h_m ({exc.strerror})") from None
+    if lines:
+        try:
+            [float(v) for v in lines[0].split(",")]
+        except ValueError:
+            lines = lines[1:]  # a header such as x_m,h_m
+    try:
+        data = np.loadtxt(lines, delimiter=",", ndmin=2)
+    except ValueError as exc:
+        raise ParameterError(flag, path, f"numbers in two columns x_m,h_m ({exc})") from None
+    if data.shape[0] < 2 or data.shape[1] != 2:
+        raise ParameterError(flag, path, "two columns x_m,h_m and at least two rows")
+    x, h = data[:, 0], data[:, 1]
+    if np.max(np.abs(h)) > 1e-5 or np.ptp(x) > 1e-2:
+        raise ParameterError(
+            flag,
+            path,
+            f"positions and heights in metres (largest |h| {np.max(np.abs(h)):.3g}, "
+            f"x spans {np.ptp(x):.3g}: nm values need a factor 1e-9)",
+        )
+    return profile(x, h)

@@ -21,8 +21,18 @@ from .errors import ParameterError
 from .model import BOLTZMANN
 from .params import Params, replace, validate_params
 
-__all__ = ["Spectrum", "Equipartition", "ModeFit", "thermal_spectrum", "spectrum_run", "equipartition", "fit_modes",
-           "free_cantilever", "thermal_settings", "STEPS_PER_PERIOD"]  # fmt: skip
+__all__ = [
+    "Spectrum",
+    "Equipartition",
+    "ModeFit",
+    "thermal_spectrum",
+    "spectrum_run",
+    "equipartition",
+    "fit_modes",
+    "free_cantilever",
+    "thermal_settings",
+    "STEPS_PER_PERIOD",
+]
 
 STEPS_PER_PERIOD = 128  # of the fastest mode: a frequency error of the scheme ~(w dt)^2 / 24 = 1e-4
 DECIMATE = 32  # steps per deflection sample: 4 samples per period of the fastest mode
@@ -67,8 +77,12 @@ class ModeFit(NamedTuple):
         return _sho(np.asarray(f, float), self.frequency_hz, self.quality_factor, self.peak) + self.floor
 
     def as_dict(self) -> dict:
-        return {"frequency_hz": self.frequency_hz, "quality_factor": self.quality_factor,
-                "stiffness_n_m": self.stiffness_n_m, "variance_nm2": self.variance_nm2}  # fmt: skip
+        return {
+            "frequency_hz": self.frequency_hz,
+            "quality_factor": self.quality_factor,
+            "stiffness_n_m": self.stiffness_n_m,
+            "variance_nm2": self.variance_nm2,
+        }
 
 
 def _sho(f, f0, Q, P0):
@@ -99,15 +113,17 @@ def free_cantilever(params: Params, temperature: float) -> Params:
     """``params`` undriven (drive amplitudes 0, Q-control off) at ``temperature`` [K], the base
     `FAR` above a sample at 0: the cantilever as a thermal tune sees it."""
     K = params.n_tones
-    return validate_params(replace(params, drive_amplitude=np.zeros(K), temperature=temperature, detector_noise=0.0,
-                                   q_gain=0.0, base=FAR))  # fmt: skip
+    return validate_params(
+        replace(params, drive_amplitude=np.zeros(K), temperature=temperature, detector_noise=0.0, q_gain=0.0, base=FAR)
+    )
 
 
-def spectrum_run(params: Params, *, temperature: float = 300.0, segments: int = 4, x64: bool = False,
-                 resolution: float = 0.125):  # fmt: skip
+def spectrum_run(
+    params: Params, *, temperature: float = 300.0, segments: int = 4, x64: bool = False, resolution: float = 0.125
+):
     """(free cantilever, `Run`, samples per segment) of one thermal-tune trajectory: ``segments``
     Welch segments of deflection samples, one trace record per sample."""
-    from .simulation import make_run
+    from .run import make_run
 
     _check(temperature, segments=segments)
     free = free_cantilever(params, temperature)
@@ -115,8 +131,17 @@ def spectrum_run(params: Params, *, temperature: float = 300.0, segments: int = 
     n_samples = segments * nperseg
     periods = n_samples * DECIMATE * dt * float(np.min(free.drive_frequency))
     # a one-period window: the spectrum needs the trace alone, not the window's reductions
-    run = make_run(free, dt=dt, periods=periods, window=min(1.0, periods), impact="none", start="thermal",
-                   x64=x64, records=n_samples, chunk=256)  # fmt: skip
+    run = make_run(
+        free,
+        dt=dt,
+        periods=periods,
+        window=min(1.0, periods),
+        impact="none",
+        start="thermal",
+        x64=x64,
+        records=n_samples,
+        chunk=256,
+    )
     if run.record_every != DECIMATE or run.n_steps != n_samples * DECIMATE:
         raise ParameterError("segments", segments, "a run whose records are one deflection sample each")
     return free, run, nperseg
@@ -149,8 +174,9 @@ def thermal_spectrum(
     _check(temperature, segments=segments, trajectories=trajectories, batch=batch)
     if not (math.isfinite(detector_noise) and detector_noise >= 0):
         raise ParameterError("detector_noise", detector_noise, "a density >= 0 m/sqrt(Hz)")
-    free, run, nperseg = spectrum_run(params, temperature=temperature, segments=segments, x64=x64,
-                                      resolution=resolution)  # fmt: skip
+    free, run, nperseg = spectrum_run(
+        params, temperature=temperature, segments=segments, x64=x64, resolution=resolution
+    )
     rate = 1.0 / (DECIMATE * run.dt)
     sim = jax.jit(jax.vmap(lambda k: simulate(free, flat(0.0), run, key=k).trace.deflection))
     keys = jax.random.split(jax.random.key(seed), trajectories)
@@ -168,24 +194,31 @@ def thermal_spectrum(
     return Spectrum(f, psd_sum / count, count * segments, rate, float(temperature))
 
 
-def equipartition(params: Params, *, temperature: float = 300.0, periods: float = 2000.0, trajectories: int = 64,
-                  seed: int = 0, x64: bool = False, dt: float | None = None) -> Equipartition:  # fmt: skip
+def equipartition(
+    params: Params,
+    *,
+    temperature: float = 300.0,
+    periods: float = 2000.0,
+    trajectories: int = 64,
+    seed: int = 0,
+    x64: bool = False,
+    dt: float | None = None,
+) -> Equipartition:
     """Each mode's mean z_i^2 of the free cantilever ``params`` at ``temperature`` [K] over
     ``trajectories`` runs of ``periods`` (of the lowest drive tone), started in equilibrium, as
     one vmapped batch; ``dt`` [s] defaults to `thermal_settings`'."""
-    from .reductions import Acc
-    from .simulation import make_run, simulate
+    from .run import make_run
+    from .simulation import simulate
     from .surfaces import flat
 
     _check(temperature, trajectories=trajectories)
     free = free_cantilever(params, temperature)
     dt = thermal_settings(free)[0] if dt is None else dt
     run = make_run(free, dt=dt, periods=periods, window=periods, impact="none", start="thermal", x64=x64, records=1)
-    A = Acc(free.n_modes, free.n_tones)
 
     def one(key):
-        acc = simulate(free, flat(0.0), run, key=key).acc
-        return acc[A.block("mode_sq")] / acc[A.index("count")]
+        w = simulate(free, flat(0.0), run, key=key).window(free.n_modes, free.n_tones)
+        return w.mode_sq / w.count
 
     keys = jax.random.split(jax.random.key(seed), trajectories)
     var = np.asarray(jax.jit(jax.vmap(one))(keys), float) * 1e-18
@@ -238,8 +271,12 @@ def fit_modes(spectrum: Spectrum, params: Params, *, band_linewidths: float = 30
             return float(np.sum(np.log(m) + pb / m))
 
         scale = np.abs(start) + 1.0
-        best = minimize(lambda u, scale=scale: nll(u * scale), start / scale, method="Nelder-Mead",
-                        options=dict(xatol=1e-9, fatol=1e-9 * len(fb), maxiter=20000, maxfev=20000))  # fmt: skip
+        best = minimize(
+            lambda u, scale=scale: nll(u * scale),
+            start / scale,
+            method="Nelder-Mead",
+            options=dict(xatol=1e-9, fatol=1e-9 * len(fb), maxiter=20000, maxfev=20000),
+        )
         f0, Q, P0, B = (float(v) for v in np.exp(best.x * scale))
         variance = math.pi * P0 * f0 * Q / 2.0
         fits.append(ModeFit(f0, Q, variance * 1e18, kT / variance, B, P0, (float(fb[0]), float(fb[-1]))))

@@ -36,6 +36,10 @@ import sys
 import tempfile
 import time
 
+import afmjax
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
+
 REPEAT = 3
 
 
@@ -62,8 +66,13 @@ def _sweep_part(arg: str) -> dict:
     names, values = tuning.log_grid(kp=(0.1, 30.0, batch // 32), ki=(1e3, 1e6, 32))
     wall = _best(lambda: tuning.sweep(prep, names, values[:batch], chunk=batch, progress=False)[0], repeat=2)
     steps = prep.run.n_steps * 3 * batch
-    return {"batch": batch, "devices": devices, "wall_s": wall, "evaluations_per_s": batch / wall,
-            "ns_per_trajectory_step": wall / steps * 1e9}  # fmt: skip
+    return {
+        "batch": batch,
+        "devices": devices,
+        "wall_s": wall,
+        "evaluations_per_s": batch / wall,
+        "ns_per_trajectory_step": wall / steps * 1e9,
+    }
 
 
 def _closed_part(arg: str) -> dict:
@@ -92,8 +101,13 @@ def _closed_part(arg: str) -> dict:
     kps = jnp.geomspace(1.0, 20.0, batch).astype(jnp.float32)
     f = jax.jit(aj.devices.spread_vmap(one))
     wall = _best(lambda: f(kps))
-    return {"batch": batch, "observe": observe, "devices": devices, "wall_s": wall,
-            "ns_per_trajectory_step": wall / (run.n_steps * batch) * 1e9}  # fmt: skip
+    return {
+        "batch": batch,
+        "observe": observe,
+        "devices": devices,
+        "wall_s": wall,
+        "ns_per_trajectory_step": wall / (run.n_steps * batch) * 1e9,
+    }
 
 
 def _grad_part(arg: str) -> dict:
@@ -136,9 +150,28 @@ def _grad_part(arg: str) -> dict:
 def _cli_sweep(grid: int, replicas: int, periods: float, chunk: int) -> float:
     with tempfile.TemporaryDirectory() as folder:
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "tuning", "sweep", "--grid", str(grid), "--replicas", str(replicas),
-                        "--periods", str(periods), "--chunk", str(chunk), "--out", folder, "--quiet", "--json"],
-                       check=True, capture_output=True)  # fmt: skip
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "tuning",
+                "sweep",
+                "--grid",
+                str(grid),
+                "--replicas",
+                str(replicas),
+                "--periods",
+                str(periods),
+                "--chunk",
+                str(chunk),
+                "--out",
+                folder,
+                "--quiet",
+                "--json",
+            ],
+            check=True,
+            capture_output=True,
+        )
         return time.perf_counter() - t0
 
 
@@ -155,8 +188,11 @@ def _cli_part(arg: str) -> dict:
     steps = {p: aj.make_run(params, dt=8e-9, periods=p, window=p).n_steps for p in walls}
     runs = 16 * 16 * 2 * 3
     d_steps = runs * (steps[600.0] - steps[60.0])
-    return {"wall_60_s": walls[60.0], "wall_600_s": walls[600.0],
-            "ns_per_trajectory_step": (walls[600.0] - walls[60.0]) / d_steps * 1e9}  # fmt: skip
+    return {
+        "wall_60_s": walls[60.0],
+        "wall_600_s": walls[600.0],
+        "ns_per_trajectory_step": (walls[600.0] - walls[60.0]) / d_steps * 1e9,
+    }
 
 
 # the default afmjax tune before the tuning issue widened it: 12 steps of 0.3, one chain
@@ -172,8 +208,13 @@ def _tune_part(arg: str) -> dict:
         env["AFMJAX_COMPILE_CACHE"] = cache
         for label in ("cold", "warm"):
             t0 = time.perf_counter()
-            done = subprocess.run([sys.executable, "-m", "tuning", "tune", "--json", *TUNE_CONFIGS[arg]], check=True,
-                                  capture_output=True, text=True, env=env)  # fmt: skip
+            done = subprocess.run(
+                [sys.executable, "-m", "tuning", "tune", "--json", *TUNE_CONFIGS[arg]],
+                check=True,
+                capture_output=True,
+                text=True,
+                env=env,
+            )
             out[f"{label}_s"] = time.perf_counter() - t0
             result = json.loads(done.stdout)
             out[f"{label}_ratio_to_zn"] = {r["method"]: r.get("ratio_to_zn") for r in result["results"]}
@@ -214,8 +255,11 @@ def main(argv=None):
     def show(label, r, ns_key="ns_per_trajectory_step"):
         rows.append({"part": label} | r)
         ns = f"{r[ns_key]:13.1f}" if ns_key in r else f"{'':13}"
-        print(f"{label:52} {r['xla']:>12} {r.get('devices', ''):>7} {r.get('wall_s', float('nan')):8.2f} {ns} "
-              f"{r['peak_rss_mib']:9.0f}", flush=True)  # fmt: skip
+        print(
+            f"{label:52} {r['xla']:>12} {r.get('devices', ''):>7} {r.get('wall_s', float('nan')):8.2f} {ns} "
+            f"{r['peak_rss_mib']:9.0f}",
+            flush=True,
+        )
 
     def cli_rows():
         for xla in XLA_SETTINGS:
@@ -242,12 +286,20 @@ def main(argv=None):
         cli_rows()
         for devices, xla in ((d, x) for d in (1, cores) for x in XLA_SETTINGS):
             r = run("grad", str(devices), xla)
-            for what, key in (("objective, exact", "forward_exact"), ("objective, smooth", "forward_smooth"),
-                              ("value + gradient, smoothing (4 directions)", "smoothing"),
-                              ("value + gradient, reverse mode (smooth, 20 periods)", "reverse"),
-                              ("value + gradient, forward mode (smooth, 20 periods)", "forward")):  # fmt: skip
-                row = {"devices": devices, "wall_s": r[f"{key}_s"], "peak_rss_mib": r["peak_rss_mib"], "xla": xla,
-                       "ns_per_trajectory_step": r[f"{key}_ns_per_trajectory_step"]}  # fmt: skip
+            for what, key in (
+                ("objective, exact", "forward_exact"),
+                ("objective, smooth", "forward_smooth"),
+                ("value + gradient, smoothing (4 directions)", "smoothing"),
+                ("value + gradient, reverse mode (smooth, 20 periods)", "reverse"),
+                ("value + gradient, forward mode (smooth, 20 periods)", "forward"),
+            ):
+                row = {
+                    "devices": devices,
+                    "wall_s": r[f"{key}_s"],
+                    "peak_rss_mib": r["peak_rss_mib"],
+                    "xla": xla,
+                    "ns_per_trajectory_step": r[f"{key}_ns_per_trajectory_step"],
+                }
                 show(f"{what} (600 periods x 24 runs)", row)
     if args.big:
         for xla in XLA_SETTINGS:

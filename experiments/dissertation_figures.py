@@ -7,7 +7,10 @@ The same as ``afmjax reproduce --out OUT_DIR``; the experiments live in `afmjax.
 
 import sys
 
+import afmjax
 from afmjax.cli import main
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
 
 if __name__ == "__main__":
     out = sys.argv[1] if len(sys.argv) > 1 else "results/dissertation"

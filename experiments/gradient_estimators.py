@@ -31,6 +31,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import afmjax
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
+
 sys.path.insert(0, os.path.dirname(__file__))
 
 NAMES = ("kp", "ki", "lockin_bandwidth", "q_effective")
@@ -126,13 +130,33 @@ def main(argv=None):
             finite = bool(np.all(np.isfinite(g)))
             cos = float(g @ g_ref / (np.linalg.norm(g) * np.linalg.norm(g_ref))) if finite else float("nan")
             ratio = float(np.linalg.norm(g) / np.linalg.norm(g_ref)) if finite else float("nan")
-            rows.append({"point": label, "estimator": name, "cosine": cos, "magnitude_ratio": ratio,
-                         "seconds": costs[name], "gradient": g.tolist()})  # fmt: skip
-        rows.append({"point": label, "estimator": "reference (central differences)", "cosine": 1.0,
-                     "magnitude_ratio": 1.0, "seconds": t_cd, "gradient": g_ref.tolist(),
-                     "standard_error": ref_se.tolist(), "objective": f0, "blend_alpha": alpha})  # fmt: skip
-        print(f"\n{label}: exact objective {f0:.3e}, reference |g| {np.linalg.norm(g_ref):.3e} "
-              f"(se per entry {' '.join(f'{v:.1e}' for v in ref_se)}), blend alpha {alpha:.2f}")  # fmt: skip
+            rows.append(
+                {
+                    "point": label,
+                    "estimator": name,
+                    "cosine": cos,
+                    "magnitude_ratio": ratio,
+                    "seconds": costs[name],
+                    "gradient": g.tolist(),
+                }
+            )
+        rows.append(
+            {
+                "point": label,
+                "estimator": "reference (central differences)",
+                "cosine": 1.0,
+                "magnitude_ratio": 1.0,
+                "seconds": t_cd,
+                "gradient": g_ref.tolist(),
+                "standard_error": ref_se.tolist(),
+                "objective": f0,
+                "blend_alpha": alpha,
+            }
+        )
+        print(
+            f"\n{label}: exact objective {f0:.3e}, reference |g| {np.linalg.norm(g_ref):.3e} "
+            f"(se per entry {' '.join(f'{v:.1e}' for v in ref_se)}), blend alpha {alpha:.2f}"
+        )
         print(f"{'estimator':34} {'cosine':>7} {'|g|/|ref|':>10} {'seconds':>8}")
         for r in rows:
             if r["point"] == label:

@@ -23,6 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import afmjax
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
+
 sys.path.insert(0, os.path.dirname(__file__))
 
 POINTS = {"start (1, 1e4)": (1.0, 1e4), "gentle (3, 2e4)": (3.0, 2e4), "ZN (14.1, 6.6e4)": (14.1, 6.6e4)}
@@ -71,20 +75,37 @@ def main(argv=None):
             v_f, g_f = (np.asarray(a, dtype=float) for a in fwd(x))
             scale = np.max(np.abs(g_r))
             rel = float(np.max(np.abs(g_f - g_r)) / scale) if scale > 0 and np.isfinite(scale) else float("nan")
-            rows.append(dict(point=label, truncate=truncate, value_s=t_value, reverse_s=t_rev, forward_s=t_fwd,
-                             reverse_x=t_rev / t_value, forward_x=t_fwd / t_value,
-                             value_ns_per_step=t_value / steps * 1e9, forward_ns_per_step=t_fwd / steps * 1e9,
-                             reverse_ns_per_step=t_rev / steps * 1e9, gradient_reverse=g_r.tolist(),
-                             gradient_forward=g_f.tolist(), relative_difference=rel,
-                             value_difference=float(abs(v_f - v_r) / abs(v_r))))  # fmt: skip
+            rows.append(
+                dict(
+                    point=label,
+                    truncate=truncate,
+                    value_s=t_value,
+                    reverse_s=t_rev,
+                    forward_s=t_fwd,
+                    reverse_x=t_rev / t_value,
+                    forward_x=t_fwd / t_value,
+                    value_ns_per_step=t_value / steps * 1e9,
+                    forward_ns_per_step=t_fwd / steps * 1e9,
+                    reverse_ns_per_step=t_rev / steps * 1e9,
+                    gradient_reverse=g_r.tolist(),
+                    gradient_forward=g_f.tolist(),
+                    relative_difference=rel,
+                    value_difference=float(abs(v_f - v_r) / abs(v_r)),
+                )
+            )
             r = rows[-1]
-            print(f"{label:18} truncate {str(truncate):5}: value {t_value:6.2f} s, reverse {t_rev:6.2f} s "
-                  f"({r['reverse_x']:.1f}x), forward {t_fwd:6.2f} s ({r['forward_x']:.1f}x); "
-                  f"gradients differ by {rel:.1e} (reverse {g_r[0]:.4g}, {g_r[1]:.4g})", flush=True)  # fmt: skip
+            print(
+                f"{label:18} truncate {str(truncate):5}: value {t_value:6.2f} s, reverse {t_rev:6.2f} s "
+                f"({r['reverse_x']:.1f}x), forward {t_fwd:6.2f} s ({r['forward_x']:.1f}x); "
+                f"gradients differ by {rel:.1e} (reverse {g_r[0]:.4g}, {g_r[1]:.4g})",
+                flush=True,
+            )
     print(f"\n{'point':18} {'truncate':>8} {'value ns/step':>14} {'reverse':>8} {'forward':>8} {'rel. diff':>10}")
     for r in rows:
-        print(f"{r['point']:18} {str(r['truncate']):>8} {r['value_ns_per_step']:14.0f} {r['reverse_x']:7.1f}x "
-              f"{r['forward_x']:7.1f}x {r['relative_difference']:10.1e}")  # fmt: skip
+        print(
+            f"{r['point']:18} {str(r['truncate']):>8} {r['value_ns_per_step']:14.0f} {r['reverse_x']:7.1f}x "
+            f"{r['forward_x']:7.1f}x {r['relative_difference']:10.1e}"
+        )
     from machine import machine_info
 
     meta = machine_info("optax") | {"periods": args.periods, "trajectory_steps": steps}

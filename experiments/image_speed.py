@@ -16,9 +16,12 @@ import time
 
 import numpy as np
 
+import afmjax
 import afmjax as aj
 from afmjax.imaging import sample, scan_image
 from afmjax.loop import make_control
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
 
 
 def main(argv=None):

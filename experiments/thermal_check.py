@@ -20,6 +20,10 @@ import time
 
 import numpy as np
 
+import afmjax
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
+
 
 def equipartition_rows(quick):
     import afmjax as aj
@@ -34,8 +38,15 @@ def equipartition_rows(quick):
     wall = time.perf_counter() - t0
     rows = []
     for i in range(p.n_modes):
-        rows.append(dict(mode=i, variance_nm2=e.variance[i] * 1e18, expected_nm2=e.expected[i] * 1e18,
-                         ratio=e.variance[i] / e.expected[i], ratio_se=e.variance_se[i] / e.expected[i]))  # fmt: skip
+        rows.append(
+            dict(
+                mode=i,
+                variance_nm2=e.variance[i] * 1e18,
+                expected_nm2=e.expected[i] * 1e18,
+                ratio=e.variance[i] / e.expected[i],
+                ratio_se=e.variance_se[i] / e.expected[i],
+            )
+        )
     return dict(trajectories=trajectories, periods=periods, wall_s=wall, rows=rows)
 
 
@@ -72,9 +83,17 @@ def tune_rows(quick):
         spectrum = thermal_spectrum(p, temperature=300.0, trajectories=traj, segments=seg, seed=3)
         wall = time.perf_counter() - t0
         for i, fit in enumerate(fit_modes(spectrum, p)):
-            out.append(dict(preset=name, mode=i, segments=spectrum.segments, wall_s=wall,
-                            f_ratio=fit.frequency_hz / float(p.f[i]), q_ratio=fit.quality_factor / float(p.Q[i]),
-                            k_ratio=fit.stiffness_n_m / float(p.k[i])))  # fmt: skip
+            out.append(
+                dict(
+                    preset=name,
+                    mode=i,
+                    segments=spectrum.segments,
+                    wall_s=wall,
+                    f_ratio=fit.frequency_hz / float(p.f[i]),
+                    q_ratio=fit.quality_factor / float(p.Q[i]),
+                    k_ratio=fit.stiffness_n_m / float(p.k[i]),
+                )
+            )
     return out
 
 
@@ -88,8 +107,9 @@ def viscous_rows():
     from afmjax.reductions import Acc
 
     p = aj.replace(aj.get_preset("tapping").params, base=40e-9)
-    run = aj.make_run(p, dt=1e-9, periods=400, window=20, impact="none", start="free", x64=True, records=40,
-                      viscous=True)  # fmt: skip  # compiled in: eta is vmapped from 0
+    run = aj.make_run(
+        p, dt=1e-9, periods=400, window=20, impact="none", start="free", x64=True, records=40, viscous=True
+    )  # compiled in: eta is vmapped from 0
     etas = (0.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0)
 
     def one(eta):
@@ -109,9 +129,17 @@ def viscous_rows():
     for i, eta in enumerate(etas):
         get = lambda n, i=i: acc[i, A.index(n)] / 20.0  # noqa: E731
         balance = get("drive_work") - get("damping_loss") - (get("energy_end") - get("energy_start"))
-        rows.append(dict(eta_pa_s=eta, viscous_aj=get("viscous"), dissipated_aj=get("dissipated"),
-                         balance_aj=balance, phase_formula_aj=e_phase[i] - e_phase[0], amplitude_nm=amp[i],
-                         phase_deg=math.degrees(ph[i])))  # fmt: skip
+        rows.append(
+            dict(
+                eta_pa_s=eta,
+                viscous_aj=get("viscous"),
+                dissipated_aj=get("dissipated"),
+                balance_aj=balance,
+                phase_formula_aj=e_phase[i] - e_phase[0],
+                amplitude_nm=amp[i],
+                phase_deg=math.degrees(ph[i]),
+            )
+        )
     return rows
 
 
@@ -131,9 +159,10 @@ def cost_rows(quick):
     bases = 40e-9 + 1e-12 * jnp.arange(batch)
     control, spec = make_control("pi", kp=3.0, ki=6.6e4, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3)
     cases = []
-    for label, kw in (("fixed base, full observation", dict(window=1, records=50)),
-                      ("closed loop, loop observation (the tuner's)", dict(window=60, records=20, loop=spec,
-                                                                           observe="loop"))):  # fmt: skip
+    for label, kw in (
+        ("fixed base, full observation", dict(window=1, records=50)),
+        ("closed loop, loop observation (the tuner's)", dict(window=60, records=20, loop=spec, observe="loop")),
+    ):
         for temp, params in (("off", p), ("300 K", hot)):
             run = aj.make_run(params, dt=8e-9, periods=60, impact="reset", start="free", **kw)
             ctrl = control if "loop" in kw else None
@@ -174,37 +203,49 @@ def main(argv=None):
     for i in range(2):
         r32, s32 = prec["f32"]["ratio"][i], prec["f32"]["ratio_se"][i]
         r64, s64 = prec["f64"]["ratio"][i], prec["f64"]["ratio_se"][i]
-        print(f"  mode {i}: f32 {r32:.4f} +- {s32:.4f}, f64 {r64:.4f} +- {s64:.4f}, "
-              f"difference {(r32 - r64) / math.hypot(s32, s64):+.2f} standard errors")  # fmt: skip
+        print(
+            f"  mode {i}: f32 {r32:.4f} +- {s32:.4f}, f64 {r64:.4f} +- {s64:.4f}, "
+            f"difference {(r32 - r64) / math.hypot(s32, s64):+.2f} standard errors"
+        )
     eq = equipartition_rows(args.quick)
     out["equipartition"] = eq
-    print(f"\nequipartition, thesis-bimodal at 300 K ({eq['trajectories']} trajectories x {eq['periods']} periods, "
-          f"{eq['wall_s']:.0f} s):")  # fmt: skip
+    print(
+        f"\nequipartition, thesis-bimodal at 300 K ({eq['trajectories']} trajectories x {eq['periods']} periods, "
+        f"{eq['wall_s']:.0f} s):"
+    )
     print(f"  {'mode':>4} {'<z^2> [nm^2]':>14} {'k_B T/k [nm^2]':>15} {'ratio':>8} {'+- se':>7}")
     for r in eq["rows"]:
-        print(f"  {r['mode']:>4} {r['variance_nm2']:14.5g} {r['expected_nm2']:15.5g} {r['ratio']:8.4f} "
-              f"{r['ratio_se']:7.4f}")  # fmt: skip
+        print(
+            f"  {r['mode']:>4} {r['variance_nm2']:14.5g} {r['expected_nm2']:15.5g} {r['ratio']:8.4f} "
+            f"{r['ratio_se']:7.4f}"
+        )
     tune = tune_rows(args.quick)
     out["thermal_tune"] = tune
     print("\nthermal tune (fit / parameter):")
     print(f"  {'preset':16} {'mode':>4} {'segments':>8} {'f':>9} {'Q':>8} {'k':>8} {'wall s':>7}")
     for r in tune:
-        print(f"  {r['preset']:16} {r['mode']:>4} {r['segments']:>8} {r['f_ratio']:9.6f} {r['q_ratio']:8.4f} "
-              f"{r['k_ratio']:8.4f} {r['wall_s']:7.0f}")  # fmt: skip
+        print(
+            f"  {r['preset']:16} {r['mode']:>4} {r['segments']:>8} {r['f_ratio']:9.6f} {r['q_ratio']:8.4f} "
+            f"{r['k_ratio']:8.4f} {r['wall_s']:7.0f}"
+        )
     visc = viscous_rows()
     out["viscous"] = visc
     print("\nKelvin-Voigt contact, tapping at b = 40 nm (aJ per period; phase formula minus its eta = 0 reading):")
     head = ("eta Pa s", "integral", "dissipated", "balance", "phase", "A nm", "phi deg")
     print("  " + " ".join(f"{h:>10}" for h in head))
     for r in visc:
-        print(f"  {r['eta_pa_s']:9.0f} {r['viscous_aj']:10.5g} {r['dissipated_aj']:11.5g} {r['balance_aj']:10.5g} "
-              f"{r['phase_formula_aj']:10.5g} {r['amplitude_nm']:8.3f} {r['phase_deg']:8.3f}")  # fmt: skip
+        print(
+            f"  {r['eta_pa_s']:9.0f} {r['viscous_aj']:10.5g} {r['dissipated_aj']:11.5g} {r['balance_aj']:10.5g} "
+            f"{r['phase_formula_aj']:10.5g} {r['amplitude_nm']:8.3f} {r['phase_deg']:8.3f}"
+        )
     cost = cost_rows(args.quick)
     out["cost"] = cost
     print("\nthermal force's cost per trajectory-step (best of interleaved repeats):")
     for r in cost:
-        print(f"  {r['case']:46} batch {r['batch']}: off {r['ns_off']:.1f} ns, 300 K {r['ns_thermal']:.1f} ns, "
-              f"ratio {r['ratio']:.2f}")  # fmt: skip
+        print(
+            f"  {r['case']:46} batch {r['batch']}: off {r['ns_off']:.1f} ns, 300 K {r['ns_thermal']:.1f} ns, "
+            f"ratio {r['ratio']:.2f}"
+        )
     sys.path.insert(0, os.path.dirname(__file__))
     from machine import machine_info
 

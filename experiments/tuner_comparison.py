@@ -23,6 +23,10 @@ import time
 
 import numpy as np
 
+import afmjax
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
+
 sys.path.insert(0, os.path.dirname(__file__))
 
 
@@ -33,9 +37,13 @@ def main(argv=None):
     ap.add_argument("--periods", type=float, default=600.0)
     ap.add_argument("--record", default=os.path.join(os.path.dirname(__file__), "results", "tuner_comparison.json"))
     ap.add_argument("--out", default=None, help="folder keeping each finished method (resume)")
-    ap.add_argument("--holdout-periods", type=float, default=300.0,
-                    help="also judge every pick on the same surfaces run over this many periods (their features "
-                         "twice as fast in time at 300), paired to ZN there; 0: off")  # fmt: skip
+    ap.add_argument(
+        "--holdout-periods",
+        type=float,
+        default=300.0,
+        help="also judge every pick on the same surfaces run over this many periods (their features "
+        "twice as fast in time at 300), paired to ZN there; 0: off",
+    )
     args = ap.parse_args(argv)
 
     from machine import machine_info, save_record
@@ -58,15 +66,19 @@ def main(argv=None):
             r[f"ratio_to_{ref}"], r[f"ratio_to_{ref}_ci95"] = pr["robust"], list(pr["robust_ci"])
     if args.holdout_periods > 0:
         holdout(comp.results, tuning, args.holdout_periods, args.replicas)
-    print(f"\n{'method':8} {'settings':58} {'x ZN [95 % CI]':>24} {'evals':>6} {'Gsteps':>7} {'wall s':>7} "
-          f"{'topography RMSE nm (per surface)':>34}")  # fmt: skip
+    print(
+        f"\n{'method':8} {'settings':58} {'x ZN [95 % CI]':>24} {'evals':>6} {'Gsteps':>7} {'wall s':>7} "
+        f"{'topography RMSE nm (per surface)':>34}"
+    )
     for r in comp.results:
         settings = ", ".join(f"{k} {v:.3g}" for k, v in r["gains"].items())
         ci = r.get("ratio_to_zn_ci95", (float("nan"), float("nan")))
         ratio = f"{r.get('ratio_to_zn', float('nan')):.3g} [{ci[0]:.3g}, {ci[1]:.3g}]"
         topo = " / ".join(f"{v['topography_rmse_nm']:.2f}" for v in r["surfaces"].values())
-        print(f"{r['method']:8} {settings:58} {ratio:>24} {r['evaluations']:6d} {r['trajectory_steps'] / 1e9:7.3g} "
-              f"{r['wall_s']:7.1f} {topo:>34}")  # fmt: skip
+        print(
+            f"{r['method']:8} {settings:58} {ratio:>24} {r['evaluations']:6d} {r['trajectory_steps'] / 1e9:7.3g} "
+            f"{r['wall_s']:7.1f} {topo:>34}"
+        )
         if ref is not None and f"ratio_to_{ref}" in r:
             lo, hi = r[f"ratio_to_{ref}_ci95"]
             print(f"{'':8} x {ref} on the same runs: {r[f'ratio_to_{ref}']:.3g} [{lo:.3g}, {hi:.3g}]")
@@ -74,8 +86,10 @@ def main(argv=None):
             h = r["holdout"]
             per = " / ".join(f"{v:.3g}" for v in h["surfaces_ratio_to_zn"])
             lo, hi = h["ratio_to_zn_ci95"]
-            print(f"{'':8} held out ({h['periods']:g} periods): {h['ratio_to_zn']:.3g} [{lo:.3g}, {hi:.3g}] x ZN; "
-                  f"flat / ramp / square {per}")  # fmt: skip
+            print(
+                f"{'':8} held out ({h['periods']:g} periods): {h['ratio_to_zn']:.3g} [{lo:.3g}, {hi:.3g}] x ZN; "
+                f"flat / ramp / square {per}"
+            )
     print()
     print(markdown(comp.results, ref))
     record = {"machine": machine_info("optax", "cma"), "settings": vars(args), "wall_s": wall, "results": comp.results}
@@ -93,13 +107,20 @@ def holdout(results, tuning, periods: float, replicas: int) -> None:
     zn = runs.get("zn")
     for r in results:
         ise = runs[r["method"]].mean(axis=1)
-        r["holdout"] = {"periods": periods, "replicas": replicas, "ise_nm2_s": ise.tolist(),
-                        "objective": float(ise.mean())}  # fmt: skip
+        r["holdout"] = {
+            "periods": periods,
+            "replicas": replicas,
+            "ise_nm2_s": ise.tolist(),
+            "objective": float(ise.mean()),
+        }
         if zn is not None:
             pr = tuning.paired_ratio(runs[r["method"]], zn)
-            r["holdout"] |= {"ratio_to_zn": pr["robust"], "ratio_to_zn_ci95": list(pr["robust_ci"]),
-                             "surfaces_ratio_to_zn": list(pr["surfaces"]),
-                             "surfaces_ratio_to_zn_ci95": [list(c) for c in pr["surfaces_ci"]]}  # fmt: skip
+            r["holdout"] |= {
+                "ratio_to_zn": pr["robust"],
+                "ratio_to_zn_ci95": list(pr["robust_ci"]),
+                "surfaces_ratio_to_zn": list(pr["surfaces"]),
+                "surfaces_ratio_to_zn_ci95": [list(c) for c in pr["surfaces_ci"]],
+            }
 
 
 def markdown(results, ref) -> str:
@@ -120,12 +141,20 @@ def markdown(results, ref) -> str:
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
         g = r["gains"]
-        cells = [r["method"], f"{g['kp']:.3g}", f"{g['ki']:.3g}", f"{g.get('lockin_bandwidth', 20e3) / 1e3:.3g}",
-                 f"{g['q_effective']:.3g}" if "q_effective" in g else "off", f"{r['objective']:.3g}",
-                 ci(r, "ratio_to_zn")]  # fmt: skip
+        cells = [
+            r["method"],
+            f"{g['kp']:.3g}",
+            f"{g['ki']:.3g}",
+            f"{g.get('lockin_bandwidth', 20e3) / 1e3:.3g}",
+            f"{g['q_effective']:.3g}" if "q_effective" in g else "off",
+            f"{r['objective']:.3g}",
+            ci(r, "ratio_to_zn"),
+        ]
         cells += [ci(r, f"ratio_to_{ref}")] if ref else []
-        cells += [" / ".join(f"{s.get('ratio_to_zn', float('nan')):.3g}" for s in r["surfaces"].values()),
-                  " / ".join(f"{s['topography_rmse_nm']:.2f}" for s in r["surfaces"].values())]  # fmt: skip
+        cells += [
+            " / ".join(f"{s.get('ratio_to_zn', float('nan')):.3g}" for s in r["surfaces"].values()),
+            " / ".join(f"{s['topography_rmse_nm']:.2f}" for s in r["surfaces"].values()),
+        ]
         cells += [ci(r["holdout"], "ratio_to_zn")] if held else []
         cells += [str(r["evaluations"]), f"{r['wall_s']:.0f}"]
         rows.append("| " + " | ".join(cells) + " |")

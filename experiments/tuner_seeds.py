@@ -17,6 +17,10 @@ import os
 import sys
 import time
 
+import afmjax
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
+
 sys.path.insert(0, os.path.dirname(__file__))
 
 
@@ -24,8 +28,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--designs", default="2x24,3x20", help="comma separated CHAINSxSTEPS (default 2x24,3x20)")
     ap.add_argument("--seeds", default="0,10,20,30", help="race seeds (default 0,10,20,30)")
-    ap.add_argument("--fraction", type=float, default=None, help="race fraction for every design (default: 1/3 "
-                    "for 2 chains, 1/4 above)")  # fmt: skip
+    ap.add_argument(
+        "--fraction",
+        type=float,
+        default=None,
+        help="race fraction for every design (default: 1/3 for 2 chains, 1/4 above)",
+    )
     ap.add_argument("--replicas", type=int, default=32, help="judging replicas per surface (default 32)")
     ap.add_argument("--record", default=os.path.join(os.path.dirname(__file__), "results", "tuner_seeds.json"))
     args = ap.parse_args(argv)
@@ -50,22 +58,42 @@ def main(argv=None):
         fraction = args.fraction or (1 / 3 if chains <= 2 else 1 / 4)
         for seed in (int(s) for s in args.seeds.split(",")):
             t0 = time.perf_counter()
-            r = tuning.raced(None, select, start, starts=chains, steps=steps, seed=seed, race_fraction=fraction,
-                             learning_rate=1.0, gradient="smoothing", progress=False)  # fmt: skip
+            r = tuning.raced(
+                None,
+                select,
+                start,
+                starts=chains,
+                steps=steps,
+                seed=seed,
+                race_fraction=fraction,
+                learning_rate=1.0,
+                gradient="smoothing",
+                progress=False,
+            )
             wall = time.perf_counter() - t0
             gains = dict(r.gains)
             q = gains.pop("q_effective")
             judge = tuning.replicate(tuning.prepare(dataclasses.replace(problem, q_effective=q)), args.replicas)
             runs = tuning.evaluate(judge, gains).runs[:, :, 0]
             pr = tuning.paired_ratio(runs, zn_runs)
-            row = {"design": design, "seed": seed, "gains": r.gains, "selected": r.objective, "chains": list(r.chains),
-                   "evaluations": r.evaluations["exact"], "wall_s": wall, "ratio_to_zn": pr["robust"],
-                   "ratio_to_zn_ci95": list(pr["robust_ci"])}  # fmt: skip
+            row = {
+                "design": design,
+                "seed": seed,
+                "gains": r.gains,
+                "selected": r.objective,
+                "chains": list(r.chains),
+                "evaluations": r.evaluations["exact"],
+                "wall_s": wall,
+                "ratio_to_zn": pr["robust"],
+                "ratio_to_zn_ci95": list(pr["robust_ci"]),
+            }
             rows.append(row)
             lo, hi = row["ratio_to_zn_ci95"]
-            print(f"{design:6} seed {seed:3d}: x ZN {pr['robust']:.3g} [{lo:.3g}, {hi:.3g}], Q_eff {q:.3g}, "
-                  f"{row['evaluations']} evaluations, {wall:.0f} s, chains {[f'{c:.3g}' for c in r.chains]}",
-                  flush=True)  # fmt: skip
+            print(
+                f"{design:6} seed {seed:3d}: x ZN {pr['robust']:.3g} [{lo:.3g}, {hi:.3g}], Q_eff {q:.3g}, "
+                f"{row['evaluations']} evaluations, {wall:.0f} s, chains {[f'{c:.3g}' for c in r.chains]}",
+                flush=True,
+            )
     save_record(args.record, {"rows": rows, "replicas": args.replicas, "machine": machine_info("optax")})
     print(f"written: {args.record}")
 

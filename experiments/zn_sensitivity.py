@@ -4,6 +4,10 @@
 
 `tuning.zn` bisects the P-only loop's gain for a sustained oscillation on one step experiment
 from the engaged state. This runs that search from the engaged state moved by k x 1e-3 nm
+
+import afmjax
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
 (`tuning.problem.REPLICA_DZ_NM`, the replicas' own offsets), k = 0 .. offsets - 1, and judges
 each resulting ZN-PI on `afmjax tune`'s default problem (600 periods), 32 judging runs per surface, paired to k = 0 (the
 reference every tuner is compared with). Prints a table; records it with the machine and
@@ -61,9 +65,12 @@ def main(argv=None):
     for k, row in enumerate(rows):
         if k in runs and 0 in runs:
             pr = tuning.paired_ratio(runs[k], runs[0])
-            row |= {"objective": float(runs[k].mean()), "ratio_to_reference": pr["robust"],
-                    "ratio_to_reference_ci95": list(pr["robust_ci"]),
-                    "surfaces_ratio": list(pr["surfaces"])}  # fmt: skip
+            row |= {
+                "objective": float(runs[k].mean()),
+                "ratio_to_reference": pr["robust"],
+                "ratio_to_reference_ci95": list(pr["robust_ci"]),
+                "surfaces_ratio": list(pr["surfaces"]),
+            }
     print("| offset [nm] | Ku | Tu [us] | Kp | Ki [1/s] | robust ISE [nm^2 s] | x reference ZN [95 % CI] |")
     print("|---|---|---|---|---|---|---|")
     for row in rows:
@@ -71,11 +78,15 @@ def main(argv=None):
             print(f"| {row['offset_nm']:.0e} | no bracket | - | - | - | - | - |")
             continue
         lo, hi = row.get("ratio_to_reference_ci95", (np.nan, np.nan))
-        print(f"| {row['offset_nm']:.0e} | {row['ku']:.1f} | {row['tu_s'] * 1e6:.0f} | {row['gains']['kp']:.3g} | "
-              f"{row['gains']['ki']:.3g} | {row.get('objective', np.nan):.3g} | "
-              f"{row.get('ratio_to_reference', np.nan):.3g} [{lo:.3g}, {hi:.3g}] |")  # fmt: skip
-    save_record(args.record, {"rows": rows, "replicas": args.replicas, "wall_s": time.perf_counter() - t0,
-                              "machine": machine_info()})  # fmt: skip
+        print(
+            f"| {row['offset_nm']:.0e} | {row['ku']:.1f} | {row['tu_s'] * 1e6:.0f} | {row['gains']['kp']:.3g} | "
+            f"{row['gains']['ki']:.3g} | {row.get('objective', np.nan):.3g} | "
+            f"{row.get('ratio_to_reference', np.nan):.3g} [{lo:.3g}, {hi:.3g}] |"
+        )
+    save_record(
+        args.record,
+        {"rows": rows, "replicas": args.replicas, "wall_s": time.perf_counter() - t0, "machine": machine_info()},
+    )
     print(f"written: {args.record}")
 
 

@@ -194,8 +194,22 @@ def test_closed_loop_json_and_plot(capsys, tmp_path):
 def test_closed_loop_under_the_synchronous_demodulator(capsys, surface):
     # the sync estimator from the engaged start (the step surface: its start height is read from
     # a Python float, which once failed)
-    argv = ["simulate", "--surface", surface, "--controller", "pi", "--ki", "2e4", "--estimator", "sync",
-            "--periods", "20", "--window", "10", "--json"]  # fmt: skip
+    argv = [
+        "simulate",
+        "--surface",
+        surface,
+        "--controller",
+        "pi",
+        "--ki",
+        "2e4",
+        "--estimator",
+        "sync",
+        "--periods",
+        "20",
+        "--window",
+        "10",
+        "--json",
+    ]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["estimator"] == "sync"
@@ -224,9 +238,30 @@ def test_bad_loop_input_exits_2(argv, name, capsys):
 
 def test_image_json_and_files(capsys, tmp_path):
     plot, arrays = tmp_path / "img.png", tmp_path / "img.npz"
-    args = ["image", "--sample", "steps", "--size-um", "0.05", "--lines", "2", "--pixels", "4", "--dt-ns", "8",
-            "--warm-periods", "50", "--lead-periods", "10", "--scan-speed-um-s", "50", "--json",
-            "--plot", str(plot), "--npz", str(arrays)]  # fmt: skip
+    args = [
+        "image",
+        "--sample",
+        "steps",
+        "--size-um",
+        "0.05",
+        "--lines",
+        "2",
+        "--pixels",
+        "4",
+        "--dt-ns",
+        "8",
+        "--warm-periods",
+        "50",
+        "--lead-periods",
+        "10",
+        "--scan-speed-um-s",
+        "50",
+        "--json",
+        "--plot",
+        str(plot),
+        "--npz",
+        str(arrays),
+    ]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert {"topography_rmse_nm", "probe_loss_fraction", "topography_nm", "tone_phase_deg"} <= set(out)
@@ -251,15 +286,42 @@ def test_image_bad_input_exits_2(capsys, args, name):
     assert err.startswith("afmjax: error:") and name in err and err.count("\n") == 1
 
 
-APPROACH_ROW = {"base_nm", "amplitude_nm", "phase_deg", "min_distance_nm", "peak_force_nN", "mean_deflection_nm",
-                "dissipated_energy_aJ_per_period"}  # fmt: skip
+APPROACH_ROW = {
+    "base_nm",
+    "amplitude_nm",
+    "phase_deg",
+    "min_distance_nm",
+    "peak_force_nN",
+    "mean_deflection_nm",
+    "dissipated_energy_aJ_per_period",
+}
 
 
 def test_dynamics_approach_json_contract(capsys, tmp_path):
     plot = tmp_path / "approach.png"
-    argv = ["dynamics", "approach", "--preset", "tapping", "--set", "drive_amplitude=10e-9", "--from-nm", "12",
-            "--to-nm", "9", "--step-nm", "1", "--periods", "40", "--window", "10", "--dt-ns", "8", "--json",
-            "--plot", str(plot)]  # fmt: skip
+    argv = [
+        "dynamics",
+        "approach",
+        "--preset",
+        "tapping",
+        "--set",
+        "drive_amplitude=10e-9",
+        "--from-nm",
+        "12",
+        "--to-nm",
+        "9",
+        "--step-nm",
+        "1",
+        "--periods",
+        "40",
+        "--window",
+        "10",
+        "--dt-ns",
+        "8",
+        "--json",
+        "--plot",
+        str(plot),
+    ]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     assert [r["base_nm"] for r in out["approach"]] == [12, 11, 10, 9]
@@ -273,9 +335,25 @@ def test_dynamics_approach_json_contract(capsys, tmp_path):
 
 
 def test_dynamics_bifurcation_json(capsys):
-    argv = ["dynamics", "bifurcation", "--preset", "thesis-single", "--set", "restitution=0.5", "--parameter",
-            "base", "--values", "40e-9,45e-9", "--periods", "120", "--window", "8", "--dt-ns", "4",
-            "--json"]  # fmt: skip
+    argv = [
+        "dynamics",
+        "bifurcation",
+        "--preset",
+        "thesis-single",
+        "--set",
+        "restitution=0.5",
+        "--parameter",
+        "base",
+        "--values",
+        "40e-9,45e-9",
+        "--periods",
+        "120",
+        "--window",
+        "8",
+        "--dt-ns",
+        "4",
+        "--json",
+    ]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["parameter"] == "base" and len(out["strobe_nm"]) == 2

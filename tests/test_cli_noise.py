@@ -10,8 +10,23 @@ from afmjax.cli import main
 
 def test_thermal_json_and_plot(capsys, tmp_path):
     plot = tmp_path / "thermal.png"
-    code = main(["thermal", "--preset", "tapping", "--trajectories", "16", "--segments", "2", "--batch", "16",
-                 "--json", "--quiet", "--plot", str(plot)])  # fmt: skip
+    code = main(
+        [
+            "thermal",
+            "--preset",
+            "tapping",
+            "--trajectories",
+            "16",
+            "--segments",
+            "2",
+            "--batch",
+            "16",
+            "--json",
+            "--quiet",
+            "--plot",
+            str(plot),
+        ]
+    )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert out["segments"] == 32 and out["temperature_k"] == 300.0 and "provenance" in out

@@ -23,8 +23,9 @@ def test_version(capsys):
     assert code == 0 and out.strip() == f"afmjax {aj.__version__}"
 
 
-@pytest.mark.parametrize("preset, surface, sigma0", [("tapping", "flat", 6.0), ("tapping", "ramp", 1.0),
-                                                     ("thesis-single", "flat", 6.0)])  # fmt: skip
+@pytest.mark.parametrize(
+    "preset, surface, sigma0", [("tapping", "flat", 6.0), ("tapping", "ramp", 1.0), ("thesis-single", "flat", 6.0)]
+)
 def test_base_height_is_above_the_surface_under_the_tip(capsys, preset, surface, sigma0):
     code, out, err = _run(capsys, ["simulate", "--preset", preset, "--surface", surface, *SHORT])
     assert code == 0, err

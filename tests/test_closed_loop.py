@@ -151,8 +151,18 @@ def test_hybrid_switch_moves_the_base_without_a_jump(settled):
     periods = 240
     duration = periods / float(p.f[0])
     down = aj.step(0.0, -20e-9, 1e-6 / 12, 0.0, scan_speed=1e-6 / duration)
-    control, spec = make_control("hybrid", kp=1.0, ki=2e4, kp2=20.0, ki2=2e4, setpoint=0.9, estimator="lockin",
-                                 lockin_bandwidth=20e3, b_min=-500e-9, b_max=500e-9)  # fmt: skip
+    control, spec = make_control(
+        "hybrid",
+        kp=1.0,
+        ki=2e4,
+        kp2=20.0,
+        ki2=2e4,
+        setpoint=0.9,
+        estimator="lockin",
+        lockin_bandwidth=20e3,
+        b_min=-500e-9,
+        b_max=500e-9,
+    )
     run = aj.make_run(p, dt=1e-9, periods=periods, window=periods, loop=spec, records=periods * 40)
     trace = aj.simulate(p, down, run, control=control, initial=warm[0]).trace
     estimate, base = np.asarray(trace.estimate), np.asarray(trace.base)
@@ -215,8 +225,16 @@ def _after_tall_feature(anti_windup):
     after the feature ends at 1.2 ms."""
     p = aj.get_preset("tapping").params
     nm, um, dt = 1e-9, 1e-6, 8e-9
-    control, spec = make_control("pi", ki=5e3, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3,
-                                 b_min=-100 * nm, b_max=55 * nm, anti_windup=anti_windup)  # fmt: skip
+    control, spec = make_control(
+        "pi",
+        ki=5e3,
+        setpoint=0.9,
+        estimator="lockin",
+        lockin_bandwidth=20e3,
+        b_min=-100 * nm,
+        b_max=55 * nm,
+        anti_windup=anti_windup,
+    )
     warm_run = aj.make_run(p, dt=dt, periods=800, window=1, start="free", loop=spec, records=1)
     warm = aj.simulate(p, aj.flat(0.0), warm_run, control=control)
     x = np.array([0, 0.2, 0.2001, 1.2, 1.2001, 4.0]) * um

@@ -53,8 +53,9 @@ def test_approach_retract_stiff_small_amplitude_is_bistable():
     assert jump_in is not None and jump_out is not None
     # measured: approach jumps at 4.65 nm, retract at 5.25 nm: hysteresis 0.6 nm
     assert jump_out - jump_in > 0.3
-    inside = [(a, r) for a, r in zip(out["approach"], out["retract"][::-1], strict=True)
-              if jump_in < a["base_nm"] < jump_out]  # fmt: skip
+    inside = [
+        (a, r) for a, r in zip(out["approach"], out["retract"][::-1], strict=True) if jump_in < a["base_nm"] < jump_out
+    ]
     assert inside
     for a, r in inside:  # two coexisting states: attractive without contact, repulsive with it
         assert a["phase_deg"] < -90 < r["phase_deg"]

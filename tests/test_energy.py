@@ -90,8 +90,12 @@ def test_per_mode_energy_balance_and_intermodal_transfer_of_eq_2_5():
     settled = aj.simulate(p, aj.flat(0.0), aj.make_run(p, periods=300, window=1, start="free", **kw))
     run = aj.make_run(p, periods=100, window=100, **kw)
     s = aj.summary(aj.simulate(p, aj.flat(0.0), run, initial=settled.state), p, run)
-    keys = ("mode_energy_transfer_aJ_per_period", "mode_drive_work_aJ_per_period",
-            "mode_damping_loss_aJ_per_period", "mode_energy_change_aJ")  # fmt: skip
+    keys = (
+        "mode_energy_transfer_aJ_per_period",
+        "mode_drive_work_aJ_per_period",
+        "mode_damping_loss_aJ_per_period",
+        "mode_energy_change_aJ",
+    )
     transfer, drive, damping, change = (np.array(s[k]) for k in keys)
     assert np.all(np.abs(drive - damping - transfer - change / 100) < 1e-5)
     assert np.sum(drive) == pytest.approx(s["drive_work_aJ_per_period"], rel=1e-9)

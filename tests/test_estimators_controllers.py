@@ -69,8 +69,12 @@ def _whole_sample_windows(signal):
     """Amplitudes of the plain means over the samples between phase wraps (numpy, for contrast)."""
     z, c, s = signal.T
     edges = np.flatnonzero((s[:-1] < 0) & (s[1:] >= 0) & (c[1:] > 0)) + 1
-    return np.array([2 * np.hypot(np.mean(z[a:b] * s[a:b]), np.mean(z[a:b] * c[a:b]))
-                     for a, b in zip(edges[:-1], edges[1:], strict=True)])  # fmt: skip
+    return np.array(
+        [
+            2 * np.hypot(np.mean(z[a:b] * s[a:b]), np.mean(z[a:b] * c[a:b]))
+            for a, b in zip(edges[:-1], edges[1:], strict=True)
+        ]
+    )
 
 
 @pytest.mark.parametrize("n", [63.37, 439.3])

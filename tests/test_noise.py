@@ -98,11 +98,12 @@ def loop_case():
 
 def test_both_observations_see_one_noise_history(loop_case):
     prep, params, control = loop_case
-    runs = {o: dataclasses.replace(prep.run, observe=o, noise=("thermal", "detector")) for o in aj.simulation.OBSERVE}
+    runs = {o: dataclasses.replace(prep.run, observe=o, noise=("thermal", "detector")) for o in aj.run.OBSERVE}
     surface = jax.tree.map(lambda a: a[2], prep.surfaces)  # the square wave: impacts and motion
     key = jax.random.key(7)
-    res = {o: aj.simulate(params, surface, r, initial=prep.initial[2], control=control, key=key)
-           for o, r in runs.items()}  # fmt: skip
+    res = {
+        o: aj.simulate(params, surface, r, initial=prep.initial[2], control=control, key=key) for o, r in runs.items()
+    }
     np.testing.assert_array_equal(np.asarray(res["full"].state), np.asarray(res["loop"].state))
     for a, b in zip(res["full"].trace[:5], res["loop"].trace[:5], strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -23,7 +23,7 @@ def prepared():
 def test_loop_observation_matches_the_full_one(prepared):
     prep = prepared
     control = dataclasses.replace(prep.control, kp=14.1, ki=6.6e4)  # ZN-like: impacts and motion
-    runs = {o: dataclasses.replace(prep.run, observe=o) for o in aj.simulation.OBSERVE}
+    runs = {o: dataclasses.replace(prep.run, observe=o) for o in aj.run.OBSERVE}
     A = Acc(prep.params.n_modes, prep.params.n_tones, True)
     for i in range(prep.initial.shape[0]):  # flat, ramp, square
         surface = jax.tree.map(lambda a, i=i: a[i], prep.surfaces)
@@ -40,8 +40,9 @@ def test_loop_observation_matches_the_full_one(prepared):
         # compensation, chunks of 256 vectorised): ~1e-6 relative, 1e-5 allows 10x
         a, b = np.asarray(full.acc[A.block("loop")]), np.asarray(lean.acc[A.block("loop")])
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-12)
-        np.testing.assert_allclose(np.asarray(loop_sums(lean, prep.params)), np.asarray(loop_sums(full, prep.params)),
-                                   rtol=1e-5)  # fmt: skip
+        np.testing.assert_allclose(
+            np.asarray(loop_sums(lean, prep.params)), np.asarray(loop_sums(full, prep.params)), rtol=1e-5
+        )
         # what the lean run does not observe is NaN, not a plausible number
         assert np.isnan(np.asarray(lean.acc[A.index("sum_z")]))
         assert np.all(np.isnan(np.asarray(lean.trace.harmonics)))
@@ -61,8 +62,9 @@ def test_loop_observation_flags_divergence(prepared):
     control = dataclasses.replace(prep.control, kp=float("nan"))
     surface = jax.tree.map(lambda a: a[0], prep.surfaces)
     lean = aj.simulate(prep.params, surface, prep.run, initial=prep.initial[0], control=control)
-    full = aj.simulate(prep.params, surface, dataclasses.replace(prep.run, observe="full"), initial=prep.initial[0],
-                       control=control)  # fmt: skip
+    full = aj.simulate(
+        prep.params, surface, dataclasses.replace(prep.run, observe="full"), initial=prep.initial[0], control=control
+    )
     first_full = int(full.counters[2])
     assert first_full >= 0
     # the lean run reports the end of the record in which the full run saw the first bad step

@@ -36,8 +36,15 @@ def _written(command):
 def test_quick_start_command_runs(command, tmp_path):
     exe = shutil.which("afmjax")
     assert exe, "the afmjax console script is installed (pip install -e .)"
-    res = subprocess.run(command, shell=True, cwd=tmp_path, capture_output=True, text=True, timeout=900,
-                         env=os.environ | {"MPLBACKEND": "Agg"})  # fmt: skip
+    res = subprocess.run(
+        command,
+        shell=True,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=os.environ | {"MPLBACKEND": "Agg"},
+    )
     assert res.returncode == 0, f"{command}\n{res.stderr[-3000:]}"
     assert "Traceback" not in res.stderr
     for path in _written(command):

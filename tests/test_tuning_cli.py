@@ -89,8 +89,23 @@ def test_top_level_help_lists_the_tuning_commands(capsys):
 
 @pytest.mark.slow  # ~20-40 s on 2 cores: run with -m slow (CI runs both)
 def test_tune_any_loop_setting_from_the_command_line(capsys):
-    args = ["tune", *TINY, "--controller", "pid", "--methods", "grad", "--start", "kp=1,ki=1e4,kd=1e-8",
-            "--steps", "1", "--replicas", "1", "--truncate-periods", "20", "--json"]  # fmt: skip
+    args = [
+        "tune",
+        *TINY,
+        "--controller",
+        "pid",
+        "--methods",
+        "grad",
+        "--start",
+        "kp=1,ki=1e4,kd=1e-8",
+        "--steps",
+        "1",
+        "--replicas",
+        "1",
+        "--truncate-periods",
+        "20",
+        "--json",
+    ]
     assert main(args) == 0
     (result,) = json.loads(capsys.readouterr().out)["results"]
     assert set(result["gains"]) == {"kp", "ki", "kd"} and result["gains"]["kd"] == pytest.approx(1e-8, rel=1e-5)

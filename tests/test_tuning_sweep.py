@@ -53,8 +53,9 @@ def test_a_sweep_of_one_chunk_runs_its_own_points_only(prep, monkeypatch):
     names, values = tuning.log_grid(ki=(2e3, 2e4, 5))
     module = sys.modules["tuning.sweep"]
     blocks, run_chunk = [], module.run_chunk
-    monkeypatch.setattr(module, "run_chunk", lambda p, n, block, *a, **k: blocks.append(block.shape) or
-                        run_chunk(p, n, block, *a, **k))  # fmt: skip
+    monkeypatch.setattr(
+        module, "run_chunk", lambda p, n, block, *a, **k: blocks.append(block.shape) or run_chunk(p, n, block, *a, **k)
+    )
     one, stats = tuning.sweep(prep, names, values, chunk=64, progress=False)
     assert stats == {"computed": 1, "loaded": 0} and blocks == [(5, 1)]
     chunked, _ = tuning.sweep(prep, names, values, chunk=2, progress=False)
@@ -85,8 +86,14 @@ def test_surface_by_surface_gives_the_batched_surfaces_numbers(prep):
     from tuning.objective import surface_metrics, with_gains
 
     kis = np.array([[2e3], [2e4]], dtype=np.float32)
-    per = lambda by: jax.jit(jax.vmap(lambda v: surface_metrics(rep, with_gains(rep.control, ("ki",), v),  # noqa: E731
-                                                              per_replica=True, by_surface=by)))(kis)  # fmt: skip
+
+    def per(by):
+        return jax.jit(
+            jax.vmap(
+                lambda v: surface_metrics(rep, with_gains(rep.control, ("ki",), v), per_replica=True, by_surface=by)
+            )
+        )(kis)
+
     a, b = np.asarray(per(False)), np.asarray(per(True))
     assert a.shape == (2, 2, 2, len(tuning.METRICS)) and np.all(np.isfinite(a[..., 0]))
     assert not np.array_equal(a[:, :, 0], a[:, :, 1])  # the replicas differ

@@ -20,8 +20,9 @@ def steady():
     # tapping at resonance over a hard flat, the DMT law carrying the contact (impact 'none', as
     # the peers model it), base 40 nm: 400 periods settle ~12 amplitude time constants
     p = aj.replace(aj.get_preset("tapping").params, base=40e-9)
-    run = aj.make_run(p, dt=1e-9, periods=400, window=20, impact="none", start="free", x64=True, records=40,
-                      viscous=True)  # fmt: skip  # compiled in: eta is vmapped from 0
+    run = aj.make_run(
+        p, dt=1e-9, periods=400, window=20, impact="none", start="free", x64=True, records=40, viscous=True
+    )  # compiled in: eta is vmapped from 0
 
     def one(eta):
         r = aj.simulate(aj.replace(p, eta=eta), aj.flat(0.0), run)

@@ -130,8 +130,17 @@ def autotune(
     lower, upper = jnp.asarray(lower, dtype), jnp.asarray(upper, dtype)
     t0 = time.perf_counter()
     if evaluators is None:
-        evaluators = _evaluators(smooth, exact, names, robust=robust, weights=weights, truncate=truncate,
-                                 gradient=gradient, directions=directions, sigma=sigma)  # fmt: skip
+        evaluators = _evaluators(
+            smooth,
+            exact,
+            names,
+            robust=robust,
+            weights=weights,
+            truncate=truncate,
+            gradient=gradient,
+            directions=directions,
+            sigma=sigma,
+        )
     exact_loss, both = evaluators
     root = jax.random.key(seed)
     # the point goes in as a host array: the optimiser's output lives on the devices' mesh, and a
@@ -197,8 +206,18 @@ def autotune(
     return TuneResult(best[1], best[0], history, evaluations, time.perf_counter() - t0)
 
 
-def raced(smooth: Prepared, exact: Prepared, start: dict, *, starts: int = 1, steps: int = 30, seed: int = 0,
-          race_fraction: float = 1 / 3, progress: bool = True, **options) -> TuneResult:  # fmt: skip
+def raced(
+    smooth: Prepared,
+    exact: Prepared,
+    start: dict,
+    *,
+    starts: int = 1,
+    steps: int = 30,
+    seed: int = 0,
+    race_fraction: float = 1 / 3,
+    progress: bool = True,
+    **options,
+) -> TuneResult:
     """`autotune` from ``starts`` independent chains: each runs ``race_fraction`` of ``steps``
     with its own smoothing directions (seeds ``seed``, ``seed`` + 1, ...), the one with the best
     exact objective on ``exact`` continues from its best point for the rest (a fresh seed). One
@@ -218,27 +237,32 @@ def raced(smooth: Prepared, exact: Prepared, start: dict, *, starts: int = 1, st
     t0 = time.perf_counter()
     # one compilation for every chain (each would otherwise trace and compile its own objective)
     defaults = {k: v.default for k, v in inspect.signature(autotune).parameters.items()}
-    chosen = {k: options.get(k, defaults[k]) for k in ("robust", "weights", "truncate", "gradient", "directions",
-                                                       "sigma")}  # fmt: skip
+    chosen = {
+        k: options.get(k, defaults[k]) for k in ("robust", "weights", "truncate", "gradient", "directions", "sigma")
+    }
     options = dict(options, evaluators=_evaluators(smooth, exact, tuple(start), **chosen))
-    chains = [autotune(smooth, exact, start, steps=race, seed=seed + k, progress=progress, **options)
-              for k in range(starts)]  # fmt: skip
+    chains = [
+        autotune(smooth, exact, start, steps=race, seed=seed + k, progress=progress, **options) for k in range(starts)
+    ]
     winner = min(chains, key=lambda r: r.objective)
     parts, history = list(chains), [dict(row, chain=chains.index(winner)) for row in winner.history]
     best = winner
     if steps > race:
-        rest = autotune(smooth, exact, winner.gains, steps=steps - race, seed=seed + starts, progress=progress,
-                        **options)  # fmt: skip
+        rest = autotune(
+            smooth, exact, winner.gains, steps=steps - race, seed=seed + starts, progress=progress, **options
+        )
         parts.append(rest)
         history += [dict(row, iteration=row["iteration"] + len(history), chain="continued") for row in rest.history]
         best = min((winner, rest), key=lambda r: r.objective)
     evaluations = {k: sum(r.evaluations[k] for r in parts) for k in winner.evaluations}
-    return TuneResult(best.gains, best.objective, history, evaluations, time.perf_counter() - t0,
-                      tuple(r.objective for r in chains))  # fmt: skip
+    return TuneResult(
+        best.gains, best.objective, history, evaluations, time.perf_counter() - t0, tuple(r.objective for r in chains)
+    )
 
 
-def _evaluators(smooth: Prepared, exact: Prepared, names: tuple, *, robust, weights, truncate, gradient, directions,
-                sigma):  # fmt: skip
+def _evaluators(
+    smooth: Prepared, exact: Prepared, names: tuple, *, robust, weights, truncate, gradient, directions, sigma
+):
     """(exact objective of SI values, (log values, key) -> (value, gradient)), jitted: what an
     `autotune` chain evaluates (see its arguments)."""
 

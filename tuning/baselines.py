@@ -80,8 +80,17 @@ def _disturbance_trace(prep: Prepared):
     f_drive = float(np.asarray(params.drive_frequency)[0])
     per_period = max(1, int(round(1.0 / (f_drive * problem.dt))))
     periods = _step_periods(prep)
-    run = aj.make_run(params, dt=problem.dt, periods=periods, window=periods, mode=prep.mode,
-                      impact=prep.run.impact, loop=prep.spec, records=int(periods), chunk=per_period)  # fmt: skip
+    run = aj.make_run(
+        params,
+        dt=problem.dt,
+        periods=periods,
+        window=periods,
+        mode=prep.mode,
+        impact=prep.run.impact,
+        loop=prep.spec,
+        records=int(periods),
+        chunk=per_period,
+    )
     surface, _ = _step_surface(prep)
     a_free = float(prep.control.free_amplitude) or float(np.asarray(params.drive_amplitude)[0])  # Q-control: kept A_f
     setpoint = float(prep.control.setpoint) * a_free / aj.units.LENGTH
@@ -123,8 +132,11 @@ def _bracket(error, min_amplitude):
         if half_cycles(e) < 6 and np.ptp(e[-len(e) // 3 :]) > 20 * min_amplitude:
             # still swinging by > 20 % of A_r at the end, too slowly to count cycles: the step
             # experiment is too short for this loop, and going on would bracket nonsense
-            raise aj.ParameterError("periods", _STEP_TEXT, "a step experiment long enough to see the "
-                                    f"P-only oscillation at Kp = {hi:g} (too few cycles)")  # fmt: skip
+            raise aj.ParameterError(
+                "periods",
+                _STEP_TEXT,
+                f"a step experiment long enough to see the P-only oscillation at Kp = {hi:g} (too few cycles)",
+            )
         hi *= 2.0
     raise aj.ParameterError("kp", hi, "a P-only loop that oscillates below Kp = 1e4 (none found)")
 
@@ -143,8 +155,13 @@ def zn(prep: Prepared, form: str = "pi", *, ultimate=None) -> dict:
     ult = ultimate or _ultimate(prep)[0]
     rules = zn_rules(ult.ku, ult.tu)
     gains = rules["pid" if form in ("pid", "piid") else "pi"]
-    return {"gains": gains, "ku": ult.ku, "tu_s": ult.tu, "evaluations": 0 if ultimate else ult.evaluations,
-            "ultimate": ult}  # fmt: skip
+    return {
+        "gains": gains,
+        "ku": ult.ku,
+        "tu_s": ult.tu,
+        "evaluations": 0 if ultimate else ult.evaluations,
+        "ultimate": ult,
+    }
 
 
 def zn_thesis(prep: Prepared, form: str = "pi", *, ultimate=None) -> dict:
@@ -207,8 +224,17 @@ def simc(prep: Prepared, form: str = "pi") -> dict:
     }
 
 
-def grid_best(prep: Prepared, *, kp=(0.1, 30.0), ki=(1e3, 1e6), n: int = 16, chunk: int = 64, out=None,
-              progress: bool = True, robust: str = "mean") -> dict:  # fmt: skip
+def grid_best(
+    prep: Prepared,
+    *,
+    kp=(0.1, 30.0),
+    ki=(1e3, 1e6),
+    n: int = 16,
+    chunk: int = 64,
+    out=None,
+    progress: bool = True,
+    robust: str = "mean",
+) -> dict:
     """The best point of an n x n log grid over (kp, ki) by the robust exact objective."""
     names, values = log_grid(kp=(*kp, n), ki=(*ki, n))
     metrics, stats = sweep(prep, names, values, chunk=chunk, out=out, progress=progress)

@@ -44,8 +44,17 @@ class CMAResult(NamedTuple):
     wall_s: float
 
 
-def cma_tune(exact: Prepared, start: dict, *, evaluations: int, sigma: float = 0.5, popsize: int | None = None,
-             robust: str = "mean", seed: int = 0, progress: bool = True) -> CMAResult:  # fmt: skip
+def cma_tune(
+    exact: Prepared,
+    start: dict,
+    *,
+    evaluations: int,
+    sigma: float = 0.5,
+    popsize: int | None = None,
+    robust: str = "mean",
+    seed: int = 0,
+    progress: bool = True,
+) -> CMAResult:
     """Minimise the exact robust objective on ``exact`` over the settings in ``start`` ({name:
     positive SI value}, log space, initial step ``sigma`` in natural-log units) with at most
     ``evaluations`` objective evaluations. ``seed`` fixes CMA-ES's own sampling."""
@@ -69,9 +78,15 @@ def cma_tune(exact: Prepared, start: dict, *, evaluations: int, sigma: float = 0
     x0 = np.clip(np.log([start[n] for n in names]), *log_bounds(names))
     lower, upper = log_bounds(names)
     # cma reads seed 0 as "from the clock"; bounds: `tuning.objective.BOUNDS` (None: unbounded)
-    options = {"seed": seed + 1, "verbose": -9, "maxfevals": evaluations,
-               "bounds": [[None if not np.isfinite(v) else float(v) for v in lower],
-                          [None if not np.isfinite(v) else float(v) for v in upper]]}  # fmt: skip
+    options = {
+        "seed": seed + 1,
+        "verbose": -9,
+        "maxfevals": evaluations,
+        "bounds": [
+            [None if not np.isfinite(v) else float(v) for v in lower],
+            [None if not np.isfinite(v) else float(v) for v in upper],
+        ],
+    }
     if popsize is not None:
         options["popsize"] = popsize
     es = cma.CMAEvolutionStrategy(x0, sigma, options)

@@ -126,15 +126,37 @@ def compare(
     # the judging ones: otherwise the luck of the judging runs would be selected for
     select = replicate(exact, select_replicas, offset=replicas, **noise)
     results, extra = [], {}
-    settings = {"problem": dataclasses.asdict(problem), "replicas": replicas, "select_replicas": select_replicas,
-                "robust": robust, "grid": grid,
-                "kp_range": list(kp_range), "ki_range": list(ki_range), "start": start, "steps": steps,
-                "learning_rate": learning_rate, "starts": starts, "truncate": truncate, "traces": traces,
-                "replica_noise": replica_noise,
-                "temperature": temperature if replica_noise == "thermal" else None, "gradient": gradient}  # fmt: skip
+    settings = {
+        "problem": dataclasses.asdict(problem),
+        "replicas": replicas,
+        "select_replicas": select_replicas,
+        "robust": robust,
+        "grid": grid,
+        "kp_range": list(kp_range),
+        "ki_range": list(ki_range),
+        "start": start,
+        "steps": steps,
+        "learning_rate": learning_rate,
+        "starts": starts,
+        "truncate": truncate,
+        "traces": traces,
+        "replica_noise": replica_noise,
+        "temperature": temperature if replica_noise == "thermal" else None,
+        "gradient": gradient,
+    }
     keep = _Kept(out, settings) if out is not None else None
-    options = dict(grid=grid, kp_range=kp_range, ki_range=ki_range, grid_out=grid_out, start=start, steps=steps,
-                   learning_rate=learning_rate, starts=starts, truncate=truncate, gradient=gradient)  # fmt: skip
+    options = dict(
+        grid=grid,
+        kp_range=kp_range,
+        ki_range=ki_range,
+        grid_out=grid_out,
+        start=start,
+        steps=steps,
+        learning_rate=learning_rate,
+        starts=starts,
+        truncate=truncate,
+        gradient=gradient,
+    )
     ctx = Context(problem, exact, select, noise, replicas, robust, options, progress, extra)
     bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:
@@ -234,8 +256,12 @@ class _Kept:
         if os.path.exists(path):
             with open(path) as fh:
                 if json.load(fh) != self.settings:
-                    raise aj.ParameterError("out", folder, "an empty folder or one holding this same tuning run "
-                                            "(its methods/ was made with other settings)")  # fmt: skip
+                    raise aj.ParameterError(
+                        "out",
+                        folder,
+                        "an empty folder or one holding this same tuning run "
+                        "(its methods/ was made with other settings)",
+                    )
         else:
             aj.interrupt.write_atomic(path, json.dumps(self.settings).encode())
 

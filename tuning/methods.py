@@ -103,18 +103,36 @@ def _simc(ctx: Context) -> MethodResult:
 def _grid(ctx: Context) -> MethodResult:
     o = ctx.options
     single = replicate(ctx.exact, 1, offset=ctx.replicas, **ctx.noise)
-    r = grid_best(single, kp=o["kp_range"], ki=o["ki_range"], n=o["grid"], robust=ctx.robust, progress=ctx.progress,
-                  out=o["grid_out"])  # fmt: skip
-    return MethodResult(r["gains"], r["evaluations"], r["evaluations"] * _evaluation_steps(ctx, 1), {},
-                        {"grid": r["grid"]})  # fmt: skip
+    r = grid_best(
+        single,
+        kp=o["kp_range"],
+        ki=o["ki_range"],
+        n=o["grid"],
+        robust=ctx.robust,
+        progress=ctx.progress,
+        out=o["grid_out"],
+    )
+    return MethodResult(
+        r["gains"], r["evaluations"], r["evaluations"] * _evaluation_steps(ctx, 1), {}, {"grid": r["grid"]}
+    )
 
 
 def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
     o = ctx.options
     # the smoothing gradient runs the exact model only: no surrogate to engage (~4 s)
     smooth = None if o["gradient"] == "smoothing" else prepare(ctx.problem, mode="smooth")
-    tuned = raced(smooth, ctx.select, start, starts=o["starts"], steps=o["steps"], learning_rate=o["learning_rate"],
-                  robust=ctx.robust, progress=ctx.progress, truncate=o["truncate"], gradient=o["gradient"])  # fmt: skip
+    tuned = raced(
+        smooth,
+        ctx.select,
+        start,
+        starts=o["starts"],
+        steps=o["steps"],
+        learning_rate=o["learning_rate"],
+        robust=ctx.robust,
+        progress=ctx.progress,
+        truncate=o["truncate"],
+        gradient=o["gradient"],
+    )
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
     work = n_eval * _evaluation_steps(ctx, ctx.select.replicas, instrument="q_effective" in start)
     info = {"chains": list(tuned.chains)} if tuned.chains else {}  # each raced chain's best, for the record
@@ -139,8 +157,13 @@ def _cma(ctx: Context, factor: int) -> MethodResult:
     per = 2 * SMOOTHING_DIRECTIONS + 1 if ctx.options["gradient"] == "smoothing" else None
     fallback = iterations * per if per else iterations + -(-iterations // 3) + 1
     budget = ctx.shared.get("grad_q_evaluations", fallback) * factor
-    found = cma_tune(ctx.select, dict(ctx.options["start"]) | {"q_effective": Q_START}, evaluations=int(budget),
-                     robust=ctx.robust, progress=ctx.progress)  # fmt: skip
+    found = cma_tune(
+        ctx.select,
+        dict(ctx.options["start"]) | {"q_effective": Q_START},
+        evaluations=int(budget),
+        robust=ctx.robust,
+        progress=ctx.progress,
+    )
     work = found.evaluations * _evaluation_steps(ctx, ctx.select.replicas, instrument=True)
     return MethodResult(found.gains, found.evaluations, work, {}, {f"cma_history_{factor}x": found.history})
 

@@ -16,12 +16,23 @@ import jax.numpy as jnp
 import numpy as np
 
 import afmjax as aj
-from afmjax.reductions import Acc
 
 from .problem import Prepared, engaged_initial
 
-__all__ = ["METRICS", "INSTRUMENT", "BOUNDS", "log_bounds", "with_gains", "configure", "configured", "loop_sums",
-           "loop_metrics", "surface_metrics", "combine", "objective"]  # fmt: skip
+__all__ = [
+    "METRICS",
+    "INSTRUMENT",
+    "BOUNDS",
+    "log_bounds",
+    "with_gains",
+    "configure",
+    "configured",
+    "loop_sums",
+    "loop_metrics",
+    "surface_metrics",
+    "combine",
+    "objective",
+]
 
 METRICS = ("ise_nm2_s", "topography_rmse_nm", "probe_loss_fraction", "peak_force_nN", "late_error_std_nm")
 # tunable settings of the instrument rather than of the loop: Q-control's effective Q_1 (the drive
@@ -87,11 +98,8 @@ def configured(prep: Prepared, names, values) -> tuple[Prepared, object]:
 def loop_sums(result: aj.Result, params: aj.Params):
     """(ISE [nm^2 s], sum of squared topography error [nm^2], steps with the probe lost, steps,
     peak force [nN]) of one run's window: sums, so that segments of a run add up."""
-    A = Acc(params.n_modes, params.n_tones, True)
-    block = result.acc[A.block("loop")]
-    return jnp.stack([block[A.LOOP.index("ise")] * aj.units.TIME, block[A.LOOP.index("topo_sq")],
-                      block[A.LOOP.index("probe_lost")], result.acc[A.index("count")],
-                      result.acc[A.index("max_force")]])  # fmt: skip
+    w = result.window(params.n_modes, params.n_tones)
+    return jnp.stack([w.loop.ise * aj.units.TIME, w.loop.topo_sq, w.loop.probe_lost, w.count, w.max_force])
 
 
 def loop_metrics(result: aj.Result, params: aj.Params):
@@ -107,9 +115,18 @@ def _truncated_run(prep: Prepared, params, control, surface, y0, truncate: float
     n_seg = int(round(prep.problem.periods / truncate))
     if n_seg < 1 or abs(n_seg * truncate - prep.problem.periods) > 1e-6 * prep.problem.periods:
         raise aj.ParameterError("truncate", truncate, f"a divisor of the run's {prep.problem.periods} periods")
-    run = aj.make_run(params, dt=prep.run.dt, periods=truncate, window=truncate, mode=prep.mode,
-                      impact=prep.run.impact, loop=prep.spec, records=1, observe="loop",
-                      noise=prep.run.noise)  # fmt: skip
+    run = aj.make_run(
+        params,
+        dt=prep.run.dt,
+        periods=truncate,
+        window=truncate,
+        mode=prep.mode,
+        impact=prep.run.impact,
+        loop=prep.spec,
+        records=1,
+        observe="loop",
+        noise=prep.run.noise,
+    )
     seg_time = run.n_steps * run.dt
 
     def segment(carry, k):
@@ -128,8 +145,16 @@ def _truncated_run(prep: Prepared, params, control, surface, y0, truncate: float
     return jnp.stack([ise, jnp.sqrt(topo_sq / count), lost / count, force, jnp.std(late)])
 
 
-def surface_metrics(prep: Prepared, control, *, params=None, spread: bool = False, truncate: float | None = None,
-                    per_replica: bool = False, by_surface: bool = False):  # fmt: skip
+def surface_metrics(
+    prep: Prepared,
+    control,
+    *,
+    params=None,
+    spread: bool = False,
+    truncate: float | None = None,
+    per_replica: bool = False,
+    by_surface: bool = False,
+):
     """(surfaces, len(METRICS)) metrics of ``control`` on every surface of ``prep`` (the mean over
     its replicas, `tuning.problem.replicate`); the last, the standard deviation of the loop's
     amplitude estimate over the last fifth of the run, separates a settled loop from one that
@@ -154,11 +179,14 @@ def surface_metrics(prep: Prepared, control, *, params=None, spread: bool = Fals
         runs = jax.vmap(lambda s, y0, *key: _truncated_run(prep, params, control, s, y0, truncate, *key))(*args)
     elif by_surface:
         r = prep.replicas
-        runs = jnp.concatenate([
-            jax.vmap(lambda *a, s=s: one(jax.tree.map(lambda x: x[s * r], prep.surfaces), *a))(
-                *(a[s * r : (s + 1) * r] for a in args[1:]))
-            for s in range(prep.initial.shape[0] // r)
-        ])  # fmt: skip
+        runs = jnp.concatenate(
+            [
+                jax.vmap(lambda *a, s=s: one(jax.tree.map(lambda x: x[s * r], prep.surfaces), *a))(
+                    *(a[s * r : (s + 1) * r] for a in args[1:])
+                )
+                for s in range(prep.initial.shape[0] // r)
+            ]
+        )
     else:
         runs = jax.vmap(one)(*args)
     runs = runs.reshape(-1, prep.replicas, runs.shape[-1])

@@ -83,8 +83,9 @@ def plot_history(history, path=None):
     (`tuning.autotune.TuneResult.history`); written to ``path``, or returned without one."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 3.8), constrained_layout=True)
-    ax.semilogy([r["iteration"] for r in history], [r["smooth_objective"] for r in history], "o-",
-                label="smooth (followed)")  # fmt: skip
+    ax.semilogy(
+        [r["iteration"] for r in history], [r["smooth_objective"] for r in history], "o-", label="smooth (followed)"
+    )
     ex = [(r["iteration"], r["exact_objective"]) for r in history if r["exact_objective"] is not None]
     ax.semilogy(*zip(*ex, strict=True), "s-", label="exact (judged)")
     went_on = next((r for r in history if r.get("chain") == "continued"), None)
@@ -100,8 +101,9 @@ def plot_responses(traces, surfaces, prep, path=None):
     """Every method's amplitude error A_r - A [nm] on every surface against time: ``traces``
     {method: (surfaces, records) estimated amplitude [nm]} on ``prep``'s runs."""
     plt = _plt()
-    fig, axes = plt.subplots(len(surfaces), 1, figsize=(7, 2.4 * len(surfaces)), sharex=True,
-                             constrained_layout=True, squeeze=False)  # fmt: skip
+    fig, axes = plt.subplots(
+        len(surfaces), 1, figsize=(7, 2.4 * len(surfaces)), sharex=True, constrained_layout=True, squeeze=False
+    )
     setpoint = float(aj.setpoint_nm(prep.params, prep.control))
     for method, est in traces.items():
         t_ms = np.arange(1, est.shape[1] + 1) * prep.run.record_every * prep.run.dt * 1e3
@@ -123,8 +125,16 @@ def plot_gains(grid, results, path=None):
     z = np.where(np.isfinite(obj), np.log10(np.maximum(obj, 1e-30)), np.nan)
     fig.colorbar(_heat(ax, np.asarray(grid["values"]), z, n, "log10 objective, exact [nm^2 s]"), ax=ax)
     for k, r in enumerate(results):
-        ax.plot(r["gains"].get("ki", np.nan), r["gains"].get("kp", np.nan), MARKERS[k % len(MARKERS)], mfc="none",
-                mec="w", mew=1.8, ms=12 - 1.2 * k, label=r["method"])  # fmt: skip
+        ax.plot(
+            r["gains"].get("ki", np.nan),
+            r["gains"].get("kp", np.nan),
+            MARKERS[k % len(MARKERS)],
+            mfc="none",
+            mec="w",
+            mew=1.8,
+            ms=12 - 1.2 * k,
+            label=r["method"],
+        )
     ax.legend(fontsize=8)
     return _save(fig, path)
 

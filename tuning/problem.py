@@ -18,8 +18,19 @@ import numpy as np
 import afmjax as aj
 from afmjax.loop import Control, LoopSpec, make_control
 
-__all__ = ["Problem", "Prepared", "CALIBRATION", "make_problem", "prepare", "replicate", "calibration_surface",
-           "REPLICA_DZ_NM", "REPLICA_NOISE", "engaged_initial", "start_heights"]  # fmt: skip
+__all__ = [
+    "Problem",
+    "Prepared",
+    "CALIBRATION",
+    "make_problem",
+    "prepare",
+    "replicate",
+    "calibration_surface",
+    "REPLICA_DZ_NM",
+    "REPLICA_NOISE",
+    "engaged_initial",
+    "start_heights",
+]
 
 NM = 1e-9
 CALIBRATION = ("flat", "ramp", "square", "step")
@@ -61,8 +72,13 @@ def make_problem(**kw) -> Problem:
             raise aj.ParameterError("surfaces", name, f"from {', '.join(CALIBRATION)}")
     if not problem.surfaces:
         raise aj.ParameterError("surfaces", "", "at least one surface")
-    make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
-                 lockin_bandwidth=problem.lockin_bandwidth, reference=problem.reference)  # fmt: skip
+    make_control(
+        problem.form,
+        setpoint=problem.setpoint,
+        estimator=problem.estimator,
+        lockin_bandwidth=problem.lockin_bandwidth,
+        reference=problem.reference,
+    )
     if problem.q_effective is not None and not (np.isfinite(problem.q_effective) and problem.q_effective > 0):
         raise aj.ParameterError("q_effective", problem.q_effective, "an effective quality factor > 0 (or None: off)")
     for name in ("dt", "periods", "warm_periods", "scan_speed"):
@@ -125,8 +141,18 @@ def tracking_run(problem: Problem, params: aj.Params, spec: LoopSpec, *, mode: s
     which reverse mode differentiates, keep the packed state: the scan's transpose with one
     carry per slot is a much larger program (its compilation crashed once in a full test run)."""
     impact = aj.get_preset(problem.preset).impact
-    return aj.make_run(params, dt=problem.dt, periods=problem.periods, window=problem.periods, mode=mode,
-                       impact=impact, loop=spec, records=200, observe="loop", batched=mode == "exact")  # fmt: skip
+    return aj.make_run(
+        params,
+        dt=problem.dt,
+        periods=problem.periods,
+        window=problem.periods,
+        mode=mode,
+        impact=impact,
+        loop=spec,
+        records=200,
+        observe="loop",
+        batched=mode == "exact",
+    )
 
 
 def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
@@ -145,9 +171,14 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     if problem.q_effective is not None:  # the drive raised so that A_f, and so A_r, stay the problem's
         params = aj.q_controlled(plain, float(problem.q_effective))
         free = float(np.asarray(plain.drive_amplitude)[0])
-    control, spec = make_control(problem.form, setpoint=problem.setpoint, estimator=problem.estimator,
-                                 lockin_bandwidth=problem.lockin_bandwidth, free_amplitude=free,
-                                 reference=problem.reference)  # fmt: skip
+    control, spec = make_control(
+        problem.form,
+        setpoint=problem.setpoint,
+        estimator=problem.estimator,
+        lockin_bandwidth=problem.lockin_bandwidth,
+        free_amplitude=free,
+        reference=problem.reference,
+    )
     f_low = float(np.min(params.drive_frequency))
     duration = problem.periods / f_low
     length = problem.scan_speed * duration
@@ -168,8 +199,15 @@ REPLICA_NOISE = ("offset", "thermal")
 REPLICA_TEMPERATURE = 300.0  # K
 
 
-def replicate(prep: Prepared, replicas: int, *, offset: int = 0, noise: str | None = None,
-              temperature: float = REPLICA_TEMPERATURE, seed: int = 0) -> Prepared:  # fmt: skip
+def replicate(
+    prep: Prepared,
+    replicas: int,
+    *,
+    offset: int = 0,
+    noise: str | None = None,
+    temperature: float = REPLICA_TEMPERATURE,
+    seed: int = 0,
+) -> Prepared:
     """``prep`` with every surface run ``replicas`` times. ``noise`` (default: ``prep``'s) says
     how replicas differ: 'offset', replica k's engaged deflection moved by (``offset`` + k) x
     `REPLICA_DZ_NM`; 'thermal', the thermal force at ``temperature`` [K] with replica k's own
@@ -198,17 +236,32 @@ def replicate(prep: Prepared, replicas: int, *, offset: int = 0, noise: str | No
     else:
         sources = ("thermal",)
         root = jax.random.key(seed)
-        keys = np.stack([np.asarray(jax.random.key_data(jax.random.fold_in(jax.random.fold_in(root, s), offset + k)))
-                         for s in range(n_surfaces) for k in range(replicas)])  # fmt: skip
+        keys = np.stack(
+            [
+                np.asarray(jax.random.key_data(jax.random.fold_in(jax.random.fold_in(root, s), offset + k)))
+                for s in range(n_surfaces)
+                for k in range(replicas)
+            ]
+        )
     # the instrument before Q-control too: a tuned Q_eff is applied to it (`tuning.objective.configure`)
     params = aj.replace(prep.params, temperature=float(temperature))
     plain = None if prep.plain is None else aj.replace(prep.plain, temperature=float(temperature))
-    single = jax.tree.map(lambda a: np.asarray(a).reshape(n_surfaces, prep.replicas, *np.shape(a)[1:])[:, 0],
-                          prep.surfaces)  # fmt: skip
+    single = jax.tree.map(
+        lambda a: np.asarray(a).reshape(n_surfaces, prep.replicas, *np.shape(a)[1:])[:, 0], prep.surfaces
+    )
     surfaces = jax.tree.map(lambda a: np.repeat(a, replicas, axis=0), single)
     run = dataclasses.replace(prep.run, noise=sources)
-    return prep._replace(surfaces=surfaces, initial=initial, replicas=replicas, replica_offset=offset, noise=noise,
-                         keys=keys, params=params, run=run, plain=plain)  # fmt: skip
+    return prep._replace(
+        surfaces=surfaces,
+        initial=initial,
+        replicas=replicas,
+        replica_offset=offset,
+        noise=noise,
+        keys=keys,
+        params=params,
+        run=run,
+        plain=plain,
+    )
 
 
 def _replicated(base, replicas: int, offset: int, noise: str):
@@ -244,8 +297,15 @@ def _engaging_run(problem: Problem, plain: aj.Params, spec: LoopSpec, mode: str,
     to ~3e-4 nm, and the automated ZN search reads a single run from that state (its Ku moved
     from 31 to 55 on that change; experiments/zn_sensitivity.py measures how much it moves)."""
     impact = aj.get_preset(problem.preset).impact
-    return aj.engaging_run(aj.replace(plain, temperature=0.0), spec, dt=problem.dt, periods=problem.warm_periods,
-                           mode=mode, impact=impact, batched=batched)  # fmt: skip
+    return aj.engaging_run(
+        aj.replace(plain, temperature=0.0),
+        spec,
+        dt=problem.dt,
+        periods=problem.warm_periods,
+        mode=mode,
+        impact=impact,
+        batched=batched,
+    )
 
 
 def engaged_initial(prep: Prepared, params: aj.Params, control):

@@ -58,8 +58,18 @@ def _meta(prep: Prepared, names, values):
     }
 
 
-def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = None, progress: bool = True,
-          max_chunks: int | None = None, devices=None, client=None):  # fmt: skip
+def sweep(
+    prep: Prepared,
+    names,
+    values,
+    *,
+    chunk: int = 64,
+    out: str | None = None,
+    progress: bool = True,
+    max_chunks: int | None = None,
+    devices=None,
+    client=None,
+):
     """Metrics (points, surfaces, METRICS) for the grid ``values`` (points, len(names)) of the
     control fields ``names``. Returns (metrics, stats) with stats = {'computed': chunks computed
     now, 'loaded': chunks read from ``out``}; points of chunks not done (``max_chunks`` stops
@@ -84,8 +94,11 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
             if old | ignored != meta | ignored:
                 raise aj.ParameterError("out", out, "an empty folder or one holding this same sweep")
             if old.get("chunk", chunk) != chunk:
-                raise aj.ParameterError("chunk", chunk, f"{old['chunk']}, the chunk of the sweep in {out} "
-                                        "(its finished chunks are kept by that size)")  # fmt: skip
+                raise aj.ParameterError(
+                    "chunk",
+                    chunk,
+                    f"{old['chunk']}, the chunk of the sweep in {out} (its finished chunks are kept by that size)",
+                )
         else:
             record = meta | {"provenance": aj.provenance.provenance(params=prep.params)}
             aj.interrupt.write_atomic(path, json.dumps(record, default=float).encode())
@@ -93,8 +106,11 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
     n_surfaces = prep.initial.shape[0] // prep.replicas  # metrics are replica means per surface
     results = np.full((values.shape[0], n_surfaces, len(METRICS)), np.nan)
     stats = {"computed": 0, "loaded": 0}
-    bar = progress if not isinstance(progress, bool) else aj.progress.bar(n_chunks, desc="sweep", unit="chunk",
-                                                                         quiet=not progress)  # fmt: skip
+    bar = (
+        progress
+        if not isinstance(progress, bool)
+        else aj.progress.bar(n_chunks, desc="sweep", unit="chunk", quiet=not progress)
+    )
     todo = []
     # the last chunk is padded to the chunk's size so that every chunk runs one compiled shape;
     # a sweep of one chunk has no other shape to share, so it runs its own points only (a
@@ -119,8 +135,9 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
         results[rows] = metrics
         stats["computed"] += 1
         if out is not None:
-            aj.interrupt.saving(f"{stats['computed'] + stats['loaded']} of {n_chunks} chunks in {out}; "
-                                "the same command resumes")  # fmt: skip
+            aj.interrupt.saving(
+                f"{stats['computed'] + stats['loaded']} of {n_chunks} chunks in {out}; the same command resumes"
+            )
         bar.update(1)
 
     token = json.dumps(meta, sort_keys=True)
@@ -133,9 +150,22 @@ def sweep(prep: Prepared, names, values, *, chunk: int = 64, out: str | None = N
         # the problem travels once to every worker; each chunk is one task that writes its own file
         shared = client.scatter(prep, broadcast=True)
         x64 = bool(jax.config.jax_enable_x64)  # part of what the computation is: the workers follow
-        futures = {client.submit(run_chunk, shared, names, block, rows.stop - rows.start, file, token=token, x64=x64,
-                                 key=f"afmjax-chunk-{i}-{hash(token)}", pure=False, retries=3): rows
-                   for i, (rows, block, file) in enumerate(todo)}  # fmt: skip
+        futures = {
+            client.submit(
+                run_chunk,
+                shared,
+                names,
+                block,
+                rows.stop - rows.start,
+                file,
+                token=token,
+                x64=x64,
+                key=f"afmjax-chunk-{i}-{hash(token)}",
+                pure=False,
+                retries=3,
+            ): rows
+            for i, (rows, block, file) in enumerate(todo)
+        }
         for future in as_completed(futures):
             finished(futures[future], future.result())
         if out is not None:
@@ -159,8 +189,17 @@ def _remove_debris(out: str) -> None:
 _EVALUATORS = {}  # compiled chunk evaluators of this process, by sweep
 
 
-def run_chunk(prep: Prepared, names, block, n_valid: int, file: str | None = None, *, token: str = "",
-              devices=None, x64: bool | None = None) -> np.ndarray:  # fmt: skip
+def run_chunk(
+    prep: Prepared,
+    names,
+    block,
+    n_valid: int,
+    file: str | None = None,
+    *,
+    token: str = "",
+    devices=None,
+    x64: bool | None = None,
+) -> np.ndarray:
     """Metrics of the first ``n_valid`` points of one chunk ``block`` (chunk, len(names)), written
     atomically to ``file`` when given: the unit of work of `sweep`, in this process or on a Dask
     worker (which compiles the chunk's function once per sweep, ``token``). ``x64``: the

@@ -20,9 +20,10 @@ import afmjax as aj
 import tuning
 from tuning.plots import plot_history, plot_responses, plot_sweep
 
+aj.configure_xla()  # afmjax's XLA options, before the first JAX computation
+
 problem = tuning.make_problem(periods=600.0)
-comparison = tuning.compare(problem, replicas=6, select_replicas=2, grid=4, steps=6, traces=True,
-                            progress=False)  # fmt: skip
+comparison = tuning.compare(problem, replicas=6, select_replicas=2, grid=4, steps=6, traces=True, progress=False)
 results = {r["method"]: r for r in comparison.results}
 
 # %% [markdown]
@@ -32,15 +33,19 @@ results = {r["method"]: r for r in comparison.results}
 
 # %%
 columns = " ".join(f"{s + ' x ZN':>12}" for s in problem.surfaces)
-print(f"{'method':10} {'Kp':>6} {'Ki [1/s]':>9} {'f_c kHz':>7} {'Q_eff':>5} {'robust ISE':>10} {'x ZN [95 % CI]':>18} "
-      f"{columns} {'wall [s]':>8}")  # fmt: skip
+print(
+    f"{'method':10} {'Kp':>6} {'Ki [1/s]':>9} {'f_c kHz':>7} {'Q_eff':>5} {'robust ISE':>10} {'x ZN [95 % CI]':>18} "
+    f"{columns} {'wall [s]':>8}"
+)
 for name, r in results.items():
     g = r["gains"]
     ci = r.get("ratio_to_zn_ci95", (np.nan, np.nan))
     per = " ".join(f"{r['surfaces'][s].get('ratio_to_zn', np.nan):12.2f}" for s in problem.surfaces)
-    print(f"{name:10} {g['kp']:6.3g} {g['ki']:9.3g} {g.get('lockin_bandwidth', 2e4) / 1e3:7.3g} "
-          f"{g.get('q_effective', np.nan):5.3g} {r['objective']:10.3e} {r.get('ratio_to_zn', np.nan):5.2f} "
-          f"[{ci[0]:4.2f}, {ci[1]:4.2f}] {per} {r['wall_s']:8.1f}")  # fmt: skip
+    print(
+        f"{name:10} {g['kp']:6.3g} {g['ki']:9.3g} {g.get('lockin_bandwidth', 2e4) / 1e3:7.3g} "
+        f"{g.get('q_effective', np.nan):5.3g} {r['objective']:10.3e} {r.get('ratio_to_zn', np.nan):5.2f} "
+        f"[{ci[0]:4.2f}, {ci[1]:4.2f}] {per} {r['wall_s']:8.1f}"
+    )
 
 # %% [markdown]
 # The same comparison as a picture: each method's robust ratio to ZN-PI with its paired interval
@@ -51,8 +56,13 @@ fig, ax = plt.subplots(figsize=(6, 3))
 names = [n for n in results if "ratio_to_zn" in results[n]]
 for k, n in enumerate(names):
     lo, hi = results[n]["ratio_to_zn_ci95"]
-    ax.errorbar(results[n]["ratio_to_zn"], k, xerr=[[results[n]["ratio_to_zn"] - lo], [hi - results[n]["ratio_to_zn"]]],
-                fmt="o", capsize=3)  # fmt: skip
+    ax.errorbar(
+        results[n]["ratio_to_zn"],
+        k,
+        xerr=[[results[n]["ratio_to_zn"] - lo], [hi - results[n]["ratio_to_zn"]]],
+        fmt="o",
+        capsize=3,
+    )
 ax.axvline(1.0, color="0.5", lw=0.8)
 ax.set_xscale("log")
 ax.set_yticks(range(len(names)), names)

@@ -17,6 +17,8 @@ import afmjax as aj
 import tuning
 from tuning.plots import plot_sweep
 
+aj.configure_xla()  # afmjax's XLA options, before the first JAX computation
+
 problem = tuning.make_problem(periods=300)
 prep = tuning.prepare(problem)
 names, values = tuning.log_grid(kp=(0.3, 30.0, 10), ki=(3e3, 1e6, 10))

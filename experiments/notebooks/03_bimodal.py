@@ -15,6 +15,8 @@ import numpy as np
 import afmjax as aj
 from afmjax.reproduce import experiment
 
+aj.configure_xla()  # afmjax's XLA options, before the first JAX computation
+
 pre = aj.get_preset("thesis-bimodal")
 p = pre.params
 tau1 = 2 * p.Q[0] / (2 * np.pi * p.f[0])
@@ -44,8 +46,10 @@ for col, (name, e) in enumerate((("ideal A = b - sigma, from rest", ideal), ("mo
     axes[1, col].set_xlabel("t [us]")
 for name, e in (("ideal", ideal), ("lock-in", lockin)):
     err = e["error_nm"]
-    print(f"{name:8}: max |error| {np.max(np.abs(err)):8.3g} nm, base moved {np.ptp(e['base_nm']):8.3g} nm, "
-          f"final mode-1 amplitude {e['tone_amplitude_nm'][-1, 0]:.2f} nm")  # fmt: skip
+    print(
+        f"{name:8}: max |error| {np.max(np.abs(err)):8.3g} nm, base moved {np.ptp(e['base_nm']):8.3g} nm, "
+        f"final mode-1 amplitude {e['tone_amplitude_nm'][-1, 0]:.2f} nm"
+    )
 
 # %% [markdown]
 # ## A bimodal loop that tracks
@@ -67,17 +71,20 @@ surface = aj.with_material(aj.flat(0.0, scan_speed=v), x, np.array([p.E_sample, 
 runs = {}
 for ki in (400.0, 4000.0):
     control, spec = aj.make_control("pi", ki=ki, setpoint=0.9, estimator="lockin", lockin_bandwidth=5e3)
-    warm = aj.simulate(base, aj.flat(0.0), aj.make_run(base, periods=1500, start="free", records=1, loop=spec, **kw),
-                       control=control)  # fmt: skip
+    warm = aj.simulate(
+        base, aj.flat(0.0), aj.make_run(base, periods=1500, start="free", records=1, loop=spec, **kw), control=control
+    )
     run = aj.make_run(base, periods=periods, records=periods // 4, loop=spec, **kw)
     result = aj.simulate(base, surface, run, control=control, initial=warm.state)
     amp, phase = (np.asarray(a, dtype=float) for a in aj.record_tones(result, base))
     runs[ki] = (amp, np.degrees(phase))
     n = len(amp)
     stiff, soft = slice(n // 2 - 75, n // 2), slice(n - 75, n)  # the last 300 periods on each material
-    print(f"Ki = {ki:6.0f} /s: A1 {amp[stiff, 0].mean():.2f} nm (165 GPa), {amp[soft, 0].mean():.2f} nm (3 GPa); "
-          f"mode-2 phase {phase[stiff, 1].mean() * 180 / np.pi:.1f} -> {phase[soft, 1].mean() * 180 / np.pi:.1f} deg;"
-          f" probe lost (A1 > 9.5 nm) {np.mean(amp[:, 0] > 9.5):.2f} of the run")  # fmt: skip
+    print(
+        f"Ki = {ki:6.0f} /s: A1 {amp[stiff, 0].mean():.2f} nm (165 GPa), {amp[soft, 0].mean():.2f} nm (3 GPa); "
+        f"mode-2 phase {phase[stiff, 1].mean() * 180 / np.pi:.1f} -> {phase[soft, 1].mean() * 180 / np.pi:.1f} deg;"
+        f" probe lost (A1 > 9.5 nm) {np.mean(amp[:, 0] > 9.5):.2f} of the run"
+    )
 
 # %%
 t_ms = np.arange(1, n + 1) * 4 / p.drive_frequency[0] * 1e3

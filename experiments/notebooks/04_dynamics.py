@@ -17,6 +17,8 @@ import afmjax as aj
 from afmjax import dynamics as dyn
 from afmjax.plotting import plot_approach, plot_bifurcation, plot_regime_map
 
+aj.configure_xla()  # afmjax's XLA options, before the first JAX computation
+
 tapping = aj.get_preset("tapping").params
 
 # %% [markdown]
@@ -39,8 +41,10 @@ def jump(rows):
 
 
 (b_in, d_in), (b_out, d_out) = jump(curves["approach"]), jump(curves["retract"])
-print(f"approach jumps at b = {b_in:.2f} nm ({d_in:.0f} deg), retract at {b_out:.2f} nm ({d_out:.0f} deg):"
-      f" hysteresis {b_out - b_in:.2f} nm")  # fmt: skip
+print(
+    f"approach jumps at b = {b_in:.2f} nm ({d_in:.0f} deg), retract at {b_out:.2f} nm ({d_out:.0f} deg):"
+    f" hysteresis {b_out - b_in:.2f} nm"
+)
 plot_approach(curves, title="stiff sample, A_f = 5 nm, R = 50 nm")
 
 # %% [markdown]
@@ -49,8 +53,10 @@ plot_approach(curves, title="stiff sample, A_f = 5 nm, R = 50 nm")
 # %%
 soft = aj.apply_overrides(tapping, ["R=20e-9", "E_sample=1e9"])
 curves_soft = dyn.approach_retract(soft, from_nm=51, to_nm=45, step_nm=0.5, dt=4e-9, periods=300, window=50)
-gap = max(abs(a["phase_deg"] - r["phase_deg"])
-          for a, r in zip(curves_soft["approach"], curves_soft["retract"][::-1], strict=True))  # fmt: skip
+gap = max(
+    abs(a["phase_deg"] - r["phase_deg"])
+    for a, r in zip(curves_soft["approach"], curves_soft["retract"][::-1], strict=True)
+)
 print(f"largest approach-retract phase difference: {gap:.3f} deg")
 plot_approach(curves_soft, title="soft sample, A_f = 50 nm, R = 20 nm")
 
@@ -101,8 +107,16 @@ regimes = dyn.regime_map(single, *axes, dt=2e-9, periods=150, window=32)
 plot_regime_map(regimes, title="thesis-single, r = 0.5")
 
 # %%
-gains = dyn.regime_map(tapping, ("kp", np.geomspace(1.0, 100.0, 4)), ("ki", np.geomspace(1e4, 1e6, 4)),
-                       dt=8e-9, periods=200, window=64, control=control, loop=spec)  # fmt: skip
+gains = dyn.regime_map(
+    tapping,
+    ("kp", np.geomspace(1.0, 100.0, 4)),
+    ("ki", np.geomspace(1e4, 1e6, 4)),
+    dt=8e-9,
+    periods=200,
+    window=64,
+    control=control,
+    loop=spec,
+)
 fig = plot_regime_map(gains, title="tapping, lock-in PI over the flat")
 fig.axes[0].set_xscale("log")
 fig.axes[0].set_yscale("log")

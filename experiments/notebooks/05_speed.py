@@ -26,6 +26,8 @@ import tuning
 sys.path.insert(0, os.path.join(os.path.abspath(""), "..", "..", "tests"))
 import reference as ref  # noqa: E402
 
+aj.configure_xla()  # afmjax's XLA options, before the first JAX computation
+
 
 def best_of(fn, repeat=3):
     fn()  # compile and warm up
@@ -49,8 +51,9 @@ rows = []
 c = ref.constants_from(p, 6e-9)
 t_ref = best_of(lambda: ref.solve(c, T_END / 1e-6, rtol=1e-9, atol=1e-9), repeat=1)
 hits_ref, _, _ = ref.solve(c, T_END / 1e-6, rtol=1e-9, atol=1e-9)
-run = aj.make_run(p, dt=1e-9, periods=T_END * p.drive_frequency[0], window=1.0, impact="reset", records=1,
-                  max_impacts=256)  # fmt: skip
+run = aj.make_run(
+    p, dt=1e-9, periods=T_END * p.drive_frequency[0], window=1.0, impact="reset", records=1, max_impacts=256
+)
 one = jax.jit(lambda q: aj.simulate(q, surface, run))
 t_one = best_of(lambda: jax.block_until_ready(one(p)))
 res = one(p)
@@ -102,8 +105,10 @@ t_f = best_of(lambda: jax.block_until_ready(forward(lg)))
 t_g = best_of(lambda: jax.block_until_ready(value_and_grad(lg)))
 rows.append(("objective, forward (2 surfaces, 60 periods)", t_f, 1))
 rows.append(("objective, value and gradient", t_g, 1))
-print(f"forward {t_f:.3f} s, value and gradient {t_g:.3f} s: {t_g / t_f:.1f}x the forward "
-      f"(central differences in 2 gains: 4x)")  # fmt: skip
+print(
+    f"forward {t_f:.3f} s, value and gradient {t_g:.3f} s: {t_g / t_f:.1f}x the forward "
+    f"(central differences in 2 gains: 4x)"
+)
 
 # %%
 print(f"{'what':46} {'wall [s]':>9} {'runs':>5} {'s per run':>10}")

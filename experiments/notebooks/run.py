@@ -64,8 +64,10 @@ def execute(name: str, out: str, timeout: float) -> tuple[int, str]:
                 k += 1
                 with open(os.path.join(out, f"{name}-{n_code:02d}-{k}.png"), "wb") as fh:
                     fh.write(base64.b64decode(png))
-    print(f"{name}: {n_code} code cells, {time.perf_counter() - t0:.1f} s{'' if not status else ': ' + message}",
-          flush=True)  # fmt: skip
+    print(
+        f"{name}: {n_code} code cells, {time.perf_counter() - t0:.1f} s{'' if not status else ': ' + message}",
+        flush=True,
+    )
     return status, message
 
 
@@ -89,8 +91,9 @@ def main(argv=None) -> int:
     parser.add_argument("names", nargs="*", help=f"notebooks to run (default all: {', '.join(NOTEBOOKS)})")
     parser.add_argument("--out", default=os.path.join("results", "notebooks"), help="folder for notebooks and figures")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds per cell (default 600)")
-    parser.add_argument("--jobs", type=int, default=1, help="notebooks run at once, each in its own process "
-                        "(default 1)")  # fmt: skip
+    parser.add_argument(
+        "--jobs", type=int, default=1, help="notebooks run at once, each in its own process (default 1)"
+    )
     args = parser.parse_args(argv)
     if args.jobs < 1:
         print(f"run.py: error: --jobs {args.jobs}: at least 1", file=sys.stderr)

@@ -1,0 +1,158 @@
+"""``afmjax image``: a raster image of a 2-D sample, every line a closed-loop scan.
+
+A thin layer over `afmjax.imaging.scan_image`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from ..errors import ParameterError
+from ..presets import get_preset
+from ..run import MODES
+from . import common
+from .app import Command
+
+
+def add_arguments(p):
+    """The flags of ``afmjax image``."""
+    common.add_instrument_flags(p)
+    p.add_argument("--sample", default="grating", help="steps, pits, grating, spheres or material (default grating)")
+    # the defaults finish in under a minute on 2 cores; an instrument's 1 um at 10 um/s is ~100x that
+    p.add_argument("--size-um", type=float, default=0.25, help="side of the square sample [um] (default 0.25)")
+    p.add_argument("--lines", type=int, default=4, help="scan lines, run in parallel (default 4)")
+    p.add_argument("--pixels", type=int, default=16, help="pixels per line (default 16)")
+    p.add_argument("--scan-speed-um-s", type=float, default=25.0, help="tip speed along a line [um/s] (default 25)")
+    p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8, as the tuning runs)")
+    p.add_argument(
+        "--base-nm", type=float, help="base height [nm] above the surface where engaging starts (default: the preset's)"
+    )
+    p.add_argument("--warm-periods", type=float, default=800.0, help="engaging run over a flat [periods]")
+    p.add_argument("--lead-periods", type=float, default=100.0, help="settling before each line [periods]")
+    p.add_argument("--mode", default="exact", help="exact (impact reset) or smooth (penalty contact)")
+    p.add_argument("--plot", metavar="FILE", help="save the images (PNG)")
+    p.add_argument("--npz", metavar="FILE", help="save the image arrays (NumPy .npz)")
+    p.add_argument("--json", action="store_true", help="print one JSON object, images included")
+    common.long_flags(p)
+    common.add_loop_flags(p.add_argument_group("feedback loop (default: lock-in PI, Kp = 3, Ki = 6.6e4 /s)"))
+    p.set_defaults(controller="pi", kp=3.0, ki=6.6e4)
+
+
+def run(args) -> int:
+    """Run ``afmjax image`` on the parsed flags ``args``; returns the exit status."""
+    import time
+
+    from ..estimate import check, estimate
+    from ..imaging import image_runs, sample, scan_image
+    from ..params import apply_overrides, replace
+    from ..progress import bar
+
+    preset = get_preset(args.preset)
+    mode = common.choice("--mode", args.mode, MODES)
+    if args.controller == "off":
+        raise ParameterError("--controller", "off", "a controller: an image needs the feedback loop")
+    smp = sample(args.sample, common.positive("--size-um", args.size_um) * 1e-6)
+    common.check_plot_path(args.plot)
+    common.check_plot_path(args.npz)
+    common.refuse_set_base(args.set)
+    height = preset.base_height if args.base_nm is None else args.base_nm * 1e-9
+    if not (math.isfinite(height) and height > 0):
+        raise ParameterError("--base-nm", args.base_nm, "a height > 0 nm above the surface where engaging starts")
+    params = replace(apply_overrides(preset.params, args.set), base=height)  # engaging runs over a flat at 0
+    common.noiseless(params, "image")
+    dt = common.positive("--dt-ns", args.dt_ns) * 1e-9
+    speed = common.positive("--scan-speed-um-s", args.scan_speed_um_s) * 1e-6
+    control, spec = common.loop_from_flags(args, preset)
+    opts = dict(
+        dt=dt,
+        scan_speed=speed,
+        lines=args.lines,
+        pixels=args.pixels,
+        warm_periods=args.warm_periods,
+        lead_periods=args.lead_periods,
+        mode=mode,
+        impact=preset.impact,
+    )
+    warm_run, run, _ = image_runs(params, smp, spec, **opts)
+    est = estimate(run, params.n_modes, params.n_tones, trajectories=args.lines, slowdown=3.0)
+    warm_est = estimate(warm_run, params.n_modes, params.n_tones)
+    est = est._replace(seconds=est.seconds + warm_est.seconds)
+    if args.dry_run:
+        return common.dry_run(args, est)
+    check(est, flags="--lines/--pixels/--size-um/--scan-speed-um-s/--dt-ns", what="scan")
+    bars = (
+        bar(warm_run.n_steps, desc="engaging", unit="step", quiet=args.quiet),
+        bar(run.n_steps, desc=f"{args.lines} lines", unit="step", quiet=args.quiet),
+    )
+    t0 = time.perf_counter()
+    im = scan_image(params, smp, control, spec, progress=bars, **opts)
+    for b in bars:
+        b.update(b.total - b.n)
+        b.close()
+    wall = time.perf_counter() - t0
+    out = {
+        "preset": preset.name,
+        "sample": smp.name,
+        "size_um": smp.size * 1e6,
+        "lines": args.lines,
+        "pixels": args.pixels,
+        "scan_speed_um_s": args.scan_speed_um_s,
+        "dt_s": dt,
+        "base_height_nm": height * 1e9,
+        "controller": args.controller,
+        "estimator": spec.estimator,
+        "topography_rmse_nm": im.topography_rmse_nm,
+        "topography_offset_nm": im.offset_nm,
+        "amplitude_error_mean_abs_nm": float(np.mean(np.abs(im.error))),
+        "probe_loss_fraction": im.probe_loss_fraction,
+        "wall_s": wall,
+    }
+    settings = dict(
+        sample=smp.name,
+        size_m=smp.size,
+        lines=args.lines,
+        pixels=args.pixels,
+        scan_speed_m_s=speed,
+        dt_s=dt,
+        warm_periods=args.warm_periods,
+        lead_periods=args.lead_periods,
+        mode=mode,
+    )
+    out["provenance"] = common.provenance_of(args, params, **settings, loop=common.loop_record(control, spec))
+    if args.npz:
+        arrays = {k: np.asarray(v) for k, v in im._asdict().items()}
+        np.savez(args.npz, **arrays, provenance=np.array(json.dumps(out["provenance"])))
+    if args.plot:
+        from ..plotting import plot_image
+
+        plot_image(im, args.plot, title=f"{preset.name}, {smp.name}, {args.scan_speed_um_s:g} um/s")
+        common.stamp(args.plot, out["provenance"])
+    if args.json:
+        images = {
+            "topography_nm": im.topography,
+            "truth_nm": im.truth,
+            "amplitude_error_nm": im.error,
+            "tone_phase_deg": im.tone_phase_deg,
+            "tone_amplitude_nm": im.tone_amplitude,
+        }
+        print(json.dumps(out | {k: np.round(v, 5).tolist() for k, v in images.items()}))
+    else:
+        print(
+            f"afmjax image: {smp.name} ({out['size_um']:g} um, {args.lines} x {args.pixels}) at "
+            f"{args.scan_speed_um_s:g} um/s, {preset.name}, {args.controller.upper()} loop, {spec.estimator}"
+        )
+        print(
+            f"  topography RMSE {im.topography_rmse_nm:.3f} nm (offset {im.offset_nm:.3f} nm removed), "
+            f"mean |amplitude error| {out['amplitude_error_mean_abs_nm']:.3f} nm, "
+            f"probe loss {im.probe_loss_fraction:.3f}; {wall:.1f} s"
+        )
+        for path in (args.plot, args.npz):
+            if path:
+                print(f"written: {path}")
+    return 0
+
+
+COMMAND = Command("image", "raster-scan a 2-D sample with the feedback loop and save the images", add_arguments, run)

@@ -1,0 +1,229 @@
+"""``afmjax tune``: tune the Z-loop gains with every method and judge them all in exact mode.
+
+A thin layer over `tuning.compare`; with ``--out`` it writes ``results.json`` and the plots,
+and a rerun of the same command resumes from the methods already finished.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+
+import afmjax as aj
+from afmjax.cli.app import Command
+
+from ..compare import DEFAULT_METHODS, METHODS
+from . import options
+
+
+def add_arguments(p):
+    """The flags of ``afmjax tune``."""
+    options.add_problem_flags(p)
+    p.add_argument(
+        "--methods",
+        default=",".join(DEFAULT_METHODS),
+        help=f"comma separated: {', '.join(METHODS)} (default all but cma, cma-4x)",
+    )
+    p.add_argument("--grid", type=int, default=12, help="grid points per axis for 'grid' (default 12)")
+    p.add_argument("--kp-range", default="0.1,30", help="Kp range of the grid MIN,MAX (default 0.1,30)")
+    p.add_argument("--ki-range", default="1e3,1e6", help="Ki range of the grid MIN,MAX [1/s] (default 1e3,1e6)")
+    p.add_argument("--steps", type=int, default=24, help="gradient iterations at most (default 24)")
+    p.add_argument("--learning-rate", type=float, default=1.0, help="Adam step on log gains (default 1.0)")
+    p.add_argument(
+        "--starts",
+        type=int,
+        default=2,
+        help="gradient tuner chains racing a third of --steps; the best goes on (default 2)",
+    )
+    p.add_argument(
+        "--start",
+        default="kp=1,ki=1e4,lockin_bandwidth=2e4",
+        help="gradient start: KP,KI or NAME=VALUE,... over any loop setting, e.g. kp=1,ki=1e4,kd=1e-7 "
+        "(default kp=1,ki=1e4,lockin_bandwidth=2e4; grad-q adds q_effective=50)",
+    )
+    p.add_argument(
+        "--truncate-periods",
+        type=float,
+        default=20.0,
+        help="backpropagate through segments of this many periods (default 20; 0: the whole run)",
+    )
+    p.add_argument(
+        "--replicas",
+        type=int,
+        default=32,
+        help="runs per surface, each slightly perturbed, for the judged (exact) objectives: mean, "
+        "standard error and paired intervals (default 32; a single run's ISE scatters by 20-50 %%)",
+    )
+    p.add_argument(
+        "--gradient",
+        default="smoothing",
+        help="the gradient tuners' derivative: smoothing (default: antithetic Gaussian smoothing of the exact "
+        "objective, 4 directions of 0.1 in log units), reverse or forward (AD through the smooth surrogate, "
+        "truncated; forward: a jvp per setting)",
+    )
+    p.add_argument(
+        "--select-replicas",
+        type=int,
+        default=8,
+        help="runs per surface that the grid-free tuners (grad, grad-q, cma) select on, disjoint from the judging "
+        "ones (default 8)",
+    )
+    p.add_argument(
+        "--out",
+        help="folder for the plots and results.json; finished methods are kept there and a "
+        "rerun of the same command resumes",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--dry-run", action="store_true", help="print what one evaluation and the grid cost; run nothing")
+
+
+def run(args) -> int:
+    """Run ``afmjax tune`` on the parsed flags ``args``; returns the exit status."""
+    from ..compare import compare
+
+    methods = [m for m in args.methods.split(",") if m]
+    for m in methods:
+        if m not in METHODS:
+            raise aj.ParameterError("--methods", m, f"from {', '.join(METHODS)}")
+    problem = options.problem_from_flags(args)
+    kp_range, ki_range = (
+        options.parse_range("--kp-range", args.kp_range),
+        options.parse_range("--ki-range", args.ki_range),
+    )
+    start = options.parse_start(args.start)
+    from afmjax.controllers import FORMS, Gains
+
+    for name in start:
+        if name in Gains._fields and name not in FORMS[problem.form]:
+            raise aj.ParameterError(
+                "--start", name, f"a gain of the {problem.form.upper()} controller ({', '.join(FORMS[problem.form])})"
+            )
+    if not (isinstance(args.grid, int) and 2 <= args.grid <= 256):
+        raise aj.ParameterError("--grid", args.grid, "2 to 256 points per axis")
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+    if not (isinstance(args.replicas, int) and 1 <= args.replicas <= 64):
+        raise aj.ParameterError("--replicas", args.replicas, "1 to 64")
+    if not (isinstance(args.select_replicas, int) and 1 <= args.select_replicas <= 64):
+        raise aj.ParameterError("--select-replicas", args.select_replicas, "1 to 64")
+    from ..autotune import GRADIENTS
+
+    if args.gradient not in GRADIENTS:
+        raise aj.ParameterError("--gradient", args.gradient, f"one of {', '.join(GRADIENTS)}")
+    if {"grad", "grad-q"} & set(methods) and not (isinstance(args.steps, int) and args.steps >= 1):
+        raise aj.ParameterError("--steps", args.steps, "at least 1 gradient iteration (or leave grad out of --methods)")
+    if not (np.isfinite(args.learning_rate) and args.learning_rate > 0):
+        raise aj.ParameterError("--learning-rate", args.learning_rate, "a finite step > 0")
+    if not (isinstance(args.starts, int) and 1 <= args.starts <= 16):
+        raise aj.ParameterError("--starts", args.starts, "1 to 16 gradient tuner chains")
+    if args.dry_run:
+        return _tune_dry_run(args, problem, methods)
+    t0 = time.perf_counter()
+    comp = compare(
+        problem,
+        methods=methods,
+        replicas=args.replicas,
+        robust=args.robust,
+        grid=args.grid,
+        kp_range=kp_range,
+        ki_range=ki_range,
+        grid_out=os.path.join(args.out, "grid") if args.out else None,
+        start=start,
+        steps=args.steps,
+        learning_rate=args.learning_rate,
+        starts=args.starts,
+        truncate=args.truncate_periods or None,
+        traces=bool(args.out),
+        progress=not args.quiet,
+        on_result=None if args.json else (lambda e: _print_row(e, problem.surfaces)),
+        out=args.out,
+        replica_noise=args.replica_noise,
+        temperature=args.temperature,
+        gradient=args.gradient,
+        select_replicas=args.select_replicas,
+    )
+    out = {
+        "problem": options.problem_record(problem, args),
+        "results": comp.results,
+        "wall_s": time.perf_counter() - t0,
+        "provenance": aj.provenance.provenance(argv=args.argv, params=comp.judge.params),
+    }
+    if args.out:
+        text = json.dumps(out, indent=2, default=float)
+        aj.interrupt.write_atomic(os.path.join(args.out, "results.json"), text.encode())
+        from ..plots import plot_tuning
+
+        plot_tuning(out, comp.extra, comp.judge, args.out)
+        for name in os.listdir(args.out):
+            if name.endswith(".png"):
+                aj.provenance.stamp_png(os.path.join(args.out, name), out["provenance"])
+    if args.json:
+        print(json.dumps(out, default=float))
+    elif args.out:
+        print(f"written: {args.out}/results.json and plots")
+    return 0
+
+
+def _print_row(entry, surfaces):
+    if not hasattr(_print_row, "header"):
+        columns = " ".join(f"{s + ' ISE':>11} {'x ZN':>5}" for s in surfaces)
+        print(
+            f"{'method':10} {'Kp':>8} {'Ki [1/s]':>9} {'f_c kHz':>7} {'Q_eff':>5} {'objective +- se':>20} "
+            f"{'x ZN [95 % CI]':>24} {columns} {'Gsteps':>6} {'wall s':>6}"
+        )
+        _print_row.header = True
+    g = entry["gains"]
+    # 3 significant digits: a ratio of 0.0188 is not 0.02
+    per = " ".join(
+        f"{entry['surfaces'][s]['ise_nm2_s']:11.4g} {entry['surfaces'][s].get('ratio_to_zn', np.nan):5.3g}"
+        for s in surfaces
+    )
+    obj = f"{entry['objective']:9.4g} +- {entry['objective_se']:<7.2g}"
+    ci = entry.get("ratio_to_zn_ci95", (np.nan, np.nan))
+    ratio = f"{entry.get('ratio_to_zn', np.nan):5.3g} [{ci[0]:.3g}, {ci[1]:.3g}]"
+    bw = g.get("lockin_bandwidth", np.nan) / 1e3
+    q = g.get("q_effective", np.nan)
+    print(
+        f"{entry['method']:10} {g.get('kp', 0):8.4g} {g.get('ki', 0):9.4g} {bw:7.3g} {q:5.3g} {obj} {ratio:>24} "
+        f"{per} {entry['trajectory_steps'] / 1e9:6.3g} {entry['wall_s']:6.1f}",
+        flush=True,
+    )
+
+
+def _tune_dry_run(args, problem, methods):
+    judge = options.tracking_estimate(problem, len(problem.surfaces) * args.replicas)
+    parts = {"judged_evaluation": judge.as_dict()}
+    if "grid" in methods:
+        grid = options.tracking_estimate(problem, 64 * len(problem.surfaces))  # the grid's chunks of 64 points
+        parts["grid"] = grid._replace(
+            trajectories=args.grid**2 * len(problem.surfaces), seconds=grid.seconds * -(-(args.grid**2) // 64)
+        ).as_dict()
+    if args.json:
+        print(json.dumps({"dry_run": parts, "methods": methods}))
+        return 0
+    print(f"afmjax tune (dry run): {len(methods)} methods, each judged on {judge.describe()}")
+    if "grid" in parts:
+        g = parts["grid"]
+        print(f"  grid: {args.grid}^2 points, {g['trajectories']} trajectories, ~{g['seconds']:.3g} s")
+    if {"grad", "grad-q"} & set(methods):
+        if args.gradient == "smoothing":
+            from ..autotune import race_length, raced_iterations
+
+            race, total = race_length(args.steps, args.starts), raced_iterations(args.steps, args.starts)
+            print(
+                f"  gradient tuners: up to {total} iterations ({args.starts} chains race {race}, the best goes on "
+                f"to {args.steps}), each 9 exact evaluations on {args.select_replicas} replicas per surface "
+                "(one vmapped call)"
+            )
+        else:
+            print(
+                f"  gradient tuners: up to {args.steps} iterations, each a value and gradient (measured 5-10x a "
+                "forward evaluation) and, every third, an exact evaluation"
+            )
+    return 0
+
+
+COMMAND = Command("tune", "tune the gains with every method and compare them in exact mode", add_arguments, run)
