@@ -1,9 +1,9 @@
 """A persistent cache of compiled programs for the ``afmjax`` command, shared between its runs.
 
-JAX compiles every new program shape, and a tuning or imaging command compiles many: the default
-``afmjax tune`` spends ~25 s of its ~2.5 min compiling (measured on 2 cores: 143 s, then 117 s
-with the programs kept). JAX can keep compiled programs on disk, keyed by the program, the JAX
-version and the flags, so a later run of the same command loads them instead. The console
+JAX compiles every new program shape, and a tuning or imaging command compiles many (the default
+``afmjax tune`` about 140 programs, a good part of its first run). JAX can keep compiled
+programs on disk, keyed by the program, the JAX version and the flags, so a later run of the
+same command loads them instead. The console
 script turns that on in a folder of the user's cache; ``AFMJAX_COMPILE_CACHE`` names another
 folder, or 'off' for none, and a ``JAX_COMPILATION_CACHE_DIR`` set by the user is left as it is.
 """

@@ -52,9 +52,9 @@ def engaging_run(
     """The `Run` that `engage` runs: from the free oscillation, ``periods`` of the lowest drive
     tone, one record. Built from concrete ``params``; the same run serves any params that share
     their frequencies and switches (Q-control's gain and drive, say, traced). ``batched``: laid
-    out for `vmap` and observed as a loop (only the final state is read), measured 3.3x faster
-    engaging 9 instruments at once on 2 devices; its states differ from the packed run's by
-    float32 rounding, which 800 impacting periods amplify to ~3e-4 nm."""
+    out for `vmap` and observed as a loop (only the final state is read), several times faster
+    when many instruments engage at once; its states differ from the packed run's by float32
+    rounding, which hundreds of impacting periods amplify to a visible fraction of a picometre."""
     return make_run(
         params,
         dt=dt,

@@ -26,7 +26,7 @@ import jax
 import numpy as np
 
 from . import surfaces as surf
-from .engage import moved_to
+from .engage import engaging_run, moved_to
 from .errors import ParameterError
 from .loop import Control, LoopSpec, free_amplitude_nm
 from .loop import setpoint_nm as loop_setpoint_nm
@@ -197,18 +197,7 @@ def image_runs(
         if not (np.isfinite(value) and value >= 0):
             raise ParameterError(name, value, "a number of periods >= 0")
     f_low = float(np.min(params.drive_frequency))
-    warm_run = make_run(
-        params,
-        dt=dt,
-        periods=max(warm_periods, 1.0),
-        window=1.0,
-        mode=mode,
-        impact=impact,
-        start="free",
-        loop=spec,
-        records=1,
-        progress=progress,
-    )
+    warm_run = engaging_run(params, spec, dt=dt, periods=warm_periods, mode=mode, impact=impact, progress=progress)
     lead = scan_speed * lead_periods / f_low
     line_time = (lead + smp.size) / scan_speed
     steps_per_pixel = smp.size / pixels / scan_speed / dt

@@ -134,9 +134,41 @@ def make_control(
     free_amplitude: float = 0.0,
     reference: bool = False,
 ) -> tuple[Control, LoopSpec]:
-    """Validated (`Control`, `LoopSpec`); `ParameterError` names the offending setting.
+    """The feedback loop: its numeric settings (`Control`, traced, differentiable) and its static
+    choices (`LoopSpec`, compiled into the run by ``make_run(..., loop=spec)``).
 
-    ``form``: p, pi, pid, pii, piid or hybrid (PIID gains plus a second set ``kp2``..``kd2``)."""
+    Args:
+        form: p, pi, pid, pii, piid or hybrid (PIID gains plus a second set ``kp2``..``kd2``
+            while the probe is lost).
+        kp: proportional gain [-] (base nm per nm of amplitude error).
+        ki: integral gain [1/s].
+        kii: double-integral gain [1/s^2].
+        kd: derivative gain [s], on the filtered measured amplitude.
+        setpoint: A_r / A_f, in (0, 1).
+        estimator: 'ideal' (b - sigma), 'peak', 'lockin' or 'sync'.
+        lockin_bandwidth: the lock-in's low-pass corner [Hz].
+        lockin_order: the lock-in's low-pass stages.
+        derivative_tau: the derivative's filter time constant [s].
+        b_min: the actuator's lower limit of the base [m].
+        b_max: the actuator's upper limit [m].
+        anti_windup: conditional integration at the limits.
+        every: the controller's sample period in steps (zero-order hold between).
+        kp2: the hybrid controller's proportional gain while the probe is lost [-].
+        ki2: its integral gain [1/s].
+        kii2: its double-integral gain [1/s^2].
+        kd2: its derivative gain [s].
+        loss_ratio: the probe is lost above A_r + ratio (A_f - A_r), in (0, 1).
+        piezo_frequency: the Z piezo's resonance [Hz] (0: an ideal actuator).
+        piezo_damping: the Z piezo's damping ratio.
+        free_amplitude: A_f [m] the loop assumes (0: the drive's, ``params.drive_amplitude[0]``).
+        reference: also run the fixed 20 kHz reference lock-in that tuning reads the error from.
+
+    Returns:
+        (`Control`, `LoopSpec`).
+
+    Raises:
+        ParameterError: a setting out of range, named.
+    """
     gains_for(form, kp=kp, ki=ki, kii=kii, kd=kd)
     if form == "hybrid":
         gains_for("piid", kp=kp2, ki=ki2, kii=kii2, kd=kd2)

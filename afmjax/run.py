@@ -102,28 +102,42 @@ def make_run(
 ) -> Run:
     """Validate the run settings against ``params`` and build a `Run`.
 
-    ``dt`` [s]; ``periods`` run length and ``window`` observation window, both in periods of the
-    lowest drive tone; ``records``: about how many trace rows to keep (at least one per chunk);
-    ``max_impacts``: how many first impacts to keep; ``chunk``: steps per checkpointed chunk
-    (256 measured best on 2 cores, single and batched); ``unroll``: of the step loop (1: more
-    splits the loop body into separately dispatched kernels, slower on CPU); ``loop``: the
-    feedback loop's static choices (`afmjax.loop.LoopSpec`), None for a fixed base;
-    ``observe``: 'full' (every window reduction of `Acc`, the first impacts, the trace's
-    harmonics) or 'loop' (a closed-loop run's metrics only: the loop block of `Acc`, the step
-    count, impacts and peak force, accumulated inside the step loop; the other sums, the impact
-    list and the trace's harmonics are NaN / empty). 'loop' is what tuning reads, ~6x faster
-    batched (the full reductions are recomputed from every emitted state); ``progress``: see `Run`;
-    ``noise``: which random sources to compile, from `NOISE` ('thermal': the thermal force,
-    'detector': the detector noise); None: those that ``params`` switches on (temperature > 0,
-    detector_noise > 0). A source not compiled is off whatever the parameters passed to
-    `simulate` later (vmapped over temperature from 0, say: name it here); ``viscous``: compile
-    the viscous contact force (None: if ``params.eta`` > 0; like the noise, a run compiled without
-    it ignores eta, and the elastic step stays exactly the elastic one); ``batched``: the run
-    is meant for `vmap` over many trajectories: the step loop then carries each state slot as a
-    vector of its own over the batch instead of one packed (batch, slots) matrix, measured 2-3x
-    faster per trajectory-step batched and ~1.3x slower for one trajectory. The numbers agree:
-    bit for bit with ``observe='loop'``, to float32 rounding with 'full' (XLA fuses the emitting
-    step differently).
+    Args:
+        params: the parameters the run is checked against (its step against their fastest
+            mode, its smooth contact against ``contact_time``; the noise and viscous defaults).
+        dt: time step [s].
+        periods: run length, in periods of the lowest drive tone.
+        window: observation window at the end of the run, in the same periods.
+        mode: 'exact' (impact law) or 'smooth' (penalty contact, differentiable).
+        impact: 'reset' (impact law) or 'none' (forces only).
+        start: 'rest', 'free' (the linear steady state) or 'thermal' (equilibrium draws).
+        x64: integrate in float64 (needs ``jax_enable_x64``).
+        records: about how many trace rows to keep (at least one per chunk).
+        max_impacts: how many first impacts to keep.
+        unroll: of the step loop (more than 1 splits the loop body into separately
+            dispatched kernels, slower on CPU).
+        chunk: steps per checkpointed chunk (reverse-mode memory grows with chunks, not steps).
+        loop: the feedback loop's static choices (`afmjax.LoopSpec`), None for a fixed base.
+        observe: 'full' (every window reduction, the first impacts, the trace's harmonics) or
+            'loop' (a closed-loop run's metrics only, accumulated inside the step loop: the
+            loop sums, the step count, impacts and peak force; the rest NaN / empty). 'loop' is
+            what tuning reads, several times faster batched.
+        progress: report the steps done to the bar of `afmjax.progress.tracking`.
+        noise: the random sources to compile, from `NOISE` ('thermal', 'detector'); None:
+            those that ``params`` switch on. A source not compiled is off whatever the
+            parameters passed to `simulate` later (to vmap over temperature from 0, name it).
+        viscous: compile the viscous contact force (None: if ``params.eta`` > 0; a run
+            compiled without it ignores eta, and the elastic step stays exactly the elastic one).
+        batched: the run is meant for `vmap` over many trajectories: the step loop carries each
+            state slot as a vector of its own over the batch (faster batched, slower for one
+            trajectory). The numbers agree bit for bit with ``observe='loop'``, to float32
+            rounding with 'full'.
+
+    Returns:
+        The `Run` (hashable: a new one compiles a new scan).
+
+    Raises:
+        ParameterError: a setting out of range, named.
     """
     if viscous is None:
         viscous = bool(np.any(np.asarray(params.eta) > 0))

@@ -48,9 +48,9 @@ _SMALL_BUFFER = 512  # bytes: XLA's CPU runtime runs a loop body inline when all
 def _steps(one_step, carry, length, unroll, state_bytes, blocked, xs=None):
     """``length`` steps emitting every state, as a scan over blocks of k steps: a k-step block of
     emitted states fits XLA's small-buffer limit, so the CPU runtime runs the step's kernels
-    inline instead of dispatching each as a task (measured ~8x faster for a closed-loop step;
-    batched runs have large buffers anyway and lose nothing). Only with a loop: the fixed-base
-    step is one kernel already and measured ~25 % slower blocked."""
+    inline instead of dispatching each as a task (several times faster for a closed-loop step
+    under XLA's default options; batched runs have large buffers anyway and lose nothing). Only
+    with a loop: the fixed-base step is one kernel already and is slower blocked."""
     k_max = max(1, _SMALL_BUFFER // state_bytes) if blocked else 1
     k = max(d for d in range(1, min(k_max, length) + 1) if length % d == 0)
     if 2 * k < min(k_max, length):  # no divisor near k_max: whole blocks of k_max and a remainder
@@ -415,16 +415,24 @@ def simulate(
 ) -> Result:
     """Integrate ``params`` over ``surface`` with the static settings ``run``.
 
-    ``initial``: optional packed state to start from (``Result.state`` of an earlier run, e.g.
-    an engaged steady state); otherwise ``run.start`` decides. ``control``: the feedback loop's
-    numeric settings (`afmjax.loop.Control`) when ``run.loop`` is set; the base then starts at
-    ``params.base`` and follows the controller. Pure and jit-compiled; `vmap` and
-    `grad` apply to the numeric leaves of ``params``, ``surface`` and ``initial``. Returns a
-    `Result` in internal units. ``key``: the trajectory's random key (`jax.random.key`), needed
-    when the run has noise (``run.noise``) or a 'thermal' start; vmap over keys for independent
-    trajectories (`afmjax.noise`). ``throw``: raise `SimulationDiverged` when the run (any run of a
-    batch) left the finite range; only outside a transformation (under jit or vmap the result is
-    not known yet: call `afmjax.check_finite` on the result instead).
+    Pure and jit-compiled; `vmap` and `grad` apply to the numeric leaves of ``params``,
+    ``surface``, ``initial`` and ``control``.
+
+    Args:
+        params: the cantilever, drive and sample (SI).
+        surface: the sample's height profile and scan (`afmjax.Surface`, SI).
+        run: the static settings (`afmjax.make_run`).
+        initial: a packed state to start from (``Result.state`` of an earlier run, e.g. an
+            engaged steady state, `afmjax.engaged_state`); otherwise ``run.start`` decides.
+        control: the feedback loop's numeric settings (`afmjax.Control`) when ``run.loop`` is
+            set; the base then starts at ``params.base`` and follows the controller.
+        key: the trajectory's random key (`jax.random.key`), needed when the run has noise
+            (``run.noise``) or a 'thermal' start; vmap over keys for independent trajectories.
+        throw: raise `SimulationDiverged` when the run (any run of a batch) left the finite
+            range; only outside a transformation (inside, call `check_finite` on the result).
+
+    Returns:
+        A `Result` in internal units (`afmjax.observables` converts to SI).
     """
     _check_call(params, run, key)
     result = _simulate_jit(params, surface, run, initial, control, key)

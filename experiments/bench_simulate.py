@@ -4,10 +4,6 @@ Run: python experiments/bench_simulate.py [--quick]. Prints a table and writes
 results/bench_simulate.json with the machine and versions. Needs the `bench` extra (numba,
 scipy). The trajectory is thesis-single (Table 4.1, 100 kHz drive, 6 nm flat sample, b = 45 nm,
 from rest): clean impacts at 0.03-0.05 m/s, so accuracy is measured on the first 8 impact
-
-import afmjax
-
-afmjax.configure_xla()  # its XLA options, before the first JAX computation
 times against a tight-tolerance SciPy solution (rtol 1e-12), not on the irregular late orbit.
 Every afmjax row runs twice, side by side: with the XLA options afmjax sets (`afmjax.xla_loops`)
 and with XLA's own defaults (``AFMJAX_XLA_LOOPS=off``).
@@ -23,6 +19,10 @@ import sys
 import time
 
 import numpy as np
+
+import afmjax
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 

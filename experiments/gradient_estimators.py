@@ -30,6 +30,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from machine import results_path
 
 import afmjax
 
@@ -62,7 +63,7 @@ def main(argv=None):
     ap.add_argument("--sigma", type=float, default=0.1, help="Gaussian smoothing scale in log units (default 0.1)")
     ap.add_argument("--directions", type=int, default=8, help="Gaussian smoothing directions (default 8)")
     ap.add_argument("--points", default=",".join(POINTS), help="comma separated subset of the points")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "gradient_estimators.json"))
+    ap.add_argument("--out", default=results_path("gradient_estimators.json"))
     args = ap.parse_args(argv)
 
     from machine import machine_info, save_record

@@ -21,7 +21,7 @@ def machine_info(*modules: str) -> dict:
     )
     for name in ("jax", "numpy", "afmjax", *modules):
         info[name] = importlib.import_module(name).__version__
-    info["xla_flags"] = os.environ.get("XLA_FLAGS", "")  # afmjax's own options once it is imported
+    info["xla_flags"] = os.environ.get("XLA_FLAGS", "")  # afmjax's own once `afmjax.configure_xla` ran
     return info
 
 
@@ -34,6 +34,14 @@ def xla_env(setting: str) -> dict:
     if setting not in XLA_SETTINGS:
         raise ValueError(f"XLA setting {setting!r}: one of {', '.join(XLA_SETTINGS)}")
     return os.environ | {"AFMJAX_XLA_LOOPS": "on" if setting == "afmjax" else "off"}
+
+
+RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")
+
+
+def results_path(name: str) -> str:
+    """Where an experiment writes its record ``name`` by default: the repository's results/."""
+    return os.path.join(RESULTS, name)
 
 
 def save_record(path: str, record: dict) -> None:

@@ -22,6 +22,7 @@ import sys
 import time
 
 import numpy as np
+from machine import results_path
 
 import afmjax
 
@@ -35,7 +36,7 @@ def main(argv=None):
     ap.add_argument("--methods", default="zn,grad-q,cma,cma-4x")
     ap.add_argument("--replicas", type=int, default=32, help="judging replicas per surface (default 32)")
     ap.add_argument("--periods", type=float, default=600.0)
-    ap.add_argument("--record", default=os.path.join(os.path.dirname(__file__), "results", "tuner_comparison.json"))
+    ap.add_argument("--record", default=results_path("tuner_comparison.json"))
     ap.add_argument("--out", default=None, help="folder keeping each finished method (resume)")
     ap.add_argument(
         "--holdout-periods",

@@ -17,6 +17,8 @@ import os
 import sys
 import time
 
+from machine import results_path
+
 import afmjax
 
 afmjax.configure_xla()  # its XLA options, before the first JAX computation
@@ -35,7 +37,7 @@ def main(argv=None):
         help="race fraction for every design (default: 1/3 for 2 chains, 1/4 above)",
     )
     ap.add_argument("--replicas", type=int, default=32, help="judging replicas per surface (default 32)")
-    ap.add_argument("--record", default=os.path.join(os.path.dirname(__file__), "results", "tuner_seeds.json"))
+    ap.add_argument("--record", default=results_path("tuner_seeds.json"))
     args = ap.parse_args(argv)
 
     from machine import machine_info, save_record

@@ -4,10 +4,6 @@
 
 `tuning.zn` bisects the P-only loop's gain for a sustained oscillation on one step experiment
 from the engaged state. This runs that search from the engaged state moved by k x 1e-3 nm
-
-import afmjax
-
-afmjax.configure_xla()  # its XLA options, before the first JAX computation
 (`tuning.problem.REPLICA_DZ_NM`, the replicas' own offsets), k = 0 .. offsets - 1, and judges
 each resulting ZN-PI on `afmjax tune`'s default problem (600 periods), 32 judging runs per surface, paired to k = 0 (the
 reference every tuner is compared with). Prints a table; records it with the machine and
@@ -22,6 +18,11 @@ import sys
 import time
 
 import numpy as np
+from machine import results_path
+
+import afmjax
+
+afmjax.configure_xla()  # its XLA options, before the first JAX computation
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -31,7 +32,7 @@ def main(argv=None):
     ap.add_argument("--offsets", type=int, default=8, help="starting states k = 0 .. offsets - 1 (default 8)")
     ap.add_argument("--replicas", type=int, default=32, help="judging replicas per surface (default 32)")
     ap.add_argument("--periods", type=float, default=600.0, help="tracking run length (default 600, as afmjax tune)")
-    ap.add_argument("--record", default=os.path.join(os.path.dirname(__file__), "results", "zn_sensitivity.json"))
+    ap.add_argument("--record", default=results_path("zn_sensitivity.json"))
     args = ap.parse_args(argv)
 
     from machine import machine_info, save_record

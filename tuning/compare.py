@@ -101,17 +101,41 @@ def compare(
     temperature: float = 300.0,
     gradient: str = "smoothing",
 ) -> Comparison:
-    """Tune ``problem`` with each of ``methods`` (from `METHODS`) and judge every result on the
-    same exact-mode runs, ``replicas`` per surface (mean, standard error, paired ratio to ZN);
-    the grid, the gradient tuners and CMA-ES select their gains on other runs (a single one per
-    surface for the grid, ``select_replicas`` for the others' exact evaluations). ``grid``: points
-    per axis of the log grid over ``kp_range`` x ``ki_range`` [-, 1/s] (``grid_out``: a folder
-    to keep and resume its chunks); ``start``, ``steps``, ``learning_rate``, ``starts``,
-    ``truncate`` [periods]: the gradient tuner's (start {name: SI value}, default Kp = 1,
-    Ki = 1e4 /s; ``starts`` chains race, `tuning.autotune.raced`).
-    ``on_result`` is called with each entry as soon as it is done (the CLI prints it). ``out``:
-    a folder where each finished method is kept (``methods/NAME.pkl``, written atomically); a
-    rerun with the same settings loads those instead of recomputing them."""
+    """Tune ``problem`` with each of ``methods`` and judge every result on the same exact runs.
+
+    The grid, the gradient tuners and CMA-ES select their gains on runs disjoint from the
+    judging ones; every result carries its mean, standard error and paired ratio to ZN-PI.
+
+    Args:
+        problem: the tuning problem (`tuning.make_problem`).
+        methods: names from `METHODS`.
+        replicas: judging runs per surface.
+        select_replicas: selecting runs per surface of the gradient tuners and CMA-ES (the grid
+            selects on one per surface).
+        robust: 'mean' or 'worst' over the surfaces.
+        grid: points per axis of the grid's log grid.
+        kp_range: the grid's Kp range (MIN, MAX) [-].
+        ki_range: the grid's Ki range (MIN, MAX) [1/s].
+        grid_out: a folder to keep and resume the grid's chunks.
+        start: the gradient tuner's start, {setting: SI value} (default Kp 1, Ki 1e4 /s and
+            the lock-in bandwidth; grad-q adds q_effective).
+        steps: gradient iterations at most.
+        learning_rate: Adam's step in log units.
+        starts: gradient chains racing a third of the steps (`tuning.autotune.raced`).
+        truncate: AD gradients backpropagate through segments of this many periods.
+        traces: keep each method's error traces (for the plots).
+        progress: progress bars on stderr.
+        on_result: called with each method's entry as soon as it is done (the CLI prints it).
+        out: a folder where each finished method is kept (``methods/NAME.pkl``, written
+            atomically); a rerun with the same settings loads those instead of recomputing.
+        replica_noise: what makes replicas differ: 'offset' or 'thermal'.
+        temperature: of thermal replicas [K].
+        gradient: the gradient tuners' estimator: 'smoothing', 'reverse' or 'forward'.
+
+    Returns:
+        A `Comparison`: ``results`` (one dict per method), the judge's prepared problem and
+        the per-replica runs in ``extra``.
+    """
     for m in methods:
         if m not in METHODS:
             raise aj.ParameterError("methods", m, f"from {', '.join(METHODS)}")

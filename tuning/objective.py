@@ -165,7 +165,7 @@ def surface_metrics(
     once per segment). ``by_surface``: vmap each surface's replicas on their own, the surface a
     constant of its runs, instead of all runs at once with the surface batched like the state
     (the same numbers; a sweep's vmap over points then reads one surface for all its points
-    instead of gathering each run's: 3.1x faster per trajectory-step at 1024 points)."""
+    instead of gathering each run's, several times faster per trajectory-step)."""
     params = prep.params if params is None else params
 
     def one(surface, y0, key=None):

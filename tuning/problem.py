@@ -290,8 +290,8 @@ def _heights(surfaces) -> list:
 def _engaging_run(problem: Problem, plain: aj.Params, spec: LoopSpec, mode: str, *, batched: bool) -> aj.Run:
     """The engaging run of `prepare` and `engaged_initial`, noiseless (a run compiled without the
     thermal force ignores it). A Q-controlled instrument (exact mode) engages with the batched
-    layout, the one that `engaged_initial` vmaps over candidates inside an objective (measured
-    3.3x faster for 9 candidates on 2 devices), so that a tuned Q_eff is judged from the very
+    layout, the one that `engaged_initial` vmaps over candidates inside an objective (several
+    times faster for a batch of candidates), so that a tuned Q_eff is judged from the very
     state it was selected from. The instrument without Q-control keeps the packed run: its
     states differ from the batched run's by float32 rounding that 800 impacting periods amplify
     to ~3e-4 nm, and the automated ZN search reads a single run from that state (its Ku moved

@@ -59,7 +59,14 @@ def main(argv: Sequence[str] | None = None, commands: Sequence[Command] | None =
     """Parse ``argv`` (default ``sys.argv[1:]``), run the command and return its exit status."""
     commands = _commands(commands)
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser(commands).parse_args(argv)
+    parser = build_parser(commands)
+    if not argv:  # a bare `afmjax`: what there is to run
+        parser.print_help(sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version (0) or a flag argparse refused (2, said on stderr)
+        return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
     args.argv = argv  # for the provenance records
     run = {c.name: c.run for c in commands}[args.command]
     with interrupt.watch(PROG):

@@ -1,0 +1,89 @@
+"""Benchmark of the ``afmjax`` console script: whole commands, wall time from process start to exit.
+
+Run: python experiments/bench_cli.py [--tree NAME=DIR ...] [--repeat N]. Each command of
+`COMMANDS` runs as ``python -m tuning.cli ...`` in a fresh process with no compile cache, so
+that every run compiles what it needs (the work a new user's first run does). With ``--tree``,
+the same commands run from other source trees too (their packages first on ``PYTHONPATH``),
+interleaved with this one's, so that two versions of the code are compared side by side in one
+run on one machine. Prints a table and writes results/bench_cli.json with the machine and
+versions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+from machine import machine_info, results_path, save_record
+
+HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# (label, arguments): the quick start's closed-loop run, its short tune and its sweep
+COMMANDS = (
+    ("simulate, PI loop, 100 periods", ["simulate", "--controller", "pi", "--ki", "2e4", "--periods", "100", "--json"]),
+    (
+        "tune, 100 periods, zn + grad (2 steps)",
+        ["tune", "--periods", "100", "--replicas", "2", "--methods", "zn,grad", "--steps", "2", "--json"],
+    ),
+    ("sweep, 4 x 4 grid, 60 periods", ["sweep", "--grid", "4", "--periods", "60", "--json"]),
+)
+
+
+def _time(tree: str, args: list[str]) -> float:
+    with tempfile.TemporaryDirectory() as tmp:
+        argv = list(args) + (["--out", os.path.join(tmp, "out")] if args[0] == "sweep" else [])
+        env = os.environ | {"AFMJAX_COMPILE_CACHE": "off", "PYTHONPATH": tree, "MPLBACKEND": "Agg"}
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        t0 = time.perf_counter()
+        subprocess.run(
+            [sys.executable, "-m", "tuning.cli", *argv, "--quiet"], cwd=tmp, env=env, check=True, capture_output=True
+        )
+        return time.perf_counter() - t0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--tree",
+        action="append",
+        default=[],
+        metavar="NAME=DIR",
+        help="another source tree to time beside this one (repeatable)",
+    )
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each command per tree (default 3)")
+    ap.add_argument("--out", default=results_path("bench_cli.json"), help="the JSON record")
+    args = ap.parse_args(argv)
+    trees = {"this tree": HERE} | dict(t.split("=", 1) for t in args.tree)
+    rows = []
+    for label, command in COMMANDS:
+        walls = {name: [] for name in trees}
+        for _ in range(args.repeat):  # interleaved: a slow spell of the machine hits every tree alike
+            for name, tree in trees.items():
+                walls[name].append(_time(tree, command))
+        for name in trees:
+            rows.append(
+                {
+                    "command": label,
+                    "argv": command,
+                    "tree": name,
+                    "walls_s": walls[name],
+                    "best_s": min(walls[name]),
+                    "median_s": statistics.median(walls[name]),
+                }
+            )
+            print(
+                f"{label:42s} {name:14s} best {min(walls[name]):6.2f} s  median "
+                f"{statistics.median(walls[name]):6.2f} s",
+                flush=True,
+            )
+    save_record(args.out, {"meta": machine_info(), "trees": trees, "repeat": args.repeat, "rows": rows})
+    print(f"written: {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""Render the docs' result tables from the records the experiment scripts write (results/*.json).
+
+Run: python experiments/render_docs.py [--results DIR]. Every table of measured numbers in the
+docs and the README comes from here, none is typed by hand: each record found in ``--results``
+becomes ``docs/_generated/<name>.md`` (a table stamped with the machine, the versions and the
+date it was measured on), which the docs pages include; the README's tuning table between its
+``<!-- tuning-table -->`` markers is rewritten from ``tuner_comparison.json``. A record that is
+missing leaves its rendered table as it was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+
+from machine import RESULTS
+from tuner_comparison import markdown as tuning_markdown
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+GENERATED = os.path.join(ROOT, "docs", "_generated")
+README = os.path.join(ROOT, "README.md")
+MARK = ("<!-- tuning-table:start -->", "<!-- tuning-table:end -->")
+
+
+def stamp(meta: dict, name: str, command: str) -> str:
+    """One line saying where a table's numbers come from."""
+    versions = ", ".join(
+        f"{k} {meta[k]}" for k in ("python", "jax", "numpy", "afmjax", "optax", "numba", "scipy") if meta.get(k)
+    )
+    flags = meta.get("xla_flags") or "XLA's defaults"
+    return (
+        f"*Measured {meta.get('time', '?')} on {meta.get('machine', '?')} ({meta.get('cpus', '?')} CPUs; "
+        f"{versions}; XLA_FLAGS: `{flags}`) by `{command}`; rendered from `results/{name}` by "
+        "`python experiments/render_docs.py`.*"
+    )
+
+
+def fmt(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return "-" if not math.isfinite(value) else f"{value:.4g}"
+    if isinstance(value, list | tuple):
+        return " / ".join(fmt(v) for v in value)
+    return str(value).replace("|", "\\|")
+
+
+def table(rows: list[dict], columns: list[str] | None = None) -> str:
+    """A markdown table of ``rows`` over ``columns`` (default: every scalar field, first seen first)."""
+    if columns is None:
+        columns = []
+        for r in rows:
+            columns += [k for k, v in r.items() if k not in columns and not isinstance(v, dict | list)]
+    lines = ["| " + " | ".join(c.replace("_", " ") for c in columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _tuning(record: dict) -> str:
+    results = record["results"]
+    ref = next((m for m in ("cma-4x", "cma") if any(r["method"] == m for r in results)), None)
+    settings = record.get("settings", {})
+    lines = [tuning_markdown(results, ref), ""]
+    lines.append(
+        f"{settings.get('replicas', '?')} judging replicas per surface; the whole comparison "
+        f"took {record.get('wall_s', float('nan')):.0f} s."
+    )
+    return "\n".join(lines)
+
+
+def _rows(columns=None):
+    return lambda record: table(record["rows"], columns)
+
+
+# record -> (title, the command that writes it, how its table is made)
+RECORDS = {
+    "tuner_comparison.json": (
+        "Every tuning method on the default problem, judged on the same runs",
+        "python experiments/tuner_comparison.py --methods zn,zn-thesis,simc,grid,grad,grad-q",
+        _tuning,
+    ),
+    "bench_cli.json": (
+        "The afmjax console script, whole commands (no compile cache)",
+        "python experiments/bench_cli.py",
+        _rows(["command", "tree", "best_s", "median_s", "walls_s"]),
+    ),
+    "bench_simulate.json": (
+        "One trajectory and batches at a fixed base, against SciPy and numba",
+        "python experiments/bench_simulate.py",
+        _rows(["method", "xla", "ns_per_step", "impact_time_error_us", "wall_s"]),
+    ),
+    "bench_tuning.json": ("The tuning workload", "python experiments/bench_tuning.py", _rows()),
+    "bench_tuning_quick.json": ("The tuning workload (quick)", "python experiments/bench_tuning.py --quick", _rows()),
+    "bench_tuning_cli.json": ("The command-line sweep", "python experiments/bench_tuning.py --cli-only", _rows()),
+    "image_speed.json": ("Image error against scan speed", "python experiments/image_speed.py", _rows()),
+}
+
+
+def render(results: str = RESULTS, out: str = GENERATED, readme: str = README) -> list[str]:
+    """Render every record found in ``results`` into ``out``; returns the names rendered."""
+    os.makedirs(out, exist_ok=True)
+    done = []
+    for name, (title, command, make) in RECORDS.items():
+        path = os.path.join(results, name)
+        if not os.path.exists(path):
+            continue
+        with open(path) as fh:
+            record = json.load(fh)
+        meta = record.get("meta") or record.get("machine") or {}
+        body = f"{make(record)}\n\n{stamp(meta, name, command)}\n"
+        with open(os.path.join(out, name.replace(".json", ".md")), "w") as fh:
+            fh.write(
+                f"<!-- generated by experiments/render_docs.py from results/{name}: do not edit -->\n\n"
+                f"**{title}**\n\n{body}"
+            )
+        if name == "tuner_comparison.json" and os.path.exists(readme):
+            _replace_between(readme, body)
+        done.append(name)
+    return done
+
+
+def _replace_between(path: str, body: str) -> None:
+    text = open(path).read()
+    pattern = re.compile(re.escape(MARK[0]) + ".*?" + re.escape(MARK[1]), re.S)
+    if pattern.search(text):
+        with open(path, "w") as fh:
+            fh.write(pattern.sub(lambda _: f"{MARK[0]}\n{body}{MARK[1]}", text))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--results", default=RESULTS, help="folder of the experiments' records (default results/)")
+    args = ap.parse_args(argv)
+    done = render(args.results)
+    missing = sorted(set(RECORDS) - set(done))
+    print(f"rendered: {', '.join(done) or 'nothing'}" + (f"; not found: {', '.join(missing)}" if missing else ""))
+
+
+if __name__ == "__main__":
+    main()
