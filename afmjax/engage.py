@@ -86,15 +86,33 @@ def engage(
     progress: bool = False,
     run=None,
 ):
-    """The engaged state (internal units) for a closed-loop run whose sample starts at ``height``
-    [m] under the tip (a sequence of heights: one state per height, stacked). ``params`` are the
-    run's own: the controller's offset b0 is ``params.base`` (the loop's integral is kept
-    relative to it), and engaging starts from it over the flat; the settled state does not
-    depend on that start. ``dt`` [s]; ``periods`` of the lowest drive tone. Pass the result as
-    ``simulate(..., initial=...)`` with a run of the same ``spec``, ``mode`` and ``x64``;
-    ``progress``: as `make_run`'s. ``run``: an `engaging_run` built beforehand (then ``dt``,
-    ``periods``, ``mode``, ``impact``, ``x64`` and ``progress`` are its own), which lets
-    ``params`` be traced: engaging inside an objective of Q-control's gain, say."""
+    """The engaged state (internal units) of a closed-loop run whose sample starts at ``height``.
+
+    The loop runs from the steady free oscillation over a flat at 0 with a gentle integral gain
+    (`GENTLE_KI`, when the controller has an integral term); the settled state is moved onto
+    the sample height. The controller's offset b0 is ``params.base`` (its integral is kept
+    relative to it) and engaging starts from it; the settled state does not depend on that start.
+
+    Args:
+        params: the run's own parameters (SI).
+        control: the loop's numeric settings.
+        spec: the loop's static choices.
+        dt: time step [s].
+        height: the sample height under the tip at the start [m]; a sequence gives one state per
+            height, stacked.
+        periods: length of the engaging run, in periods of the lowest drive tone.
+        mode: 'exact' or 'smooth'.
+        impact: 'reset' or 'none'.
+        x64: float64.
+        progress: as `make_run`'s.
+        run: an `engaging_run` built beforehand (then ``dt``, ``periods``, ``mode``,
+            ``impact``, ``x64`` and ``progress`` are its own), which lets ``params`` be traced:
+            engaging inside an objective of Q-control's gain, say.
+
+    Returns:
+        The packed state to pass as ``simulate(..., initial=...)`` with a run of the same
+        ``spec``, ``mode`` and ``x64``.
+    """
     warm_control = control
     if "ki" in FORMS[spec.form]:
         warm_control = dataclasses.replace(

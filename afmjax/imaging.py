@@ -237,9 +237,26 @@ def scan_image(
     impact: str = "reset",
     progress=None,
 ) -> Image:
-    """Raster-scan ``smp`` with the loop (``control``, ``spec``): ``lines`` x ``pixels`` image,
-    ``scan_speed`` [m/s], ``dt`` [s]; ``params.base`` is the engaged base above a flat at 0.
-    ``progress``: None or a pair of bars over steps (engaging, lines), see `afmjax.progress.bar`."""
+    """Raster-scan ``smp`` with the feedback loop: every line a closed-loop scan from the engaged state.
+
+    Args:
+        params: the instrument (SI); ``params.base`` is where engaging starts, above a flat at 0.
+        smp: the 2-D sample (`sample`).
+        control: the loop's numeric settings (`afmjax.make_control`).
+        spec: the loop's static choices.
+        dt: time step [s].
+        scan_speed: tip speed along a line [m/s].
+        lines: scan lines, run at once under vmap.
+        pixels: pixels per line.
+        warm_periods: the engaging run over a flat, in drive periods.
+        lead_periods: settling at each line's first height before it is scanned, in periods.
+        mode: 'exact' or 'smooth'.
+        impact: 'reset' or 'none'.
+        progress: None, or a pair of bars over steps (engaging, lines), `afmjax.progress.bar`.
+
+    Returns:
+        An `Image` (topography, truth, amplitude error and the tones' harmonics, in nm and deg).
+    """
     warm_bar, line_bar = (None, None) if progress is None else progress
     warm_run, run, lead = image_runs(
         params,

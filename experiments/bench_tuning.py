@@ -230,7 +230,9 @@ def _child(part: str, arg: str) -> None:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="the closed-loop batch and the sweep only")
+    ap.add_argument(
+        "--quick", action="store_true", help="the closed-loop batch and the sweep only (bench_tuning_quick.json)"
+    )
     ap.add_argument("--tune", action="store_true", help="also afmjax tune: 2 setups, 2 XLA settings, cold, warm")
     ap.add_argument("--big", action="store_true", help="also the 32 x 32 x 8-replica sweep, both XLA settings (~5 min)")
     ap.add_argument("--cli-only", action="store_true", help="only the afmjax sweep row (bench_tuning_cli.json)")
@@ -311,8 +313,8 @@ def main(argv=None):
             for label in ("cold", "warm"):
                 what = "default" if config == "default" else "default before the tuning issue"
                 show(f"afmjax tune ({what}), {label} compile cache", r | {"devices": cores, "wall_s": r[f"{label}_s"]})
-    path = os.path.join(args.out, "bench_tuning.json")
-    save_record(path, {"meta": machine_info(), "rows": rows})
+    path = os.path.join(args.out, "bench_tuning_quick.json" if args.quick else "bench_tuning.json")
+    save_record(path, {"meta": machine_info(), "rows": rows, "quick": args.quick})
     print(f"written: {path}")
 
 
