@@ -3,7 +3,7 @@
 The command line calls `estimate` for every run it is about to start, prints it with
 ``--dry-run``, and `check` refuses (one line naming the flags to change) a run whose memory
 exceeds what the machine has free. The time is a rough guide from rates measured on a 2-core
-machine (README "Speed"); the memory counts the arrays the scan holds at once.
+machine (docs/benchmarks.md); the memory counts the arrays the scan holds at once.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from .run import MAX_STEPS, Run
 
 __all__ = ["Estimate", "estimate", "check", "available_memory", "MAX_STEPS"]
 
-# measured per trajectory-step on the 2-core machine, full observation (README "Speed"), rounded up
+# measured per trajectory-step on the 2-core machine, full observation (docs/benchmarks.md), rounded up
 _NS_SINGLE = 4000.0
 _NS_BATCHED = 500.0
 _NS_BATCHED_LOOP = 200.0  # observe="loop", the tuner's runs

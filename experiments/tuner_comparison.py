@@ -7,8 +7,9 @@ named, prints per method the tuned settings, the robust ratio to ZN-PI with its 
 95 % interval, the same paired ratio to the best derivative-free method run (``cma-4x``, else
 ``cma``), the exact evaluations and trajectory-steps used, the wall time and the topography RMSE
 (which the ISE does not see), the same picks judged on a held-out problem (the surfaces run over
-``--holdout-periods``, so that their features pass twice as fast at 300), then the same as the
-README's markdown table; writes results/tuner_comparison.json with the machine and versions.
+``--holdout-periods``, so that their features pass twice as fast at 300), then the same as a
+markdown table; writes results/tuner_comparison.json with the machine and versions, which
+``experiments/render_docs.py`` renders into the README and the docs.
 CMA-ES gets grad-q's budget of exact evaluations (``cma``) and 4x it (``cma-4x``): run grad-q
 before them. ``--out``: keep each finished method there (`tuning.compare`'s), so that a rerun
 recomputes only what is missing.
@@ -125,7 +126,8 @@ def holdout(results, tuning, periods: float, replicas: int) -> None:
 
 
 def markdown(results, ref) -> str:
-    """The README's table: settings, ratio to ZN-PI and to ``ref`` with paired 95 % intervals."""
+    """The comparison as a markdown table (README and docs): settings, ratio to ZN-PI and to
+    ``ref`` with paired 95 % intervals."""
 
     def ci(r, key):
         if key not in r:

@@ -57,12 +57,14 @@ def add_output_flags(p, *, plot: str = "save the plot (PNG)"):
 
 
 def long_flags(p, *, dry_run=True):
+    """``--quiet`` (no progress bars) and, unless ``dry_run`` is False, ``--dry-run``."""
     p.add_argument("--quiet", action="store_true", help="no progress bar (stderr)")
     if dry_run:
         p.add_argument("--dry-run", action="store_true", help="print the run's steps, memory and time; run nothing")
 
 
 def add_noise_flags(p):
+    """``--temperature``, ``--detector-noise-fm`` and ``--seed``: the noise of a run (off by default)."""
     g = p.add_argument_group("noise (off by default)")
     g.add_argument("--temperature", type=float, help="thermal force on every mode at this temperature [K] (0: off)")
     g.add_argument(
@@ -97,6 +99,7 @@ def noiseless(params, command):
 
 
 def add_loop_flags(loop):
+    """The feedback loop's flags (controller, gains, set-point, estimator, actuator, hybrid) on ``loop``."""
     loop.add_argument("--controller", default="off", help="off, p, pi, pid, pii, piid (eq. 2.3) or hybrid")
     loop.add_argument("--kp", type=float, default=0.0, help="proportional gain [-]")
     loop.add_argument("--ki", type=float, default=0.0, help="integral gain [1/s]")
@@ -137,12 +140,14 @@ def add_loop_flags(loop):
 
 
 def choice(name, value, allowed):
+    """``value`` if it is one of ``allowed``, else a `ParameterError` naming ``name``."""
     if value not in allowed:
         raise ParameterError(name, value, f"one of {', '.join(allowed)}")
     return value
 
 
 def positive(name, value):
+    """``value`` if it is None or a finite number > 0, else a `ParameterError` naming ``name``."""
     if value is None:
         return None
     if not (math.isfinite(value) and value > 0):
@@ -151,6 +156,8 @@ def positive(name, value):
 
 
 def surface_from_flags(args, name, duration_s):
+    """The surface ``name`` (or ``profile:FILE.csv``) at the flags' length and scan speed; without a
+    speed it spans the run of ``duration_s`` [s]."""
     import dataclasses
 
     from .. import surfaces
@@ -210,6 +217,7 @@ def refuse_set_base(overrides):
 
 
 def check_plot_path(path):
+    """Refuse an output file whose folder does not exist (before the run, not after it)."""
     if path is None:
         return
     folder = os.path.dirname(os.path.abspath(path))
@@ -236,6 +244,7 @@ def run_setup(args):
 
 
 def dry_run(args, est) -> int:
+    """Print what a run would cost (`afmjax.estimate`) and run nothing."""
     if getattr(args, "json", False):
         print(json.dumps({"dry_run": est.as_dict()}))
     else:
@@ -244,18 +253,21 @@ def dry_run(args, est) -> int:
 
 
 def provenance_of(args, params, **settings):
+    """The provenance record of a command: its argv, the parameters and ``settings``."""
     from ..provenance import provenance
 
     return provenance(argv=args.argv, params=params, **settings)
 
 
 def stamp(path, record):
+    """Write the provenance ``record`` into the PNG at ``path``."""
     from ..provenance import stamp_png
 
     stamp_png(path, record)
 
 
 def loop_record(control, spec):
+    """The loop's settings as plain values for the provenance (None without a loop)."""
     import dataclasses
 
     if spec is None:
