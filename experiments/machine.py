@@ -30,10 +30,15 @@ XLA_SETTINGS = ("afmjax", "xla-default")
 
 
 def xla_env(setting: str) -> dict:
-    """This process's environment for a child benchmark run under ``setting`` (`XLA_SETTINGS`)."""
+    """This process's environment for a child benchmark run under ``setting`` (`XLA_SETTINGS`):
+    afmjax's options taken out of ``XLA_FLAGS`` (this process may have set them, and a child
+    inherits its environment), then left to the child's `afmjax.configure_xla` or declined."""
+    from afmjax.xla_loops import ENV, options
+
     if setting not in XLA_SETTINGS:
         raise ValueError(f"XLA setting {setting!r}: one of {', '.join(XLA_SETTINGS)}")
-    return os.environ | {"AFMJAX_XLA_LOOPS": "on" if setting == "afmjax" else "off"}
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in options())
+    return os.environ | {"XLA_FLAGS": flags, ENV: "on" if setting == "afmjax" else "off"}
 
 
 RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")
