@@ -8,6 +8,7 @@ fields shape (K,), with 1 <= K <= N; tone k is calibrated on mode k (its "own" m
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 
@@ -27,6 +28,7 @@ __all__ = [
     "apply_overrides",
     "parse_override",
     "params_to_dict",
+    "read_params",
     "modal_mass",
 ]
 
@@ -261,3 +263,80 @@ def apply_overrides(params: Params, overrides) -> Params:
             arr[index] = values[0]
             changes[name] = arr
     return validate_params(replace(params, **changes))
+
+
+# `afmjax thermal --json`: each fitted mode's keys, and the Params field it gives
+_THERMAL_FIELDS = (("frequency_hz", "f"), ("quality_factor", "Q"), ("stiffness_n_m", "k"))
+
+
+def read_params(path: str, params: Params, *, flag: str = "--params") -> Params:
+    """``params`` with the fields of a parameter file (SI, validated).
+
+    The file is TOML (``.toml``) or JSON: ``{FIELD: number or list}`` at the top level or under
+    ``params`` (the fields of `Params`, as ``--set`` takes them; ``force_model`` a string), or
+    the output of ``afmjax thermal --json``, whose fitted modes give ``f``, ``Q`` and ``k``, so
+    that a thermal tune's calibration goes straight in.
+
+    Args:
+        path: the file.
+        params: the parameters the file's fields replace (a preset's, say).
+        flag: the name bad input is reported under.
+
+    Raises:
+        ParameterError: the file is unreadable, not TOML or JSON, or names an unknown field or
+            a value out of range.
+    """
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as exc:
+        raise ParameterError(flag, path, f"a readable TOML or JSON file ({exc.strerror})") from None
+    data = _parse_file(raw, path, flag)
+    if isinstance(data.get("params"), dict):
+        data = data["params"]
+    if isinstance(data.get("modes"), list):  # a thermal tune
+        modes = data["modes"]
+        try:
+            fields = {field: [float(m[key]) for m in modes] for key, field in _THERMAL_FIELDS}
+        except (KeyError, TypeError, ValueError):
+            raise ParameterError(
+                flag,
+                path,
+                "a thermal tune's modes with frequency_hz, quality_factor and stiffness_n_m (afmjax thermal --json)",
+            ) from None
+        data = fields
+    overrides = []
+    for name, value in data.items():
+        if name not in NUMERIC_FIELDS + ("force_model",):
+            raise ParameterError(
+                f"{flag} field", name, f"a Params field: one of {', '.join(NUMERIC_FIELDS)}, force_model"
+            )
+        if name == "force_model":
+            overrides.append((name, None, str(value)))
+            continue
+        try:
+            values = [float(v) for v in np.atleast_1d(np.asarray(value, dtype=float)).ravel()]
+        except (TypeError, ValueError):
+            raise ParameterError(f"{flag} {name}", value, "a number or a list of numbers (SI)") from None
+        overrides.append((name, None, values))
+    return apply_overrides(params, overrides)
+
+
+def _parse_file(raw: bytes, path: str, flag: str) -> dict:
+    if path.lower().endswith(".toml"):
+        try:
+            import tomllib
+        except ImportError:  # Python 3.10
+            import tomli as tomllib
+        try:
+            data = tomllib.loads(raw.decode())
+        except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise ParameterError(flag, path, f"a TOML file of parameter fields ({exc})") from None
+    else:
+        try:
+            data = json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ParameterError(flag, path, f"a JSON (or .toml) file of parameter fields ({exc})") from None
+    if not isinstance(data, dict):
+        raise ParameterError(flag, path, "a table of parameter fields")
+    return data

@@ -1,6 +1,7 @@
 """Automatic Z-feedback gain tuning for afmjax (imports afmjax; afmjax never imports it)."""
 
 from .autotune import GRADIENTS, TuneResult, autotune, raced, value_and_gradient
+from .calibration import CALIBRATION, calibration_surface, calibration_surfaces
 from .cmaes import CMAResult, cma_tune
 from .compare import DEFAULT_METHODS, METHODS, Comparison, Judged, compare, evaluate
 from .methods import REGISTRY, Context, MethodResult, register
@@ -16,7 +17,7 @@ from .objective import (
     surface_metrics,
     with_gains,
 )
-from .problem import CALIBRATION, Prepared, Problem, calibration_surface, make_problem, prepare, replicate
+from .problem import Prepared, Problem, make_problem, prepare, problem_dict, replicate, surface_labels
 from .stats import paired_ratio
 from .sweep import REGIMES, log_grid, regimes, sweep
 from .zn import Ultimate, decay_ratio, oscillation_period, ultimate_gain, zn_rules
@@ -52,6 +53,9 @@ __all__ = [
     "Prepared",
     "Problem",
     "calibration_surface",
+    "calibration_surfaces",
+    "problem_dict",
+    "surface_labels",
     "loop_metrics",
     "loop_sums",
     "make_problem",

@@ -27,8 +27,9 @@ import numpy as np
 
 import afmjax as aj
 
+from .calibration import calibration_surface
 from .objective import combine
-from .problem import Prepared, calibration_surface
+from .problem import Prepared
 from .sweep import log_grid, sweep
 from .zn import decay_ratio, half_cycles, ultimate_gain, zn_rules
 

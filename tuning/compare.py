@@ -24,7 +24,7 @@ import afmjax as aj
 
 from .methods import DEFAULT_START, METHODS, REGISTRY, Context
 from .objective import combine, configured, surface_metrics
-from .problem import Prepared, Problem, prepare, replicate
+from .problem import Prepared, Problem, prepare, problem_dict, replicate, surface_labels
 from .stats import paired_ratio
 
 __all__ = ["METHODS", "DEFAULT_METHODS", "Comparison", "Judged", "compare", "evaluate"]
@@ -151,7 +151,7 @@ def compare(
     select = replicate(exact, select_replicas, offset=replicas, **noise)
     results, extra = [], {}
     settings = {
-        "problem": dataclasses.asdict(problem),
+        "problem": problem_dict(problem),
         "replicas": replicas,
         "select_replicas": select_replicas,
         "robust": robust,
@@ -218,7 +218,7 @@ def compare(
                     "probe_loss_fraction": float(m[2]),
                     "peak_force_nN": float(m[3]),
                 }
-                for name, m, e in zip(problem.surfaces, metrics, se, strict=True)
+                for name, m, e in zip(surface_labels(problem), metrics, se, strict=True)
             },
             "evaluations": int(r.evaluations),
             "trajectory_steps": int(r.trajectory_steps),
@@ -227,7 +227,7 @@ def compare(
         parts["runs"] = judged.runs[:, :, 0]  # every judged run's ISE, for the paired comparison
         if judged.traces is not None:
             parts["trace"] = judged.traces
-        _ratio_to_zn(entry, parts["runs"], extra, robust, problem.surfaces)
+        _ratio_to_zn(entry, parts["runs"], extra, robust, surface_labels(problem))
         if keep is not None:
             keep.save(method, entry, parts)
         _add(results, extra, method, entry, parts, on_result)
@@ -235,7 +235,7 @@ def compare(
     bar.close()
     for entry in results:  # ZN came after some methods: their ratios now
         if "ratio_to_zn" not in entry:
-            _ratio_to_zn(entry, extra.get("runs", {}).get(entry["method"]), extra, robust, problem.surfaces)
+            _ratio_to_zn(entry, extra.get("runs", {}).get(entry["method"]), extra, robust, surface_labels(problem))
     return Comparison(results, extra, judge)
 
 

@@ -18,32 +18,43 @@ import numpy as np
 import afmjax as aj
 from afmjax.loop import Control, LoopSpec, make_control
 
+from .calibration import calibration_surfaces, parse_spec, surface_label
+
 __all__ = [
     "Problem",
     "Prepared",
-    "CALIBRATION",
     "make_problem",
     "prepare",
     "replicate",
-    "calibration_surface",
     "REPLICA_DZ_NM",
     "REPLICA_NOISE",
     "engaged_initial",
     "start_heights",
+    "instrument",
+    "contact_law",
+    "surface_labels",
+    "problem_dict",
 ]
 
 NM = 1e-9
-CALIBRATION = ("flat", "ramp", "square", "step")
 
 
 @dataclasses.dataclass(frozen=True)
 class Problem:
-    """``preset``; calibration ``surfaces`` (`CALIBRATION`); controller ``form`` and ``estimator``;
-    ``setpoint`` A_r / A_f; ``lockin_bandwidth`` [Hz]; ``dt`` [s]; ``periods`` of each tracking run
-    and ``warm_periods`` of the engaging run; ``scan_speed`` [m/s]; ``q_effective``: Q-control
-    at that effective Q_1 with the free amplitude kept (`afmjax.q_controlled`; None: off, the
-    instrument as the preset has it); ``reference``: take the error sums from a fixed reference
-    lock-in (`afmjax.loop.REFERENCE_BANDWIDTH`, the default loop's own) instead of the loop's own
+    """What a loop is tuned for: the instrument, the loop's form and the calibration scans.
+
+    ``preset``: the parameter set (`afmjax.PRESETS`) whose contact law (and, without
+    ``params``, whose parameters) the problem uses; ``params``: the instrument's own
+    `afmjax.Params` (SI; None: the preset's); ``impact``: 'reset' or 'none' (None: the
+    preset's); ``surfaces``: calibration surface specs (`tuning.calibration`: ``square``,
+    ``square:HEIGHT_NM,PITCH_UM``, ``profile:FILE.csv``, ...) or `afmjax.Surface` profiles;
+    controller ``form`` and ``estimator``; ``setpoint`` A_r / A_f; ``lockin_bandwidth`` [Hz];
+    ``dt`` [s]; ``periods`` of each tracking run and ``warm_periods`` of the engaging run (in
+    periods of the lowest drive tone); ``scan_speed`` [m/s]; ``line_length`` [m] of the line the
+    surfaces are laid over (None: what the scan covers in ``periods``); ``q_effective``:
+    Q-control at that effective Q_1 with the free amplitude kept (`afmjax.q_controlled`; None:
+    off); ``reference``: take the error sums from a fixed reference lock-in
+    (`afmjax.loop.REFERENCE_BANDWIDTH`, the default loop's own) instead of the loop's own
     estimate, so that loops with other detectors (a tuned lock-in bandwidth, ``sync``) are
     measured alike (a loop can otherwise lower its measured error by smoothing its estimate)."""
 
@@ -61,17 +72,57 @@ class Problem:
     smooth_restitution: float | None = 0.3
     q_effective: float | None = None
     reference: bool = True
+    params: aj.Params | None = None
+    impact: str | None = None
+    line_length: float | None = None
+
+
+def instrument(problem: Problem) -> aj.Params:
+    """The problem's instrument: its own ``params``, or its preset's."""
+    return aj.get_preset(problem.preset).params if problem.params is None else problem.params
+
+
+def contact_law(problem: Problem) -> str:
+    """The problem's impact law: its own ``impact``, or its preset's."""
+    return aj.get_preset(problem.preset).impact if problem.impact is None else problem.impact
+
+
+def surface_labels(problem: Problem) -> tuple:
+    """The names the problem's surfaces go by in tables and JSON (`tuning.calibration.surface_label`)."""
+    return tuple(surface_label(s, i) for i, s in enumerate(problem.surfaces))
+
+
+def problem_dict(problem: Problem) -> dict:
+    """The problem as plain values (JSON): every field, the instrument's parameters in full
+    (`afmjax.params_to_dict`), the surfaces by label."""
+    out = {f.name: getattr(problem, f.name) for f in dataclasses.fields(problem)}
+    out["params"] = aj.params_to_dict(instrument(problem))
+    out["impact"] = contact_law(problem)
+    out["surfaces"] = list(surface_labels(problem))
+    return out
 
 
 def make_problem(**kw) -> Problem:
     """A validated `Problem` (`afmjax.ParameterError` names a bad field)."""
+    if "surfaces" in kw and not isinstance(kw["surfaces"], tuple):
+        kw["surfaces"] = tuple(kw["surfaces"])
     problem = Problem(**kw)
     aj.get_preset(problem.preset)
-    for name in problem.surfaces:
-        if name not in CALIBRATION:
-            raise aj.ParameterError("surfaces", name, f"from {', '.join(CALIBRATION)}")
+    if problem.params is not None:
+        if not isinstance(problem.params, aj.Params):
+            raise aj.ParameterError("params", type(problem.params).__name__, "afmjax.Params (or None: the preset's)")
+        aj.validate_params(problem.params)
+    if problem.impact is not None and problem.impact not in aj.run.IMPACTS:
+        raise aj.ParameterError("impact", problem.impact, f"one of {', '.join(aj.run.IMPACTS)} (or None: the preset's)")
     if not problem.surfaces:
         raise aj.ParameterError("surfaces", "", "at least one surface")
+    for s in problem.surfaces:
+        if not isinstance(s, aj.Surface):
+            parse_spec(s)
+        elif s.kind != "profile":
+            raise aj.ParameterError("surfaces", s.kind, "profile surfaces (afmjax.profile), which stack under vmap")
+    if problem.line_length is not None and not (np.isfinite(problem.line_length) and problem.line_length > 0):
+        raise aj.ParameterError("line_length", problem.line_length, "a scan line > 0 m (or None: the scan's length)")
     make_control(
         problem.form,
         setpoint=problem.setpoint,
@@ -86,36 +137,6 @@ def make_problem(**kw) -> Problem:
         if not (np.isfinite(value) and value > 0):
             raise aj.ParameterError(name, value, "a finite value > 0")
     return problem
-
-
-def calibration_surface(name: str, length: float, scan_speed: float) -> aj.Surface:
-    """The tracking tests over a scan of ``length`` [m], as piecewise-linear profiles (one surface
-    kind, so that they stack under vmap): flat at 0; a 10 nm ramp over the middle 60 %; a 5 nm
-    square wave of two periods from 10 % in (edges 1 % of a period); a 5 nm step at a quarter."""
-    L, h = length, 5 * NM
-    if name == "flat":
-        x, z = [0.0, L], [0.0, 0.0]
-    elif name == "ramp":
-        x, z = [0.0, 0.2 * L, 0.8 * L, L], [0.0, 0.0, 2 * h, 2 * h]
-    elif name == "square":
-        p, e = L / 2, 0.01 * L / 2
-        x, z = [0.0], [0.0]
-        for k in range(2):
-            x0 = 0.1 * L + k * p
-            x += [x0, x0 + e, x0 + p / 2, x0 + p / 2 + e]
-            z += [0.0, h, h, 0.0]
-        x, z = x + [L], z + [0.0]
-    elif name == "step":
-        x, z = [0.0, 0.25 * L, 0.25 * L + 1e-3 * L, L], [0.0, 0.0, h, h]
-    else:
-        raise aj.ParameterError("surface", name, f"one of {', '.join(CALIBRATION)}")
-    pad = _TABLE - len(x)  # equal table sizes: constant continuation past the end
-    x = np.concatenate([x, L * (1.0 + np.arange(1, pad + 1) / pad)])
-    z = np.concatenate([z, np.full(pad, z[-1])])
-    return aj.profile(x, z, scan_speed=scan_speed)
-
-
-_TABLE = 16
 
 
 class Prepared(NamedTuple):
@@ -140,14 +161,13 @@ def tracking_run(problem: Problem, params: aj.Params, spec: LoopSpec, *, mode: s
     Exact-mode runs are laid out for vmap (`afmjax.make_run`'s ``batched``); the smooth ones,
     which reverse mode differentiates, keep the packed state: the scan's transpose with one
     carry per slot is a much larger program (its compilation crashed once in a full test run)."""
-    impact = aj.get_preset(problem.preset).impact
     return aj.make_run(
         params,
         dt=problem.dt,
         periods=problem.periods,
         window=problem.periods,
         mode=mode,
-        impact=impact,
+        impact=contact_law(problem),
         loop=spec,
         records=200,
         observe="loop",
@@ -157,8 +177,7 @@ def tracking_run(problem: Problem, params: aj.Params, spec: LoopSpec, *, mode: s
 
 def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     """Engage once and build the stacked tracking runs (``mode`` 'exact' or 'smooth')."""
-    preset = aj.get_preset(problem.preset)
-    params = preset.params
+    params = instrument(problem)
     if mode == "smooth":
         from afmjax.contact import MIN_CONTACT_STEPS
 
@@ -181,8 +200,8 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     )
     f_low = float(np.min(params.drive_frequency))
     duration = problem.periods / f_low
-    length = problem.scan_speed * duration
-    surfaces = [calibration_surface(n, length, problem.scan_speed) for n in problem.surfaces]
+    length = problem.scan_speed * duration if problem.line_length is None else problem.line_length
+    surfaces = calibration_surfaces(problem.surfaces, length, problem.scan_speed)
     run = tracking_run(problem, params, spec, mode=mode)
     # engaged once over a flat with a gentle integral gain (it just has to settle, and it leaves
     # the loop's state, estimator included, in the layout the tuned runs continue), then moved
@@ -296,14 +315,13 @@ def _engaging_run(problem: Problem, plain: aj.Params, spec: LoopSpec, mode: str,
     states differ from the batched run's by float32 rounding that 800 impacting periods amplify
     to ~3e-4 nm, and the automated ZN search reads a single run from that state (its Ku moved
     from 31 to 55 on that change; experiments/zn_sensitivity.py measures how much it moves)."""
-    impact = aj.get_preset(problem.preset).impact
     return aj.engaging_run(
         aj.replace(plain, temperature=0.0),
         spec,
         dt=problem.dt,
         periods=problem.warm_periods,
         mode=mode,
-        impact=impact,
+        impact=contact_law(problem),
         batched=batched,
     )
 

@@ -12,7 +12,6 @@ oscillating, probe loss or diverged.
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 import os
@@ -25,7 +24,7 @@ import numpy as np
 import afmjax as aj
 
 from .objective import METRICS, surface_metrics, with_gains
-from .problem import Prepared
+from .problem import Prepared, problem_dict
 
 __all__ = ["log_grid", "sweep", "run_chunk", "regimes", "REGIMES"]
 
@@ -45,7 +44,7 @@ def log_grid(**axes) -> tuple[tuple, np.ndarray]:
 
 def _meta(prep: Prepared, names, values):
     return {
-        "problem": dataclasses.asdict(prep.problem),
+        "problem": problem_dict(prep.problem),
         "mode": prep.mode,
         "replicas": prep.replicas,
         "replica_offset": prep.replica_offset,

@@ -19,6 +19,7 @@ from ..run import IMPACTS, MODES
 __all__ = [
     "DEFAULT_SURFACE_LENGTH_UM",
     "add_instrument_flags",
+    "instrument_params",
     "add_output_flags",
     "long_flags",
     "add_noise_flags",
@@ -43,11 +44,27 @@ DEFAULT_SURFACE_LENGTH_UM = 1.0
 
 
 def add_instrument_flags(p, *, preset_default: str = "tapping"):
-    """``--preset`` and ``--set FIELD=VALUE`` (repeatable): the cantilever and sample."""
+    """``--preset``, ``--params FILE`` and ``--set FIELD=VALUE`` (repeatable): the cantilever and
+    sample, in that order of precedence (`instrument_params`)."""
     p.add_argument(
         "--preset", default=preset_default, help=f"parameter set: {', '.join(PRESETS)} (default {preset_default})"
     )
+    p.add_argument(
+        "--params",
+        metavar="FILE",
+        help="a TOML or JSON file of parameter fields (SI), or the output of `afmjax thermal --json` (its "
+        "fitted f, Q, k); applied to the preset, before --set",
+    )
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a field (SI)")
+
+
+def instrument_params(args, preset, extra=()):
+    """The preset's parameters with ``--params FILE``, then every ``--set`` (and the parsed
+    overrides ``extra``) applied and validated."""
+    from ..params import apply_overrides, read_params
+
+    params = preset.params if getattr(args, "params", None) is None else read_params(args.params, preset.params)
+    return apply_overrides(params, list(args.set) + list(extra))
 
 
 def add_output_flags(p, *, plot: str = "save the plot (PNG)"):
@@ -230,15 +247,13 @@ def run_setup(args):
     params with the --set overrides, dt [s]), every value checked."""
     import jax
 
-    from ..params import apply_overrides
-
     if args.x64:
         jax.config.update("jax_enable_x64", True)
     preset = get_preset(args.preset)
     mode = choice("--mode", args.mode, MODES)
     impact = choice("--impact", args.impact or preset.impact, IMPACTS)
     check_plot_path(args.plot)
-    params = apply_overrides(preset.params, list(args.set) + noise_overrides(args))
+    params = instrument_params(args, preset, noise_overrides(args))
     dt = positive("--dt-ns", args.dt_ns)
     return preset, mode, impact, params, preset.dt if dt is None else dt * 1e-9
 

@@ -47,7 +47,7 @@ def run(args) -> int:
 
     from ..estimate import check, estimate
     from ..imaging import image_runs, sample, scan_image
-    from ..params import apply_overrides, replace
+    from ..params import replace
     from ..progress import bar
 
     preset = get_preset(args.preset)
@@ -61,7 +61,7 @@ def run(args) -> int:
     height = preset.base_height if args.base_nm is None else args.base_nm * 1e-9
     if not (math.isfinite(height) and height > 0):
         raise ParameterError("--base-nm", args.base_nm, "a height > 0 nm above the surface where engaging starts")
-    params = replace(apply_overrides(preset.params, args.set), base=height)  # engaging runs over a flat at 0
+    params = replace(common.instrument_params(args, preset), base=height)  # engaging runs over a flat at 0
     common.noiseless(params, "image")
     dt = common.positive("--dt-ns", args.dt_ns) * 1e-9
     speed = common.positive("--scan-speed-um-s", args.scan_speed_um_s) * 1e-6

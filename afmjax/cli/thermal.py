@@ -43,7 +43,6 @@ def run(args) -> int:
     import jax
 
     from ..estimate import check, estimate
-    from ..params import apply_overrides
     from ..progress import bar
     from ..thermal import fit_modes, spectrum_run, thermal_spectrum
 
@@ -52,7 +51,7 @@ def run(args) -> int:
     preset = get_preset(args.preset)
     common.check_plot_path(args.plot)
     common.refuse_set_base(args.set)
-    params = apply_overrides(preset.params, args.set)
+    params = common.instrument_params(args, preset)
     if not (math.isfinite(args.temperature) and args.temperature > 0):
         raise ParameterError("--temperature", args.temperature, "a temperature > 0 K")
     if not (math.isfinite(args.detector_noise_fm) and args.detector_noise_fm >= 0):

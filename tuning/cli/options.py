@@ -7,6 +7,10 @@ import dataclasses
 import numpy as np
 
 import afmjax as aj
+from afmjax.cli import common
+
+from ..calibration import SIZES
+from ..problem import instrument, problem_dict
 
 __all__ = [
     "TUNABLE_FORMS",
@@ -16,18 +20,39 @@ __all__ = [
     "problem_from_flags",
     "problem_record",
     "tracking_estimate",
+    "split_surfaces",
 ]
 
 TUNABLE_FORMS = ("pi", "pid", "pii", "piid")
+DEFAULT_PERIODS = 600.0
 
 
 def add_problem_flags(p):
     """The flags that define the tuning problem (`tuning.make_problem`)."""
-    p.add_argument("--preset", default="tapping", help="parameter set (default tapping)")
-    p.add_argument("--surfaces", default="flat,ramp,square", help="calibration surfaces: flat, ramp, square, step")
+    common.add_instrument_flags(p)
+    p.add_argument(
+        "--surfaces",
+        default="flat,ramp,square",
+        help="calibration surfaces, comma separated: flat, ramp[:HEIGHT_NM], square[:HEIGHT_NM,PITCH_UM], "
+        "step[:HEIGHT_NM], sine[:HEIGHT_NM,PITCH_UM] or profile:FILE.csv (x_m,h_m) (default flat,ramp,square: "
+        "5 nm features, a 10 nm ramp, two square periods over the line)",
+    )
     p.add_argument("--controller", default="pi", help="pi (default), pid, pii or piid")
-    p.add_argument("--estimator", default="lockin", help="ideal, peak or lockin (default)")
-    p.add_argument("--periods", type=float, default=600.0, help="tracking run length [drive periods] (default 600)")
+    p.add_argument("--estimator", default="lockin", help="ideal, peak, lockin (default) or sync")
+    p.add_argument("--setpoint", type=float, default=0.9, help="A_r / A_f, in (0, 1) (default 0.9)")
+    p.add_argument(
+        "--periods",
+        type=float,
+        default=None,
+        help="tracking run length [drive periods] (default 600, or the time --line-um takes at --scan-speed-um-s)",
+    )
+    p.add_argument("--scan-speed-um-s", type=float, default=None, help="tip speed along the line [um/s] (default 1000)")
+    p.add_argument(
+        "--line-um",
+        type=float,
+        default=None,
+        help="the scan line the surfaces are laid over [um] (default: what the run covers at the scan speed)",
+    )
     p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8)")
     p.add_argument("--robust", default="mean", help="mean or worst over the surfaces (default mean)")
     p.add_argument(
@@ -98,14 +123,23 @@ def problem_from_flags(args):
     """The `tuning.Problem` of the problem flags, every value checked."""
     from ..problem import make_problem
 
-    surfaces = tuple(s for s in args.surfaces.split(",") if s)
+    surfaces = split_surfaces(args.surfaces)
+    preset = aj.get_preset(args.preset)
+    common.refuse_set_base(args.set)
+    params = common.instrument_params(args, preset) if (args.params or args.set) else None
+    speed = common.positive("--scan-speed-um-s", args.scan_speed_um_s)
+    line = common.positive("--line-um", args.line_um)
+    periods = common.positive("--periods", args.periods)
+    f_low = float(np.min((params or preset.params).drive_frequency))
+    if periods is None:  # the line at the scan speed, or the default run
+        periods = line / speed * f_low if (line and speed) else DEFAULT_PERIODS
+    if line and not speed:  # the run spans the line
+        speed = line / (periods / f_low)
     if args.controller not in TUNABLE_FORMS:
         raise aj.ParameterError("--controller", args.controller, f"one of {', '.join(TUNABLE_FORMS)}")
     if args.robust not in ("mean", "worst"):
         raise aj.ParameterError("--robust", args.robust, "mean or worst")
-    for flag, value in (("--periods", args.periods), ("--dt-ns", args.dt_ns)):
-        if not (np.isfinite(value) and value > 0):
-            raise aj.ParameterError(flag, value, "a finite value > 0")
+    common.positive("--dt-ns", args.dt_ns)
     from ..problem import REPLICA_NOISE
 
     if args.replica_noise not in REPLICA_NOISE:
@@ -114,16 +148,50 @@ def problem_from_flags(args):
         raise aj.ParameterError("--temperature", args.temperature, "a temperature > 0 K")
     if args.q_effective is not None and not (np.isfinite(args.q_effective) and args.q_effective > 0):
         raise aj.ParameterError("--q-effective", args.q_effective, "an effective quality factor > 0")
+    if not 0 < args.setpoint < 1:
+        raise aj.ParameterError("--setpoint", args.setpoint, "A_r / A_f in (0, 1)")
+    extra = {} if speed is None else {"scan_speed": speed * 1e-6}
     return make_problem(
         preset=args.preset,
+        params=params,
         surfaces=surfaces,
         form=args.controller,
         estimator=args.estimator,
-        periods=args.periods,
+        setpoint=args.setpoint,
+        periods=periods,
         dt=args.dt_ns * 1e-9,
+        line_length=None if line is None else line * 1e-6,
         q_effective=args.q_effective,
         reference=not args.own_estimate,
+        **extra,
     )
+
+
+def split_surfaces(text):
+    """``--surfaces``: specs separated by commas, a spec's sizes too (``square:5,0.5,flat`` is
+    ``square:5,0.5`` then ``flat``: a number continues the spec before while it takes more)."""
+    out = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        if out and _is_number(item) and _takes_more(out[-1]):
+            out[-1] = f"{out[-1]},{item}"
+        else:
+            out.append(item)
+    return tuple(out)
+
+
+def _takes_more(spec):
+    name, _, rest = spec.partition(":")
+    return bool(rest) and len(rest.split(",")) < SIZES.get(name, 0)
+
+
+def _is_number(text):
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def problem_record(problem, args):
@@ -131,7 +199,7 @@ def problem_record(problem, args):
     noise = {"replica_noise": args.replica_noise}
     if args.replica_noise == "thermal":
         noise["temperature_k"] = args.temperature
-    return dataclasses.asdict(problem) | {"robust": args.robust} | noise
+    return problem_dict(problem) | {"robust": args.robust} | noise
 
 
 def tracking_estimate(problem, trajectories):
@@ -141,6 +209,6 @@ def tracking_estimate(problem, trajectories):
 
     from ..problem import tracking_run
 
-    params = aj.get_preset(problem.preset).params
+    params = instrument(problem)
     _, spec = make_control(problem.form, estimator=problem.estimator)
     return estimate(tracking_run(problem, params, spec), params.n_modes, params.n_tones, trajectories=trajectories)
