@@ -19,7 +19,7 @@ from .controllers import FORMS
 from .errors import ParameterError
 from .loop import Control, LoopSpec
 from .params import Params
-from .run import make_run
+from .run import Run, make_run
 from .simulation import simulate, translate_state
 
 __all__ = [
@@ -84,8 +84,8 @@ def engage(
     impact: str = "reset",
     x64: bool = False,
     progress: bool = False,
-    run=None,
-):
+    run: Run | None = None,
+) -> jax.Array:
     """The engaged state (internal units) of a closed-loop run whose sample starts at ``height``.
 
     The loop runs from the steady free oscillation over a flat at 0 with a gentle integral gain
@@ -111,7 +111,7 @@ def engage(
 
     Returns:
         The packed state to pass as ``simulate(..., initial=...)`` with a run of the same
-        ``spec``, ``mode`` and ``x64``.
+            ``spec``, ``mode`` and ``x64``.
     """
     warm_control = control
     if "ki" in FORMS[spec.form]:

@@ -235,7 +235,7 @@ def scan_image(
     lead_periods: float = 100.0,
     mode: str = "exact",
     impact: str = "reset",
-    progress=None,
+    progress: tuple | None = None,
 ) -> Image:
     """Raster-scan ``smp`` with the feedback loop: every line a closed-loop scan from the engaged state.
 

@@ -29,7 +29,7 @@ from .integrator import (
     step_ahead,
 )
 from .kahan import kahan_add
-from .loop import loop_amplitude, loop_consts, loop_init, loop_shifted_slots, loop_size
+from .loop import Control, loop_amplitude, loop_consts, loop_init, loop_shifted_slots, loop_size
 from .model import Model, build_model, free_lockin
 from .params import Params
 from .progress import report_steps
@@ -408,9 +408,9 @@ def simulate(
     surface: surf.Surface,
     run: Run,
     *,
-    initial=None,
-    control=None,
-    key=None,
+    initial: jax.Array | None = None,
+    control: Control | None = None,
+    key: jax.Array | None = None,
     throw: bool = False,
 ) -> Result:
     """Integrate ``params`` over ``surface`` with the static settings ``run``.

@@ -13,7 +13,7 @@ import json
 import os
 import pickle
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import jax
@@ -80,13 +80,13 @@ def evaluate(prep: Prepared, gains: dict, *, traces: bool = False) -> Judged:
 def compare(
     problem: Problem,
     *,
-    methods=DEFAULT_METHODS,
+    methods: Sequence[str] = DEFAULT_METHODS,
     replicas: int = 32,
     select_replicas: int = 8,
     robust: str = "mean",
     grid: int = 12,
-    kp_range=(0.1, 30.0),
-    ki_range=(1e3, 1e6),
+    kp_range: tuple[float, float] = (0.1, 30.0),
+    ki_range: tuple[float, float] = (1e3, 1e6),
     grid_out: str | None = None,
     start: dict | None = None,
     steps: int = 24,
@@ -134,7 +134,7 @@ def compare(
 
     Returns:
         A `Comparison`: ``results`` (one dict per method), the judge's prepared problem and
-        the per-replica runs in ``extra``.
+            the per-replica runs in ``extra``.
     """
     for m in methods:
         if m not in METHODS:
