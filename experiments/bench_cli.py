@@ -46,6 +46,16 @@ def _time(tree: str, args: list[str]) -> float:
         return time.perf_counter() - t0
 
 
+def _commit(tree: str) -> str:
+    """The tree's git commit (with a + where it has changes not committed), or '?'."""
+    run = lambda *a: subprocess.run(["git", "-C", tree, *a], capture_output=True, text=True)  # noqa: E731
+    head = run("rev-parse", "--short", "HEAD")
+    if head.returncode:
+        return "?"
+    dirty = run("status", "--porcelain", "--untracked-files=no").stdout.strip()
+    return head.stdout.strip() + ("+" if dirty else "")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
@@ -59,6 +69,7 @@ def main(argv=None):
     ap.add_argument("--out", default=results_path("bench_cli.json"), help="the JSON record")
     args = ap.parse_args(argv)
     trees = {"this tree": HERE} | dict(t.split("=", 1) for t in args.tree)
+    commits = {name: _commit(tree) for name, tree in trees.items()}
     rows = []
     for label, command in COMMANDS:
         walls = {name: [] for name in trees}
@@ -70,7 +81,7 @@ def main(argv=None):
                 {
                     "command": label,
                     "argv": command,
-                    "tree": name,
+                    "tree": f"{name} ({commits[name]})",
                     "walls_s": walls[name],
                     "best_s": min(walls[name]),
                     "median_s": statistics.median(walls[name]),
@@ -81,7 +92,9 @@ def main(argv=None):
                 f"{statistics.median(walls[name]):6.2f} s",
                 flush=True,
             )
-    save_record(args.out, {"meta": machine_info(), "trees": trees, "repeat": args.repeat, "rows": rows})
+    save_record(
+        args.out, {"meta": machine_info(), "trees": trees, "commits": commits, "repeat": args.repeat, "rows": rows}
+    )
     print(f"written: {args.out}")
 
 
