@@ -288,11 +288,28 @@ def approach_retract(
     x64: bool = False,
     progress=None,
 ) -> dict:
-    """Amplitude-phase-distance curves: the fixed base b (the rest position above a flat sample
-    at height 0) steps from ``from_nm`` to ``to_nm`` by ``step_nm`` [nm] and back, every step
-    continuing from the previous one's state (the retract starts from the approach's last state,
-    at the same height). Returns ``{"approach": rows, "retract": rows}``, each row
-    ``{"base_nm": ..., **Steady.row}`` (see `steady_state`)."""
+    """Amplitude-phase-distance curves, approaching then retracting, each point continued from the last.
+
+    The fixed base b (the rest position above a flat sample at height 0) steps from ``from_nm``
+    to ``to_nm`` and back; the retract starts from the approach's last state, at the same height.
+
+    Args:
+        params: the cantilever and sample (SI).
+        from_nm: the first base height [nm].
+        to_nm: the turning base height [nm].
+        step_nm: the base step [nm] (> 0).
+        dt: time step [s].
+        periods: drive periods settled at each point.
+        window: observed periods at the end of each point.
+        mode: 'exact' or 'smooth'.
+        impact: 'reset' or 'none'.
+        x64: float64.
+        progress: None, or ``progress(i, steady)`` called after each point.
+
+    Returns:
+        ``{"approach": rows, "retract": rows}``, each row ``{"base_nm": ..., **Steady.row}``
+            (see `steady_state`).
+    """
     heights = _heights(from_nm, to_nm, step_nm)
     path = heights + heights[::-1]
     points = [replace(params, base=h * 1e-9) for h in path]

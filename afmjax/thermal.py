@@ -160,12 +160,24 @@ def thermal_spectrum(
     resolution: float = 0.125,
     bar=None,
 ) -> Spectrum:
-    """The thermal noise spectrum of the free, undriven cantilever ``params`` at ``temperature``
-    [K], averaged over ``trajectories`` (each ``segments`` Welch segments long, see
-    `thermal_settings`; ``resolution``: a frequency bin in linewidths of the narrowest mode), run
-    ``batch`` at a time under vmap from keys of ``seed``.
-    ``detector_noise`` [m/sqrt(Hz)]: white noise added to the sampled deflection, as the
-    detector's anti-aliased output. ``bar``: a tqdm bar over trajectories. Returns `Spectrum`."""
+    """The thermal noise spectrum of the free, undriven cantilever ``params``.
+
+    Args:
+        params: the cantilever (SI); the drive is switched off and the sample moved away.
+        temperature: [K].
+        detector_noise: white noise [m/sqrt(Hz)] added to the sampled deflection, as the
+            detector's anti-aliased output.
+        segments: Welch segments per trajectory (see `thermal_settings`).
+        trajectories: independent trajectories averaged.
+        batch: trajectories run at once under vmap (memory).
+        seed: of the trajectories' random keys.
+        x64: float64.
+        resolution: a frequency bin, in linewidths of the narrowest mode.
+        bar: a tqdm bar over trajectories.
+
+    Returns:
+        The averaged `Spectrum`.
+    """
     from scipy.signal import welch
 
     from .simulation import simulate

@@ -69,13 +69,25 @@ def sweep(
     devices=None,
     client=None,
 ):
-    """Metrics (points, surfaces, METRICS) for the grid ``values`` (points, len(names)) of the
-    control fields ``names``. Returns (metrics, stats) with stats = {'computed': chunks computed
-    now, 'loaded': chunks read from ``out``}; points of chunks not done (``max_chunks`` stops
-    early, as an interruption would) are NaN. ``devices``: where the chunks are sharded (default
-    all `jax.devices()`). ``client``: a `distributed.Client`; each chunk then runs as a task on
-    its workers (`run_chunk`), which write the chunk files themselves (``out`` must be a folder
-    they all see); a task whose worker dies is rerun elsewhere. ``progress``: a bool or a bar."""
+    """The closed-loop metrics of every point of a gain grid, in chunks that are kept and resumed.
+
+    Args:
+        prep: the prepared (and replicated) problem (`tuning.prepare`, `tuning.replicate`).
+        names: the `afmjax.Control` fields the grid sets.
+        values: the grid, (points, len(names)), SI.
+        chunk: points per vmapped chunk (the last one padded: one compiled function).
+        out: a folder where each finished chunk is written atomically; a rerun loads them.
+        progress: a bool or a tqdm bar over chunks.
+        max_chunks: stop after this many chunks computed now (as an interruption would).
+        devices: where the chunks are split (default all `jax.devices()`).
+        client: a `distributed.Client`: each chunk runs as a task on its workers (`run_chunk`),
+            which write the chunk files themselves (``out`` must be a folder they all see); a
+            task whose worker dies is rerun elsewhere.
+
+    Returns:
+        (metrics, stats): metrics (points, surfaces, `METRICS`), NaN for chunks not done;
+            stats ``{"computed": chunks computed now, "loaded": chunks read from out}``.
+    """
     values = np.asarray(values, dtype=float)
     if values.ndim != 2 or values.shape[1] != len(names):
         raise aj.ParameterError("values", values.shape, f"(points, {len(names)})")
