@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -286,7 +287,7 @@ def approach_retract(
     mode: str = "exact",
     impact: str = "reset",
     x64: bool = False,
-    progress=None,
+    progress: Callable | None = None,
 ) -> dict:
     """Amplitude-phase-distance curves, approaching then retracting, each point continued from the last.
 

@@ -158,7 +158,7 @@ def thermal_spectrum(
     seed: int = 0,
     x64: bool = False,
     resolution: float = 0.125,
-    bar=None,
+    bar: object | None = None,
 ) -> Spectrum:
     """The thermal noise spectrum of the free, undriven cantilever ``params``.
 

@@ -16,6 +16,7 @@ import io
 import json
 import os
 import platform
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -59,16 +60,16 @@ def _meta(prep: Prepared, names, values):
 
 def sweep(
     prep: Prepared,
-    names,
-    values,
+    names: Sequence[str],
+    values: np.ndarray,
     *,
     chunk: int = 64,
     out: str | None = None,
     progress: bool = True,
     max_chunks: int | None = None,
-    devices=None,
-    client=None,
-):
+    devices: Sequence | None = None,
+    client: object | None = None,
+) -> tuple[np.ndarray, dict]:
     """The closed-loop metrics of every point of a gain grid, in chunks that are kept and resumed.
 
     Args:
