@@ -114,3 +114,19 @@ def test_cli_tunes_the_users_lever(tmp_path, capsys):
     ):
         assert main(["tune", *bad, "--dry-run"]) == 2
         assert flag in capsys.readouterr().err
+
+
+def test_zn_step_experiment_scales_with_the_amplitude_time_constant():
+    """ZN's step experiment must hold about three P-loop cycles after the step, and the cycle
+    scales with the amplitude's time constant 2Q/w: `tapping` (Q 100) keeps its 600 periods, a
+    Q 200 lever gets twice that, a long tracking run its own length."""
+    from types import SimpleNamespace
+
+    from tuning.baselines import _step_periods
+
+    def prep(q, periods):
+        return SimpleNamespace(problem=SimpleNamespace(periods=periods), params=SimpleNamespace(Q=np.array([q])))
+
+    assert _step_periods(prep(100.0, 300.0)) == 600.0
+    assert _step_periods(prep(200.0, 300.0)) == 1200.0
+    assert _step_periods(prep(2.2, 900.0)) == 900.0

@@ -38,13 +38,17 @@ __all__ = ["zn", "zn_thesis", "simc", "grid_best", "disturbance_trace", "step_ru
 STEP_NM = 5.0  # the calibration step's height
 # The step experiments last at least this many drive periods, whatever the tracking horizon: the
 # P-only loop of `tapping` near Ku oscillates with Tu ~ 74 periods, and the detector needs three
-# cycles after the step (at 300 periods it saw two and bracketed Ku at 2000 instead of 31).
+# cycles after the step (at 300 periods it saw two and bracketed Ku at 2000 instead of 31). Tu
+# scales with the amplitude's time constant 2Q/w (Q/pi periods), so a cantilever of higher Q
+# needs proportionally more: 6 Q_1 periods, the same 600 at `tapping`'s Q of 100.
 MIN_STEP_PERIODS = 600.0
-_STEP_TEXT = "max(periods, 600)"
+STEP_PERIODS_PER_Q = 6.0
+_STEP_TEXT = "max(periods, 600, 6 Q_1)"
 
 
 def _step_periods(prep: Prepared) -> float:
-    return max(float(prep.problem.periods), MIN_STEP_PERIODS)
+    q = float(np.asarray(prep.params.Q)[0])
+    return max(float(prep.problem.periods), MIN_STEP_PERIODS, STEP_PERIODS_PER_Q * q)
 
 
 def step_run_steps(prep: Prepared) -> int:
