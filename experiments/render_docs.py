@@ -96,9 +96,7 @@ RECORDS = {
         "python experiments/bench_simulate.py",
         _rows(["method", "xla", "ns_per_step", "impact_time_error_us", "wall_s"]),
     ),
-    "bench_tuning.json": ("The tuning workload", "python experiments/bench_tuning.py", _rows()),
     "bench_tuning_quick.json": ("The tuning workload (quick)", "python experiments/bench_tuning.py --quick", _rows()),
-    "bench_tuning_cli.json": ("The command-line sweep", "python experiments/bench_tuning.py --cli-only", _rows()),
     "image_speed.json": ("Image error against scan speed", "python experiments/image_speed.py", _rows()),
 }
 

@@ -284,3 +284,19 @@ def test_reference_detector_measures_without_touching_the_loop():
         np.testing.assert_array_equal(bases[True, bw], bases[False, bw])
     assert sums[True, 20e3][0] == pytest.approx(sums[False, 20e3][0], rel=1e-5)  # Kahan sums of equal terms
     assert sums[True, 5e3][0] > 1.2 * sums[False, 5e3][0]
+
+
+def test_simulate_engaged_starts_at_the_setpoint_on_the_first_height():
+    """`simulate_engaged` is `engaged_state` then `simulate`: the same numbers bit for bit, and the
+    run starts engaged, its amplitude estimate already at A_r over a sample 3 nm up."""
+    p = aj.replace(aj.get_preset("tapping").params, base=B0)
+    control, spec = make_control("pi", ki=2e4, estimator="lockin")
+    run = aj.make_run(p, dt=8e-9, periods=20, window=10, loop=spec)
+    surface = aj.flat(3e-9)
+    result = aj.simulate_engaged(p, surface, run, control)
+    again = aj.simulate(p, surface, run, initial=aj.engaged_state(p, control, surface, run), control=control)
+    assert np.array_equal(np.asarray(result.state), np.asarray(again.state))
+    setpoint = float(aj.setpoint_nm(p, control))
+    assert np.asarray(result.trace.estimate)[0] == pytest.approx(setpoint, rel=1e-2)
+    with pytest.raises(aj.ParameterError):
+        aj.engaged_state(p, control, surface, aj.make_run(p, dt=8e-9, periods=20, window=10))
