@@ -1,10 +1,15 @@
-"""Raster imaging of 2-D samples: every line a closed-loop scan, all lines at once under vmap.
+"""Raster imaging of 2-D samples: every line a closed-loop scan, in order or all at once.
 
 A `Sample` is a square of side ``size`` [m] with a height map h(x, y) [m] and optionally a
 Young's modulus map E(x, y) [Pa]. `scan_image` engages the loop once over a flat at height 0
-(``warm_periods``), moves that engaged state onto each line's starting height, and scans each
-line in +x at ``scan_speed`` after a ``lead`` at its first height (the loop settles there). Each
-trace record is binned into its pixel; the images are then
+(``warm_periods``) and moves that engaged state onto the first line's starting height. With
+``order='sequential'`` (the default) it then scans the lines as a microscope does
+(`afmjax.raster`): each line's trace in +x, then its retrace in -x, the state carried from one
+scan to the next, a line-to-line feedforward learned where the loop has one; each scan starts
+with a ``lead`` at its first height (the fast axis's turnaround). With ``order='independent'``
+every line starts from the engaged state moved onto its own first height, all lines at once
+under vmap (trace only, no feedforward: faster, but no line knows the last). Each trace record
+is binned into its pixel; the images (from the traces) are then
 
 - topography b - A_r [nm] (the base the loop holds, less the set-point: what an AFM reports),
 - amplitude error A_r - A [nm] of the loop's estimate,
@@ -27,16 +32,28 @@ import numpy as np
 
 from . import surfaces as surf
 from .engage import engaging_run, moved_to
-from .errors import ParameterError
+from .errors import ParameterError, SimulationDiverged
 from .loop import Control, LoopSpec, free_amplitude_nm
 from .loop import setpoint_nm as loop_setpoint_nm
-from .observables import check_finite
 from .params import Params
 from .progress import tracking
+from .raster import raster
 from .run import make_run
 from .simulation import simulate
 
-__all__ = ["Sample", "SAMPLES", "sample", "sample_names", "line_surfaces", "Image", "image_runs", "scan_image"]
+__all__ = [
+    "Sample",
+    "SAMPLES",
+    "sample",
+    "sample_names",
+    "line_surfaces",
+    "Image",
+    "image_runs",
+    "scan_image",
+    "ORDERS",
+]
+
+ORDERS = ("sequential", "independent")
 
 NM = 1e-9
 
@@ -164,6 +181,14 @@ class Image(NamedTuple):
 
 
 _MAX_RECORD = 4096
+_raster_jit = jax.jit(lambda p, s, run, y0, c, k: raster(p, s, run, y0, c, key=k), static_argnums=2)
+
+
+def _check_counters(counters, run):
+    steps = np.asarray(counters).reshape(-1, 3)[:, 2]
+    if np.any(steps >= 0):
+        step = int(steps[steps >= 0].min())
+        raise SimulationDiverged(step, step * run.dt)
 
 
 def _tracking(bar):
@@ -236,8 +261,10 @@ def scan_image(
     mode: str = "exact",
     impact: str = "reset",
     progress: tuple | None = None,
+    order: str = "sequential",
+    key=None,
 ) -> Image:
-    """Raster-scan ``smp`` with the feedback loop: every line a closed-loop scan from the engaged state.
+    """Raster-scan ``smp`` with the feedback loop: the lines in order (trace, retrace), or each from the engaged state.
 
     Args:
         params: the instrument (SI); ``params.base`` is where engaging starts, above a flat at 0.
@@ -253,10 +280,17 @@ def scan_image(
         mode: 'exact' or 'smooth'.
         impact: 'reset' or 'none'.
         progress: None, or a pair of bars over steps (engaging, lines), `afmjax.progress.bar`.
+        order: 'sequential' (trace then retrace, line after line, the state carried on) or
+            'independent' (every line from the engaged state, at once under vmap).
+        key: the random key of a run with noise (``params.temperature`` or ``detector_noise``).
 
     Returns:
         An `Image` (topography, truth, amplitude error and the tones' harmonics, in nm and deg).
     """
+    if order not in ORDERS:
+        raise ParameterError("order", order, f"one of {', '.join(ORDERS)}")
+    if order == "independent" and spec.feedforward:
+        raise ParameterError("order", order, "sequential for a loop with feedforward (it learns from the last line)")
     warm_bar, line_bar = (None, None) if progress is None else progress
     warm_run, run, lead = image_runs(
         params,
@@ -277,13 +311,23 @@ def scan_image(
     ys = (np.arange(lines) + 0.5) * smp.size / lines
     stacked = line_surfaces(smp, ys, scan_speed=scan_speed, lead=lead, e_base=float(params.E_sample))
     first = np.array([smp.height(np.zeros(1), np.full(1, y))[0] for y in ys])
-    initial = moved_to(warm.state, params, warm_run, first)
+    if run.noise and key is None:
+        raise ParameterError("key", None, "a random key (jax.random.key(seed)) for an image with noise")
     with _tracking(line_bar):
-        result = jax.vmap(lambda s, y0: simulate(params, s, run, initial=y0, control=control))(stacked, initial)
-        result = jax.block_until_ready(result)
-
-    check_finite(result, run)
-    trace = jax.tree.map(lambda a: np.asarray(a, dtype=float), result.trace)  # each (lines, records, ...)
+        if order == "sequential":
+            start = moved_to(warm.state, params, warm_run, float(first[0]))
+            scanned = jax.block_until_ready(_raster_jit(params, stacked, run, start, control, key))
+            counters, trace = scanned.counters, jax.tree.map(lambda a: a[0::2], scanned.trace)
+        else:
+            initial = moved_to(warm.state, params, warm_run, first)
+            keys = None if key is None else jax.random.split(key, lines)
+            result = jax.vmap(lambda s, y0, k: simulate(params, s, run, initial=y0, control=control, key=k))(
+                stacked, initial, keys
+            )
+            result = jax.block_until_ready(result)
+            counters, trace = result.counters, result.trace
+    _check_counters(counters, run)
+    trace = jax.tree.map(lambda a: np.asarray(a, dtype=float), trace)  # each (lines, records, ...)
     t = (np.arange(1, trace.base.shape[1] + 1) * run.record_every) * dt
     x = -lead + scan_speed * t
     inside = (x >= 0) & (x < smp.size)

@@ -6,7 +6,13 @@ at the start of the step and the controller (every ``every`` steps, zero-order h
 sets the base for the next step: one sample of delay, as in a digital controller. The loop's
 state rides at the end of the packed state vector:
 [b, int Ki e, int Kii e, int int Kii e, filtered A, 3 integral compensations, probe lost,
-(piezo command, rate,) estimator state..., (reference lock-in state...)].
+(piezo command, rate,) (feedback output,) estimator state..., (reference lock-in state...)].
+
+Feedforward (`LoopSpec.feedforward`): the base command is the controller's output plus a profile
+u(t) over the line (`afmjax.feedforward.Profile`, passed to ``simulate(..., feedforward=...)``),
+read at the time the command takes effect; the controller's own output then rides in a slot of
+its own. The profile is learned from line to line outside the scan (`afmjax.feedforward.learn`);
+a zero profile leaves the loop bit for bit as without it.
 
 Z actuator: with ``piezo_frequency`` > 0 the base follows the controller's command through a
 second-order piezo, b'' = w_p^2 (b_cmd - b) - 2 zeta w_p b' (two more slots: command, rate),
@@ -52,6 +58,8 @@ __all__ = [
     "REFERENCE_BANDWIDTH",
     "loop_shifted_slots",
     "piezo_step",
+    "feedback_slot",
+    "FEEDFORWARD_DEFAULTS",
 ]
 
 
@@ -65,7 +73,10 @@ class Control:
     ``piezo_frequency`` [Hz] and ``piezo_damping`` zeta [-] (used when `LoopSpec.piezo`);
     ``free_amplitude`` A_f [m] the set-point ratio and the loss threshold refer to (0: the first
     tone's ``drive_amplitude``, which is the free amplitude unless Q-control changed it, see
-    `afmjax.qcontrol`)."""
+    `afmjax.qcontrol`); line-to-line feedforward (`afmjax.feedforward`, used when
+    `LoopSpec.feedforward`): ``ff_gain`` the learning gain L [-] (0: nothing learned),
+    ``ff_lead`` how far ahead the last line's correction is applied [s] (0: none),
+    ``ff_bandwidth`` the corner of the profile's zero-phase low-pass [Hz] (0: unfiltered)."""
 
     kp: float
     ki: float
@@ -84,6 +95,9 @@ class Control:
     piezo_frequency: float = 0.0
     piezo_damping: float = 0.7
     free_amplitude: float = 0.0
+    ff_gain: float = 0.0
+    ff_lead: float = 0.0
+    ff_bandwidth: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,10 +116,15 @@ class LoopSpec:
     every: int = 1
     piezo: bool = False
     reference: bool = False
+    feedforward: bool = False
 
 
 REFERENCE_BANDWIDTH = 20e3  # [Hz] the reference detector: the default loop's own lock-in
 REFERENCE_ORDER = 2
+# untuned feedforward: half of the last line's correction (a conservative learning gain, the
+# iteration r_{k+1} = (1 - L T) r_k contracts for 0 < L < 2 where the closed loop T is ~1), no
+# lead, no filter: what a user switching it on without tuning gets
+FEEDFORWARD_DEFAULTS = {"ff_gain": 0.5, "ff_lead": 0.0, "ff_bandwidth": 0.0}
 
 
 def make_control(
@@ -133,6 +152,10 @@ def make_control(
     piezo_damping: float = 0.7,
     free_amplitude: float = 0.0,
     reference: bool = False,
+    feedforward: bool = False,
+    ff_gain: float | None = None,
+    ff_lead: float | None = None,
+    ff_bandwidth: float | None = None,
 ) -> tuple[Control, LoopSpec]:
     """The feedback loop: its numeric settings (`Control`, traced, differentiable) and its static
     choices (`LoopSpec`, compiled into the run by ``make_run(..., loop=spec)``).
@@ -162,6 +185,10 @@ def make_control(
         piezo_damping: the Z piezo's damping ratio.
         free_amplitude: A_f [m] the loop assumes (0: the drive's, ``params.drive_amplitude[0]``).
         reference: also run the fixed 20 kHz reference lock-in that tuning reads the error from.
+        feedforward: add a line-to-line learned profile to the base command (`afmjax.feedforward`).
+        ff_gain: the learning gain L [-] (None: `FEEDFORWARD_DEFAULTS` with ``feedforward``, else 0).
+        ff_lead: the lead of the learned correction [s] (None: as ``ff_gain``).
+        ff_bandwidth: the profile's low-pass corner [Hz], 0 unfiltered (None: as ``ff_gain``).
 
     Returns:
         (`Control`, `LoopSpec`).
@@ -195,6 +222,14 @@ def make_control(
         raise ParameterError("piezo_damping", piezo_damping, "a damping ratio in (0, 2]")
     if not (math.isfinite(free_amplitude) and free_amplitude >= 0):
         raise ParameterError("free_amplitude", free_amplitude, "0 (the drive amplitude) or a free amplitude > 0 m")
+    ff = {"ff_gain": ff_gain, "ff_lead": ff_lead, "ff_bandwidth": ff_bandwidth}
+    for name, value in ff.items():
+        if value is None:
+            ff[name] = FEEDFORWARD_DEFAULTS[name] if feedforward else 0.0
+        elif not (math.isfinite(value) and value >= 0):
+            raise ParameterError(name, value, "a finite value >= 0 (0: off)")
+        elif value != 0 and not feedforward:
+            raise ParameterError(name, value, "0 without feedforward (make_control(..., feedforward=True))")
     control = Control(
         kp,
         ki,
@@ -213,8 +248,20 @@ def make_control(
         piezo_frequency,
         piezo_damping,
         free_amplitude,
+        ff["ff_gain"],
+        ff["ff_lead"],
+        ff["ff_bandwidth"],
     )
-    spec = LoopSpec(form, estimator, lockin_order, bool(anti_windup), int(every), piezo_frequency > 0, bool(reference))
+    spec = LoopSpec(
+        form,
+        estimator,
+        lockin_order,
+        bool(anti_windup),
+        int(every),
+        piezo_frequency > 0,
+        bool(reference),
+        bool(feedforward),
+    )
     return control, spec
 
 
@@ -234,6 +281,9 @@ class LoopConsts(NamedTuple):
     piezo_omega: jnp.ndarray  # [rad/us]
     piezo_damping: jnp.ndarray
     reference_bandwidth: jnp.ndarray  # [1/us]
+    ff_values: jnp.ndarray | None = None  # the feedforward profile [nm] (LoopSpec.feedforward)
+    ff_start: jnp.ndarray | None = None  # its first sample's time [us]
+    ff_spacing: jnp.ndarray | None = None  # its sample spacing [us]
 
 
 def _free_amplitude_m(params: Params, control: Control | None):
@@ -257,9 +307,13 @@ def setpoint_nm(params: Params, setpoint):
     return setpoint * _free_amplitude_m(params, None) / units.LENGTH
 
 
-def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
+def loop_consts(control: Control, params: Params, dtype, feedforward=None) -> LoopConsts:
+    """The loop in internal units; ``feedforward`` an `afmjax.feedforward.Profile` (None: none)."""
     T, L = units.TIME, units.LENGTH
     c = lambda a: jnp.asarray(a, dtype)  # noqa: E731
+    ff = ()
+    if feedforward is not None:
+        ff = (c(feedforward.values / L), c(feedforward.start / T), c(feedforward.spacing / T))
     gains = Gains(c(control.kp), c(control.ki * T), c(control.kii * T**2), c(control.kd / T))
     lost = Gains(c(control.kp2), c(control.ki2 * T), c(control.kii2 * T**2), c(control.kd2 / T))
     a_free = free_amplitude_nm(params, control)
@@ -277,6 +331,7 @@ def loop_consts(control: Control, params: Params, dtype) -> LoopConsts:
         c(2.0 * jnp.pi * control.piezo_frequency * T),
         c(control.piezo_damping),
         c(REFERENCE_BANDWIDTH * T),
+        *ff,
     )
 
 
@@ -297,8 +352,14 @@ def _estimator_size(spec: LoopSpec) -> int:
 _HEAD = STATE + 1  # the controller's state (b first), then the probe-lost flag
 
 
+def feedback_slot(spec: LoopSpec) -> int:
+    """The slot of the controller's own output when `LoopSpec.feedforward` (after the piezo's)."""
+    return _HEAD + (2 if spec.piezo else 0)
+
+
 def _est_start(spec: LoopSpec) -> int:
-    return _HEAD + (2 if spec.piezo else 0)  # the piezo's command and rate follow the head
+    # the piezo's command and rate follow the head, then the feedback output with feedforward
+    return feedback_slot(spec) + (1 if spec.feedforward else 0)
 
 
 def _reference_start(spec: LoopSpec) -> int:
@@ -316,8 +377,9 @@ def _reference(consts: LoopConsts, dt):
 
 def loop_shifted_slots(spec: LoopSpec) -> tuple:
     """Slots that move with the sample when an engaged state is translated vertically: the base,
-    the first integral (the controller's output follows it) and the piezo command."""
-    return (0, 1) + ((_HEAD,) if spec.piezo else ())
+    the first integral (the controller's output follows it), the piezo command and the feedback
+    output."""
+    return (0, 1) + ((_HEAD,) if spec.piezo else ()) + ((feedback_slot(spec),) if spec.feedforward else ())
 
 
 def piezo_step(b, rate, command, omega, damping, dt):
@@ -355,7 +417,8 @@ def loop_init(spec: LoopSpec, consts: LoopConsts, dt, dtype, *, sigma0=0.0, free
     a0 = _amplitude_of(spec, est_state, consts.b0, jnp.asarray(sigma0, dtype))
     head = [*_controller(spec, consts).init(a0, dtype), jnp.zeros((), dtype)]
     piezo = [consts.b0, jnp.zeros((), dtype)] if spec.piezo else []
-    return jnp.stack([jnp.asarray(x, dtype) for x in head + piezo + est_state + ref_state])
+    fb = [consts.b0] if spec.feedforward else []
+    return jnp.stack([jnp.asarray(x, dtype) for x in head + piezo + fb + est_state + ref_state])
 
 
 def _amplitude_of(spec: LoopSpec, est_state, b, sigma):
@@ -401,7 +464,9 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, s
     if spec.reference:
         ref_state, _ = _reference(consts, dt).update(tuple(ctrl[_reference_start(spec) :]), inputs)
     pid_state = PIDState(*ctrl[:STATE])
-    if spec.piezo:  # the controller's held output is the piezo command, not the base itself
+    if spec.feedforward:  # the controller's held output is its own slot, the base adds the profile
+        pid_state = pid_state._replace(b=ctrl[feedback_slot(spec)])
+    elif spec.piezo:  # the controller's held output is the piezo command, not the base itself
         pid_state = pid_state._replace(b=ctrl[_HEAD])
     lost = ctrl[STATE]
     gains = consts.gains
@@ -421,9 +486,24 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, s
     new_pid, _ = controller.update(pid_state, gains, amplitude, dt * spec.every)
     if spec.every > 1:  # zero-order hold: the controller acts on every `every`-th step only
         new_pid = PIDState(*(jnp.where(tick, a, o) for a, o in zip(new_pid, pid_state, strict=True)))
-    head = [*new_pid, lost]
+    command = new_pid.b
+    if spec.feedforward:  # the profile at t_{n+1}, when this command takes effect
+        u = _profile_at(consts, (n + 1).astype(dt.dtype) * dt)
+        command = jnp.clip(command + u, consts.b_min, consts.b_max)
+    head = [command, *new_pid[1:], lost]
     if spec.piezo:
-        command = new_pid.b
         b_new, rate = piezo_step(b, ctrl[_HEAD + 1], command, consts.piezo_omega, consts.piezo_damping, dt)
         head = [b_new, *head[1:], command, rate]
+    if spec.feedforward:
+        head = head + [new_pid.b]
     return head + list(est_state) + list(ref_state)
+
+
+def _profile_at(consts: LoopConsts, t):
+    """The feedforward profile at time ``t`` [us]: linear between samples, constant beyond."""
+    values = consts.ff_values
+    m = values.shape[0]
+    s = jnp.clip((t - consts.ff_start) / consts.ff_spacing, 0.0, m - 1.0)
+    i = jnp.clip(jnp.floor(s).astype(jnp.int32), 0, m - 2)
+    f = s - i.astype(s.dtype)
+    return values[i] * (1.0 - f) + values[i + 1] * f

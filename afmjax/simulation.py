@@ -19,6 +19,7 @@ import numpy as np
 from . import noise
 from . import surfaces as surf
 from .errors import ParameterError, SimulationDiverged
+from .feedforward import zero_profile
 from .integrator import (
     Layout,
     impact_record,
@@ -89,7 +90,9 @@ def _record_harmonics(ys, z_tip, layout: Layout, k):
     return jnp.stack([scale * sn, scale * cs], axis=2)
 
 
-def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, control=None, key=None) -> Result:
+def _simulate(
+    params: Params, surface: surf.Surface, run: Run, initial=None, control=None, key=None, feedforward=None
+) -> Result:
     dtype = run.dtype
     model = build_model(params, run.dt, dtype)
     surface = surf.to_internal(surface, dtype)
@@ -99,7 +102,11 @@ def _simulate(params: Params, surface: surf.Surface, run: Run, initial=None, con
     layout = Layout(params.n_modes, params.n_tones, loop_size(run.loop) if controlled else 0)
     A = Acc(params.n_modes, params.n_tones, controlled)
     opts = dict(layout=layout, mode=run.mode, impact=run.impact, force_model=params.force_model, viscous=run.viscous)
-    consts = loop_consts(control, params, dtype) if controlled else None
+    if controlled and run.loop.feedforward and feedforward is None:
+        feedforward = zero_profile()
+    elif feedforward is not None and not (controlled and run.loop.feedforward):
+        raise ParameterError("feedforward", "a profile", "a loop with feedforward (make_control(feedforward=True))")
+    consts = loop_consts(control, params, dtype, feedforward) if controlled else None
     step_opts = dict(opts, loop=(run.loop, consts) if controlled else None)
     if key is None and (run.start == "thermal" or run.noise):
         raise ParameterError(
@@ -421,6 +428,7 @@ def simulate(
     control: Control | None = None,
     key: jax.Array | None = None,
     throw: bool = False,
+    feedforward=None,
 ) -> Result:
     """Integrate ``params`` over ``surface`` with the static settings ``run``.
 
@@ -439,12 +447,14 @@ def simulate(
             (``run.noise``) or a 'thermal' start; vmap over keys for independent trajectories.
         throw: raise `SimulationDiverged` when the run (any run of a batch) left the finite
             range; only outside a transformation (inside, call `check_finite` on the result).
+        feedforward: the profile added to the base command (`afmjax.feedforward.Profile`), for
+            a loop with ``feedforward``; None: zero.
 
     Returns:
         A `Result` in internal units (`afmjax.observables` converts to SI).
     """
     _check_call(params, run, key)
-    result = _simulate_jit(params, surface, run, initial, control, key)
+    result = _simulate_jit(params, surface, run, initial, control, key, feedforward)
     if throw:
         if isinstance(result.counters, jax.core.Tracer):
             raise ParameterError("throw", True, "False inside jit/vmap/grad (check the result with check_finite)")
