@@ -13,6 +13,7 @@ from . import (
     devices,
     dynamics,
     estimators,
+    feedforward,
     interrupt,
     loopfile,
     progress,
@@ -41,6 +42,7 @@ from .observables import (
 from .params import Params, apply_overrides, modal_mass, params_to_dict, replace, validate_params
 from .presets import PRESETS, Preset, get_preset, place_base, preset_names
 from .qcontrol import DRIVE_LIMIT, drive_scale, q_controlled, q_floor
+from .raster import RasterResult, raster
 from .reductions import LoopSums, Window
 from .result import Result, Trace
 from .run import Run, make_run
@@ -66,6 +68,7 @@ __all__ = [
     "devices",
     "dynamics",
     "estimators",
+    "feedforward",
     "interrupt",
     "loopfile",
     "progress",
@@ -127,6 +130,8 @@ __all__ = [
     "LoopSums",
     "Run",
     "make_run",
+    "raster",
+    "RasterResult",
     "simulate",
     "Surface",
     "flat",

@@ -6,10 +6,13 @@ can (feedback waits for the error to appear). A `Profile` u(t) over a line's run
 controller's output (`afmjax.loop`, ``LoopSpec.feedforward``); after each line it is updated
 from that line's records:
 
-    u_{k+1}(t) = Q_f[ u_k(t) + L d_k(t + lead) ],   d_k = f_k - mean(f_k),   f_k = b_k - u_k,
+    u_{k+1}(t) = Q_f[ u_k(t) + L d_k(t + lead) ],   d_k = f_k - mean(f_k),   f_k = b_k + e_k - u_k,
 
-b_k the base the run recorded and f_k the feedback's own share of it: what the feedforward still
-missed. The line mean of f_k is left to the integrator (it follows the slow axis's drift and
+b_k the base the run recorded, e_k = A_r - A_k the amplitude error there and f_k what the
+feedforward still missed: b_k + e_k is the line's height estimate (where the tip's lowest point
+was: a tip pressed by e_k sat on a sample e_k higher than the base alone says; the error shows an
+edge at once, the base only after the loop's lag) and f_k its part the feedback supplied. The
+line mean of f_k is left to the integrator (it follows the slow axis's drift and
 tilt); the lead moves the correction ahead of the feedback's lag; Q_f is a zero-phase first-order
 low-pass of corner ``ff_bandwidth`` (run forward, then backward, as an offline ILC filter may),
 which keeps noise and what the loop cannot follow from growing line after line. For lines alike
@@ -83,14 +86,14 @@ def lowpass(values, spacing, bandwidth):
     return smooth(smooth(values)[::-1])[::-1]
 
 
-def learn(profile: Profile, base, control, times) -> Profile:
-    """The next line's profile from this line's: ``base`` [m] recorded at ``times`` [s] (a
-    uniform grid from the run's start, `record_times`), the learning gain ``control.ff_gain``,
-    lead ``control.ff_lead`` [s] and corner ``control.ff_bandwidth`` [Hz] (see the module); the
-    new profile lives on the ``times`` grid."""
+def learn(profile: Profile, base, control, times, error=None) -> Profile:
+    """The next line's profile from this line's: ``base`` [m] and amplitude ``error`` A_r - A [m]
+    (None: 0) recorded at ``times`` [s] (a uniform grid from the run's start, `record_times`),
+    the learning gain ``control.ff_gain``, lead ``control.ff_lead`` [s] and corner
+    ``control.ff_bandwidth`` [Hz] (see the module); the new profile lives on the ``times`` grid."""
     times = jnp.asarray(times, base.dtype)
     u = profile_values(profile, times)
-    own = base - u  # the feedback's share of the base
+    own = base - u if error is None else base + error - u  # what the feedforward missed
     d = own - jnp.mean(own)
     ahead = jnp.interp(times + jnp.asarray(control.ff_lead, base.dtype), times, d)
     spacing = times[1] - times[0] if times.shape[0] > 1 else jnp.asarray(1.0, base.dtype)

@@ -121,10 +121,11 @@ class LoopSpec:
 
 REFERENCE_BANDWIDTH = 20e3  # [Hz] the reference detector: the default loop's own lock-in
 REFERENCE_ORDER = 2
-# untuned feedforward: half of the last line's correction (a conservative learning gain, the
-# iteration r_{k+1} = (1 - L T) r_k contracts for 0 < L < 2 where the closed loop T is ~1), no
-# lead, no filter: what a user switching it on without tuning gets
-FEEDFORWARD_DEFAULTS = {"ff_gain": 0.5, "ff_lead": 0.0, "ff_bandwidth": 0.0}
+# untuned feedforward, what a user switching it on gets: a fifth of the last line's correction (a
+# conservative learning gain: r_{k+1} = (1 - L T) r_k contracts for 0 < L < 2 where the closed
+# loop T is ~1, and a post-edge transient read as a height is learned only in part), no lead, the
+# profile low-passed at the default lock-in's 20 kHz (what the loop's detector passes anyway)
+FEEDFORWARD_DEFAULTS = {"ff_gain": 0.2, "ff_lead": 0.0, "ff_bandwidth": 20e3}
 
 
 def make_control(

@@ -2,7 +2,8 @@
 
 A TOML file of three tables: ``[loop]`` the controller and detector (`make_control`'s keywords,
 SI: gains ``kp`` [-], ``ki`` [1/s], ``kii`` [1/s^2], ``kd`` [s], ``setpoint`` A_r / A_f,
-``lockin_bandwidth`` [Hz], ...); ``[instrument]`` the preset it was tuned on and its Q-control
+``lockin_bandwidth`` [Hz], ..., and with ``feedforward = true`` the line-to-line feedforward's
+``ff_gain`` [-], ``ff_lead`` [s], ``ff_bandwidth`` [Hz]); ``[instrument]`` the preset it was tuned on and its Q-control
 (``q_effective``, absent: off; ``drive_limit``); ``[params]`` the instrument's parameter
 fields that differ from the preset's (SI, as ``--set`` takes them).
 """
@@ -44,6 +45,10 @@ LOOP_KEYS = (
     "loss_ratio",
     "piezo_frequency",
     "piezo_damping",
+    "feedforward",
+    "ff_gain",
+    "ff_lead",
+    "ff_bandwidth",
 )
 
 
@@ -79,8 +84,10 @@ def write_loop(
 
     loop = {"form": spec.form, "estimator": spec.estimator, "lockin_order": spec.lockin_order}
     loop |= {"anti_windup": spec.anti_windup, "every": spec.every}
+    if spec.feedforward:
+        loop["feedforward"] = True
     for f in dataclasses.fields(Control):
-        if f.name in LOOP_KEYS:
+        if f.name in LOOP_KEYS and (spec.feedforward or not f.name.startswith("ff_")):
             loop[f.name] = float(np.asarray(getattr(control, f.name)))
     instrument = {} if preset is None else {"preset": preset}
     if q_effective is not None:

@@ -8,7 +8,8 @@ controller's integrals and the detector's memory all continue. Where one line's 
 
 With feedforward (``LoopSpec.feedforward``) trace and retrace keep profiles of their own (the
 scan direction reverses, so what one learned is the other's mirror image with the opposite lag),
-each updated after its scan (`afmjax.feedforward.learn`). A new profile starts where the last
+each updated after its scan from its records of the base and the loop's amplitude error
+(`afmjax.feedforward.learn`). A new profile starts where the last
 scan's command left off: the difference moves into the controller's integral (its output and
 its first integral shift together), so the base does not jump between scans, as the hybrid
 controller's switch does not (bumpless); a zero profile shifts nothing.
@@ -28,7 +29,8 @@ import jax.numpy as jnp
 from . import units
 from .errors import ParameterError
 from .feedforward import Profile, learn, line_profile, record_times
-from .loop import feedback_slot, loop_size
+from .loop import feedback_slot, loop_size, setpoint_nm
+from .progress import report_steps
 from .result import Trace
 from .simulation import simulate
 from .surfaces import Surface
@@ -111,6 +113,7 @@ def raster(params, lines: Surface, run, initial, control, *, key=None, retrace: 
     if ff and times.size < 2:
         raise ParameterError("run records", times.size, ">= 2 trace records per scan to learn a profile from")
     template = line_profile(run) if ff else None
+    setpoint = setpoint_nm(params, control)  # A_r [nm]
     n_state = jnp.shape(initial)[-1]
     fb_index = n_state - loop_size(run.loop) + feedback_slot(run.loop) if ff else None
     i1_index = n_state - loop_size(run.loop) + 1
@@ -128,9 +131,12 @@ def raster(params, lines: Surface, run, initial, control, *, key=None, retrace: 
             jump = (last_u - values[0]) / units.LENGTH
             state = state.at[fb_index].add(jump.astype(state.dtype)).at[i1_index].add(jump.astype(state.dtype))
         result = simulate(params, surface, run, initial=state, control=control, key=run_key, feedforward=profile)
+        if run.progress:  # the bar counts the raster's steps; a scan's own reports stay below them
+            jax.debug.callback(report_steps, (k + 1) * run.n_steps)
         out = (result.trace, result.acc, result.counters)
         if ff:
-            new = learn(profile, result.trace.base * units.LENGTH, control, times)
+            error = (setpoint - result.trace.estimate) * units.LENGTH
+            new = learn(profile, result.trace.base * units.LENGTH, control, times, error)
             profiles = profiles.at[way].set(new.values.astype(profiles.dtype))
             last_u = values[-1]
             out = out + (values,)

@@ -117,6 +117,12 @@ def test_feedforward_update_against_a_hand_computed_case():
     # read half a sample ahead: [-0.5, -0.5, 0.5, 2] (constant past the end); u + 0.5 of that
     np.testing.assert_allclose(np.asarray(new.values) / NM, [-0.25, 0.75, 2.25, 2.0], atol=1e-6)
     assert float(new.start) == pytest.approx(1e-6) and float(new.spacing) == pytest.approx(1e-6)
+    # with the amplitude error: the height estimate b + e = [11, 12, 12, 14], what u missed
+    # [11, 11, 10, 13], less 11.25: [-0.25, -0.25, -1.25, 1.75]; half a sample ahead:
+    # [-0.25, -0.75, 0.25, 1.75]; u + 0.5 of that
+    error = np.array([1.0, 0.0, 0.0, 0.0]) * NM
+    with_error = learn(u, base, control, times, error)
+    np.testing.assert_allclose(np.asarray(with_error.values) / NM, [-0.125, 0.625, 2.125, 1.875], atol=1e-6)
     # the low-pass is the first-order recursion a y + (1 - a) x, forward then backward
     x = np.array([0.0, 1.0, 0.0, 0.0, 3.0])
     a = np.exp(-2 * np.pi * 1e5 * 1e-6)
@@ -138,18 +144,19 @@ def test_trace_and_retrace_keep_profiles_of_their_own(setup):
     # the trace of line 1 runs with what the trace of line 0 taught, the retrace with the retrace's
     times = record_times(run)
     grid = line_profile(run)
+    setpoint = float(aj.setpoint_nm(p, learned))
+
+    def taught(scan):
+        error = (setpoint - r.trace.estimate[scan]) * NM
+        return learn(Profile(used[scan], grid.start, grid.spacing), r.trace.base[scan] * NM, learned, times, error)
+
     for scan in (0, 1):
-        taught = learn(Profile(used[scan], grid.start, grid.spacing), r.trace.base[scan] * NM, learned, times)
-        np.testing.assert_allclose(used[scan + 2], np.asarray(taught.values), atol=1e-13)
+        np.testing.assert_allclose(used[scan + 2], np.asarray(taught(scan).values), atol=1e-13)
     # the step is met at opposite ends of the two scans: the profiles are each other's mirror
     # image, not copies (a shared profile would put the trace's edge where the retrace has none)
     trace, back = used[2] / NM, used[3] / NM
     assert np.ptp(trace) > 1.0 and np.ptp(back) > 1.0
     assert np.argmax(np.abs(np.diff(trace))) != np.argmax(np.abs(np.diff(back)))
     # and each one's final update is kept apart too
-    np.testing.assert_allclose(
-        np.asarray(r.profiles[1]),
-        np.asarray(learn(Profile(used[3], grid.start, grid.spacing), r.trace.base[3] * NM, learned, times).values),
-        atol=1e-13,
-    )
+    np.testing.assert_allclose(np.asarray(r.profiles[1]), np.asarray(taught(3).values), atol=1e-13)
     assert profile_values(Profile(used[2], grid.start, grid.spacing), times).shape == times.shape

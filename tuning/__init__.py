@@ -3,7 +3,7 @@
 from .autotune import GRADIENTS, TuneResult, autotune, raced, value_and_gradient
 from .calibration import CALIBRATION, calibration_surface, calibration_surfaces
 from .cmaes import CMAResult, cma_tune
-from .compare import DEFAULT_METHODS, METHODS, Comparison, Judged, compare, evaluate
+from .compare import DEFAULT_METHODS, LINE_METHODS, METHODS, Comparison, Judged, compare, evaluate
 from .methods import REGISTRY, Context, MethodResult, register
 from .objective import (
     INSTRUMENT,
@@ -27,6 +27,7 @@ from .zn import Ultimate, decay_ratio, oscillation_period, ultimate_gain, zn_rul
 __all__ = [
     "METHODS",
     "DEFAULT_METHODS",
+    "LINE_METHODS",
     "Judged",
     "cma_tune",
     "CMAResult",

@@ -37,10 +37,13 @@ from .problem import (
 )
 from .stats import paired_ratio
 
-__all__ = ["METHODS", "DEFAULT_METHODS", "Comparison", "Judged", "compare", "evaluate", "better_zn"]
+__all__ = ["METHODS", "DEFAULT_METHODS", "LINE_METHODS", "Comparison", "Judged", "compare", "evaluate", "better_zn"]
 
 # CMA-ES at 4x grad-q's budget took 256 s here, longer than the rest of the default tune (149 s): asked for by name
 DEFAULT_METHODS = ("zn", "zn-thesis", "simc", "grid", "grad", "grad-q")
+# a problem over several lines: feedback alone (ZN, the grid, the gradient tuner) against ZN with the
+# untuned feedforward and the gradient tuner shaping feedback and feedforward together
+LINE_METHODS = ("zn", "zn-ff", "grid", "grad", "grad-ff")
 
 
 class Comparison(NamedTuple):
@@ -90,7 +93,7 @@ def evaluate(prep: Prepared, gains: dict, *, traces: bool = False) -> Judged:
 def compare(
     problem: Problem,
     *,
-    methods: Sequence[str] = DEFAULT_METHODS,
+    methods: Sequence[str] | None = None,
     replicas: int = 32,
     select_replicas: int = 8,
     robust: str = "mean",
@@ -122,7 +125,8 @@ def compare(
 
     Args:
         problem: the tuning problem (`tuning.make_problem`).
-        methods: names from `METHODS`.
+        methods: names from `METHODS` (None: `DEFAULT_METHODS`, or `LINE_METHODS` for a
+            problem over several lines).
         replicas: judging runs per surface.
         select_replicas: selecting runs per surface of the gradient tuners and CMA-ES (the grid
             selects on one per surface).
@@ -160,6 +164,8 @@ def compare(
         A `Comparison`: ``results`` (one dict per method), the judge's prepared problem and
             the per-replica runs in ``extra``.
     """
+    if methods is None:
+        methods = LINE_METHODS if problem.lines > 1 else DEFAULT_METHODS
     for m in methods:
         if m not in METHODS:
             raise aj.ParameterError("methods", m, f"from {', '.join(METHODS)}")

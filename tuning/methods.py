@@ -10,14 +10,31 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
+import afmjax as aj
+from afmjax.loop import FEEDFORWARD_DEFAULTS
+
 from .autotune import SMOOTHING_DIRECTIONS, raced, raced_iterations
 from .baselines import grid_best, simc, step_run_steps, zn, zn_thesis
 from .cmaes import cma_tune
 from .problem import Prepared, Problem, prepare, replicate
 
-__all__ = ["Context", "MethodResult", "REGISTRY", "METHODS", "register", "DEFAULT_START", "Q_START"]
+__all__ = [
+    "Context",
+    "MethodResult",
+    "REGISTRY",
+    "METHODS",
+    "register",
+    "DEFAULT_START",
+    "Q_START",
+    "FF_START",
+    "FEEDFORWARD_METHODS",
+]
 
 DEFAULT_START = {"kp": 1.0, "ki": 1e4, "lockin_bandwidth": 20e3}
+# grad-ff's feedforward start: the untuned defaults (`afmjax.loop.FEEDFORWARD_DEFAULTS`) with a
+# lead of a fifth of the tapping lever's amplitude time constant 2Q/w = 112 us (tuned in log
+# space, so not 0)
+FF_START = {"ff_gain": 0.2, "ff_lead": 20e-6, "ff_bandwidth": 20e3}
 Q_START = 50.0  # grad-q's starting Q_eff: half the tapping cantilever's Q
 
 
@@ -86,6 +103,20 @@ def _zn(ctx: Context) -> MethodResult:
     return _baseline(ctx, zn(ctx.exact, ctx.problem.form, ultimate=ctx.shared.get("ultimate")), ("ku", "tu_s"))
 
 
+def _needs_lines(ctx: Context, method: str):
+    if ctx.problem.lines < 2:
+        raise aj.ParameterError("methods", method, "a problem over >= 2 lines (--lines N), for feedforward")
+
+
+@register("zn-ff")
+def _zn_ff(ctx: Context) -> MethodResult:
+    # ZN's own gains, plus the feedforward as a user switching it on gets it (untuned defaults):
+    # what the structure gives without tuning
+    _needs_lines(ctx, "zn-ff")
+    r = _zn(ctx)
+    return r._replace(gains=r.gains | dict(FEEDFORWARD_DEFAULTS))
+
+
 @register("zn-thesis")
 def _zn_thesis(ctx: Context) -> MethodResult:
     # shares ZN's ultimate-gain search (steps 1-2 of the dissertation's variant)
@@ -144,6 +175,12 @@ def _grad(ctx: Context) -> MethodResult:
     return _gradient(ctx, dict(ctx.options["start"]), "history")
 
 
+@register("grad-ff")
+def _grad_ff(ctx: Context) -> MethodResult:
+    _needs_lines(ctx, "grad-ff")
+    return _gradient(ctx, dict(ctx.options["start"]) | FF_START, "history_ff")
+
+
 @register("grad-q")
 def _grad_q(ctx: Context) -> MethodResult:
     r = _gradient(ctx, dict(ctx.options["start"]) | {"q_effective": Q_START}, "history_q")
@@ -179,3 +216,4 @@ def _cma_4x(ctx: Context) -> MethodResult:
 
 
 METHODS = tuple(REGISTRY)
+FEEDFORWARD_METHODS = ("zn-ff", "grad-ff")

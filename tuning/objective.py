@@ -17,7 +17,7 @@ import numpy as np
 
 import afmjax as aj
 
-from .problem import Prepared, engaged_initial, q_floor_of
+from .problem import JUDGED_FROM, Prepared, engaged_initial, line_shift_of, q_floor_of
 
 __all__ = [
     "METRICS",
@@ -64,6 +64,11 @@ BOUNDS = {
     "lockin_bandwidth": (1e3, 1e5),
     "derivative_tau": (1e-9, 1e-3),
     "q_effective": (2.0, 1e3),
+    # feedforward: the ILC contracts for 0 < L < 2 only; a lead of at most a millisecond (several
+    # amplitude time constants); a profile filter from 10 Hz to 1 MHz
+    "ff_gain": (1e-3, 2.0),
+    "ff_lead": (1e-8, 1e-3),
+    "ff_bandwidth": (10.0, 1e6),
 }
 
 
@@ -117,7 +122,12 @@ def loop_sums(result: aj.Result, params: aj.Params):
     """(ISE [nm^2 s], sum of squared topography error [nm^2], steps with the probe lost, steps,
     dissipated energy [aJ], impacts, sum of their approach speeds [nm/us], peak force [nN]) of one
     run's window: sums (and, last, a maximum), so that segments of a run add up."""
-    w = result.window(params.n_modes, params.n_tones)
+    return window_sums(result.acc, params)
+
+
+def window_sums(acc, params: aj.Params):
+    """`loop_sums` from a run's packed window sums ``acc`` (`afmjax.Result.acc`)."""
+    w = aj.reductions.Acc.of(acc, params.n_modes, params.n_tones).unpack(acc)
     loop = w.loop
     return jnp.stack(
         [loop.ise * aj.units.TIME, loop.topo_sq, loop.probe_lost, w.count, w.sample_loss, w.impacts, w.sum_speed]
@@ -183,6 +193,25 @@ def _truncated_run(prep: Prepared, params, control, surface, y0, truncate: float
     return _metrics_row(sums, params, prep.run.dt, late)
 
 
+def _lines_row(prep: Prepared, params, control, surface, y0, key=None):
+    """One surface's `METRICS` over ``prep.problem.lines`` lines in order (`afmjax.raster`):
+    line k is ``surface`` with its features moved k `tuning.problem.line_shift_of` along the
+    line; the sums are those of every scan (trace and retrace) from line `JUDGED_FROM` on, the
+    late spread that of the last scan."""
+    n = prep.problem.lines
+    shift = line_shift_of(prep.problem)
+    k = jnp.arange(n, dtype=jnp.asarray(surface.x_start).dtype)
+    lines = jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a), (n,) + jnp.shape(a)), surface)
+    lines = dataclasses.replace(lines, x_start=surface.x_start - shift * k)
+    r = aj.raster(params, lines, prep.run, y0, control, key=key)
+    per_scan = jax.vmap(lambda acc: window_sums(acc, params))(r.acc)
+    judged = per_scan[2 * JUDGED_FROM :]
+    sums = jnp.concatenate([jnp.sum(judged[:, :N_ADDED], axis=0), jnp.max(judged[:, N_ADDED:], axis=0)])
+    estimate = r.trace.estimate[-1]
+    late = estimate[-max(2, estimate.shape[0] // 5) :]
+    return _metrics_row(sums, params, prep.run.dt, late)
+
+
 def _metrics_row(sums, params, dt, late):
     """One run's `METRICS` from its `loop_sums` and the late amplitude estimates."""
     loop, sample = sums_metrics(sums, params, dt)
@@ -213,12 +242,16 @@ def surface_metrics(
     params = prep.params if params is None else params
 
     def one(surface, y0, key=None):
+        if prep.problem.lines > 1:
+            return _lines_row(prep, params, control, surface, y0, key)
         result = aj.simulate(params, surface, prep.run, initial=y0, control=control, key=key)
         estimate = result.trace.estimate
         late = estimate[-max(2, estimate.shape[0] // 5) :]
         return _metrics_row(loop_sums(result, params), params, prep.run.dt, late)
 
     args = (prep.surfaces, prep.initial) + (() if prep.keys is None else (jnp.asarray(prep.keys),))
+    if truncate is not None and truncate < prep.problem.periods and prep.problem.lines > 1:
+        raise aj.ParameterError("truncate", truncate, "None over several lines (or the smoothing gradient)")
     if truncate is not None and truncate < prep.problem.periods:
         runs = jax.vmap(lambda s, y0, *key: _truncated_run(prep, params, control, s, y0, truncate, *key))(*args)
     elif by_surface:

@@ -38,6 +38,9 @@ __all__ = [
     "q_floor_of",
     "held_out_problem",
     "line_of",
+    "line_shift_of",
+    "LINE_SHIFT",
+    "JUDGED_FROM",
 ]
 
 NM = 1e-9
@@ -62,7 +65,13 @@ class Problem:
     limit); ``reference``: take the error sums from a fixed reference lock-in
     (`afmjax.loop.REFERENCE_BANDWIDTH`, the default loop's own) instead of the loop's own
     estimate, so that loops with other detectors (a tuned lock-in bandwidth, ``sync``) are
-    measured alike (a loop can otherwise lower its measured error by smoothing its estimate)."""
+    measured alike (a loop can otherwise lower its measured error by smoothing its estimate);
+    ``lines``: scan each surface as that many lines in order, trace then retrace, the loop's
+    state carried on (`afmjax.raster`), judged on the lines after the first (1: one trace from
+    the engaged state); the loop then carries line-to-line feedforward (`afmjax.feedforward`,
+    its settings 0 unless tuned); ``line_shift``: how far the features move along the line from
+    one line to the next [m] (a drifting or rotated sample, so that a learned profile must
+    generalise, not replay; None: `LINE_SHIFT` of the line), the retrace's the other way."""
 
     preset: str = "tapping"
     surfaces: tuple = ("flat", "ramp", "square")
@@ -82,6 +91,20 @@ class Problem:
     impact: str | None = None
     line_length: float | None = None
     drive_limit: float | None = aj.DRIVE_LIMIT
+    lines: int = 1
+    line_shift: float | None = None
+
+
+# of the line per line: 5 nm on a 1 um line, as a grating rotated 17 deg off the slow axis at 64
+# lines per um, or a drift of 2.5 um/s at 2 ms per line pair, far more than a settled instrument's:
+# a learned profile must follow edges that move, not replay the last line
+LINE_SHIFT = 0.005
+JUDGED_FROM = 1  # the first line judged (the first has nothing to learn from)
+
+
+def line_shift_of(problem: Problem) -> float:
+    """The features' move from one line to the next [m]: ``line_shift``, or `LINE_SHIFT` of the line."""
+    return LINE_SHIFT * line_of(problem) if problem.line_shift is None else float(problem.line_shift)
 
 
 def instrument(problem: Problem) -> aj.Params:
@@ -185,6 +208,10 @@ def make_problem(**kw) -> Problem:
                 problem.q_effective,
                 f">= {floor:.4g}: lower needs the drive raised over {problem.drive_limit:g}x (drive_limit)",
             )
+    if not (isinstance(problem.lines, int) and 1 <= problem.lines <= 64):
+        raise aj.ParameterError("lines", problem.lines, "a whole number of scan lines from 1 to 64")
+    if problem.line_shift is not None and not (np.isfinite(problem.line_shift) and problem.line_shift >= 0):
+        raise aj.ParameterError("line_shift", problem.line_shift, "a shift >= 0 m per line (None: 0.5 % of the line)")
     for name in ("dt", "periods", "warm_periods", "scan_speed"):
         value = getattr(problem, name)
         if not (np.isfinite(value) and value > 0):
@@ -251,6 +278,10 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
         lockin_bandwidth=problem.lockin_bandwidth,
         free_amplitude=free,
         reference=problem.reference,
+        feedforward=problem.lines > 1,
+        ff_gain=0.0,
+        ff_lead=0.0,
+        ff_bandwidth=0.0,
     )
     f_low = float(np.min(params.drive_frequency))
     duration = problem.periods / f_low

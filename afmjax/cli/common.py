@@ -162,6 +162,16 @@ def add_loop_flags(loop):
         default=0.5,
         help="hybrid PID: probe lost above A_r + ratio (A_f - A_r) (default 0.5)",
     )
+    loop.add_argument(
+        "--feedforward",
+        action="store_true",
+        help="line-to-line feedforward: each scan line learns a base profile from the last (images, sequential)",
+    )
+    loop.add_argument("--ff-gain", type=float, default=None, help="feedforward learning gain [-] (default 0.2)")
+    loop.add_argument("--ff-lead-us", type=float, default=None, help="feedforward lead [us] (default 0)")
+    loop.add_argument(
+        "--ff-bandwidth-hz", type=float, default=None, help="feedforward profile low-pass [Hz], 0 none (default 20e3)"
+    )
 
 
 def choice(name, value, allowed):
@@ -260,6 +270,10 @@ def loop_from_flags(args, preset):
         kii2=args.kii2,
         kd2=args.kd2,
         loss_ratio=args.loss_ratio,
+        feedforward=args.feedforward,
+        ff_gain=args.ff_gain,
+        ff_lead=None if args.ff_lead_us is None else args.ff_lead_us * 1e-6,
+        ff_bandwidth=args.ff_bandwidth_hz,
     )
 
 

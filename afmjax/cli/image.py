@@ -1,4 +1,4 @@
-"""``afmjax image``: a raster image of a 2-D sample, every line a closed-loop scan.
+"""``afmjax image``: a raster image of a 2-D sample, every line a closed-loop scan (in order by default).
 
 A thin layer over `afmjax.imaging.scan_image`.
 """
@@ -24,7 +24,13 @@ def add_arguments(p):
     p.add_argument("--sample", default="grating", help="steps, pits, grating, spheres or material (default grating)")
     # the defaults finish in under a minute on 2 cores; an instrument's 1 um at 10 um/s is ~100x that
     p.add_argument("--size-um", type=float, default=0.25, help="side of the square sample [um] (default 0.25)")
-    p.add_argument("--lines", type=int, default=4, help="scan lines, run in parallel (default 4)")
+    p.add_argument("--lines", type=int, default=4, help="scan lines (default 4)")
+    p.add_argument(
+        "--order",
+        default="sequential",
+        help="sequential (default: trace then retrace, line after line, the loop's state carried on, feedforward "
+        "learned where the loop has it) or independent (every line from the engaged state, all at once: faster)",
+    )
     p.add_argument("--pixels", type=int, default=16, help="pixels per line (default 16)")
     p.add_argument("--scan-speed-um-s", type=float, default=25.0, help="tip speed along a line [um/s] (default 25)")
     p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8, as the tuning runs)")
@@ -74,6 +80,9 @@ def run(args) -> int:
     common.noiseless(params, "image")
     dt = common.positive("--dt-ns", args.dt_ns) * 1e-9
     speed = common.positive("--scan-speed-um-s", args.scan_speed_um_s) * 1e-6
+    from ..imaging import ORDERS
+
+    order = common.choice("--order", args.order, ORDERS)
     loops = None
     if args.compare:
         files = [f for f in args.compare.split(",") if f]
@@ -95,8 +104,14 @@ def run(args) -> int:
         mode=mode,
         impact=preset.impact,
     )
+    for _, _, s in loops or [(None, None, spec)]:
+        if order == "independent" and s.feedforward:
+            raise ParameterError("--order", order, "sequential with feedforward (it learns from the line before)")
     warm_run, run, _ = image_runs(params, smp, spec, **opts)
-    est = estimate(run, params.n_modes, params.n_tones, trajectories=args.lines, slowdown=3.0)
+    opts["order"] = order
+    scans = 2 * args.lines if order == "sequential" else 1  # sequential scans run one after another
+    est = estimate(run, params.n_modes, params.n_tones, trajectories=1 if scans > 1 else args.lines, slowdown=3.0)
+    est = est._replace(seconds=est.seconds * scans)
     warm_est = estimate(warm_run, params.n_modes, params.n_tones)
     est = est._replace(seconds=est.seconds + warm_est.seconds)
     if loops is not None:
@@ -108,7 +123,7 @@ def run(args) -> int:
         return _compare(args, preset, smp, files, loops, opts)
     bars = (
         bar(warm_run.n_steps, desc="engaging", unit="step", quiet=args.quiet),
-        bar(run.n_steps, desc=f"{args.lines} lines", unit="step", quiet=args.quiet),
+        bar(run.n_steps * scans, desc=f"{args.lines} lines ({order})", unit="step", quiet=args.quiet),
     )
     t0 = time.perf_counter()
     im = scan_image(params, smp, control, spec, progress=bars, **opts)
@@ -121,6 +136,7 @@ def run(args) -> int:
         "sample": smp.name,
         "size_um": smp.size * 1e6,
         "lines": args.lines,
+        "order": order,
         "pixels": args.pixels,
         "scan_speed_um_s": args.scan_speed_um_s,
         "dt_s": dt,
@@ -138,6 +154,7 @@ def run(args) -> int:
         sample=smp.name,
         size_m=smp.size,
         lines=args.lines,
+        order=order,
         pixels=args.pixels,
         scan_speed_m_s=speed,
         dt_s=dt,

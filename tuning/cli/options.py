@@ -27,8 +27,9 @@ TUNABLE_FORMS = ("pi", "pid", "pii", "piid")
 DEFAULT_PERIODS = 600.0
 
 
-def add_problem_flags(p):
-    """The flags that define the tuning problem (`tuning.make_problem`)."""
+def add_problem_flags(p, *, lines: int = 1):
+    """The flags that define the tuning problem (`tuning.make_problem`); ``lines``: the default of
+    ``--lines``."""
     common.add_instrument_flags(p)
     p.add_argument(
         "--surfaces",
@@ -52,6 +53,20 @@ def add_problem_flags(p):
         type=float,
         default=None,
         help="the scan line the surfaces are laid over [um] (default: what the run covers at the scan speed)",
+    )
+    p.add_argument(
+        "--lines",
+        type=int,
+        default=lines,
+        help="scan each surface as N lines in order, trace then retrace, the loop's state carried on, judged on the "
+        f"lines after the first; the loop then has line-to-line feedforward (zn-ff, grad-ff) (default {lines}; 1: "
+        "one trace from the engaged state)",
+    )
+    p.add_argument(
+        "--line-shift-nm",
+        type=float,
+        default=None,
+        help="how far the features move along the line from one line to the next [nm] (default 0.5 %% of the line)",
     )
     p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8)")
     p.add_argument("--robust", default="mean", help="mean or worst over the surfaces (default mean)")
@@ -183,6 +198,8 @@ def problem_from_flags(args):
         q_effective=args.q_effective,
         drive_limit=args.drive_limit,
         reference=not args.own_estimate,
+        lines=args.lines,
+        line_shift=None if args.line_shift_nm is None else args.line_shift_nm * 1e-9,
         **extra,
     )
 

@@ -15,17 +15,18 @@ import numpy as np
 import afmjax as aj
 from afmjax.cli.app import Command
 
-from ..compare import DEFAULT_METHODS, METHODS
+from ..compare import DEFAULT_METHODS, LINE_METHODS, METHODS
 from . import options
 
 
 def add_arguments(p):
     """The flags of ``afmjax tune``."""
-    options.add_problem_flags(p)
+    options.add_problem_flags(p, lines=4)
     p.add_argument(
         "--methods",
-        default=",".join(DEFAULT_METHODS),
-        help=f"comma separated: {', '.join(METHODS)} (default all but cma, cma-4x)",
+        default=None,
+        help=f"comma separated: {', '.join(METHODS)} (default {','.join(LINE_METHODS)} over several lines, "
+        f"{','.join(DEFAULT_METHODS)} over one)",
     )
     p.add_argument("--grid", type=int, default=12, help="grid points per axis for 'grid' (default 12)")
     p.add_argument("--kp-range", default="0.1,30", help="Kp range of the grid MIN,MAX (default 0.1,30)")
@@ -103,11 +104,12 @@ def run(args) -> int:
     """Run ``afmjax tune`` on the parsed flags ``args``; returns the exit status."""
     from ..compare import compare
 
-    methods = [m for m in args.methods.split(",") if m]
+    problem = options.problem_from_flags(args)
+    default = LINE_METHODS if problem.lines > 1 else DEFAULT_METHODS
+    methods = list(default) if args.methods is None else [m for m in args.methods.split(",") if m]
     for m in methods:
         if m not in METHODS:
             raise aj.ParameterError("--methods", m, f"from {', '.join(METHODS)}")
-    problem = options.problem_from_flags(args)
     kp_range, ki_range = (
         options.parse_range("--kp-range", args.kp_range),
         options.parse_range("--ki-range", args.ki_range),
@@ -132,7 +134,7 @@ def run(args) -> int:
 
     if args.gradient not in GRADIENTS:
         raise aj.ParameterError("--gradient", args.gradient, f"one of {', '.join(GRADIENTS)}")
-    if {"grad", "grad-q"} & set(methods) and not (isinstance(args.steps, int) and args.steps >= 1):
+    if {"grad", "grad-q", "grad-ff"} & set(methods) and not (isinstance(args.steps, int) and args.steps >= 1):
         raise aj.ParameterError("--steps", args.steps, "at least 1 gradient iteration (or leave grad out of --methods)")
     if not (np.isfinite(args.learning_rate) and args.learning_rate > 0):
         raise aj.ParameterError("--learning-rate", args.learning_rate, "a finite step > 0")
@@ -297,7 +299,7 @@ def _tune_dry_run(args, problem, methods):
     if "grid" in parts:
         g = parts["grid"]
         print(f"  grid: {args.grid}^2 points, {g['trajectories']} trajectories, ~{g['seconds']:.3g} s")
-    if {"grad", "grad-q"} & set(methods):
+    if {"grad", "grad-q", "grad-ff"} & set(methods):
         if args.gradient == "smoothing":
             from ..autotune import race_length, raced_iterations
 
