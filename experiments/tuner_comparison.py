@@ -34,12 +34,18 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--methods", default="zn,grad-q,cma,cma-4x")
+    ap.add_argument(
+        "--methods", default=None, help="default: tuning.LINE_METHODS over several lines, else zn,grad-q,cma,cma-4x"
+    )
+    ap.add_argument("--lines", type=int, default=4, help="scan lines per surface (default 4; 1: one line)")
     ap.add_argument("--replicas", type=int, default=32, help="judging replicas per surface (default 32)")
     ap.add_argument("--periods", type=float, default=600.0)
-    ap.add_argument("--record", default=results_path("tuner_comparison.json"))
+    ap.add_argument("--record", default=None, help="default results/tuner_comparison.json (lines_4 added over lines)")
     ap.add_argument("--out", default=None, help="folder keeping each finished method (resume)")
     args = ap.parse_args(argv)
+    if args.record is None:
+        name = "tuner_comparison.json" if args.lines == 1 else f"tuner_comparison_lines_{args.lines}.json"
+        args.record = results_path(name)
 
     from machine import machine_info, save_record
 
@@ -48,8 +54,9 @@ def main(argv=None):
     aj.devices.use_host_cores()  # as the `afmjax` console script: one CPU device per core
     import tuning
 
-    methods = [m for m in args.methods.split(",") if m]
-    problem = tuning.make_problem(periods=args.periods)
+    default = ",".join(tuning.LINE_METHODS) if args.lines > 1 else "zn,grad-q,cma,cma-4x"
+    methods = [m for m in (args.methods or default).split(",") if m]
+    problem = tuning.make_problem(periods=args.periods, lines=args.lines)
     t0 = time.perf_counter()
     comp = tuning.compare(problem, methods=methods, replicas=args.replicas, progress=True, out=args.out)
     wall = time.perf_counter() - t0
@@ -99,10 +106,15 @@ def markdown(results, ref) -> str:
         lo, hi = r[f"{key}_ci95"]
         return f"{r[key]:.3g} [{lo:.3g}, {hi:.3g}]"
 
-    head = ["method", "Kp", "Ki [1/s]", "f_c [kHz]", "Q_eff", "robust ISE [nm^2 s]", "x ZN [95 % CI]"]
+    ff = any("ff_gain" in r["gains"] for r in results)
+    head = ["method", "Kp", "Ki [1/s]", "f_c [kHz]", "Q_eff"]
+    head += ["feedforward L / lead [us] / filter [kHz]"] if ff else []
+    head += ["robust ISE [nm^2 s]", "x ZN [95 % CI]"]
     head += [f"x {ref} [95 % CI]"] if ref else []
     head += ["x ZN-PI without Q-control / re-tuned at Q_eff", "x PI grid at Q_eff"]
-    head += ["flat / ramp / square x ZN", "topography RMSE [nm]", "sample: aJ per period (largest surface)"]
+    head += ["flat / ramp / square x ZN", "topography RMSE [nm]"]
+    head += ["topography RMSE x ZN [95 % CI]"] if ff else []
+    head += ["sample: aJ per period (largest surface)"]
     held = any("ratio_to_zn" in r.get("held_out", {}) for r in results)
     head += ["held out (2x speed, another square, fresh noise): x ZN [95 % CI]"] if held else []
     head += ["exact evaluations", "wall [s]"]
@@ -115,9 +127,12 @@ def markdown(results, ref) -> str:
             f"{g['ki']:.3g}",
             f"{g.get('lockin_bandwidth', 20e3) / 1e3:.3g}",
             f"{g['q_effective']:.3g}" if "q_effective" in g else "off",
-            f"{r['objective']:.3g}",
-            ci(r, "ratio_to_zn"),
         ]
+        if ff:
+            on = g.get("ff_gain", 0.0) > 0
+            text = f"{g['ff_gain']:.3g} / {g['ff_lead'] * 1e6:.3g} / {g['ff_bandwidth'] / 1e3:.3g}" if on else "off"
+            cells.append(text)
+        cells += [f"{r['objective']:.3g}", ci(r, "ratio_to_zn")]
         cells += [ci(r, f"ratio_to_{ref}")] if ref else []
         both = "-" if "ratio_to_zn_plain" not in r else f"{ci(r, 'ratio_to_zn_plain')} / {ci(r, 'ratio_to_zn_same_q')}"
         cells += [both, ci(r, "ratio_to_grid_same_q")]
@@ -126,8 +141,9 @@ def markdown(results, ref) -> str:
         cells += [
             " / ".join(f"{s.get('ratio_to_zn', float('nan')):.3g}" for s in r["surfaces"].values()),
             " / ".join(f"{s['topography_rmse_nm']:.2f}" for s in r["surfaces"].values()),
-            f"{worst:.3g}{over}",
         ]
+        cells += [ci(r, "topography_ratio_to_zn")] if ff else []
+        cells += [f"{worst:.3g}{over}"]
         cells += [ci(r.get("held_out", {}), "ratio_to_zn")] if held else []
         cells += [str(r["evaluations"]), f"{r['wall_s']:.0f}"]
         rows.append("| " + " | ".join(cells) + " |")

@@ -277,8 +277,10 @@ def compare(
             gains["q_effective"] = q
         entry = _entry(method, r, gains, judged, labels, robust, budget) | {"wall_s": time.perf_counter() - t1}
         parts["runs"] = judged.runs[:, :, 0]  # every judged run's ISE, for the paired comparison
+        parts["topography_runs"] = judged.runs[:, :, METRICS.index("topography_rmse_nm")]
         if judged.traces is not None:
             parts["trace"] = judged.traces
+        extra.setdefault("topography_runs", {})[method] = parts["topography_runs"]
         _ratio_to_zn(entry, parts["runs"], extra, robust, labels)
         if keep is not None:
             keep.save(method, entry, parts)
@@ -395,6 +397,13 @@ def _ratio_to_zn(entry, runs, extra, robust, surfaces):
     for name, ratio, ci in zip(surfaces, r["surfaces"], r["surfaces_ci"], strict=True):
         entry["surfaces"][name]["ratio_to_zn"] = ratio
         entry["surfaces"][name]["ratio_to_zn_ci95"] = list(ci)
+    # what the image shows: the topography RMSE, its mean over the surfaces paired against ZN-PI's
+    topo = extra.get("topography_runs", {})
+    mine, theirs = topo.get(entry["method"]), topo.get("zn")
+    if mine is not None and theirs is not None and np.shape(mine) == np.shape(theirs):
+        t = paired_ratio(mine, theirs, robust="mean")
+        entry["topography_ratio_to_zn"] = t["robust"]
+        entry["topography_ratio_to_zn_ci95"] = list(t["robust_ci"])
 
 
 def _references(results, extra, context, judged_at, robust, labels, budget, own_q, progress):
@@ -464,6 +473,8 @@ def _add(results, extra, method, entry, parts, on_result):
             extra.setdefault("traces", {})[method] = value
         elif key == "runs":
             extra.setdefault("runs", {})[method] = value
+        elif key == "topography_runs":
+            extra.setdefault("topography_runs", {})[method] = value
         else:
             extra[key] = value
     if on_result is not None:
