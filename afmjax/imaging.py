@@ -103,6 +103,19 @@ def _grating(size):
     return Sample("grating", size, h, description="4 lines per size, 5 nm high, duty 0.5")
 
 
+ROTATION_DEG = 3.0  # the rotated grating's angle to the slow axis
+
+
+def _rotated(size):
+    period, angle = size / 4, np.radians(ROTATION_DEG)
+
+    def h(x, y):  # the grating turned by ROTATION_DEG: its edges move along x from line to line
+        u = np.mod(x * np.cos(angle) + y * np.sin(angle), period) / period
+        return 5 * NM * (_ramp(u / 0.02) - _ramp((u - 0.5) / 0.02))
+
+    return Sample("rotated", size, h, description=f"the grating rotated {ROTATION_DEG:g} deg (edges move line to line)")
+
+
 def _spheres(size):
     centres = [(0.25, 0.3), (0.7, 0.35), (0.45, 0.75)]
     cap_r, cap_h = size / 8, 8 * NM
@@ -133,7 +146,14 @@ def _material(size):
     return Sample("material", size, h, modulus, "flat, 4 soft (3 GPa) round patches in the preset's modulus")
 
 
-SAMPLES = {"steps": _steps, "pits": _pits, "grating": _grating, "spheres": _spheres, "material": _material}
+SAMPLES = {
+    "steps": _steps,
+    "pits": _pits,
+    "grating": _grating,
+    "rotated": _rotated,
+    "spheres": _spheres,
+    "material": _material,
+}
 
 
 def sample_names() -> tuple[str, ...]:

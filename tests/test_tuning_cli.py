@@ -8,7 +8,7 @@ import afmjax as aj
 import tuning
 from tuning.cli import main
 
-TINY = ["--surfaces", "flat,step", "--periods", "40"]
+TINY = ["--surfaces", "flat,step", "--periods", "40", "--lines", "1"]
 
 
 def test_tune_json_contract(capsys, tmp_path):
@@ -52,6 +52,26 @@ def test_tune_json_contract(capsys, tmp_path):
     assert "out" in capsys.readouterr().err
 
 
+def test_tune_over_lines_writes_a_loop_with_feedforward(capsys, tmp_path):
+    args = ["tune", "--surfaces", "flat,square", "--periods", "40", "--lines", "2", "--methods", "zn,zn-ff"]
+    assert main([*args, "--replicas", "2", "--no-held-out", "--json", "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["problem"]["lines"] == 2
+    zn, ff = out["results"]
+    # tagged by its feedforward settings among its gains: ZN-PI's feedforward is off, zn-ff's the defaults
+    assert ff["gains"]["ff_gain"] == pytest.approx(0.2) and ff["gains"]["ff_bandwidth"] == pytest.approx(2e4)
+    assert ff["gains"]["kp"] == zn["gains"]["kp"] and "ff_gain" not in zn["gains"]
+    assert zn["topography_ratio_to_zn"] == pytest.approx(1.0) and len(ff["topography_ratio_to_zn_ci95"]) == 2
+    loop = aj.loopfile.read_loop(str(tmp_path / "loops" / "zn-ff.toml"))
+    assert loop.loop["feedforward"] is True and loop.loop["ff_gain"] == pytest.approx(0.2)
+    capsys.readouterr()
+    image = ["image", "--loop", str(tmp_path / "loops" / "zn-ff.toml"), "--lines", "2", "--pixels", "4"]
+    assert main([*image, "--size-um", "0.05", "--scan-speed-um-s", "100", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["order"] == "sequential"
+    assert main([*image, "--order", "independent"]) == 2
+    assert "--order" in capsys.readouterr().err
+
+
 def test_sweep_resumes_from_its_folder(capsys, tmp_path):
     args = ["sweep", *TINY, "--grid", "2", "--chunk", "2", "--out", str(tmp_path / "s"), "--json"]
     assert main(args) == 0
@@ -80,6 +100,9 @@ def test_sweep_resumes_from_its_folder(capsys, tmp_path):
         (["sweep", "--out", "x", "--grid", "0"], "--grid"),
         (["tune", "--robust", "median"], "--robust"),
         (["tune", "--steps", "0"], "--steps"),  # refused at once, not blamed on the start gains later
+        (["tune", "--lines", "0"], "lines"),
+        (["tune", "--lines", "1", "--methods", "grad-ff"], "grad-ff"),
+        (["tune", "--line-shift-nm", "-2"], "line_shift"),
         (["tune", "--starts", "0"], "--starts"),
         (["sweep", "--out", "x", "--chunk", "0"], "--chunk"),
         (["sweep", "--out", "x", "--scheduler", "tcp://127.0.0.1:9", "--grid", "2"], "--scheduler"),
@@ -129,9 +152,10 @@ def test_tune_any_loop_setting_from_the_command_line(capsys):
 def test_tune_and_sweep_dry_runs_estimate_without_running(capsys):
     assert main(["tune", "--dry-run", "--json"]) == 0
     est = json.loads(capsys.readouterr().out)["dry_run"]
-    # the default problem: 3 surfaces x 32 replicas judged, a 12 x 12 grid on single runs
+    # the default problem: 3 surfaces x 32 replicas judged, a 12 x 12 grid on single runs, each
+    # trajectory 4 lines of trace and retrace
     assert est["judged_evaluation"]["trajectories"] == 96 and est["grid"]["trajectories"] == 432
     f_drive = float(aj.get_preset("tapping").params.drive_frequency[0])
-    assert est["judged_evaluation"]["steps"] == round(600 / f_drive / 8e-9)
+    assert est["judged_evaluation"]["steps"] == 8 * round(600 / f_drive / 8e-9)
     assert main(["sweep", "--out", "unused", "--dry-run", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["dry_run"]["trajectories"] == 432

@@ -22,7 +22,7 @@ import numpy as np
 
 import afmjax as aj
 
-from .methods import DEFAULT_START, METHODS, REGISTRY, Context
+from .methods import DEFAULT_START, FEEDFORWARD_METHODS, METHODS, REGISTRY, Context
 from .objective import METRICS, SAMPLE_METRICS, combine, configured, surface_metrics
 from .problem import (
     DETECTOR_NOISE,
@@ -169,6 +169,8 @@ def compare(
     for m in methods:
         if m not in METHODS:
             raise aj.ParameterError("methods", m, f"from {', '.join(METHODS)}")
+        if m in FEEDFORWARD_METHODS and problem.lines < 2:
+            raise aj.ParameterError("methods", m, "a problem over >= 2 lines (--lines N), for feedforward")
     if robust not in ("mean", "worst"):
         raise aj.ParameterError("robust", robust, "mean or worst")
     start = dict(DEFAULT_START) if start is None else dict(start)

@@ -31,9 +31,9 @@ __all__ = [
 ]
 
 DEFAULT_START = {"kp": 1.0, "ki": 1e4, "lockin_bandwidth": 20e3}
-# grad-ff's feedforward start: the untuned defaults (`afmjax.loop.FEEDFORWARD_DEFAULTS`) with a
-# lead of a fifth of the tapping lever's amplitude time constant 2Q/w = 112 us (tuned in log
-# space, so not 0)
+# grad-ff's feedforward start (its gains start at ZN-PI's): the untuned defaults
+# (`afmjax.loop.FEEDFORWARD_DEFAULTS`) with a lead of a fifth of the tapping lever's amplitude
+# time constant 2Q/w = 112 us (tuned in log space, so not 0)
 FF_START = {"ff_gain": 0.2, "ff_lead": 20e-6, "ff_bandwidth": 20e3}
 Q_START = 50.0  # grad-q's starting Q_eff: half the tapping cantilever's Q
 
@@ -177,8 +177,11 @@ def _grad(ctx: Context) -> MethodResult:
 
 @register("grad-ff")
 def _grad_ff(ctx: Context) -> MethodResult:
+    # starts where zn-ff stands (ZN-PI's gains, the untuned feedforward, a lead to be tuned in log
+    # space) and shapes feedback and feedforward together: what tuning adds over the structure
     _needs_lines(ctx, "grad-ff")
-    return _gradient(ctx, dict(ctx.options["start"]) | FF_START, "history_ff")
+    start = dict(ctx.options["start"]) | {k: v for k, v in _zn(ctx).gains.items() if k in ("kp", "ki")} | FF_START
+    return _gradient(ctx, start, "history_ff")
 
 
 @register("grad-q")

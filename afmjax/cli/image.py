@@ -21,7 +21,11 @@ from .app import Command
 def add_arguments(p):
     """The flags of ``afmjax image``."""
     common.add_instrument_flags(p)
-    p.add_argument("--sample", default="grating", help="steps, pits, grating, spheres or material (default grating)")
+    p.add_argument(
+        "--sample",
+        default="grating",
+        help="steps, pits, grating, rotated (the grating turned 3 deg), spheres or material (default grating)",
+    )
     # the defaults finish in under a minute on 2 cores; an instrument's 1 um at 10 um/s is ~100x that
     p.add_argument("--size-um", type=float, default=0.25, help="side of the square sample [um] (default 0.25)")
     p.add_argument("--lines", type=int, default=4, help="scan lines (default 4)")

@@ -250,4 +250,8 @@ def tracking_estimate(problem, trajectories):
 
     params = instrument(problem)
     _, spec = make_control(problem.form, estimator=problem.estimator)
-    return estimate(tracking_run(problem, params, spec), params.n_modes, params.n_tones, trajectories=trajectories)
+    est = estimate(tracking_run(problem, params, spec), params.n_modes, params.n_tones, trajectories=trajectories)
+    if problem.lines == 1:
+        return est
+    scans = 2 * problem.lines  # trace and retrace of every line, one after another
+    return est._replace(steps=est.steps * scans, seconds=est.seconds * scans)
