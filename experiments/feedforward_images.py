@@ -11,7 +11,8 @@ order (trace then retrace, the state carried, the feedforward learning from line
   to the next (what a learned profile must follow);
 - ``spheres``: three spherical caps 8 nm high, like none of the calibration surfaces;
 
-at the tuning problem's scan speed (1 mm/s) over 1 um, and prints and records each image's
+at the tuning problem's scan speed (1 mm/s) over 4 um (the grating's pitch 1 um, the calibration
+square wave's size; at 3 deg and 32 lines its edges move 6.5 nm a line), and prints and records each image's
 topography RMSE and amplitude error with the ratio tuned / ZN-PI. Then the cost: one 64 x 64
 image of the grating, sequential against independent (every line from the engaged state at
 once), wall time and trajectory-steps. Writes ``results/feedforward_images.json`` (machine and
@@ -62,6 +63,9 @@ def main(argv=None):
     ap.add_argument("--method", default=None, help="the tuned pick (default: the best with feedforward)")
     ap.add_argument("--lines", type=int, default=32)
     ap.add_argument("--pixels", type=int, default=64)
+    ap.add_argument(
+        "--size-um", type=float, default=4.0, help="side of the samples [um] (default 4: 1 um grating pitch)"
+    )
     ap.add_argument("--out", default=results_path("feedforward_images.json"))
     ap.add_argument("--plot", default=os.path.join(HERE, "..", "docs", "_generated", "feedforward_images.png"))
     args = ap.parse_args(argv)
@@ -84,8 +88,9 @@ def main(argv=None):
     params = aj.replace(aj.get_preset("tapping").params, base=aj.get_preset("tapping").base_height)
     opts = dict(dt=8e-9, scan_speed=1e-3, lines=args.lines, pixels=args.pixels, warm_periods=800)
     rows, figures = [], {}
+    size = args.size_um * 1e-6
     for name in ("rotated", "spheres"):
-        smp = sample(name, 1e-6)
+        smp = sample(name, size)
         images = {}
         for method, (control, spec) in loops.items():
             t0 = time.perf_counter()
@@ -115,9 +120,9 @@ def main(argv=None):
     os.makedirs(os.path.dirname(os.path.abspath(args.plot)), exist_ok=True)
     plot_image_compare(
         [figures["rotated"]["zn"], figures["rotated"][tuned]],
-        ["ZN-PI", f"{tuned} (feedforward)"],
+        ["ZN-PI", tuned],
         args.plot,
-        title="held out: the grating turned 3 deg, 1 um at 1 mm/s, lines in order",
+        title=f"held out: the grating turned 3 deg, {args.size_um:g} um at 1 mm/s, lines in order",
     )
     # the cost of scanning in order: one 64 x 64 image of the grating, ZN-PI's loop both ways
     control, spec = _loop(results["zn"]["gains"], problem)
@@ -130,7 +135,7 @@ def main(argv=None):
         lockin_bandwidth=control.lockin_bandwidth,
     )
     cost = []
-    smp = sample("grating", 1e-6)
+    smp = sample("grating", size)
     for order in ("independent", "sequential"):
         walls = []
         for _ in range(2):  # the first compiles
@@ -143,7 +148,7 @@ def main(argv=None):
         args.out,
         {
             "machine": machine_info(),
-            "settings": vars(args) | {"tuned": tuned, "scan_speed_m_s": 1e-3, "size_m": 1e-6},
+            "settings": vars(args) | {"tuned": tuned, "scan_speed_m_s": 1e-3, "size_m": size},
             "images": rows,
             "cost": cost,
         },

@@ -89,7 +89,8 @@ def _images(record: dict) -> str:
         for r in record["images"]
     ]
     s = record["settings"]
-    text = [table(rows), "", f"{s['lines']} x {s['pixels']} pixels of 1 um at 1 mm/s, 8 ns steps.", ""]
+    size = s.get("size_um", 1.0)
+    text = [table(rows), "", f"{s['lines']} x {s['pixels']} pixels of {size:g} um at 1 mm/s, 8 ns steps.", ""]
     cost = [
         {"64 x 64 grating": c["order"], "first [s] (compiling)": c["first_s"], "again [s]": c["again_s"]}
         for c in record["cost"]
