@@ -282,7 +282,7 @@ def scan_image(
     impact: str = "reset",
     progress: tuple | None = None,
     order: str = "sequential",
-    key=None,
+    key: jax.Array | None = None,
 ) -> Image:
     """Raster-scan ``smp`` with the feedback loop: the lines in order (trace, retrace), or each from the engaged state.
 

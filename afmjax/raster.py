@@ -29,9 +29,11 @@ import jax.numpy as jnp
 from . import units
 from .errors import ParameterError
 from .feedforward import Profile, learn, line_profile, record_times
-from .loop import feedback_slot, loop_size, setpoint_nm
+from .loop import Control, feedback_slot, loop_size, setpoint_nm
+from .params import Params
 from .progress import report_steps
 from .result import Trace
+from .run import Run
 from .simulation import simulate
 from .surfaces import Surface
 
@@ -85,7 +87,16 @@ def interleaved(lines: Surface, duration: float) -> Surface:
     )
 
 
-def raster(params, lines: Surface, run, initial, control, *, key=None, retrace: bool = True) -> RasterResult:
+def raster(
+    params: Params,
+    lines: Surface,
+    run: Run,
+    initial: jax.Array,
+    control: Control,
+    *,
+    key: jax.Array | None = None,
+    retrace: bool = True,
+) -> RasterResult:
     """Scan stacked ``lines`` (leading axis: line, profile surfaces) in order with ``run`` (a
     closed-loop run: one scan's length and records), starting from ``initial`` (a packed state,
     e.g. `afmjax.engaged_state`), trace then retrace (``retrace``) for every line.

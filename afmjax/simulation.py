@@ -19,7 +19,7 @@ import numpy as np
 from . import noise
 from . import surfaces as surf
 from .errors import ParameterError, SimulationDiverged
-from .feedforward import zero_profile
+from .feedforward import Profile, zero_profile
 from .integrator import (
     Layout,
     impact_record,
@@ -428,7 +428,7 @@ def simulate(
     control: Control | None = None,
     key: jax.Array | None = None,
     throw: bool = False,
-    feedforward=None,
+    feedforward: Profile | None = None,
 ) -> Result:
     """Integrate ``params`` over ``surface`` with the static settings ``run``.
 

@@ -16,7 +16,7 @@ square wave's size; at 3 deg and 32 lines its edges move 6.5 nm a line), and pri
 topography RMSE and amplitude error with the ratio tuned / ZN-PI. Then the cost: one 64 x 64
 image of the grating, sequential against independent (every line from the engaged state at
 once), wall time and trajectory-steps. Writes ``results/feedforward_images.json`` (machine and
-versions) and ``docs/_generated/feedforward_images.png`` (``afmjax image --compare``'s figure).
+versions) and ``docs/img/feedforward_images.png`` (``afmjax image --compare``'s figure).
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def main(argv=None):
         "--size-um", type=float, default=4.0, help="side of the samples [um] (default 4: 1 um grating pitch)"
     )
     ap.add_argument("--out", default=results_path("feedforward_images.json"))
-    ap.add_argument("--plot", default=os.path.join(HERE, "..", "docs", "_generated", "feedforward_images.png"))
+    ap.add_argument("--plot", default=os.path.join(HERE, "..", "docs", "img", "feedforward_images.png"))
     args = ap.parse_args(argv)
 
     import afmjax as aj
