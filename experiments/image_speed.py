@@ -39,7 +39,18 @@ def main(argv=None):
     print(f"{'speed um/s':>10} {'RMSE nm':>8} {'offset nm':>9} {'|e| nm':>7} {'loss':>5} {'wall s':>7}")
     for v in speeds:
         t0 = time.perf_counter()
-        im = scan_image(p, smp, control, spec, dt=8e-9, scan_speed=v * 1e-6, lines=2, pixels=16, warm_periods=800)
+        im = scan_image(
+            p,
+            smp,
+            control,
+            spec,
+            dt=8e-9,
+            scan_speed=v * 1e-6,
+            lines=2,
+            pixels=16,
+            warm_periods=800,
+            order="independent",
+        )
         row = dict(
             speed_um_s=v,
             topography_rmse_nm=im.topography_rmse_nm,

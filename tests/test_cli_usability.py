@@ -88,14 +88,17 @@ def test_json_and_plot_record_provenance(capsys, tmp_path):
 def test_dry_run_estimates_without_running(capsys):
     code, out, _ = _run(capsys, ["image", "--dry-run", "--json"])
     est = json.loads(out)["dry_run"]
-    assert code == 0 and est["trajectories"] == 4 and est["steps"] > 1e6 and 0 < est["memory_bytes"] < 2**30
+    # in order (the default): one trajectory through 4 lines' traces and retraces, each > 1e6 steps
+    assert code == 0 and est["trajectories"] == 1 and est["steps"] > 8e6 and 0 < est["memory_bytes"] < 2**30
+    code, out, _ = _run(capsys, ["image", "--order", "independent", "--dry-run", "--json"])
+    assert code == 0 and json.loads(out)["dry_run"]["trajectories"] == 4
 
 
 def test_a_run_that_cannot_fit_is_refused_naming_the_flags(capsys, monkeypatch):
     import afmjax.estimate
 
     monkeypatch.setattr(afmjax.estimate, "available_memory", lambda: 10_000_000)  # a 10 MB machine
-    code, _, err = _run(capsys, ["image", "--lines", "64", "--quiet"])
+    code, _, err = _run(capsys, ["image", "--lines", "64", "--order", "independent", "--quiet"])
     assert code == 2 and "--lines/--pixels" in err and "GiB free" in err
 
 

@@ -18,7 +18,9 @@ def grating_images():
     control, spec = make_control("pi", ki=5e3, setpoint=0.9, estimator="lockin", lockin_bandwidth=20e3)
     smp = sample("grating", 0.25e-6)
     return {
-        v: scan_image(p, smp, control, spec, dt=DT, scan_speed=v * 1e-6, lines=2, pixels=16, warm_periods=800)
+        v: scan_image(
+            p, smp, control, spec, dt=DT, scan_speed=v * 1e-6, lines=2, pixels=16, warm_periods=800, order="independent"
+        )
         for v in (10.0, 40.0)
     }
 

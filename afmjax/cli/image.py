@@ -115,7 +115,7 @@ def run(args) -> int:
     opts["order"] = order
     scans = 2 * args.lines if order == "sequential" else 1  # sequential scans run one after another
     est = estimate(run, params.n_modes, params.n_tones, trajectories=1 if scans > 1 else args.lines, slowdown=3.0)
-    est = est._replace(seconds=est.seconds * scans)
+    est = est._replace(steps=est.steps * scans, seconds=est.seconds * scans)
     warm_est = estimate(warm_run, params.n_modes, params.n_tones)
     est = est._replace(seconds=est.seconds + warm_est.seconds)
     if loops is not None:
