@@ -32,14 +32,14 @@ import numpy as np
 
 from . import surfaces as surf
 from .engage import engaging_run, moved_to
-from .errors import ParameterError, SimulationDiverged
+from .errors import ParameterError
 from .loop import Control, LoopSpec, free_amplitude_nm
 from .loop import setpoint_nm as loop_setpoint_nm
 from .params import Params
 from .progress import tracking
 from .raster import raster
 from .run import make_run
-from .simulation import simulate
+from .simulation import check_counters, simulate
 
 __all__ = [
     "Sample",
@@ -204,13 +204,6 @@ _MAX_RECORD = 4096
 _raster_jit = jax.jit(lambda p, s, run, y0, c, k: raster(p, s, run, y0, c, key=k), static_argnums=2)
 
 
-def _check_counters(counters, run):
-    steps = np.asarray(counters).reshape(-1, 3)[:, 2]
-    if np.any(steps >= 0):
-        step = int(steps[steps >= 0].min())
-        raise SimulationDiverged(step, step * run.dt)
-
-
 def _tracking(bar):
     import contextlib
 
@@ -346,7 +339,7 @@ def scan_image(
             )
             result = jax.block_until_ready(result)
             counters, trace = result.counters, result.trace
-    _check_counters(counters, run)
+    check_counters(counters, run)
     trace = jax.tree.map(lambda a: np.asarray(a, dtype=float), trace)  # each (lines, records, ...)
     t = (np.arange(1, trace.base.shape[1] + 1) * run.record_every) * dt
     x = -lead + scan_speed * t

@@ -38,7 +38,7 @@ from .reductions import BIG, Acc, loop_terms, sample_work, step_terms, weights
 from .result import Result, Trace, empty_trace, join_traces
 from .run import NOISE, Run
 
-__all__ = ["simulate", "simulate_timed", "check_finite", "translate_state"]
+__all__ = ["simulate", "simulate_timed", "check_finite", "check_counters", "translate_state"]
 
 _RUNAWAY_NM = 1e6  # |deflection| beyond 1 mm means the integration blew up
 
@@ -464,7 +464,13 @@ def simulate(
 
 def check_finite(result: Result, run: Run) -> None:
     """Raise `SimulationDiverged` if the run (or any run of a vmapped batch) left the finite range."""
-    steps = np.asarray(result.counters).reshape(-1, 3)[:, 2]
+    check_counters(result.counters, run)
+
+
+def check_counters(counters, run: Run) -> None:
+    """`check_finite` on runs' ``counters`` alone (`Result.counters`, any leading batch axes: the
+    scans of a raster, say)."""
+    steps = np.asarray(counters).reshape(-1, 3)[:, 2]
     if np.any(steps >= 0):
         step = int(steps[steps >= 0].min())
         raise SimulationDiverged(step, step * run.dt)
