@@ -43,7 +43,8 @@ def add_arguments(p):
         "--start",
         default="kp=1,ki=1e4,lockin_bandwidth=2e4",
         help="gradient start: KP,KI or NAME=VALUE,... over any loop setting, e.g. kp=1,ki=1e4,kd=1e-7 "
-        "(default kp=1,ki=1e4,lockin_bandwidth=2e4; grad-q adds q_effective=50)",
+        "(default kp=1,ki=1e4,lockin_bandwidth=2e4; grad-q adds q_effective=50; grad-ff starts at ZN-PI's kp, ki with "
+        "ff_gain=0.2,ff_lead=2e-5,ff_bandwidth=2e4)",
     )
     p.add_argument(
         "--truncate-periods",
