@@ -71,6 +71,17 @@ def _warm_state(p):
     return state, float(state[-loop_size(spec)])  # the base [nm]: the loop's first slot
 
 
+def _with_feedback_slot(state):
+    """The warm (lock-in PI) state laid out for a loop with feedforward: the controller's own
+    output, equal to the base, in the slot after the probe-lost flag (`afmjax.loop`)."""
+    from afmjax.controllers import STATE
+
+    _, spec = make_control("pi", ki=2e4, estimator="lockin")
+    start = state.shape[0] - loop_size(spec)
+    at = start + STATE + 1
+    return np.concatenate([state[:at], state[start : start + 1], state[at:]])
+
+
 def _base_error(p, warm, surface, periods, form, **gains):
     """Mean over the last sixth of (b_warm - (b - sigma)): the amplitude error the base shows.
 
@@ -142,10 +153,13 @@ def test_hybrid_pid_regains_contact_faster_after_a_downward_step(settled):
     assert hybrid < 0.7 * plain
 
 
-def test_hybrid_switch_moves_the_base_without_a_jump(settled):
+@pytest.mark.parametrize("feedforward", [False, True])
+def test_hybrid_switch_moves_the_base_without_a_jump(settled, feedforward):
     # the sample drops 20 nm: the amplitude rises past the loss threshold A_r + 0.5 (A_f - A_r),
     # the hybrid switches from Kp 1 to Kp 20, and back when contact returns. Kp e outside the
-    # integral would jump the base by (20 - 1) x 2.5 nm = 47 nm at the first switch
+    # integral would jump the base by (20 - 1) x 2.5 nm = 47 nm at the first switch. With
+    # feedforward the base adds a profile (here a 2 nm sine over the run, moving < 0.002 nm per
+    # record) outside the controller, so the switch stays as bumpless
     p, _ = settled
     warm = _warm_state(p)
     periods = 240
@@ -162,9 +176,17 @@ def test_hybrid_switch_moves_the_base_without_a_jump(settled):
         lockin_bandwidth=20e3,
         b_min=-500e-9,
         b_max=500e-9,
+        feedforward=feedforward,
     )
     run = aj.make_run(p, dt=1e-9, periods=periods, window=periods, loop=spec, records=periods * 40)
-    trace = aj.simulate(p, down, run, control=control, initial=warm[0]).trace
+    initial, profile = warm[0], None
+    if feedforward:
+        from afmjax.feedforward import Profile
+
+        initial = _with_feedback_slot(warm[0])
+        grid = np.linspace(0.0, duration, 50)
+        profile = Profile(2e-9 * np.sin(2 * np.pi * grid / duration), 0.0, float(grid[1]))
+    trace = aj.simulate(p, down, run, control=control, initial=initial, feedforward=profile).trace
     estimate, base = np.asarray(trace.estimate), np.asarray(trace.base)
     assert estimate.max() > 45.0 + 2.5  # the probe was lost: the switch happened
     # between records (88 steps) the base moves by Kp2 times the change of e plus Ki e dt: at the
