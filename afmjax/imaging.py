@@ -33,6 +33,7 @@ import numpy as np
 from . import surfaces as surf
 from .engage import engaging_run, moved_to
 from .errors import ParameterError
+from .feedforward import record_times
 from .loop import Control, LoopSpec, free_amplitude_nm
 from .loop import setpoint_nm as loop_setpoint_nm
 from .params import Params
@@ -341,7 +342,7 @@ def scan_image(
             counters, trace = result.counters, result.trace
     check_counters(counters, run)
     trace = jax.tree.map(lambda a: np.asarray(a, dtype=float), trace)  # each (lines, records, ...)
-    t = (np.arange(1, trace.base.shape[1] + 1) * run.record_every) * dt
+    t = record_times(run)
     x = -lead + scan_speed * t
     inside = (x >= 0) & (x < smp.size)
     pix = np.clip((x[inside] / smp.size * pixels).astype(int), 0, pixels - 1)

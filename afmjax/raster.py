@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from . import units
+from .controllers import PIDState
 from .errors import ParameterError
 from .feedforward import Profile, learn, line_profile, record_times
 from .loop import Control, feedback_slot, loop_size, setpoint_nm
@@ -127,7 +128,7 @@ def raster(
     setpoint = setpoint_nm(params, control)  # A_r [nm]
     n_state = jnp.shape(initial)[-1]
     fb_index = n_state - loop_size(run.loop) + feedback_slot(run.loop) if ff else None
-    i1_index = n_state - loop_size(run.loop) + 1
+    i1_index = n_state - loop_size(run.loop) + PIDState._fields.index("i1")  # the output follows it
 
     def body(carry, xs):
         state, profiles, last_u = carry
