@@ -22,11 +22,17 @@ def split(key):
     return stream, init
 
 
-def draws(stream, n0, length: int, block: int, width: int, dtype):
-    """Standard normal draws, shape (``length``, ``width``), for the steps from ``n0`` (a multiple
-    of ``block``, may be traced) on."""
+def draws(stream, n0, length: int, block: int, width: int, dtype, hold: int = 1):
+    """Normal draws, shape (``length``, ``width``), for the steps from ``n0`` (a multiple of
+    ``block``, may be traced) on: one every ``hold`` steps (a divisor of ``block``), held, of
+    variance 1 / ``hold`` (the density of a standard normal per step, `afmjax.run.choose_noise_hold`);
+    ``hold`` 1 gives a standard normal per step."""
+    if hold < 1 or block % hold:
+        raise ValueError(f"hold {hold} must divide the block of {block} steps")
     n_blocks = -(-length // block)
     first = n0 // block
     keys = jax.vmap(lambda j: jax.random.fold_in(stream, j))(first + jnp.arange(n_blocks, dtype=jnp.asarray(n0).dtype))
-    out = jax.vmap(lambda k: jax.random.normal(k, (block, width), dtype))(keys)
+    out = jax.vmap(lambda k: jax.random.normal(k, (block // hold, width), dtype))(keys)
+    if hold > 1:
+        out = jnp.broadcast_to(out[:, :, None, :] * (1.0 / hold) ** 0.5, (n_blocks, block // hold, hold, width))
     return out.reshape(n_blocks * block, width)[:length]

@@ -53,7 +53,7 @@ class Run:
     ``observe='full'`` runs only); ``noise``: the random sources compiled in (`NOISE`; a run with
     any needs a key); ``viscous``: the viscous contact force is compiled in; ``batched``: the
     run will be vmapped, so its step loop carries each state slot as a buffer of its own (see
-    `make_run`).
+    `make_run`); ``noise_hold``: steps each random draw is held over (`choose_noise_hold`).
     """
 
     dt: float
@@ -74,6 +74,7 @@ class Run:
     noise: tuple = ()
     viscous: bool = False
     batched: bool = False
+    noise_hold: int = 1
 
     @property
     def dtype(self):
@@ -100,6 +101,7 @@ def make_run(
     noise: tuple | None = None,
     viscous: bool | None = None,
     batched: bool = False,
+    noise_hold: int | None = None,
 ) -> Run:
     """Validate the run settings against ``params`` and build a `Run`.
 
@@ -133,6 +135,8 @@ def make_run(
             state slot as a vector of its own over the batch (faster batched, slower for one
             trajectory). The numbers agree bit for bit with ``observe='loop'``, to float32
             rounding with 'full'.
+        noise_hold: steps each thermal and detector draw is held over, a divisor of the
+            trace's rows (None: `choose_noise_hold`'s choice for ``params``; 1: a draw every step).
 
     Returns:
         The `Run` (hashable: a new one compiles a new scan).
@@ -204,6 +208,13 @@ def make_run(
     for fk in np.asarray(params.drive_frequency, dtype=float):
         whole = max(1, math.floor(window * fk / f_low + 1e-9))
         tone_start.append(n_steps - min(n_steps, int(round(whole / fk / dt))))
+    f_max = omega_max / (2 * math.pi)
+    if noise_hold is None:
+        noise_hold = choose_noise_hold(f_max, dt, record_every)
+    elif not (isinstance(noise_hold, int | np.integer) and noise_hold >= 1 and record_every % noise_hold == 0):
+        raise ParameterError(
+            "noise_hold", noise_hold, f"a whole number of steps >= 1 that divides the {record_every} steps of a record"
+        )
     return Run(
         dt=float(dt),
         n_steps=n_steps,
@@ -223,7 +234,25 @@ def make_run(
         noise=tuple(name for name in NOISE if name in noise),
         viscous=bool(viscous),
         batched=bool(batched),
+        noise_hold=int(noise_hold),
     )
+
+
+# The thermal force and the detector noise are drawn every `noise_hold` steps and held (a
+# zero-order hold, each draw of variance 1/hold so that the density stays the same): their
+# density then falls off as sinc^2(pi f h), h the hold, which must cost under HOLD_LOSS at the
+# fastest mode or tone. A random draw costs ~40 ns on a CPU core, more than the rest of a loop
+# step, and a detector or thermal force white beyond ~10 MHz matters to nothing the loop reads.
+HOLD_LOSS = 1e-3
+
+
+def choose_noise_hold(f_max: float, dt: float, record_every: int) -> int:
+    """Steps to hold each random draw: the longest hold h = n ``dt``, n a divisor of
+    ``record_every``, whose density loss at ``f_max`` [Hz], 1 - sinc^2(pi f h) ~ (pi f h)^2 / 3,
+    stays under `HOLD_LOSS`."""
+    longest = math.sqrt(3.0 * HOLD_LOSS) / (math.pi * f_max)
+    n = max(1, int(longest / dt))
+    return max(d for d in range(1, min(n, record_every) + 1) if record_every % d == 0)
 
 
 def trace_records(periods: float, n_steps: int) -> int:

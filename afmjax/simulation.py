@@ -122,7 +122,7 @@ def _simulate(
     def step_noise(n0, length):  # the steps' draws: (length, N thermal forces, then the detector's)
         if not width:
             return None
-        return noise.draws(stream, n0, length, run.record_every, width, dtype)
+        return noise.draws(stream, n0, length, run.record_every, width, dtype, run.noise_hold)
 
     def one_step(carry, x):
         y, n, ahead = carry

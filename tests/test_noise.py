@@ -206,3 +206,47 @@ def test_thermal_replicas(loop_case):
     assert back.keys is None and back.run.noise == () and back.params.temperature == 0.0
     with pytest.raises(aj.ParameterError, match="replica noise"):
         replicate(prep, 2, noise="shot")
+
+
+def test_noise_hold_choice_and_draws():
+    # the hold is the longest divisor of a record whose sinc^2 loss at the fastest mode stays
+    # under HOLD_LOSS; at 300 kHz and 8 ns: h <= sqrt(3e-3) / (pi 3e5) = 58 ns, so 4 of 256 steps
+    from afmjax.noise import draws
+    from afmjax.run import HOLD_LOSS, choose_noise_hold
+
+    assert choose_noise_hold(3e5, 8e-9, 256) == 4
+    assert choose_noise_hold(3e5, 8e-9, 6) == 6
+    assert choose_noise_hold(3e5, 8e-9, 5) == 5
+    assert choose_noise_hold(3e5, 8e-9, 1) == 1
+    assert choose_noise_hold(2e6, 8e-9, 256) == 1
+    for f, dt, rows in ((3e5, 8e-9, 256), (7e4, 8e-9, 256), (1.9e6, 1e-9, 64)):
+        h = choose_noise_hold(f, dt, rows) * dt
+        assert rows % round(h / dt) == 0
+        assert 1.0 - np.sinc(f * h) ** 2 <= HOLD_LOSS  # np.sinc(x) = sin(pi x) / (pi x)
+    p = aj.get_preset("tapping").params
+    assert aj.make_run(p, dt=8e-9, periods=600, records=1000).noise_hold == 4
+    with pytest.raises(aj.ParameterError, match="noise_hold"):
+        aj.make_run(p, dt=8e-9, periods=600, records=1000, noise_hold=3)
+    # a draw every `hold` steps, held, of variance 1 / hold: the density of one normal per step
+    x = np.asarray(draws(jax.random.key(0), 0, 4096 * 4, 256, 2, jnp.float32, hold=4))
+    held = x.reshape(-1, 4, 2)
+    np.testing.assert_array_equal(held, np.broadcast_to(held[:, :1], held.shape))
+    var = held[:, 0].var(axis=0)
+    assert np.all(np.abs(var * 4 - 1.0) < 5 * math.sqrt(2 / 4096)), var  # 5 sigma of a variance
+    # hold 1 is a standard normal per step, blocks drawn as before there was a hold
+    one = np.asarray(draws(jax.random.key(0), 0, 512, 256, 2, jnp.float32))
+    keys = jax.vmap(lambda j: jax.random.fold_in(jax.random.key(0), j))(jnp.arange(2))
+    before = jax.vmap(lambda k: jax.random.normal(k, (256, 2), jnp.float32))(keys).reshape(512, 2)
+    np.testing.assert_array_equal(one, np.asarray(before))
+
+
+def test_equipartition_with_the_noise_held():
+    # a 300 kHz lever (Q lowered to 20 to average many correlation times) at the tuning's 8 ns
+    # steps, where the draws are held over 4 steps: <z^2> = k_B T / k within 4 standard errors
+    # (the hold's own loss at resonance, (pi f h)^2 / 3 = 3e-4, is far below them)
+    p = aj.replace(aj.get_preset("tapping").params, Q=np.array([20.0]))
+    e = equipartition(p, temperature=T, periods=400, trajectories=64, seed=3, dt=8e-9)
+    assert aj.make_run(aj.thermal.free_cantilever(p, T), dt=8e-9, periods=400, records=1).noise_hold == 4
+    ratio, se = e.variance / e.expected, e.variance_se / e.expected
+    assert np.all(se < 0.03)
+    assert np.all(np.abs(ratio - 1.0) < 4.0 * se), (ratio, se)
