@@ -63,3 +63,20 @@ def test_raced_chains_continue_the_best_and_count_every_evaluation():
     assert [row["iteration"] for row in raced.history] == list(range(len(raced.history)))
     with pytest.raises(aj.ParameterError, match="starts"):
         tuning.raced(exact, exact, start, starts=0, steps=3, gradient="smoothing", progress=False)
+
+
+def test_lockstep_chains_are_the_chains_alone():
+    # the race runs its chains' probes in one call per round; each chain's path is the one it
+    # takes alone from the same seed (every run is its own trajectory under vmap: equal numbers)
+    from tuning.autotune import _evaluators, _lockstep
+
+    problem = tuning.make_problem(surfaces=("flat", "ramp"), periods=20.0, warm_periods=100.0)
+    exact = tuning.replicate(tuning.prepare(problem), 2)
+    start = {"kp": 1.0, "ki": 1e4}
+    opts = dict(robust="mean", weights=(0.0, 0.0, 0.0), truncate=None, gradient="smoothing", directions=2, sigma=0.1)
+    evaluators = _evaluators(None, exact, tuple(start), **opts)
+    together = _lockstep(exact, start, evaluators, starts=2, steps=3, seed=5, progress=False, directions=2)
+    for k in range(2):
+        alone = tuning.autotune(None, exact, start, steps=3, seed=5 + k, evaluators=evaluators, progress=False, **opts)
+        assert [r["gains"] for r in together[k].history] == [r["gains"] for r in alone.history]
+        assert together[k].objective == alone.objective

@@ -26,7 +26,15 @@ import afmjax as aj
 from .objective import combine, configured, log_bounds, surface_metrics
 from .problem import Prepared
 
-__all__ = ["TuneResult", "autotune", "raced", "value_and_gradient", "smoothed_gradient", "GRADIENTS"]
+__all__ = [
+    "TuneResult",
+    "autotune",
+    "raced",
+    "value_and_gradient",
+    "smoothed_gradient",
+    "smoothed_gradients",
+    "GRADIENTS",
+]
 
 GRADIENTS = ("reverse", "forward", "smoothing")
 SMOOTHING_DIRECTIONS = 4  # antithetic pairs: 9 evaluations per iteration, one vmapped call
@@ -61,6 +69,23 @@ def smoothed_gradient(f, *, directions: int, sigma: float):
         values = aj.devices.spread_vmap(f)(probes)  # the probes split over the devices
         diff = (values[1 : 1 + directions] - values[1 + directions :]) / (2.0 * sigma)
         return values[0], jnp.mean(diff[:, None] * u, axis=0)
+
+    return both
+
+
+def smoothed_gradients(f, *, directions: int, sigma: float):
+    """`smoothed_gradient` for several points at once: ``(X, key_data) -> (values, G)``, X (C, n)
+    points, ``key_data`` (C, ...) raw keys (`jax.random.key_data`), every point's 2 K + 1
+    probes in one call split over the devices; row c is what `smoothed_gradient` gives X[c]
+    with that key."""
+
+    def both(x, keys):
+        keys = jax.random.wrap_key_data(keys)
+        u = jax.vmap(lambda k: jax.random.normal(k, (directions, x.shape[1]), x.dtype))(keys)
+        probes = jnp.concatenate([x[:, None], x[:, None] + sigma * u, x[:, None] - sigma * u], axis=1)
+        values = aj.devices.spread_vmap(f)(probes.reshape(-1, x.shape[1])).reshape(x.shape[0], -1)
+        diff = (values[:, 1 : 1 + directions] - values[:, 1 + directions :]) / (2.0 * sigma)
+        return values[:, 0], jnp.mean(diff[:, :, None] * u, axis=1)
 
     return both
 
@@ -111,8 +136,8 @@ def autotune(
     (`experiments/gradient_modes.py`); or 'smoothing' (`smoothed_gradient` of the exact objective
     on ``exact`` itself, ``directions`` antithetic pairs of width ``sigma`` in log units, drawn
     from ``seed``: no surrogate, and every iteration's value is an exact evaluation).
-    ``evaluators``: the compiled (objective, value-and-gradient) pair for these settings, which
-    `raced`'s chains share (built here when None)."""
+    ``evaluators``: the compiled (objective, value-and-gradient, batched value-and-gradient or
+    None) of `_evaluators` for these settings, which `raced`'s chains share (built here when None)."""
     if gradient not in GRADIENTS:
         raise aj.ParameterError("gradient", gradient, f"one of {', '.join(GRADIENTS)}")
     if gradient == "smoothing" and not (isinstance(directions, int) and directions >= 1):
@@ -141,15 +166,74 @@ def autotune(
             directions=directions,
             sigma=sigma,
         )
-    exact_loss, both = evaluators
+    exact_loss, both, _ = evaluators
+    chain = _chain(
+        exact_loss,
+        names,
+        start,
+        lower,
+        upper,
+        dtype,
+        steps=steps,
+        learning_rate=learning_rate,
+        clip=clip,
+        eval_every=eval_every,
+        patience=patience,
+        gradient=gradient,
+        directions=directions,
+        progress=progress,
+    )
     root = jax.random.key(seed)
     # the point goes in as a host array: the optimiser's output lives on the devices' mesh, and a
     # changed input sharding would compile the objective a second time (measured 4.4 s each)
-    value_and_grad = lambda lg, it=0: both(np.asarray(lg), jax.random.fold_in(root, it))  # noqa: E731
+    result = _drive(
+        [chain], lambda points: [both(np.asarray(lg), jax.random.fold_in(root, it)) for _, lg, it in points]
+    )
+    return result[0]._replace(wall_s=time.perf_counter() - t0)
+
+
+def _drive(chains, evaluate):
+    """Run generator ``chains`` (`_chain`) in lockstep: each round ``evaluate`` gets the list of
+    (chain index, log point, iteration) of every chain still running and returns their (value,
+    gradient) pairs in order. Returns each chain's `TuneResult`."""
+    pending, done = {}, {}
+    for i, chain in enumerate(chains):
+        pending[i] = next(chain)
+    while pending:
+        order = list(pending)
+        answers = evaluate([(i, *pending[i]) for i in order])
+        for i, answer in zip(order, answers, strict=True):
+            try:
+                pending[i] = chains[i].send(answer)
+            except StopIteration as stop:
+                done[i] = stop.value
+                del pending[i]
+    return [done[i] for i in range(len(chains))]
+
+
+def _chain(
+    exact_loss,
+    names,
+    start,
+    lower,
+    upper,
+    dtype,
+    *,
+    steps,
+    learning_rate,
+    clip,
+    eval_every,
+    patience,
+    gradient,
+    directions,
+    progress,
+):
+    """One tuner chain as a generator: it yields (log point, iteration) and is sent back that
+    point's (value, gradient); it returns its `TuneResult` (`_drive` runs chains)."""
     # the objective is normalised by its starting value: Adam is scale-free, but clipping is not
     log_g = jnp.log(jnp.asarray([start[n] for n in names], dtype=dtype))
     log_g = jnp.clip(log_g, lower, upper)
-    first = value_and_grad(log_g, 0)  # the first iteration's evaluation, its value the scale
+    first = yield log_g, 0  # the first iteration's evaluation, its value the scale
     v0 = first[0]
     scale = float(v0) if np.isfinite(float(v0)) and float(v0) > 0 else 1.0
     optimiser = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
@@ -160,7 +244,7 @@ def autotune(
     best_smooth, step_scale = float("inf"), 1.0
     bar = aj.progress.bar(steps, desc="gradient tuner", unit="iteration", quiet=not progress)
     for it in range(steps):
-        value, grad = first if it == 0 else value_and_grad(log_g, it)
+        value, grad = first if it == 0 else (yield log_g, it)
         n_grad += it > 0
         gains = dict(zip(names, np.exp(np.asarray(log_g, dtype=float)).tolist(), strict=True))
         finite = bool(np.isfinite(float(value)) and jnp.all(jnp.isfinite(grad)))
@@ -203,7 +287,7 @@ def autotune(
     evaluations = {"gradients": n_grad, "exact": n_exact}
     if gradient == "smoothing":  # no surrogate gradients: each iteration is 2 K + 1 exact evaluations
         evaluations = {"gradients": 0, "exact": n_grad * (2 * directions + 1)}
-    return TuneResult(best[1], best[0], history, evaluations, time.perf_counter() - t0)
+    return TuneResult(best[1], best[0], history, evaluations, 0.0)
 
 
 def raced(
@@ -240,10 +324,15 @@ def raced(
     chosen = {
         k: options.get(k, defaults[k]) for k in ("robust", "weights", "truncate", "gradient", "directions", "sigma")
     }
-    options = dict(options, evaluators=_evaluators(smooth, exact, tuple(start), **chosen))
-    chains = [
-        autotune(smooth, exact, start, steps=race, seed=seed + k, progress=progress, **options) for k in range(starts)
-    ]
+    evaluators = _evaluators(smooth, exact, tuple(start), **chosen)
+    if chosen["gradient"] == "smoothing":  # every chain's probes in one call per round
+        chains = _lockstep(exact, start, evaluators, starts=starts, steps=race, seed=seed, progress=progress, **options)
+    options = dict(options, evaluators=evaluators)
+    if chosen["gradient"] != "smoothing":
+        chains = [
+            autotune(smooth, exact, start, steps=race, seed=seed + k, progress=progress, **options)
+            for k in range(starts)
+        ]
     winner = min(chains, key=lambda r: r.objective)
     parts, history = list(chains), [dict(row, chain=chains.index(winner)) for row in winner.history]
     best = winner
@@ -260,6 +349,45 @@ def raced(
     )
 
 
+def _lockstep(exact: Prepared, start: dict, evaluators, *, starts, steps, seed, progress, **options):
+    """``starts`` smoothing chains of ``steps`` (seeds ``seed``, ``seed`` + 1, ...), every
+    round's probes of every chain one vmapped call (the batch padded to ``starts`` chains with
+    copies, so that one compilation serves every round): as many calls as one chain makes.
+    Each chain's numbers are those it has run alone."""
+    t0 = time.perf_counter()
+    defaults = {k: v.default for k, v in inspect.signature(autotune).parameters.items()}
+    opts = {k: options.get(k, defaults[k]) for k in ("learning_rate", "clip", "eval_every", "patience", "directions")}
+    names = tuple(start)
+    lower, upper = (jnp.asarray(b, exact.initial.dtype) for b in log_bounds(names))
+    exact_loss, _, many = evaluators
+    chains = [
+        _chain(
+            exact_loss,
+            names,
+            start,
+            lower,
+            upper,
+            exact.initial.dtype,
+            steps=steps,
+            gradient="smoothing",
+            progress=progress and k == 0,
+            **opts,
+        )
+        for k in range(starts)
+    ]
+    roots = [jax.random.key(seed + k) for k in range(starts)]
+
+    def evaluate(points):
+        rows = points + [points[-1]] * (starts - len(points))  # a fixed batch: one compilation
+        x = np.stack([np.asarray(lg) for _, lg, _ in rows])
+        keys = np.stack([np.asarray(jax.random.key_data(jax.random.fold_in(roots[i], it))) for i, _, it in rows])
+        values, grads = many(x, keys)
+        return [(values[j], grads[j]) for j in range(len(points))]
+
+    results = _drive(chains, evaluate)
+    return [r._replace(wall_s=time.perf_counter() - t0) for r in results]
+
+
 def _evaluators(
     smooth: Prepared, exact: Prepared, names: tuple, *, robust, weights, truncate, gradient, directions, sigma
 ):
@@ -273,10 +401,12 @@ def _evaluators(
 
     exact_loss = jax.jit(lambda values: loss(values, exact))
     if gradient == "smoothing":
-        smoothed = jax.jit(smoothed_gradient(lambda lg: loss(jnp.exp(lg), exact), directions=directions, sigma=sigma))
-        return exact_loss, smoothed
+        f = lambda lg: loss(jnp.exp(lg), exact)  # noqa: E731
+        smoothed = jax.jit(smoothed_gradient(f, directions=directions, sigma=sigma))
+        many = jax.jit(smoothed_gradients(f, directions=directions, sigma=sigma))
+        return exact_loss, smoothed, many
     ad = jax.jit(value_and_gradient(lambda lg: loss(jnp.exp(lg), smooth, truncate), gradient))
-    return exact_loss, lambda lg, key: ad(lg)
+    return exact_loss, lambda lg, key: ad(lg), None
 
 
 def race_length(steps: int, starts: int, race_fraction: float = 1 / 3) -> int:
