@@ -151,13 +151,14 @@ def _rows(columns=None):
 # record -> (title, the command that writes it, how its table is made)
 RECORDS = {
     "tuner_comparison.json": (
-        "Every tuning method on the default problem, judged on the same runs",
-        "python experiments/tuner_comparison.py --methods zn,zn-thesis,simc,grid,grad,grad-q",
+        "Every tuning method on the one-line problem, judged on the same runs",
+        "python experiments/tuner_comparison.py --lines 1 --methods zn,zn-thesis,simc,grid,grad,grad-q",
         _tuning,
     ),
     "tuner_comparison_lines_4.json": (
-        "Every method over 4 lines, feedback alone and with line-to-line feedforward (the default afmjax tune)",
-        "python experiments/tuner_comparison.py --lines 4",
+        "Every method over 4 lines, feedback alone and with line-to-line feedforward (the default afmjax tune, "
+        "and grad)",
+        "python experiments/tuner_comparison.py --lines 4 --methods zn,zn-ff,grid,grad,grad-ff",
         _tuning,
     ),
     "feedforward_images.json": (

@@ -52,9 +52,10 @@ __all__ = [
 
 # CMA-ES at 4x grad-q's budget took 256 s here, longer than the rest of the default tune (149 s): asked for by name
 DEFAULT_METHODS = ("zn", "zn-thesis", "simc", "grid", "grad", "grad-q")
-# a problem over several lines: feedback alone (ZN, the grid, the gradient tuner) against ZN with the
-# untuned feedforward and the gradient tuner shaping feedback and feedforward together
-LINE_METHODS = ("zn", "zn-ff", "grid", "grad", "grad-ff")
+# a problem over several lines: feedback alone (ZN, the grid) against ZN with the untuned feedforward
+# and the gradient tuner shaping feedback and feedforward together. The feedback-only gradient tuner
+# ('grad', by name) took 537 of the 1291 s the default took with it and came out level with the grid
+LINE_METHODS = ("zn", "zn-ff", "grid", "grad-ff")
 
 
 class Comparison(NamedTuple):
