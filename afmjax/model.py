@@ -51,7 +51,9 @@ class Model(NamedTuple):
     visc: jnp.ndarray  # eta sqrt(R): the viscous contact force is visc sqrt(a0 - l) per unit approach speed
     visc_share: jnp.ndarray  # sum_i kick_den_i / m_i: the tip's implicit response to a force at the mid step
     kT: jnp.ndarray  # k_B T, the thermal energy
-    thermal_force: jnp.ndarray  # (N,) std of the thermal force held over one step, sqrt(2 k_B T m w / (Q dt))
+    # (N,) std of the thermal force held over one step, sqrt(2 k_B T m w / (Q dt)); a draw held over
+    # `Run.noise_hold` steps comes scaled by 1/sqrt(hold) (`afmjax.noise.draws`), the density the same
+    thermal_force: jnp.ndarray
     detector_std: jnp.ndarray  # std of the detector noise sample, density / sqrt(2 dt)
 
 
