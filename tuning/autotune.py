@@ -62,13 +62,11 @@ def smoothed_gradient(f, *, directions: int, sigma: float):
     directions u_k drawn from ``key``, s = ``sigma``. The gradient of f smoothed by a Gaussian of
     width s: it needs values only, so ``f`` may be the exact (impacting) objective itself; all
     2 K + 1 evaluations are one vmapped call, split over the devices (`afmjax.devices`)."""
+    many = smoothed_gradients(f, directions=directions, sigma=sigma)
 
     def both(x, key):
-        u = jax.random.normal(key, (directions, x.shape[0]), x.dtype)
-        probes = jnp.concatenate([x[None], x + sigma * u, x - sigma * u])
-        values = aj.devices.spread_vmap(f)(probes)  # the probes split over the devices
-        diff = (values[1 : 1 + directions] - values[1 + directions :]) / (2.0 * sigma)
-        return values[0], jnp.mean(diff[:, None] * u, axis=0)
+        values, grads = many(x[None], jax.random.key_data(key)[None])
+        return values[0], grads[0]
 
     return both
 
@@ -76,8 +74,8 @@ def smoothed_gradient(f, *, directions: int, sigma: float):
 def smoothed_gradients(f, *, directions: int, sigma: float):
     """`smoothed_gradient` for several points at once: ``(X, key_data) -> (values, G)``, X (C, n)
     points, ``key_data`` (C, ...) raw keys (`jax.random.key_data`), every point's 2 K + 1
-    probes in one call split over the devices; row c is what `smoothed_gradient` gives X[c]
-    with that key."""
+    probes in one call split over the devices; row c is `smoothed_gradient` at X[c] with
+    that key."""
 
     def both(x, keys):
         keys = jax.random.wrap_key_data(keys)
@@ -327,12 +325,14 @@ def raced(
     evaluators = _evaluators(smooth, exact, tuple(start), **chosen)
     if chosen["gradient"] == "smoothing":  # every chain's probes in one call per round
         chains = _lockstep(exact, start, evaluators, starts=starts, steps=race, seed=seed, progress=progress, **options)
-    options = dict(options, evaluators=evaluators)
-    if chosen["gradient"] != "smoothing":
+    else:
         chains = [
-            autotune(smooth, exact, start, steps=race, seed=seed + k, progress=progress, **options)
+            autotune(
+                smooth, exact, start, steps=race, seed=seed + k, progress=progress, evaluators=evaluators, **options
+            )
             for k in range(starts)
         ]
+    options = dict(options, evaluators=evaluators)
     winner = min(chains, key=lambda r: r.objective)
     parts, history = list(chains), [dict(row, chain=chains.index(winner)) for row in winner.history]
     best = winner
