@@ -9,6 +9,7 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 # console script (tests/test_xla_loops.py checks that no import starts JAX's backend).
 from . import (
     cache,
+    compiles,
     controllers,
     devices,
     dynamics,
@@ -64,6 +65,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "cache",
+    "compiles",
     "controllers",
     "devices",
     "dynamics",

@@ -334,6 +334,7 @@ def step_ahead(
     record: bool = False,
     noise=None,
     viscous: bool = False,
+    feedforward=None,
 ):
     """`step` with the sample at t_{n+1} passed in (``ahead``, from `sample_ahead`; None: computed
     here) and the sample at t_{n+2} returned: (new state, next ``ahead``[, impact record]).
@@ -346,7 +347,9 @@ def step_ahead(
     or its slots as a tuple of scalars (``tuple(y)``), returned as a tuple too: a scan that
     carries the tuple keeps each slot in a buffer of its own, so that under vmap every slot is one
     contiguous vector over the batch (measured 2-3x faster batched than the packed (batch, slots)
-    matrix, whose slots are strided columns and whose repacking is a kernel of its own)."""
+    matrix, whose slots are strided columns and whose repacking is a kernel of its own).
+    ``feedforward``: the loop's feedforward value this step [nm] (`afmjax.loop.feedforward_at`;
+    None: the loop reads its profile itself)."""
     st0 = _unpack(y, layout, model)
     thermal, detector = _noise_parts(noise, layout)
     st, acc, l, rate_mid = _advance(
@@ -374,7 +377,7 @@ def step_ahead(
     if loop is not None:
         spec, consts = loop
         read = sum(st0.z) if detector is None else sum(st0.z) + model.detector_std * detector[0]
-        new = loop_step(spec, consts, st0.loop, n, read, st0.sigma, st0.c[0], st0.s[0], model.dt)
+        new = loop_step(spec, consts, st0.loop, n, read, st0.sigma, st0.c[0], st0.s[0], model.dt, feedforward)
         st = st._replace(loop=new)
     out = (_pack(st, slots=isinstance(y, tuple)), sample_ahead(surface, n + 1, model.dt))
     return out + (rec,) if record else out

@@ -59,6 +59,7 @@ __all__ = [
     "loop_shifted_slots",
     "piezo_step",
     "feedback_slot",
+    "feedforward_at",
     "FEEDFORWARD_DEFAULTS",
 ]
 
@@ -452,10 +453,12 @@ def _gains_of(consts: LoopConsts, lost):
     return Gains(*(jnp.where(lost > 0, g2, g1) for g1, g2 in zip(consts.gains, consts.gains_lost, strict=True)))
 
 
-def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, sin0, dt):
+def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, sin0, dt, feedforward=None):
     """Advance the loop state ``ctrl`` (a list of `loop_size` scalars: the step is written on
     scalars so that it fuses into one kernel) with the deflection at t_n (sample index ``n``); returns the new
-    list (its first slot is the base for the next step)."""
+    list (its first slot is the base for the next step). ``feedforward``: the profile's value this
+    step adds to the command [nm] (`feedforward_at`, computed for many steps at once outside the
+    step loop; None: read here)."""
     b = ctrl[0]
     start = _est_start(spec)
     est = _estimator(spec, consts, dt)
@@ -489,11 +492,7 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, s
         new_pid = PIDState(*(jnp.where(tick, a, o) for a, o in zip(new_pid, pid_state, strict=True)))
     command = new_pid.b
     if spec.feedforward:
-        # the profile at t_{k+1}, when the command written at the controller's latest sample k
-        # takes effect: the DAC is written at the controller's samples, so with ``every`` > 1 the
-        # profile is held with the controller's output, not stepped finer than the DAC can
-        k = n - n % spec.every if spec.every > 1 else n
-        u = _profile_at(consts, (k + 1).astype(dt.dtype) * dt)
+        u = feedforward_at(spec, consts, n, dt) if feedforward is None else feedforward
         command = jnp.clip(command + u, consts.b_min, consts.b_max)
     head = [command, *new_pid[1:], lost]
     if spec.piezo:
@@ -502,6 +501,16 @@ def loop_step(spec: LoopSpec, consts: LoopConsts, ctrl, n, z_tip, sigma, cos0, s
     if spec.feedforward:
         head = head + [new_pid.b]
     return head + list(est_state) + list(ref_state)
+
+
+def feedforward_at(spec: LoopSpec, consts: LoopConsts, n, dt):
+    """The feedforward profile's value [nm] that step ``n`` (a step index, or an array of them)
+    adds to the base command: the profile at t_{k+1}, when the command written at the
+    controller's latest sample k takes effect (the DAC is written at the controller's samples, so
+    with ``every`` > 1 the profile is held with the controller's output, not stepped finer than
+    the DAC can)."""
+    k = n - n % spec.every if spec.every > 1 else n
+    return _profile_at(consts, (k + 1).astype(dt.dtype) * dt)
 
 
 def _profile_at(consts: LoopConsts, t):

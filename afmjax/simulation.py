@@ -30,7 +30,7 @@ from .integrator import (
     step_ahead,
 )
 from .kahan import kahan_add
-from .loop import Control, loop_amplitude, loop_consts, loop_init, loop_shifted_slots, loop_size
+from .loop import Control, feedforward_at, loop_amplitude, loop_consts, loop_init, loop_shifted_slots, loop_size
 from .model import Model, build_model, free_lockin
 from .params import Params
 from .progress import report_steps
@@ -46,7 +46,7 @@ _RUNAWAY_NM = 1e6  # |deflection| beyond 1 mm means the integration blew up
 _SMALL_BUFFER = 512  # bytes: XLA's CPU runtime runs a loop body inline when all its buffers are this small
 
 
-def _steps(one_step, carry, length, unroll, state_bytes, blocked, xs=None):
+def _steps(one_step, carry, length, unroll, state_bytes, blocked):
     """``length`` steps emitting every state, as a scan over blocks of k steps: a k-step block of
     emitted states fits XLA's small-buffer limit, so the CPU runtime runs the step's kernels
     inline instead of dispatching each as a task (several times faster for a closed-loop step
@@ -57,21 +57,46 @@ def _steps(one_step, carry, length, unroll, state_bytes, blocked, xs=None):
     if 2 * k < min(k_max, length):  # no divisor near k_max: whole blocks of k_max and a remainder
         k = min(k_max, length)
     if k == 1:
-        return jax.lax.scan(one_step, carry, xs, length=length, unroll=min(unroll, length))
+        return jax.lax.scan(one_step, carry, None, length=length, unroll=min(unroll, length))
 
-    def block(c, x):
-        return jax.lax.scan(one_step, c, x, length=k, unroll=min(unroll, k))
+    def block(c, _):
+        return jax.lax.scan(one_step, c, None, length=k, unroll=min(unroll, k))
 
     # whole blocks, then any remainder step by step (a record of a prime number of steps, one
     # drive period of `tapping` at 8 ns, would otherwise lose the blocking and run ~5x slower)
     whole = (length // k) * k
-    bx = None if xs is None else xs[:whole].reshape(length // k, k, *xs.shape[1:])
-    carry, ys = jax.lax.scan(block, carry, bx, length=length // k)
+    carry, ys = jax.lax.scan(block, carry, None, length=length // k)
     ys = jax.tree.map(lambda a: a.reshape(whole, *a.shape[2:]), ys)
     rest = length % k
     if rest:
-        tx = None if xs is None else xs[whole:]
-        carry, tail = jax.lax.scan(one_step, carry, tx, length=rest, unroll=min(unroll, rest))
+        carry, tail = jax.lax.scan(one_step, carry, None, length=rest, unroll=min(unroll, rest))
+        ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, tail)
+    return carry, ys
+
+
+def _scan_held(step, carry, z, xs, length: int, hold: int):
+    """``length`` steps of ``step(carry, x, xs_row) -> (carry, y)``: ``x`` one draw of ``z`` (per
+    channel, one draw per ``hold`` steps, `afmjax.noise.draws`; None: no noise) held over ``hold``
+    steps, ``xs_row`` the step's row of ``xs`` (a pytree of (``length``, ...) arrays, or None).
+    A scan over the draws of a scan over each draw's steps. Why: under vmap a scan's rows are
+    contiguous over the batch, where a step's own slice of the draws (or of a batched profile)
+    would read one strided column (measured ~20 ns a step at 108 trajectories). Emits
+    (``length``, ...)."""
+    if z is None:
+        return jax.lax.scan(lambda c, r: step(c, None, r), carry, xs, length=length)
+    full, rest = divmod(length, hold)
+    rows = jax.tree.map(lambda a: a[: full * hold].reshape(full, hold, *a.shape[1:]), xs)
+
+    def held(c, draw):
+        x, r = draw
+        return jax.lax.scan(lambda c2, r2: step(c2, x, r2), c, r, length=hold)
+
+    carry, ys = jax.lax.scan(held, carry, (tuple(a[:full] for a in z), rows), length=full)
+    ys = jax.tree.map(lambda a: a.reshape(full * hold, *a.shape[2:]), ys)
+    if rest:
+        last = tuple(a[full] for a in z)
+        tail_xs = jax.tree.map(lambda a: a[full * hold :], xs)
+        carry, tail = jax.lax.scan(lambda c, r: step(c, last, r), carry, tail_xs, length=rest)
         ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, tail)
     return carry, ys
 
@@ -117,17 +142,22 @@ def _simulate(
         )
     stream, init_key = noise.split(key) if key is not None else (None, None)
     thermal, detector = "thermal" in run.noise, "detector" in run.noise
-    width = params.n_modes * thermal + 2 * detector  # the detector: the loop's read and Q-control's quadrature
+    ids = noise.channels(params.n_modes, thermal, detector)
 
-    def step_noise(n0, length):  # the steps' draws: (length, N thermal forces, then the detector's)
-        if not width:
+    def step_inputs(steps):
+        """What each of ``steps`` reads besides its state, for them all at once outside the step
+        loop (vectorised, and read by the steps as contiguous rows, not as the strided columns
+        of a batched table): the sample (height, rate) at t_{n+1} (`sample_ahead`) and the
+        feedforward profile's value (`afmjax.loop.feedforward_at`, None without feedforward)."""
+        ahead = jax.vmap(lambda m: sample_ahead(surface, m, model.dt))(steps)
+        if not (controlled and run.loop.feedforward):
+            return ahead, None
+        return ahead, feedforward_at(run.loop, consts, steps, model.dt)
+
+    def step_noise(n0, length):  # the steps' draws: per channel (length,): N thermal forces, the detector's two
+        if not ids:
             return None
-        return noise.draws(stream, n0, length, run.record_every, width, dtype, run.noise_hold)
-
-    def one_step(carry, x):
-        y, n, ahead = carry
-        y, ahead = step_ahead(model, surface, y, n, ahead, **step_opts, noise=_parts(x, thermal, detector))
-        return (y, n + 1, ahead), y
+        return noise.draws(stream, n0, length, ids, dtype, run.noise_hold)
 
     def window_terms(sums, extrema, prev, ys, records, n):
         q, ext = jax.vmap(
@@ -138,26 +168,44 @@ def _simulate(
         inw = (n >= run.window_start)[:, None]
         return sums, jnp.maximum(extrema, jnp.max(jnp.where(inw, ext, -BIG), axis=0))
 
-    def chunk(carry, length, observe=True, index=None):
+    def chunk(carry, length, observe=True, first=0, index=None):
         # The step loop carries and emits only the packed state: on XLA's CPU backend a loop body
         # of one or two kernels runs ~15x faster per step than one split into many (each kernel
         # is a separately dispatched task). Impacts and window observables are then recomputed
         # vectorised over the chunk, the observables only for chunks inside the window.
         y, (sums, extrema), ibuf, counters = carry
-        # the step counter has the scan's own index type (int64 under jax_enable_x64), so that XLA
+        # the chunk's first step ``first`` is the same for every trajectory of a vmapped batch
+        # (unbatched), so that the steps' look-ups by it (their noise) are slices, not gathers; the
+        # step counter has the scan's own index type (int64 under jax_enable_x64), so that XLA
         # merges the two increments: a second, independent one makes the CPU runtime dispatch
         # the loop body's kernels concurrently, ~15x slower
-        n0 = counters[0].astype(jax.dtypes.canonicalize_dtype(np.int64))  # int32 unless x64
-        ahead = sample_ahead(surface, n0, model.dt)
-        xs = step_noise(n0, length)
-        if run.batched:  # each slot a buffer of its own (see `step_ahead`), stacked once per chunk
-            (y_end, _, _), ys = jax.lax.scan(one_step, (tuple(y), n0, ahead), xs, length=length)
-            y_end, ys = jnp.stack(y_end), jnp.stack(ys, axis=1)
-        else:
-            (y_end, _, _), ys = _steps(
-                one_step, (y, n0, ahead), length, run.unroll, y.size * y.dtype.itemsize, controlled, xs
+        n0 = jnp.asarray(first).astype(jax.dtypes.canonicalize_dtype(np.int64))  # int32 unless x64
+        z = step_noise(n0, length)
+        steps = n0 + jnp.arange(length, dtype=n0.dtype)
+        rows = step_inputs(steps)
+
+        def held_step(carry, x, row):
+            y, n = carry
+            ahead, ff = row
+            y, _ = step_ahead(
+                model, surface, y, n, ahead, **step_opts, noise=_parts(x, thermal, detector), feedforward=ff
             )
-        n = (counters[0] + jnp.arange(length, dtype=jnp.int32)).astype(jnp.int32)
+            return (y, n + 1), y
+
+        if run.batched:  # each slot a buffer of its own (see `step_ahead`), stacked once per chunk
+            (y_end, _), ys = _scan_held(held_step, (tuple(y), n0), z, rows, length, run.noise_hold)
+            y_end, ys = jnp.stack(y_end), jnp.stack(ys, axis=1)
+        else:  # one trajectory: its draws and inputs are contiguous, a step reads its own by index
+
+            def one_step(carry, _):
+                local = carry[1] - n0
+                x = None if z is None else noise.at_step(z, local, run.noise_hold)
+                row = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, local, keepdims=False), rows)
+                return held_step(carry, x, row)
+
+            (y_end, _), ys = _steps(one_step, (y, n0), length, run.unroll, y.size * y.dtype.itemsize, controlled)
+        n = steps.astype(jnp.int32)
+        xs = None if z is None else noise.per_step(z, length, run.noise_hold)
         prev = jnp.concatenate([y[None], ys[:-1]])
         if xs is None:
             all_records = jax.vmap(lambda a, k: impact_record(model, surface, a, k, **opts))
@@ -199,7 +247,7 @@ def _simulate(
         diverged = jnp.where(counters[2] < 0, first_bad, counters[2])
         counters = jnp.stack([counters[0] + length, counters[1] + jnp.sum(hit, dtype=jnp.int32), diverged])
         counters = counters.astype(jnp.int32)
-        if index is not None:  # a host callback costs ~0.5 ms: report ~100 times per run
+        if run.progress and index is not None:  # a host callback costs ~0.5 ms: report ~100 times per run
             every = max(1, run.n_steps // run.chunk // 100)
             steps = (index + 1) * run.chunk
             jax.lax.cond(index % every == 0, lambda: jax.debug.callback(report_steps, steps), lambda: None)
@@ -238,7 +286,7 @@ def _simulate(
         y0 = project_onto_surface(model, y0, layout)  # a start inside the sample is carried onto it
     if run.observe == "loop":
         parts = lambda x: _parts(x, thermal, detector)  # noqa: E731
-        return _observe_loop(model, surface, run, layout, A, consts, y0, step_opts, step_noise, parts)
+        return _observe_loop(model, surface, run, layout, A, consts, y0, step_opts, step_noise, parts, step_inputs)
     carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
     # chunks that end before the window need no observables: a static split, so that vmap
     # (which would turn a traced condition into computing both branches) keeps the saving
@@ -247,15 +295,16 @@ def _simulate(
     traces, first = [], 0
     for count, observe in ((n_quiet, False), (n_chunks - n_quiet, True)):
         if count:
-            # with progress, the scan's own index (never batched under vmap) picks the reporting chunks
-            index = jnp.arange(first, first + count) if run.progress else None
-            body = jax.checkpoint(lambda c, i, observe=observe: chunk(c, run.chunk, observe, i))
+            # the scan's own index (never batched under vmap) numbers the chunks: their first
+            # steps, and with progress the reporting chunks
+            index = jnp.arange(first, first + count)
+            body = jax.checkpoint(lambda c, i, observe=observe: chunk(c, run.chunk, observe, i * run.chunk, i))
             carry, tr = jax.lax.scan(body, carry, index, length=count)
             traces.append(jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:]), tr))
             first += count
     tail = run.n_steps - n_chunks * run.chunk
     if tail:
-        carry, tail_trace = chunk(carry, tail)
+        carry, tail_trace = chunk(carry, tail, first=n_chunks * run.chunk)
         traces.append(tail_trace)
     trace = join_traces(traces) if traces else empty_trace(params.n_tones, dtype)
     y, acc, ibuf, counters = carry
@@ -272,7 +321,7 @@ def _parts(x, thermal: bool, detector: bool):
 
 
 def _observe_loop(
-    model: Model, surface, run: Run, layout: Layout, A: Acc, consts, y0, step_opts, step_noise, parts
+    model: Model, surface, run: Run, layout: Layout, A: Acc, consts, y0, step_opts, step_noise, parts, step_inputs
 ) -> Result:
     """The ``observe='loop'`` scan: chunks (checkpointed) of trace records of steps, the loop's
     window sums carried through the step loop (no state is emitted but one per record).
@@ -287,9 +336,10 @@ def _observe_loop(
     k = run.record_every
     zeros = (jnp.zeros((), dtype),) * n_terms
 
-    def one_step(carry, x):
-        y, n, ahead, sums, peak = carry
-        y1, ahead, rec = step_ahead(model, surface, y, n, ahead, **step_opts, record=True, noise=parts(x))
+    def one_step(carry, x, row):
+        y, n, sums, peak = carry
+        ahead, ff = row
+        y1, _, rec = step_ahead(model, surface, y, n, ahead, **step_opts, record=True, noise=parts(x), feedforward=ff)
         force, _, l = interaction(
             model, surface, y, n, layout=layout, mode=run.mode, impact=run.impact, force_model=step_opts["force_model"]
         )
@@ -299,17 +349,18 @@ def _observe_loop(
         terms = (jnp.ones((), dtype), rec[0], rec[0] * rec[2], loss, *loop_terms(run, layout, consts, y, n, dt))
         sums = tuple(a + w * q for a, q in zip(sums, terms, strict=True))
         peak = jnp.maximum(peak, jnp.where(inside, force, -BIG))
-        return (y1, n + 1, ahead, sums, peak), None
+        return (y1, n + 1, sums, peak), None
 
     def block(carry, length):
-        (y, n, ahead, peak), totals, comps = carry
-        xs = step_noise(n, length)
+        (y, n, peak), totals, comps = carry
+        z = step_noise(n, length)  # the record's draws
+        rows = step_inputs(n + jnp.arange(length, dtype=n.dtype))
         # batched, the steps carry the state as a tuple of slots (see `step_ahead`), packed per record
         y = tuple(y) if run.batched else y
-        (y, n, ahead, sums, peak), _ = jax.lax.scan(one_step, (y, n, ahead, zeros, peak), xs, length=length)
+        (y, n, sums, peak), _ = _scan_held(one_step, (y, n, zeros, peak), z, rows, length, run.noise_hold)
         y = jnp.stack(y) if run.batched else y
         added = [kahan_add(a, q, c) for a, q, c in zip(totals, sums, comps, strict=True)]
-        return ((y, n, ahead, peak), tuple(a for a, _ in added), tuple(c for _, c in added))
+        return ((y, n, peak), tuple(a for a, _ in added), tuple(c for _, c in added))
 
     def record(carry, _):
         carry = block(carry, k)
@@ -327,7 +378,7 @@ def _observe_loop(
         return carry, out
 
     n0 = jnp.zeros((), jax.dtypes.canonicalize_dtype(np.int64))
-    carry = ((y0, n0, sample_ahead(surface, n0, dt), jnp.asarray(-BIG, dtype)), zeros, zeros)
+    carry = ((y0, n0, jnp.asarray(-BIG, dtype)), zeros, zeros)
     n_chunks = run.n_steps // run.chunk
     pieces = []
     if n_chunks:
@@ -338,7 +389,7 @@ def _observe_loop(
         carry, rows = steps(carry, tail)
         pieces.append(rows)
     rows = jnp.concatenate(pieces) if pieces else jnp.zeros((0, 5), dtype)
-    (y, _, _, peak), sums, _ = carry
+    (y, _, peak), sums, _ = carry
     # impacts per record from the running count; the tone harmonics are not observed
     hits = jnp.diff(rows[:, 2], prepend=jnp.zeros((1,), dtype))
     trace = Trace(

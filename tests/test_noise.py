@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import afmjax as aj
+from afmjax import noise
 from afmjax.model import BOLTZMANN
 from afmjax.reductions import Acc
 from afmjax.thermal import Spectrum, equipartition, fit_modes, thermal_spectrum
@@ -211,7 +212,6 @@ def test_thermal_replicas(loop_case):
 def test_noise_hold_choice_and_draws():
     # the hold is the longest divisor of a record whose sinc^2 loss at the fastest mode stays
     # under HOLD_LOSS; at 300 kHz and 8 ns: h <= sqrt(3e-3) / (pi 3e5) = 58 ns, so 4 of 256 steps
-    from afmjax.noise import draws
     from afmjax.run import HOLD_LOSS, choose_noise_hold
 
     assert choose_noise_hold(3e5, 8e-9, 256) == 4
@@ -227,17 +227,52 @@ def test_noise_hold_choice_and_draws():
     assert aj.make_run(p, dt=8e-9, periods=600, records=1000).noise_hold == 4
     with pytest.raises(aj.ParameterError, match="noise_hold"):
         aj.make_run(p, dt=8e-9, periods=600, records=1000, noise_hold=3)
-    # a draw every `hold` steps, held, of variance 1 / hold: the density of one normal per step
-    x = np.asarray(draws(jax.random.key(0), 0, 4096 * 4, 256, 2, jnp.float32, hold=4))
-    held = x.reshape(-1, 4, 2)
-    np.testing.assert_array_equal(held, np.broadcast_to(held[:, :1], held.shape))
-    var = held[:, 0].var(axis=0)
+    # a draw every `hold` steps, of variance 1 / hold: the density of one normal per step
+    ids = noise.channels(1, True, True)
+    z = noise.draws(jax.random.key(0), 0, 4096 * 4, ids, jnp.float32, hold=4)
+    assert len(z) == 3 and all(a.shape == (4096,) for a in z)
+    var = np.var(np.stack([np.asarray(a) for a in z]), axis=1)
     assert np.all(np.abs(var * 4 - 1.0) < 5 * math.sqrt(2 / 4096)), var  # 5 sigma of a variance
-    # hold 1 is a standard normal per step, blocks drawn as before there was a hold
-    one = np.asarray(draws(jax.random.key(0), 0, 512, 256, 2, jnp.float32))
-    keys = jax.vmap(lambda j: jax.random.fold_in(jax.random.key(0), j))(jnp.arange(2))
-    before = jax.vmap(lambda k: jax.random.normal(k, (256, 2), jnp.float32))(keys).reshape(512, 2)
-    np.testing.assert_array_equal(one, np.asarray(before))
+    held = np.asarray(noise.per_step(z, 4096 * 4, 4)[0]).reshape(-1, 4)
+    np.testing.assert_array_equal(held, np.broadcast_to(held[:, :1], held.shape))
+    # a step reads its draw by its index from the draws' first step: the same as per_step's
+    steps = jnp.arange(0, 64)
+    picked = jax.vmap(lambda s: noise.at_step(z, s, 4)[1])(steps)
+    np.testing.assert_array_equal(np.asarray(picked), np.asarray(noise.per_step(z, 64, 4)[1]))
+    # a later block from a later first step is the continuation of the same stream
+    later = noise.draws(jax.random.key(0), 1024, 512, ids, jnp.float32, hold=4)
+    np.testing.assert_array_equal(np.asarray(later[2]), np.asarray(z[2][256:384]))
+
+
+def test_threefry_is_jax_threefry():
+    # the generator the draws use is Threefry-2x32-20 word for word (jax.random's own primitive)
+    import jax.extend.random as jr
+
+    key = jnp.array([0x13198A2E, 0x03707344], jnp.uint32)
+    counts = jnp.arange(64, dtype=jnp.uint32)
+    ref = np.asarray(jr.threefry_2x32(key, counts))
+    a, b = noise.threefry2x32(key[0], key[1], counts[:32], counts[32:])
+    np.testing.assert_array_equal(np.concatenate([np.asarray(a), np.asarray(b)]), ref)
+
+
+def test_normal_draws_are_standard_normal():
+    # 2^18 draws per channel: mean within 5 standard errors of 0, variance within 5 of 1, the
+    # fourth moment within 5 of 3 (a Gaussian's; a uniform's is 1.8), channels uncorrelated
+    n = 1 << 18
+    ids = noise.channels(2, True, True)
+    z = np.stack([np.asarray(a, np.float64) for a in noise.draws(jax.random.key(7), 0, n, ids, jnp.float32)])
+    assert np.all(np.abs(z.mean(axis=1)) < 5 / math.sqrt(n))
+    assert np.all(np.abs(z.var(axis=1) - 1) < 5 * math.sqrt(2 / n))
+    assert np.all(np.abs((z**4).mean(axis=1) - 3) < 5 * math.sqrt(96 / n))
+    c = np.corrcoef(z)
+    assert np.all(np.abs(c[np.triu_indices(4, 1)]) < 5 / math.sqrt(n))
+    # symmetric uniforms, none at +-1: the tails end at ~5.3 sigma, finite
+    assert np.all(np.isfinite(z)) and 4.0 < np.max(np.abs(z)) < 5.5
+    # a channel's stream does not depend on the others drawn, and streams of two keys differ
+    alone = noise.draws(jax.random.key(7), 0, n, (noise.DETECTOR_READ,), jnp.float32)[0]
+    np.testing.assert_array_equal(np.asarray(alone), z[2].astype(np.float32))
+    other = np.asarray(noise.draws(jax.random.key(8), 0, n, ids, jnp.float32)[0])
+    assert abs(np.corrcoef(other, z[0])[0, 1]) < 5 / math.sqrt(n)
 
 
 def test_equipartition_with_the_noise_held():
