@@ -10,8 +10,8 @@ process, on one CPU device, the same batch (the default tuning problem's three s
 - the lines in order (4 lines, trace and retrace, the state carried), with feedforward, quiet;
 - the lines in order with feedforward and the instrument's noise: what the default tune runs;
 
-each in ns per trajectory-step (the best of ``--repeat`` calls after a compiling one) and as a
-ratio to the plain single scan, with the seconds spent tracing and compiling each
+each in ns per trajectory-step (compiled first, then ``--repeat`` rounds of one call per case,
+interleaved, the best kept) and as a ratio to the plain single scan, with the seconds spent tracing and compiling each
 (`afmjax.compiles`). Then the noise's generation alone, per normal draw at the width a record
 needs: `jax.random.normal` against `afmjax.noise.draws` (the generator the steps use).
 """
@@ -58,32 +58,37 @@ def _cases(periods: float, replicas: int):
 
 
 def _step_rows(periods, replicas, repeat):
+    """Every case compiled first, then timed in ``repeat`` rounds of one call each, the cases
+    interleaved, the best kept: a shared machine's slow spells then fall on every case alike."""
     import jax
 
     from tuning.objective import surface_metrics
 
-    rows = []
+    rows, calls = [], []
     for label, prep, control, batch, steps in _cases(periods, replicas):
         fn = jax.jit(lambda c, prep=prep: surface_metrics(prep, c))
         with afmjax.compiles.counting() as c:
             t0 = time.perf_counter()
             jax.block_until_ready(fn(control))
             first = time.perf_counter() - t0
-        wall = _best(lambda fn=fn, control=control: fn(control), repeat)
+        calls.append(lambda fn=fn, control=control: fn(control))
         rows.append(
             dict(
                 what=label,
                 batch=batch,
                 steps_per_trajectory=steps,
-                wall_s=wall,
-                ns_per_trajectory_step=wall / (batch * steps) * 1e9,
                 first_call_s=first,
                 compiles=c.compiles,
                 compile_s=c.compile_s,
                 trace_s=c.trace_s,
+                wall_s=float("inf"),
             )
         )
-        print(f"  {label}: {rows[-1]['ns_per_trajectory_step']:.1f} ns", file=sys.stderr, flush=True)
+    for _ in range(repeat):
+        for row, call in zip(rows, calls, strict=True):
+            row["wall_s"] = min(row["wall_s"], _best(call, 1))
+    for r in rows:
+        r["ns_per_trajectory_step"] = r["wall_s"] / (r["batch"] * r["steps_per_trajectory"]) * 1e9
     plain = rows[0]["ns_per_trajectory_step"]
     for r in rows:
         r["x_plain"] = r["ns_per_trajectory_step"] / plain
@@ -132,7 +137,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=float, default=100.0, help="periods of each scan (default 100)")
     ap.add_argument("--replicas", type=int, default=36, help="replicas per surface (default 36: a batch of 108)")
-    ap.add_argument("--repeat", type=int, default=3, help="timed calls per row, the best kept (default 3)")
+    ap.add_argument("--repeat", type=int, default=5, help="rounds of timed calls, the best kept (default 5)")
     ap.add_argument("--out", default=None, help="the record's path (default results/bench_step.json)")
     args = ap.parse_args(argv)
     sys.path.insert(0, os.path.dirname(__file__))
