@@ -1,9 +1,11 @@
 """Benchmark: what one closed-loop step costs on the tuner's runs, and what its noise costs.
 
-Run: python experiments/bench_step.py [--periods 100] [--replicas 36] [--repeat 3]. Prints a
+Run: python experiments/bench_step.py [--periods 100] [--replicas 36] [--repeat 5]. Prints a
 table and writes results/bench_step.json with the machine and versions. Side by side in one
 process, on one CPU device, the same batch (the default tuning problem's three surfaces x
-``--replicas``, `tapping` at 8 ns steps, observed as the tuner reads it):
+``--replicas``, `tapping` at 8 ns steps, observed as the tuner reads it), in two shapes: one
+loop on every run (the judge's, a sweep point's), and the smoothing tuner's round, 9 loops at
+once with their gains batched, on 8 replicas per surface:
 
 - the plain single scan: one line from the engaged state, no feedforward, no noise;
 - the same with the instrument's noise (thermal force, detector);
@@ -40,38 +42,53 @@ def _best(fn, repeat):
     return best
 
 
-def _cases(periods: float, replicas: int):
+CASES = (
+    ("single scan, quiet", 1, "offset"),
+    ("single scan, instrument noise", 1, "instrument"),
+    ("4 lines in order + feedforward, quiet", 4, "offset"),
+    ("4 lines in order + feedforward, instrument noise", 4, "instrument"),
+)
+PROBES = 9  # the smoothing tuner's candidates per round (2 x 4 directions + the point)
+
+
+def _cases(periods: float, replicas: int, probes: int):
+    """(label, objective of Kp, Kp, trajectories, steps per trajectory) per case: one loop on
+    every run (the judge's and a sweep point's shape), then ``probes`` loops at once with their
+    gains batched (the smoothing tuner's round, on 8 replicas per surface)."""
+    import jax
+    import jax.numpy as jnp
+
+    from tuning.objective import surface_metrics
     from tuning.problem import make_problem, prepare, replicate
 
-    for label, lines, noise in (
-        ("single scan, quiet", 1, "offset"),
-        ("single scan, instrument noise", 1, "instrument"),
-        ("4 lines in order + feedforward, quiet", 4, "offset"),
-        ("4 lines in order + feedforward, instrument noise", 4, "instrument"),
-    ):
-        prep = replicate(prepare(make_problem(lines=lines, periods=periods)), replicas, noise=noise)
-        control = dataclasses.replace(prep.control, kp=10.4, ki=1.08e5)
-        if lines > 1:  # a learned profile that moves: the feedforward path is taken in full
-            control = dataclasses.replace(control, ff_gain=0.5, ff_lead=30e-6, ff_bandwidth=8e3)
-        scans = 2 * lines if lines > 1 else 1
-        yield label, prep, control, prep.initial.shape[0], prep.run.n_steps * scans
+    for shape, reps, n in (("one loop", replicas, 1), (f"{probes} loops batched", 8, probes)):
+        for label, lines, noise in CASES:
+            prep = replicate(prepare(make_problem(lines=lines, periods=periods)), reps, noise=noise)
+            control = dataclasses.replace(prep.control, kp=10.4, ki=1.08e5)
+            if lines > 1:  # a learned profile that moves: the feedforward path is taken in full
+                control = dataclasses.replace(control, ff_gain=0.5, ff_lead=30e-6, ff_bandwidth=8e3)
+
+            def one(kp, prep=prep, control=control):
+                return surface_metrics(prep, dataclasses.replace(control, kp=kp))
+
+            fn = jax.jit(one) if n == 1 else jax.jit(jax.vmap(one))
+            kp = jnp.float32(10.4) if n == 1 else jnp.linspace(5.0, 12.0, n, dtype=jnp.float32)
+            scans = 2 * lines if lines > 1 else 1
+            yield f"{label} ({shape})", fn, kp, n * prep.initial.shape[0], prep.run.n_steps * scans
 
 
-def _step_rows(periods, replicas, repeat):
+def _step_rows(periods, replicas, probes, repeat):
     """Every case compiled first, then timed in ``repeat`` rounds of one call each, the cases
     interleaved, the best kept: a shared machine's slow spells then fall on every case alike."""
     import jax
 
-    from tuning.objective import surface_metrics
-
     rows, calls = [], []
-    for label, prep, control, batch, steps in _cases(periods, replicas):
-        fn = jax.jit(lambda c, prep=prep: surface_metrics(prep, c))
+    for label, fn, kp, batch, steps in _cases(periods, replicas, probes):
         with afmjax.compiles.counting() as c:
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(control))
+            jax.block_until_ready(fn(kp))
             first = time.perf_counter() - t0
-        calls.append(lambda fn=fn, control=control: fn(control))
+        calls.append(lambda fn=fn, kp=kp: fn(kp))
         rows.append(
             dict(
                 what=label,
@@ -84,14 +101,14 @@ def _step_rows(periods, replicas, repeat):
                 wall_s=float("inf"),
             )
         )
+        print(f"  compiled: {label} ({c.compile_s:.1f} s)", file=sys.stderr, flush=True)
     for _ in range(repeat):
         for row, call in zip(rows, calls, strict=True):
             row["wall_s"] = min(row["wall_s"], _best(call, 1))
     for r in rows:
         r["ns_per_trajectory_step"] = r["wall_s"] / (r["batch"] * r["steps_per_trajectory"]) * 1e9
-    plain = rows[0]["ns_per_trajectory_step"]
-    for r in rows:
-        r["x_plain"] = r["ns_per_trajectory_step"] / plain
+    for i, r in enumerate(rows):  # to each shape's own plain single scan
+        r["x_plain"] = r["ns_per_trajectory_step"] / rows[i - i % len(CASES)]["ns_per_trajectory_step"]
     return rows
 
 
@@ -143,16 +160,16 @@ def main(argv=None):
     sys.path.insert(0, os.path.dirname(__file__))
     from machine import machine_info, results_path, save_record
 
-    steps = _step_rows(args.periods, args.replicas, args.repeat)
+    steps = _step_rows(args.periods, args.replicas, PROBES, args.repeat)
     gen = _noise_rows(args.replicas, args.repeat)
-    print(f"{'what':52} {'batch':>6} {'ns/traj-step':>13} {'x plain':>8} {'compiles':>8} {'compile s':>9}")
+    print(f"{'what':66} {'batch':>6} {'ns/traj-step':>13} {'x plain':>8} {'compiles':>8} {'compile s':>9}")
     for r in steps:
         print(
-            f"{r['what']:52} {r['batch']:6d} {r['ns_per_trajectory_step']:13.1f} {r['x_plain']:8.2f} "
+            f"{r['what']:66} {r['batch']:6d} {r['ns_per_trajectory_step']:13.1f} {r['x_plain']:8.2f} "
             f"{r['compiles']:8d} {r['compile_s']:9.1f}"
         )
     for r in gen:
-        print(f"{r['what']:52} {r['batch']:6d} {r['ns_per_normal']:10.2f} ns per normal")
+        print(f"{r['what']:66} {r['batch']:6d} {r['ns_per_normal']:10.2f} ns per normal")
     path = args.out or results_path("bench_step.json")
     save_record(path, {"meta": machine_info(), "settings": vars(args), "steps": steps, "noise": gen})
     print(f"written: {path}")

@@ -153,6 +153,12 @@ def _split(record: dict) -> str:
     return "\n".join([table(rows), "", f"{record['settings']['replicas']} replicas per surface, fresh noise. {note}"])
 
 
+def _step(record: dict) -> str:
+    steps = table(record["steps"], ["what", "batch", "ns_per_trajectory_step", "x_plain", "compiles", "compile_s"])
+    gen = table(record["noise"], ["what", "batch", "ns_per_normal"])
+    return f"{steps}\n\nThe noise's generation alone, a record's draws at a time:\n\n{gen}"
+
+
 def _rows(columns=None):
     return lambda record: table(record["rows"], columns)
 
@@ -186,6 +192,11 @@ RECORDS = {
         _rows(["method", "xla", "ns_per_step", "impact_time_error_us", "wall_s"]),
     ),
     "bench_tuning_quick.json": ("The tuning workload (quick)", "python experiments/bench_tuning.py --quick", _rows()),
+    "bench_step.json": (
+        "One closed-loop step on the tuner's runs: lines in order, feedforward, noise, against the plain scan",
+        "python experiments/bench_step.py",
+        _step,
+    ),
     "image_speed.json": ("Image error against scan speed", "python experiments/image_speed.py", _rows()),
     "fit_apd.json": ("Fitting synthetic APD curves", "python experiments/fit_apd.py", _fit),
     "held_out_split.json": (
