@@ -342,7 +342,8 @@ def step_ahead(
     Why: XLA's CPU fusion copies a cheap producer into every consumer kernel, and the sample
     height (a table look-up for a profile) feeds every slot of the state through the impact law:
     batched, the look-up ran ~6 times per step. Carried one step ahead in the scan, it is
-    computed once, into the carry. ``record``: also return the step's impact record
+    computed once, into the carry (`afmjax.simulate` computes a record's samples at once,
+    vectorised, and passes each step its own). ``record``: also return the step's impact record
     (`impact_record`), for scans that observe inside the step. ``y``: the packed state vector,
     or its slots as a tuple of scalars (``tuple(y)``), returned as a tuple too: a scan that
     carries the tuple keeps each slot in a buffer of its own, so that under vmap every slot is one
