@@ -11,11 +11,11 @@ and gradients with the key held fixed are those of one fixed noise history (comm
 numbers).
 
 Why a generator of its own: the draws are made per record of steps, outside the step loop, as
-one vectorised pass, and `jax.random`'s normals cost ~25 ns a step there (three channels held
-over 4 steps, on a CPU core under afmjax's XLA options, `afmjax.xla_loops`), the same Threefry
-written here in plain 32-bit arithmetic, a counter per draw and no interleaving, ~7 ns
-(`experiments/bench_step.py`); `threefry2x32` is checked word for word against
-`jax.extend.random.threefry_2x32` in the tests.
+one vectorised pass, where `jax.random.normal` cost 37 ns a draw on a CPU core under afmjax's
+XLA options (`afmjax.xla_loops`: no AVX2, so JAX's lowering of Threefry runs on 128-bit
+integers) and the same Threefry written here in plain 32-bit arithmetic, a counter per draw,
+7.4 ns (`experiments/bench_step.py`, 2026-12-23); `threefry2x32` is checked word for word
+against `jax.extend.random.threefry_2x32` in the tests.
 """
 
 from __future__ import annotations
