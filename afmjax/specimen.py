@@ -22,12 +22,37 @@ import numpy as np
 from .errors import ParameterError
 from .imaging import Sample
 
-__all__ = ["read_sample", "read_image", "level_image", "image_sample", "FORMATS", "GRIDS", "LEVELS"]
+__all__ = [
+    "read_sample",
+    "read_image",
+    "level_image",
+    "image_sample",
+    "FORMATS",
+    "GRIDS",
+    "LEVELS",
+    "HEIGHT_CHANNELS",
+]
 
 FORMATS = (".spm", ".jpk", ".jpk-qi-image", ".h5-jpk", ".ibw", ".gwy", ".stp", ".top", ".topostats")
 GRIDS = (".npy", ".npz", ".csv")
 LEVELS = ("plane+rows", "plane", "rows", "none")
 NM = 1e-9
+
+# the height channel each format names, tried in order when no channel is asked for: the trace
+# first (a file may hold only the retrace, as AFMReader's JPK example does), then the sensor's
+# own height where the instrument records one (the names are AFMReader's, checked on its
+# public example files where they exist)
+HEIGHT_CHANNELS = {
+    ".spm": ("Height", "ZSensor", "Height Sensor"),
+    ".gwy": ("Height", "ZSensor", "Topography"),
+    ".ibw": ("HeightTracee", "HeightRetrace", "ZSensorTrace"),
+    ".jpk": ("height_trace", "height_retrace", "measuredHeight_trace", "measuredHeight_retrace"),
+    ".jpk-qi-image": ("height_trace", "height_retrace", "measuredHeight_trace"),
+    ".h5-jpk": ("height_trace", "height_retrace", "measuredHeight_trace"),
+    ".topostats": ("image", "image_original"),
+    ".stp": ("",),
+    ".top": ("",),
+}
 
 
 def _suffix(path: str) -> str:
@@ -38,12 +63,13 @@ def _suffix(path: str) -> str:
     return os.path.splitext(name)[1]
 
 
-def read_image(path: str, *, channel: str = "Height", pixel_nm: float | None = None) -> tuple[np.ndarray, float]:
+def read_image(path: str, *, channel: str | None = None, pixel_nm: float | None = None) -> tuple[np.ndarray, float]:
     """The heights [nm] (rows, columns) of the image in ``path`` and its pixel size [nm].
 
-    An instrument's file (`FORMATS`) is read through AFMReader, its ``channel`` (for
-    ``.topostats``: 'image' or 'image_original'; ``.stp``/``.top`` have one), the pixel size
-    from the file unless ``pixel_nm`` is given. A grid (`GRIDS`) is heights in nm: ``.npy`` one
+    An instrument's file (`FORMATS`) is read through AFMReader, its ``channel`` (None: the
+    first of the format's `HEIGHT_CHANNELS` the file has; ``.stp``/``.top`` have one; of an
+    ``.h5-jpk`` stack the first frame), the pixel size from the file unless ``pixel_nm`` is
+    given. A grid (`GRIDS`) is heights in nm: ``.npy`` one
     2-D array, ``.npz`` the array named ``channel`` (or its only array) and optionally
     ``pixel_nm``, ``.csv`` rows of comma-separated heights; its pixel size is ``pixel_nm``.
     Raises `ParameterError` naming what is wrong (no such file, format, channel, a non-finite
@@ -62,7 +88,7 @@ def read_image(path: str, *, channel: str = "Height", pixel_nm: float | None = N
     else:
         raise ParameterError("sample", path, f"a file ending in one of {', '.join(FORMATS + GRIDS)}")
     heights = np.asarray(heights, dtype=float)
-    if heights.ndim == 3 and heights.shape[0] == 1:  # a stack of one frame
+    if heights.ndim == 3:  # a stack of frames (.h5-jpk): the first
         heights = heights[0]
     if heights.ndim != 2 or min(heights.shape) < 2:
         raise ParameterError("sample", path, f"a 2-D image of at least 2 x 2 pixels (this is {heights.shape})")
@@ -85,16 +111,30 @@ def _read_grid(path: str, suffix: str, channel: str):
     except (OSError, ValueError) as err:
         raise ParameterError("sample", path, f"a readable {suffix} grid of heights in nm ({err})") from None
     pixel = float(arrays.pop("pixel_nm")) if "pixel_nm" in arrays else None
-    if channel in arrays:
+    if channel is not None and channel in arrays:
         return arrays[channel], pixel
     if len(arrays) == 1:
         return next(iter(arrays.values())), pixel
     raise ParameterError("channel", channel, f"one of the file's arrays: {', '.join(arrays)}")
 
 
-def _read_instrument(path: str, suffix: str, channel: str):
+def _read_instrument(path: str, suffix: str, channel: str | None):
+    names = HEIGHT_CHANNELS[suffix] if channel is None else (channel,)
+    for i, name in enumerate(names):
+        try:
+            return _read_channel(path, suffix, name)
+        except ParameterError as err:
+            if err.name != "channel" or i == len(names) - 1:
+                if channel is None and err.name == "channel":
+                    raise ParameterError(
+                        "channel", None, f"a height channel ({', '.join(names)} not in this file; --channel names one)"
+                    ) from None
+                raise
+
+
+def _read_channel(path: str, suffix: str, channel: str):
     try:
-        import AFMReader  # noqa: F401
+        import AFMReader.general_loader  # noqa: F401 -- imports every reader, each enabling its log
         from loguru import logger
     except ImportError:
         raise ParameterError("sample", path, f"AFMReader to read {suffix} files: pip install 'afmjax[files]'") from None
@@ -116,6 +156,13 @@ def _read_instrument(path: str, suffix: str, channel: str):
             if suffix == ".top":
                 image = image * _top_z_correction(path)
             return image, pixel
+        if suffix == ".jpk-qi-image":  # a JPK TIFF like .jpk; AFMReader 0.0.7's loader does not route it
+            from AFMReader.jpk import load_jpk
+
+            try:
+                return load_jpk(path, channel)
+            except ValueError as err:
+                raise ParameterError("channel", channel, f"a channel of this {suffix} file ({err})") from None
         from AFMReader.general_loader import LoadFile
 
         image, pixel = LoadFile(path, channel).load()
@@ -218,14 +265,14 @@ def image_sample(heights_nm, pixel_nm: float, *, name: str = "image", descriptio
 def read_sample(
     path: str,
     *,
-    channel: str = "Height",
+    channel: str | None = None,
     level: str = "plane+rows",
     pixel_nm: float | None = None,
     size_um: float | None = None,
 ) -> Sample:
     """The measured image in ``path`` as a `Sample` (`read_image`, `level_image`, `image_sample`):
-    its ``channel``, levelled by ``level``, its pixel size from the file or ``pixel_nm`` [nm], or
-    scaled so that the image's width is ``size_um`` [um]."""
+    its ``channel`` (None: its height, `HEIGHT_CHANNELS`), levelled by ``level``, its pixel
+    size from the file or ``pixel_nm`` [nm], or scaled so that the image's width is ``size_um`` [um]."""
     if level not in LEVELS:
         raise ParameterError("level", level, f"one of {', '.join(LEVELS)}")
     heights, pixel = read_image(path, channel=channel, pixel_nm=pixel_nm)

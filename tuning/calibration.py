@@ -12,6 +12,7 @@ of a problem's surfaces stack under one `vmap`.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 
 import numpy as np
@@ -113,6 +114,9 @@ def calibration_surface(spec: str, length: float, scan_speed: float) -> aj.Surfa
 def calibration_surfaces(surfaces, length: float, scan_speed: float) -> list:
     """Every one of ``surfaces`` (specs, or `afmjax.Surface` profiles used as they are) as a
     profile of one table length, scanned at ``scan_speed`` [m/s] over ``length`` [m]."""
+    if surfaces and all(isinstance(s, aj.Surface) and np.ndim(s.p) == 2 for s in surfaces):
+        # blocks of measured lines (`tuning.specimen`): one table size already, each line at the speed
+        return [dataclasses.replace(s, scan_speed=np.full(np.shape(s.p)[0], float(scan_speed))) for s in surfaces]
     points = []
     for s in surfaces:
         if isinstance(s, aj.Surface):

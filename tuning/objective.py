@@ -201,13 +201,17 @@ def _truncated_run(prep: Prepared, params, control, surface, y0, truncate: float
 def _lines_row(prep: Prepared, params, control, surface, y0, key=None):
     """One surface's `METRICS` over ``prep.problem.lines`` lines in order (`afmjax.raster`):
     line k is ``surface`` with its features moved k `tuning.problem.line_shift_of` along the
-    line; the sums are those of every scan (trace and retrace) from line `JUDGED_FROM` on, the
+    line (a block of measured lines, `tuning.problem.is_block`, as it is: each line its own
+    row); the sums are those of every scan (trace and retrace) from line `JUDGED_FROM` on, the
     late spread that of the last scan."""
     n = prep.problem.lines
-    shift = line_shift_of(prep.problem)
-    k = jnp.arange(n, dtype=jnp.asarray(surface.x_start).dtype)
-    lines = jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a), (n,) + jnp.shape(a)), surface)
-    lines = dataclasses.replace(lines, x_start=surface.x_start - shift * k)
+    if jnp.ndim(surface.p) == 2:
+        lines = surface
+    else:
+        shift = line_shift_of(prep.problem)
+        k = jnp.arange(n, dtype=jnp.asarray(surface.x_start).dtype)
+        lines = jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a), (n,) + jnp.shape(a)), surface)
+        lines = dataclasses.replace(lines, x_start=surface.x_start - shift * k)
     r = aj.raster(params, lines, prep.run, y0, control, key=key)
     per_scan = jax.vmap(lambda acc: window_sums(acc, params))(r.acc)
     judged = per_scan[2 * JUDGED_FROM :]

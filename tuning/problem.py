@@ -43,6 +43,8 @@ __all__ = [
     "line_shift_of",
     "LINE_SHIFT",
     "JUDGED_FROM",
+    "is_block",
+    "first_line",
 ]
 
 NM = 1e-9
@@ -77,7 +79,10 @@ class Problem:
     ``envelope``: (speed factor, height factor) >= 1: the tuners also select on the problem's
     surfaces scanned that much faster with every feature that much higher (`envelope_problem`),
     so that the loop they pick holds over the range a user scans in, not at one point (None:
-    the problem alone)."""
+    the problem alone); ``specimen``: the problem is a measured image's row blocks
+    (`tuning.specimen`): ``surfaces`` are blocks of ``lines`` consecutive scan lines (each
+    `afmjax.Surface` leaf with a leading line axis, every line its own row), and the held-out
+    conditions are the specimen's other blocks (None: calibration lines)."""
 
     preset: str = "tapping"
     surfaces: tuple = ("flat", "ramp", "square")
@@ -100,6 +105,17 @@ class Problem:
     lines: int = 1
     line_shift: float | None = None
     envelope: tuple | None = None
+    specimen: object = None
+
+
+def is_block(surface) -> bool:
+    """Whether ``surface`` is a block of lines (`afmjax.Surface` leaves with a leading line axis)."""
+    return isinstance(surface, aj.Surface) and np.ndim(surface.p) == 2
+
+
+def first_line(surface):
+    """A block's first line (`is_block`), or ``surface`` itself."""
+    return jax.tree.map(lambda a: np.asarray(a)[0], surface) if is_block(surface) else surface
 
 
 # of the line per line: 5 nm on a 1 um line, as a grating rotated 17 deg off the slow axis at 64
@@ -147,6 +163,8 @@ def contact_law(problem: Problem) -> str:
 
 def surface_labels(problem: Problem) -> tuple:
     """The names the problem's surfaces go by in tables and JSON (`tuning.calibration.surface_label`)."""
+    if problem.specimen is not None:
+        return tuple(problem.specimen.labels)
     return tuple(surface_label(s, i) for i, s in enumerate(problem.surfaces))
 
 
@@ -157,6 +175,8 @@ def problem_dict(problem: Problem) -> dict:
     out["params"] = aj.params_to_dict(instrument(problem))
     out["impact"] = contact_law(problem)
     out["surfaces"] = list(surface_labels(problem))
+    if problem.specimen is not None:
+        out["specimen"] = problem.specimen.record()
     return out
 
 
@@ -178,7 +198,13 @@ def line_of(problem: Problem) -> float:
 def held_out_problem(problem: Problem) -> Problem:
     """Conditions no method selects on: the same line scanned at twice the speed (in half the
     periods), every square wave replaced by one 1.6x as high at 0.7x the pitch (a problem without
-    one gets an 8 nm square wave of pitch 0.35 line), judged on fresh noise streams by the caller."""
+    one gets an 8 nm square wave of pitch 0.35 line), judged on fresh noise streams by the caller.
+    A measured specimen's problem holds out its other row blocks instead, at the same speed
+    (`tuning.specimen.Specimen`)."""
+    if problem.specimen is not None:
+        return dataclasses.replace(
+            problem, surfaces=problem.specimen.held_out, specimen=problem.specimen.judged_held_out(), envelope=None
+        )
     line = line_of(problem)
     surfaces = []
     for spec in problem.surfaces:
@@ -213,12 +239,14 @@ def envelope_problem(problem: Problem) -> Problem:
     speed, height = problem.envelope
     line = line_of(problem)
     fast = speed * problem.scan_speed
+
     # features scaled about each profile's first height (0 for every calibration shape), so
     # that a user's profile on an offset keeps its offset
-    profiles = tuple(
-        dataclasses.replace(s, table_h=s.table_h[0] + height * (np.asarray(s.table_h) - s.table_h[0]))
-        for s in calibration_surfaces(problem.surfaces, line, fast)
-    )
+    def scaled(s):
+        first = np.ravel(s.table_h)[0]  # of a block of lines: its first line's
+        return dataclasses.replace(s, table_h=first + height * (np.asarray(s.table_h) - first))
+
+    profiles = tuple(scaled(s) for s in calibration_surfaces(problem.surfaces, line, fast))
     return dataclasses.replace(
         problem,
         scan_speed=fast,
@@ -251,6 +279,18 @@ def make_problem(**kw) -> Problem:
             parse_spec(s)
         elif s.kind != "profile":
             raise aj.ParameterError("surfaces", s.kind, "profile surfaces (afmjax.profile), which stack under vmap")
+    blocks = [is_block(s) for s in problem.surfaces]
+    if any(blocks):
+        shapes = {np.shape(s.table_h) for s in problem.surfaces if is_block(s)}
+        if not all(blocks) or len(shapes) > 1 or np.shape(problem.surfaces[0].p)[0] != problem.lines:
+            raise aj.ParameterError(
+                "surfaces",
+                f"blocks of {sorted(shapes)} lines x points",
+                f"blocks of {problem.lines} lines (lines), every one of one table size, not mixed with single profiles",
+            )
+    if problem.specimen is not None and len(problem.specimen.labels) != len(problem.surfaces):
+        labels = len(problem.specimen.labels)
+        raise aj.ParameterError("specimen", labels, f"a label per surface ({len(problem.surfaces)})")
     if problem.line_length is not None and not (np.isfinite(problem.line_length) and problem.line_length > 0):
         raise aj.ParameterError("line_length", problem.line_length, "a scan line > 0 m (or None: the scan's length)")
     make_control(
@@ -487,7 +527,7 @@ def start_heights(prep: Prepared) -> list:
 def _heights(surfaces) -> list:
     """The sample height [m] under the tip at the start of each of ``surfaces``."""
     with jax.ensure_compile_time_eval():  # the profiles are constants, also inside a traced objective
-        return [aj.start_height(s) for s in surfaces]
+        return [aj.start_height(first_line(s)) for s in surfaces]
 
 
 def _engaging_run(problem: Problem, plain: aj.Params, spec: LoopSpec, mode: str, *, batched: bool) -> aj.Run:

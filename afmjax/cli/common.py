@@ -190,6 +190,31 @@ def positive(name, value):
     return value
 
 
+def measured_sample(path, args):
+    """The measured image ``path`` as a `Sample` read with the flags ``--channel``, ``--level``,
+    ``--pixel-nm`` and ``--size-um`` (`afmjax.read_sample`); its errors name those flags."""
+    from ..specimen import read_sample
+
+    pixel = positive("--pixel-nm", args.pixel_nm)
+    size = positive("--size-um", args.size_um)
+    try:
+        return read_sample(path, channel=args.channel, level=args.level, pixel_nm=pixel, size_um=size)
+    except ParameterError as err:
+        flag = {"sample": "--sample", "channel": "--channel", "level": "--level", "pixel_nm": "--pixel-nm"}
+        raise ParameterError(flag.get(err.name, err.name), err.value, err.allowed) from None
+
+
+def add_measured_flags(p):
+    """The flags of how a measured image is read: ``--channel``, ``--level``, ``--pixel-nm``."""
+    p.add_argument("--channel", default=None, help="a measured image's channel (default: its height channel)")
+    p.add_argument(
+        "--level",
+        default="plane+rows",
+        help="a measured image's levelling: plane+rows (default: the tilt, then each row's median), plane, rows, none",
+    )
+    p.add_argument("--pixel-nm", type=float, help="a measured image's pixel size [nm] (default: the file's)")
+
+
 def surface_from_flags(args, name, duration_s):
     """The surface ``name`` (or ``profile:FILE.csv``) at the flags' length and scan speed; without a
     speed it spans the run of ``duration_s`` [s]."""

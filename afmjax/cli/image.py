@@ -30,13 +30,7 @@ def add_arguments(p):
         "measured image: an instrument's file (.spm, .jpk, .jpk-qi-image, .h5-jpk, .ibw, .gwy, .stp, .top, "
         ".topostats; needs pip install 'afmjax[files]') or heights in nm (.npy, .npz, .csv, with --pixel-nm)",
     )
-    p.add_argument("--channel", default="Height", help="a measured image's channel (default Height)")
-    p.add_argument(
-        "--level",
-        default="plane+rows",
-        help="a measured image's levelling: plane+rows (default: the tilt, then each row's median), plane, rows, none",
-    )
-    p.add_argument("--pixel-nm", type=float, help="a measured image's pixel size [nm] (default: the file's)")
+    common.add_measured_flags(p)
     # the defaults finish in under a minute on 2 cores; an instrument's 1 um at 10 um/s is ~100x that
     p.add_argument(
         "--size-um",
@@ -229,19 +223,13 @@ COMMAND = Command("image", "raster-scan a 2-D sample with the feedback loop and 
 def _sample(args):
     """The shipped sample ``--sample`` names, or the measured image it is a path to."""
     from ..imaging import SAMPLES, sample
-    from ..specimen import read_sample
 
     size = common.positive("--size-um", args.size_um)
     if args.sample in SAMPLES:
         return sample(args.sample, (0.25 if size is None else size) * 1e-6)
-    pixel = common.positive("--pixel-nm", args.pixel_nm)
-    try:
-        return read_sample(args.sample, channel=args.channel, level=args.level, pixel_nm=pixel, size_um=size)
-    except ParameterError as err:
-        flag = {"sample": "--sample", "channel": "--channel", "level": "--level", "pixel_nm": "--pixel-nm"}
-        if err.name == "sample" and not os.path.exists(args.sample):  # neither a sample's name nor a file
-            raise ParameterError("--sample", args.sample, f"one of {', '.join(SAMPLES)}, or a file") from None
-        raise ParameterError(flag.get(err.name, err.name), err.value, err.allowed) from None
+    if not os.path.exists(args.sample):  # neither a sample's name nor a file
+        raise ParameterError("--sample", args.sample, f"one of {', '.join(SAMPLES)}, or a file")
+    return common.measured_sample(args.sample, args)
 
 
 def _compare(args, preset, smp, files, loops, opts) -> int:

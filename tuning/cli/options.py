@@ -11,6 +11,7 @@ from afmjax.cli import common
 
 from ..calibration import SIZES
 from ..problem import instrument, problem_dict
+from ..specimen import SCAN_LINES
 
 __all__ = [
     "TUNABLE_FORMS",
@@ -33,7 +34,7 @@ def add_problem_flags(p, *, lines: int = 1, envelope: bool = True):
     common.add_instrument_flags(p)
     p.add_argument(
         "--surfaces",
-        default="flat,ramp,square",
+        default=None,
         help="calibration surfaces, comma separated: flat, ramp[:HEIGHT_NM], square[:HEIGHT_NM,PITCH_UM], "
         "step[:HEIGHT_NM], sine[:HEIGHT_NM,PITCH_UM] or profile:FILE.csv (x_m,h_m) (default flat,ramp,square: "
         "5 nm features, a 10 nm ramp, two square periods over the line)",
@@ -124,6 +125,24 @@ def add_problem_flags(p, *, lines: int = 1, envelope: bool = True):
     p.add_argument("--quiet", action="store_true", help="no progress bars (stderr)")
 
 
+def add_sample_flags(p):
+    """The flags of a problem made from measured images (`tuning.specimen.sample_problem`)."""
+    p.add_argument(
+        "--sample",
+        help="tune on measured images instead of calibration surfaces, FILE[,FILE] (the formats of afmjax image "
+        "--sample, one scan size): --scan-lines lines over each, in blocks of --lines scanned in order; every other "
+        "block selected on, the rest held out",
+    )
+    common.add_measured_flags(p)
+    p.add_argument("--size-um", type=float, help="a measured image's width [um] (default: the file's)")
+    p.add_argument(
+        "--scan-lines",
+        type=int,
+        default=None,
+        help=f"lines scanned over each measured image, a multiple of --lines (default {SCAN_LINES})",
+    )
+
+
 def parse_range(flag, text):
     """``MIN,MAX`` with 0 < MIN < MAX."""
     try:
@@ -168,18 +187,36 @@ def problem_from_flags(args):
     """The `tuning.Problem` of the problem flags, every value checked."""
     from ..problem import make_problem
 
-    surfaces = split_surfaces(args.surfaces)
-    preset = aj.get_preset(args.preset)
-    common.refuse_set_base(args.set)
-    params = common.instrument_params(args, preset) if (args.params or args.set) else None
+    if getattr(args, "sample", None):
+        return _sample_problem(args)
+    if getattr(args, "scan_lines", None) is not None:
+        raise aj.ParameterError("--scan-lines", args.scan_lines, "lines over a measured image: with --sample")
+    surfaces = split_surfaces("flat,ramp,square" if args.surfaces is None else args.surfaces)
+    params = _checked_instrument(args)
     speed = common.positive("--scan-speed-um-s", args.scan_speed_um_s)
     line = common.positive("--line-um", args.line_um)
     periods = common.positive("--periods", args.periods)
-    f_low = float(np.min((params or preset.params).drive_frequency))
+    f_low = float(np.min((params or aj.get_preset(args.preset).params).drive_frequency))
     if periods is None:  # the line at the scan speed, or the default run
         periods = line / speed * f_low if (line and speed) else DEFAULT_PERIODS
     if line and not speed:  # the run spans the line
         speed = line / (periods / f_low)
+    extra = {} if speed is None else {"scan_speed": speed * 1e-6}
+    return make_problem(
+        surfaces=surfaces,
+        periods=periods,
+        line_length=None if line is None else line * 1e-6,
+        line_shift=None if args.line_shift_nm is None else args.line_shift_nm * 1e-9,
+        **_common_fields(args, params),
+        **extra,
+    )
+
+
+def _checked_instrument(args):
+    """The flags' instrument (None: the preset's), every instrument and loop flag checked."""
+    preset = aj.get_preset(args.preset)
+    common.refuse_set_base(args.set)
+    params = common.instrument_params(args, preset) if (args.params or args.set) else None
     if args.controller not in TUNABLE_FORMS:
         raise aj.ParameterError("--controller", args.controller, f"one of {', '.join(TUNABLE_FORMS)}")
     if args.robust not in ("mean", "worst"):
@@ -201,26 +238,59 @@ def problem_from_flags(args):
         raise aj.ParameterError("--setpoint", args.setpoint, "A_r / A_f in (0, 1)")
     if args.impact is not None:
         common.choice("--impact", args.impact, aj.run.IMPACTS)
-    extra = {} if speed is None else {"scan_speed": speed * 1e-6}
-    return make_problem(
+    return params
+
+
+def _common_fields(args, params) -> dict:
+    """The `tuning.Problem` fields that calibration lines and measured images share."""
+    return dict(
         envelope=parse_envelope(getattr(args, "envelope", "off"), args.lines),
         impact=args.impact,
         preset=args.preset,
         params=params,
-        surfaces=surfaces,
         form=args.controller,
         estimator=args.estimator,
         setpoint=args.setpoint,
-        periods=periods,
         dt=args.dt_ns * 1e-9,
-        line_length=None if line is None else line * 1e-6,
         q_effective=args.q_effective,
         drive_limit=args.drive_limit,
         reference=not args.own_estimate,
         lines=args.lines,
-        line_shift=None if args.line_shift_nm is None else args.line_shift_nm * 1e-9,
-        **extra,
     )
+
+
+def _sample_problem(args):
+    """``--sample``: the problem of the measured images' row blocks (`tuning.specimen.sample_problem`)."""
+    from ..specimen import sample_problem
+
+    for flag, value in (
+        ("--surfaces", args.surfaces),
+        ("--periods", args.periods),
+        ("--line-um", args.line_um),
+        ("--line-shift-nm", args.line_shift_nm),
+    ):
+        if value is not None:
+            raise aj.ParameterError(flag, value, "left out with --sample (the images give the lines and their width)")
+    params = _checked_instrument(args)
+    if args.lines < 2:
+        raise aj.ParameterError("--lines", args.lines, "at least 2 lines per block with --sample (scanned in order)")
+    scan_lines = SCAN_LINES if args.scan_lines is None else args.scan_lines
+    if not (scan_lines >= 2 * args.lines and scan_lines % args.lines == 0):
+        raise aj.ParameterError(
+            "--scan-lines", scan_lines, f"a multiple of --lines {args.lines}, at least two blocks ({2 * args.lines})"
+        )
+    speed = common.positive("--scan-speed-um-s", args.scan_speed_um_s)
+    files = [f for f in args.sample.split(",") if f]
+    samples = [common.measured_sample(f, args) for f in files]
+    try:
+        return sample_problem(
+            samples,
+            scan_lines=scan_lines,
+            scan_speed=(1000.0 if speed is None else speed) * 1e-6,
+            **_common_fields(args, params),
+        )
+    except aj.ParameterError as err:
+        raise aj.ParameterError("--sample" if err.name == "sample" else err.name, err.value, err.allowed) from None
 
 
 def parse_envelope(text, lines):

@@ -18,13 +18,14 @@ from afmjax.cli.app import Command
 
 from ..compare import DEFAULT_METHODS, LINE_METHODS, METHODS, check_force_bound
 from ..methods import LOOP_PREFIX
-from ..problem import envelope_problem
+from ..problem import envelope_problem, surface_labels
 from . import options
 
 
 def add_arguments(p):
     """The flags of ``afmjax tune``."""
     options.add_problem_flags(p, lines=4)
+    options.add_sample_flags(p)
     p.add_argument(
         "--methods",
         default=None,
@@ -204,7 +205,7 @@ def run(args) -> int:
         truncate=args.truncate_periods or None,
         traces=bool(args.out),
         progress=not args.quiet,
-        on_result=None if args.json else (lambda e: _print_row(e, problem.surfaces)),
+        on_result=None if args.json else (lambda e: _print_row(e, surface_labels(problem))),
         out=args.out,
         replica_noise=args.replica_noise,
         temperature=args.temperature,
@@ -326,7 +327,10 @@ def _print_references(comp):
         h = e["held_out"]
         lo, hi = h["ratio_to_zn_ci95"]
         diss = max(h["surfaces_dissipation_aJ_per_period"])
-        topo = f", topography x ZN-PI {h['topography_ratio_to_zn']:.3g}" if "topography_ratio_to_zn" in h else ""
+        topo = ""
+        if "topography_ratio_to_zn" in h:
+            t_lo, t_hi = h["topography_ratio_to_zn_ci95"]
+            topo = f", topography x ZN-PI {h['topography_ratio_to_zn']:.3g} [{t_lo:.3g}, {t_hi:.3g}]"
         print(
             f"  {e['method']:10} x ZN-PI {h['ratio_to_zn']:.3g} [{lo:.3g}, {hi:.3g}]{topo}, "
             f"sample {diss:.3g} aJ per period"
