@@ -31,6 +31,7 @@ __all__ = [
     "GRIDS",
     "LEVELS",
     "HEIGHT_CHANNELS",
+    "file_format",
 ]
 
 FORMATS = (".spm", ".jpk", ".jpk-qi-image", ".h5-jpk", ".ibw", ".gwy", ".stp", ".top", ".topostats")
@@ -55,7 +56,8 @@ HEIGHT_CHANNELS = {
 }
 
 
-def _suffix(path: str) -> str:
+def file_format(path: str) -> str:
+    """The format ``path``'s name ends in (one of `FORMATS` or `GRIDS`, else its last suffix)."""
     name = os.path.basename(path).lower()
     for s in sorted(FORMATS + GRIDS, key=len, reverse=True):  # '.jpk-qi-image' before '.jpk'
         if name.endswith(s):
@@ -74,16 +76,22 @@ def read_image(path: str, *, channel: str | None = None, pixel_nm: float | None 
     ``pixel_nm``, ``.csv`` rows of comma-separated heights; its pixel size is ``pixel_nm``.
     Raises `ParameterError` naming what is wrong (no such file, format, channel, a non-finite
     or non-2-D image)."""
+    heights, pixel, _ = _read_image(path, channel=channel, pixel_nm=pixel_nm)
+    return heights, pixel
+
+
+def _read_image(path: str, *, channel: str | None, pixel_nm: float | None):
+    """`read_image`'s heights and pixel size, and the channel it read (None for a grid's only array)."""
     if not os.path.isfile(path):
         raise ParameterError("sample", path, "an existing file")
-    suffix = _suffix(path)
+    suffix = file_format(path)
     if suffix in GRIDS:
         heights, pixel = _read_grid(path, suffix, channel)
         pixel = pixel_nm if pixel_nm is not None else pixel
         if pixel is None:
             raise ParameterError("pixel_nm", None, f"the pixel size [nm] of a {suffix} grid (--pixel-nm)")
     elif suffix in FORMATS:
-        heights, pixel = _read_instrument(path, suffix, channel)
+        heights, pixel, channel = _read_instrument(path, suffix, channel)
         pixel = pixel_nm if pixel_nm is not None else pixel
     else:
         raise ParameterError("sample", path, f"a file ending in one of {', '.join(FORMATS + GRIDS)}")
@@ -97,7 +105,7 @@ def read_image(path: str, *, channel: str | None = None, pixel_nm: float | None 
         raise ParameterError("sample", path, f"finite heights ({bad} pixels are NaN or infinite)")
     if not (pixel is not None and np.isfinite(pixel) and pixel > 0):
         raise ParameterError("pixel_nm", pixel, "a pixel size > 0 nm (the file gives none: --pixel-nm)")
-    return heights, float(pixel)
+    return heights, float(pixel), channel
 
 
 def _read_grid(path: str, suffix: str, channel: str):
@@ -122,7 +130,7 @@ def _read_instrument(path: str, suffix: str, channel: str | None):
     names = HEIGHT_CHANNELS[suffix] if channel is None else (channel,)
     for i, name in enumerate(names):
         try:
-            return _read_channel(path, suffix, name)
+            return (*_read_channel(path, suffix, name), name)
         except ParameterError as err:
             if err.name != "channel" or i == len(names) - 1:
                 if channel is None and err.name == "channel":
@@ -275,7 +283,8 @@ def read_sample(
     size from the file or ``pixel_nm`` [nm], or scaled so that the image's width is ``size_um`` [um]."""
     if level not in LEVELS:
         raise ParameterError("level", level, f"one of {', '.join(LEVELS)}")
-    heights, pixel = read_image(path, channel=channel, pixel_nm=pixel_nm)
+    heights, pixel, channel = _read_image(path, channel=channel, pixel_nm=pixel_nm)
+    used = f", channel {channel}" if channel else ""
     if size_um is not None:
         if not (np.isfinite(size_um) and size_um > 0):
             raise ParameterError("size_um", size_um, "a width > 0 um")
@@ -285,7 +294,7 @@ def read_sample(
     rows, cols = heights.shape
     cut = f", cut to {n} x {n}" if rows != cols else ""
     text = (
-        f"{os.path.basename(path)}: {rows} x {cols} pixels of {pixel:.4g} nm{cut}, levelled {level}, "
+        f"{os.path.basename(path)}{used}: {rows} x {cols} pixels of {pixel:.4g} nm{cut}, levelled {level}, "
         f"heights {np.ptp(z[:n, :n]):.3g} nm peak to peak"
     )
     return image_sample(z, pixel, name=os.path.basename(path), description=text)

@@ -196,6 +196,57 @@ def _budget(record: dict) -> str:
     return head + "\n".join(rows)
 
 
+def _formats(record: dict) -> str:
+    rows = [
+        "| file | format | channel | pixels | nm / pixel | width [um] | levelled heights p1 / p99.9 [nm] | "
+        "afmjax image exit | topography RMSE [nm] | wall [s] |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in record["rows"]:
+        rmse = "-" if r["topography_rmse_nm"] is None else f"{r['topography_rmse_nm']:.3g}"
+        rows.append(
+            f"| {r['file']} | {r['format']} | {r['channel']} | {r['pixels'][0]} x {r['pixels'][1]} | "
+            f"{r['pixel_nm']:.4g} | {r['size_um']:.4g} | {r['p1_nm']:.3g} / {r['p999_nm']:.3g} | {r['exit']} | "
+            f"{rmse} | {r['wall_s']:.1f} |"
+        )
+    flags = " ".join(record["image_flags"])
+    return f"Each imaged by `afmjax image --sample FILE {flags}`.\n\n" + "\n".join(rows)
+
+
+def _specimen(record: dict) -> str:
+    def ci(d, key):
+        return "-" if not d or key not in d else f"{d[key]:.3g} [{d[key + '_ci95'][0]:.3g}, {d[key + '_ci95'][1]:.3g}]"
+
+    def loss(d):
+        return "-" if not d else f"{100 * max(d['probe_loss_fraction']):.2g}"
+
+    tuned = record["tuned"]
+    head = (
+        f"Tuned on `{tuned['file']}` ({tuned['description']}) at {record['speed_um_s']:g} um/s: "
+        f"{tuned['problem']['scan_lines']} lines, selected on {', '.join(tuned['problem']['selected'])}, "
+        f"held out {', '.join(tuned['problem']['held_out'])} (fresh noise streams); the tune took "
+        f"{tuned['wall_s']:.0f} s. `loop-…` is the default tune's loop (tuned on the calibration lines), judged "
+        "on the same runs. Every other image: ZN-PI and the default loop on its blocks, both halves.\n\n"
+    )
+    rows = [
+        "| image | method | Kp | Ki [1/s] | ISE x ZN [95 % CI] | topography x ZN | held out: ISE x ZN | "
+        "held out: topography x ZN | topography RMSE [nm] (held out) | tip off the sample [%] (held out) | "
+        "sample [aJ per period] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for part in [tuned, *record["others"]]:
+        for r in part["results"]:
+            p, h = r["problem"], r.get("held_out")
+            rmse = " / ".join(f"{v:.3g}" for v in (h or p)["topography_rmse_nm"])
+            diss = max((h or p)["dissipation_aJ_per_period"])
+            rows.append(
+                f"| {part['file']} | {r['method']} | {r['gains']['kp']:.3g} | {r['gains']['ki']:.3g} | "
+                f"{ci(p, 'ratio_to_zn')} | {ci(p, 'topography_ratio_to_zn')} | {ci(h, 'ratio_to_zn')} | "
+                f"{ci(h, 'topography_ratio_to_zn')} | {rmse} | {loss(h or p)} | {diss:.3g} |"
+            )
+    return head + "\n".join(rows)
+
+
 RECORDS = {
     "tuner_comparison.json": (
         "Every tuning method on the one-line problem, judged on the same runs",
@@ -235,6 +286,16 @@ RECORDS = {
         "The default tune under a time budget (each run a fresh process, the compile cache warm)",
         "python experiments/time_budget.py",
         _budget,
+    ),
+    "measured_formats.json": (
+        "Instrument files read and imaged (AFMReader's public example files)",
+        "python experiments/measured_formats.py --files DIR",
+        _formats,
+    ),
+    "specimen_tune.json": (
+        "Tuned on a measured specimen: the held-out row blocks; the default tune's loop on every image",
+        "python experiments/specimen_tune.py --files DIR --default-loop tuned/loop.toml",
+        _specimen,
     ),
     "held_out_split.json": (
         "The held-out conditions one at a time: the picks over 4 lines against ZN-PI",

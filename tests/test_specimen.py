@@ -117,6 +117,25 @@ def test_top_heights_are_scaled_by_the_whole_z_amplitude(tmp_path):
     assert np.ptp(heights) == pytest.approx(4.53125, rel=1e-9)  # the header's range, decimals included
 
 
+def test_a_topostats_file_is_read_with_its_image_and_scale(tmp_path):
+    # TopoStats' HDF5 layout as AFMReader reads it: the image, its pixel scale, the file's version
+    pytest.importorskip("AFMReader")
+    h5py = pytest.importorskip("h5py")
+    z = _features(16)
+    path = tmp_path / "bump.topostats"
+    with h5py.File(path, "w") as f:
+        f["image"] = z + 0.5  # an offset that the levelling removes
+        f["image_original"] = 2.0 * z
+        f["pixel_to_nm_scaling"] = 1.25
+        f["topostats_file_version"] = 0.2
+    heights, pixel = read_image(str(path))
+    assert pixel == pytest.approx(1.25) and np.array_equal(heights, z + 0.5)
+    assert np.array_equal(read_image(str(path), channel="image_original")[0], 2.0 * z)
+    smp = aj.read_sample(str(path))
+    assert "channel image:" in smp.description and smp.size == pytest.approx(16 * 1.25e-9)
+    assert smp.height(np.array([1.25e-9 * 7.5]), np.array([1.25e-9 * 10.5]))[0] == pytest.approx(3e-9)
+
+
 def test_the_cli_images_a_measured_grid(tmp_path, capsys):
     from tuning.cli import main
 

@@ -275,3 +275,9 @@ def test_the_grids_ki_range_follows_the_levers_time_constant():
     # holds ZN-PI's Ki on this lever (519 /s, below the tapping lever's floor)
     assert lo == pytest.approx(1e3 * (2 * 100 / (2 * np.pi * 284998.3)) / (2 * 200 / (2 * np.pi * 70e3)), rel=1e-4)
     assert lo < 519 < hi and hi / lo == pytest.approx(1e3)
+    # the gradient tuners start at the same place on the lever's scale: Ki scaled alike
+    from tuning.methods import DEFAULT_START, default_start
+
+    assert default_start(tuning.make_problem()) == DEFAULT_START
+    start = default_start(tuning.make_problem(params=soft))
+    assert start["ki"] == pytest.approx(DEFAULT_START["ki"] * lo / KI_RANGE[0]) and start["kp"] == DEFAULT_START["kp"]

@@ -27,10 +27,11 @@ import jax
 import numpy as np
 
 import afmjax as aj
+from afmjax.engage import moved_to
 
 from .calibration import calibration_surface
 from .objective import combine, over_envelope
-from .problem import Prepared
+from .problem import Prepared, start_heights
 from .sweep import log_grid, sweep
 from .zn import decay_ratio, half_cycles, ultimate_gain, zn_rules
 
@@ -101,10 +102,19 @@ def _disturbance_trace(prep: Prepared):
     a_free = float(prep.control.free_amplitude) or float(np.asarray(params.drive_amplitude)[0])  # Q-control: kept A_f
     setpoint = float(prep.control.setpoint) * a_free / aj.units.LENGTH
 
+    # from the engaged state at the step's own start (0), whatever the problem's first surface
+    # starts on: the lever's ZN-PI, not one specimen's. The P-only impacting loop is irregular
+    # well below Ku, and its detector reads a 0.3 nm shift of the start as another Ku (measured
+    # on a measured image's first line: Ku 403 against 34 at its start height of -0.33 nm)
+    initial = prep.initial[0]
+    first = start_heights(prep)[0]
+    if first != 0.0:
+        initial = moved_to(initial, params, prep.run, -first)
+
     @jax.jit
     def estimate(kp, ki, kd):
         control = dataclasses.replace(prep.control, kp=kp, ki=ki, kd=kd)
-        return aj.simulate(params, surface, run, initial=prep.initial[0], control=control).trace.estimate
+        return aj.simulate(params, surface, run, initial=initial, control=control).trace.estimate
 
     n = run.n_steps // run.record_every
     t = np.arange(1, n + 1) * run.record_every * problem.dt

@@ -20,7 +20,7 @@ import numpy as np
 import afmjax as aj
 
 from .kept import Kept
-from .methods import DEFAULT_START, FEEDFORWARD_METHODS, LOOP_PREFIX, METHODS, REGISTRY, Context, loop_method
+from .methods import FEEDFORWARD_METHODS, LOOP_PREFIX, METHODS, REGISTRY, Context, default_start, loop_method
 from .objective import METRICS, SAMPLE_METRICS, Budget, combine, configured, over_budget, surface_metrics
 from .problem import (
     DETECTOR_NOISE,
@@ -191,8 +191,9 @@ def compare(
         ki_range: the grid's Ki range (MIN, MAX) [1/s] (None: `tuning.problem.gain_ranges`,
             scaled to the lever's amplitude time constant).
         grid_out: a folder to keep and resume the grid's chunks.
-        start: the gradient tuner's start, {setting: SI value} (default Kp 1, Ki 1e4 /s and
-            the lock-in bandwidth; grad-q adds q_effective).
+        start: the gradient tuner's start, {setting: SI value} (default Kp 1, Ki 1e4 /s scaled
+            like the grid's Ki range to the lever, and the lock-in bandwidth,
+            `tuning.methods.default_start`; grad-q adds q_effective).
         steps: gradient iterations at most.
         learning_rate: Adam's step in log units.
         starts: gradient chains racing a third of the steps (`tuning.autotune.raced`).
@@ -247,7 +248,7 @@ def compare(
     methods = list(runners)
     if robust not in ("mean", "worst"):
         raise aj.ParameterError("robust", robust, "mean or worst")
-    start = dict(DEFAULT_START) if start is None else dict(start)
+    start = default_start(problem) if start is None else dict(start)
     auto_kp, auto_ki = gain_ranges(problem)
     kp_range = auto_kp if kp_range is None else kp_range
     ki_range = auto_ki if ki_range is None else ki_range

@@ -17,7 +17,7 @@ from afmjax.loop import FEEDFORWARD_DEFAULTS
 from .autotune import SMOOTHING_DIRECTIONS, raced, raced_iterations
 from .baselines import grid_best, simc, step_run_steps, zn, zn_thesis
 from .cmaes import cma_tune
-from .problem import Prepared, Problem, evaluation_steps, prepare, replicate
+from .problem import KI_RANGE, Prepared, Problem, evaluation_steps, gain_ranges, prepare, replicate
 
 __all__ = [
     "Context",
@@ -26,6 +26,7 @@ __all__ = [
     "METHODS",
     "register",
     "DEFAULT_START",
+    "default_start",
     "Q_START",
     "FF_START",
     "FEEDFORWARD_METHODS",
@@ -34,6 +35,16 @@ __all__ = [
 ]
 
 DEFAULT_START = {"kp": 1.0, "ki": 1e4, "lockin_bandwidth": 20e3}
+
+
+def default_start(problem) -> dict:
+    """The gradient tuners' start on ``problem``'s lever: `DEFAULT_START`, its Ki scaled like the
+    grid's range (`tuning.problem.gain_ranges`: by the tapping lever's amplitude time constant over
+    this one's), so that a slow lever does not start at ten times its integral gain."""
+    _, (ki_lo, _) = gain_ranges(problem)
+    return DEFAULT_START | {"ki": DEFAULT_START["ki"] * ki_lo / KI_RANGE[0]}
+
+
 # grad-ff's feedforward start (its gains start at ZN-PI's): the untuned defaults
 # (`afmjax.loop.FEEDFORWARD_DEFAULTS`) with a lead of a fifth of the tapping lever's amplitude
 # time constant 2Q/w = 112 us (tuned in log space, so not 0)

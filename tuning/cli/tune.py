@@ -57,9 +57,10 @@ def add_arguments(p):
     )
     p.add_argument(
         "--start",
-        default="kp=1,ki=1e4,lockin_bandwidth=2e4",
+        default=None,
         help="gradient start: KP,KI or NAME=VALUE,... over any loop setting, e.g. kp=1,ki=1e4,kd=1e-7 "
-        "(default kp=1,ki=1e4,lockin_bandwidth=2e4; grad-q adds q_effective=50; grad-ff starts at ZN-PI's kp, ki with "
+        "(default kp=1,ki=1e4,lockin_bandwidth=2e4 on the tapping lever, Ki scaled like the grid's range on "
+        "another; grad-q adds q_effective=50; grad-ff starts at ZN-PI's kp, ki with "
         "ff_gain=0.2,ff_lead=2e-5,ff_bandwidth=2e4)",
     )
     p.add_argument(
@@ -150,10 +151,10 @@ def run(args) -> int:
             raise aj.ParameterError("--methods", m, f"from {', '.join(METHODS)}, or loop:FILE.toml (your loop file)")
     kp_range = options.parse_range("--kp-range", args.kp_range)
     ki_range = None if args.ki_range == "auto" else options.parse_range("--ki-range", args.ki_range)
-    start = options.parse_start(args.start)
+    start = None if args.start is None else options.parse_start(args.start)
     from afmjax.controllers import FORMS, Gains
 
-    for name in start:
+    for name in start or ():
         if name in Gains._fields and name not in FORMS[problem.form]:
             raise aj.ParameterError(
                 "--start", name, f"a gain of the {problem.form.upper()} controller ({', '.join(FORMS[problem.form])})"
@@ -378,11 +379,12 @@ def _calibrate(args, problem, methods, start) -> dict:
     program's shape), and what the tune's parts then take (`_SMALLER_BATCH` for the batches
     that are not the tuner's)."""
     from ..autotune import race_length, time_rounds
-    from ..methods import FF_START, Q_START
+    from ..methods import FF_START, Q_START, default_start
     from ..problem import evaluation_steps, prepare, replicate
 
     method = next(m for m in methods if m in GRADIENT_METHODS)
-    first = dict(start) | ({"q_effective": Q_START} if method == "grad-q" else {})
+    first = default_start(problem) if start is None else dict(start)
+    first |= {"q_effective": Q_START} if method == "grad-q" else {}
     first |= FF_START if method == "grad-ff" else {}
     noise = dict(
         noise=args.replica_noise, temperature=args.temperature, detector_noise=args.replica_detector_fm * 1e-15
