@@ -222,7 +222,8 @@ def _specimen(record: dict) -> str:
 
     tuned = record["tuned"]
     head = (
-        f"Tuned on `{tuned['file']}` ({tuned['description']}) at {record['speed_um_s']:g} um/s: "
+        f"Tuned (objective: {tuned.get('objective', 'ise')}) on `{tuned['file']}` ({tuned['description']}) at "
+        f"{record['speed_um_s']:g} um/s: "
         f"{tuned['problem']['scan_lines']} lines, selected on {', '.join(tuned['problem']['selected'])}, "
         f"held out {', '.join(tuned['problem']['held_out'])} (fresh noise streams); the tune took "
         f"{tuned['wall_s']:.0f} s. `loop-…` is the default tune's loop (tuned on the calibration lines), judged "

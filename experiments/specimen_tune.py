@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import os
 import sys
 import time
@@ -80,6 +81,12 @@ def main(argv=None):
     ap.add_argument("--tune", default="sample_0.jpk-qi-image", help="the image tuned on (in --files)")
     ap.add_argument("--speed-um-s", type=float, default=250.0, help="scan speed [um/s] (default 250)")
     ap.add_argument("--methods", default="zn,zn-ff,grid,grad-ff", help="the tuners on --tune")
+    ap.add_argument("--objective", default="topography", help="the tuners' objective (default topography)")
+    ap.add_argument(
+        "--part",
+        default="all",
+        help="all, tuned or others: run that part and keep the other from the record --out holds",
+    )
     ap.add_argument("--out", default=results_path("specimen_tune.json"))
     args = ap.parse_args(argv)
 
@@ -95,20 +102,30 @@ def main(argv=None):
 
     loop = f"loop:{args.default_loop}"
     opts = dict(replicas=32, progress=False)
-    record = dict(speed_um_s=args.speed_um_s, default_loop=args.default_loop, machine=machine_info("optax"))
+    record = {}
+    if args.part != "all" and os.path.exists(args.out):
+        with open(args.out) as fh:
+            record = json.load(fh)
+    record |= dict(speed_um_s=args.speed_um_s, default_loop=args.default_loop, machine=machine_info("optax"))
     t0 = time.perf_counter()
-    smp = read(args.tune)
-    problem = sample_problem([smp], scan_speed=args.speed_um_s * 1e-6, envelope=ENVELOPE)
-    comp = tuning.compare(problem, methods=[*args.methods.split(","), loop], **opts)
-    record["tuned"] = dict(
-        file=args.tune,
-        description=smp.description,
-        problem=tuning.problem_dict(problem)["specimen"],
-        wall_s=time.perf_counter() - t0,
-        results=[_summary(e) for e in comp.results],
-    )
-    for r in record["tuned"]["results"]:
-        _line(args.tune, r)
+    if args.part in ("all", "tuned"):
+        smp = read(args.tune)
+        kw = dict(scan_speed=args.speed_um_s * 1e-6, objective=args.objective)
+        problem = sample_problem([smp], envelope=ENVELOPE, **kw)
+        comp = tuning.compare(problem, methods=[*args.methods.split(","), loop], **opts)
+        record["tuned"] = dict(
+            file=args.tune,
+            description=smp.description,
+            objective=args.objective,
+            problem=tuning.problem_dict(problem)["specimen"],
+            wall_s=time.perf_counter() - t0,
+            results=[_summary(e) for e in comp.results],
+        )
+        for r in record["tuned"]["results"]:
+            _line(args.tune, r)
+        save_record(args.out, record)
+    if args.part == "tuned":
+        return
     record["others"] = []
     for name in sorted(os.listdir(args.files)):
         if name == args.tune or file_format(name) not in FORMATS:

@@ -5,7 +5,7 @@ import jax
 import numpy as np
 
 import tuning
-from tuning.compare import _judging, evaluate
+from tuning.judge import _judging, evaluate
 from tuning.objective import configured, surface_metrics
 
 

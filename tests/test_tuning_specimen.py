@@ -99,6 +99,7 @@ def test_a_tiny_tune_on_a_measured_grid(tmp_path, capsys):
     args += ["--scan-lines", "4", "--methods", "zn,zn-ff", "--replicas", "2", "--envelope", "off", "--json"]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
+    assert out["problem"]["objective"] == "topography"  # on a specimen, what the image shows
     specimen = out["problem"]["specimen"]
     assert specimen["selected"] == ["lines 0-1"] and specimen["held_out"] == ["lines 2-3"]
     zn, ff = out["results"]
@@ -130,3 +131,16 @@ def test_a_missing_sample_and_lines_without_one_exit_2(tmp_path, capsys):
     assert "--sample" in capsys.readouterr().err
     assert main(["tune", "--scan-lines", "8", "--dry-run"]) == 2
     assert "--scan-lines" in capsys.readouterr().err
+
+
+def test_the_topography_objective_is_the_squared_rmse():
+    from tuning.objective import METRICS, combine
+
+    metrics = np.zeros((2, len(METRICS)))
+    metrics[:, 0] = [1.0, 3.0]  # ISE
+    metrics[:, 1] = [2.0, 4.0]  # topography RMSE [nm]
+    assert float(combine(metrics)) == pytest.approx(2.0)
+    assert float(combine(metrics, objective="topography")) == pytest.approx(10.0)
+    assert float(combine(metrics, objective="topography", robust="worst")) == pytest.approx(16.0)
+    with pytest.raises(aj.ParameterError, match="objective"):
+        tuning.make_problem(objective="image")

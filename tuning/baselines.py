@@ -261,7 +261,9 @@ def grid_best(
     def scores(p):
         folder = out if p is prep or out is None else os.path.join(out, "envelope")
         swept.append(sweep(p, names, values, chunk=chunk, out=folder, progress=progress)[0])
-        value = [float(combine(m, robust=robust, budget=prep.budget)) for m in swept[-1]]
+        value = [
+            float(combine(m, robust=robust, budget=prep.budget, objective=prep.problem.objective)) for m in swept[-1]
+        ]
         return np.where([np.all(np.isfinite(m)) for m in swept[-1]], value, np.inf)
 
     objective = over_envelope(prep, scores)

@@ -13,15 +13,14 @@ import time
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 import afmjax as aj
 
+from .judge import Judged, evaluate
 from .kept import Kept
 from .methods import FEEDFORWARD_METHODS, LOOP_PREFIX, METHODS, REGISTRY, Context, default_start, loop_method
-from .objective import METRICS, SAMPLE_METRICS, Budget, combine, configured, over_budget, surface_metrics
+from .objective import METRICS, SAMPLE_METRICS, Budget, combine, over_budget
 from .problem import (
     DETECTOR_NOISE,
     Prepared,
@@ -68,17 +67,6 @@ class Comparison(NamedTuple):
     judge: Prepared
 
 
-class Judged(NamedTuple):
-    """Exact-mode judgement of one gain set: ``metrics`` (surfaces, `METRICS`) replica means,
-    ``se`` their standard errors, ``traces`` the first replica's estimated amplitude per record
-    [nm] (or None), ``runs`` (surfaces, replicas, `METRICS`) every run's own metrics."""
-
-    metrics: np.ndarray
-    se: np.ndarray
-    traces: np.ndarray | None
-    runs: np.ndarray
-
-
 def check_force_bound(problem: Problem, max_force_nn: float | None, name: str = "max_force_nn") -> None:
     """Refuse a force bound that is not a force > 0 [nN], or one on a problem whose contact is not
     resolved (with the impact law the contact is an impulse the peak force leaves out);
@@ -94,52 +82,6 @@ def check_force_bound(problem: Problem, max_force_nn: float | None, name: str = 
             "a problem whose contact is resolved (impact 'none'): with the impact law the contact is an "
             "impulse the peak force leaves out; bound the dissipation instead",
         )
-
-
-def evaluate(prep: Prepared, gains: dict, *, traces: bool = False) -> Judged:
-    """Judge ``gains`` {name: SI value} (loop settings, or `INSTRUMENT` ones, see
-    `tuning.objective.configure`) on ``prep``'s exact-mode runs."""
-    names = tuple(gains)
-    values = np.asarray([float(gains[n]) for n in names])
-    runs, est = _judging(prep, names, traces)(values)
-    runs = np.asarray(runs, dtype=float)
-    metrics = runs.mean(axis=1)
-    se = runs.std(axis=1) / np.sqrt(max(prep.replicas - 1, 1))
-    return Judged(metrics, se, None if est is None else np.asarray(est, dtype=float), runs)
-
-
-_JUDGING: dict = {}  # (id(prep), names, traces) -> (prep, compiled judge): what `evaluate` reuses
-
-
-def _judging(prep: Prepared, names: tuple, traces: bool):
-    """The compiled judge of the gains ``names`` on ``prep``: values -> (per-replica metrics, the
-    first replica's amplitude estimate per surface or None), the runs split over the host's
-    devices. One per judged problem, reused for every method judged on it (run op by op on one
-    core, the judge took 2.4x as long: 22.7 s against 9.5 s for 96 four-line runs on 2 cores)."""
-    key = (id(prep), names, traces)
-    hit = _JUDGING.get(key)
-    if hit is not None and hit[0] is prep:
-        return hit[1]
-
-    def judge(values):
-        tuned, control = configured(prep, names, values)
-        runs = surface_metrics(tuned, control, per_replica=True, devices=True)
-        if not traces:
-            return runs, None
-
-        def one(surface, y0, key=None):
-            return aj.simulate(tuned.params, surface, tuned.run, initial=y0, control=control, key=key).trace.estimate
-
-        first = slice(None, None, tuned.replicas)
-        single = jax.tree.map(lambda a: a[first], tuned.surfaces)
-        keys = () if tuned.keys is None else (jnp.asarray(tuned.keys[first]),)
-        return runs, jax.vmap(one)(single, tuned.initial[first], *keys)
-
-    compiled = jax.jit(judge)
-    if len(_JUDGING) >= 16:  # judges of finished comparisons go first
-        _JUDGING.pop(next(iter(_JUDGING)))
-    _JUDGING[key] = (prep, compiled)
-    return compiled
 
 
 def compare(
@@ -374,7 +316,8 @@ def compare(
             judged = judged_at(q, gains)
         if q is not None:
             gains["q_effective"] = q
-        entry = _entry(method, r, gains, judged, labels, robust, budget) | {"wall_s": time.perf_counter() - t1}
+        entry = _entry(method, r, gains, judged, labels, robust, budget, problem.objective)
+        entry["wall_s"] = time.perf_counter() - t1
         parts["runs"] = judged.runs[:, :, 0]  # every judged run's ISE, for the paired comparison
         parts["topography_runs"] = judged.runs[:, :, METRICS.index("topography_rmse_nm")]
         if judged.traces is not None:
@@ -390,7 +333,8 @@ def compare(
         if "ratio_to_zn" not in entry:
             _ratio_to_zn(entry, extra.get("runs", {}).get(entry["method"]), extra, robust, labels)
     if references:
-        _references(results, extra, context, judged_at, robust, labels, budget, problem.q_effective, progress)
+        args = (results, extra, context, judged_at, robust, labels, budget, problem.q_effective, progress)
+        _references(*args, problem.objective)
     if held_out:
         _held_out(results, problem, replicas, noise, robust, budget, progress)
     return Comparison(results, extra, judge)
@@ -436,7 +380,7 @@ def _held_out(results, problem, replicas, noise, robust, budget, progress):
             "scan_speed_m_s": held.scan_speed,
             "periods": held.periods,
             "seed": 1,
-            "objective": float(combine(mean, robust=robust)),
+            "objective": float(combine(mean, robust=robust, objective=problem.objective)),
             "surfaces_ise_nm2_s": mean[:, 0].tolist(),
             "surfaces_dissipation_aJ_per_period": mean[:, col].tolist(),
             "surfaces_topography_rmse_nm": mean[:, METRICS.index("topography_rmse_nm")].tolist(),
@@ -462,13 +406,18 @@ def _held_out(results, problem, replicas, noise, robust, budget, progress):
     bar.close()
 
 
-def _entry(method, r, gains, judged: Judged, labels, robust, budget) -> dict:
-    """One method's result: its gains, the robust objective with its standard error, and per
-    surface the tracking metrics and what the sample feels (replica mean and 95th percentile)."""
+def _entry(method, r, gains, judged: Judged, labels, robust, budget, kind: str = "ise") -> dict:
+    """One method's result: its gains, the robust objective (``kind``, `tuning.Problem`'s
+    ``objective``) with its standard error, and per surface the tracking metrics and what the
+    sample feels (replica mean and 95th percentile)."""
     metrics, se = judged.metrics, judged.se
-    # the standard error of the robust objective: of the mean over surfaces, or of the worst one
-    worst = int(np.argmax(metrics[:, 0]))
-    objective_se = se[worst, 0] if robust == "worst" else float(np.sqrt(np.sum(se[:, 0] ** 2))) / len(se)
+    # each surface's term and its standard error (of RMSE^2: 2 RMSE se_RMSE, to first order); the
+    # robust objective's: of the mean over surfaces, or of the worst one
+    term, term_se = metrics[:, 0], se[:, 0]
+    if kind == "topography":
+        term, term_se = metrics[:, 1] ** 2, 2 * metrics[:, 1] * se[:, 1]
+    worst = int(np.argmax(term))
+    objective_se = term_se[worst] if robust == "worst" else float(np.sqrt(np.sum(term_se**2))) / len(se)
     p95 = np.percentile(judged.runs, 95, axis=1)
     col = METRICS.index
     surfaces = {}
@@ -489,7 +438,7 @@ def _entry(method, r, gains, judged: Judged, labels, robust, budget) -> dict:
     return {
         "method": method,
         "gains": gains,
-        "objective": float(combine(metrics, robust=robust)),
+        "objective": float(combine(metrics, robust=robust, objective=kind)),
         "objective_se": float(objective_se),
         "surfaces": surfaces,
         "within_budget": not over,
@@ -522,7 +471,7 @@ def _ratio_to_zn(entry, runs, extra, robust, surfaces):
         entry["topography_ratio_to_zn_ci95"] = list(t["robust_ci"])
 
 
-def _references(results, extra, context, judged_at, robust, labels, budget, own_q, progress):
+def _references(results, extra, context, judged_at, robust, labels, budget, own_q, progress, kind="ise"):
     """For every pick that runs Q-control at a Q_eff other than the problem's: ZN-PI re-tuned on
     that instrument and the PI grid re-run there, each judged on the pick's replicas. The pick's
     ``ratio_to_zn`` becomes the paired ratio to the better ZN-PI of the two (ZN fails at low Q,
@@ -544,7 +493,7 @@ def _references(results, extra, context, judged_at, robust, labels, budget, own_
                 gains = {k: float(v) for k, v in r.gains.items()}
                 judged = judged_at(q, gains)
                 found[name] = {"gains": gains | {"q_effective": q}, "runs": judged.runs[:, :, 0]} | {
-                    "entry": _entry(f"{name}@q", r, gains | {"q_effective": q}, judged, labels, robust, budget)
+                    "entry": _entry(f"{name}@q", r, gains | {"q_effective": q}, judged, labels, robust, budget, kind)
                 }
             cache[q] = found
         found = cache[q]

@@ -321,14 +321,16 @@ def over_budget(metrics, budget) -> np.ndarray:
     return np.any(np.stack(ex) > 0, axis=0) if ex else np.zeros(np.shape(metrics)[0], bool)
 
 
-def combine(metrics, *, robust: str = "mean", weights=(0.0, 0.0, 0.0), budget=None):
+def combine(metrics, *, robust: str = "mean", weights=(0.0, 0.0, 0.0), budget=None, objective: str = "ise"):
     """One objective from (surfaces, METRICS) ``metrics``: ISE + w_rmse RMSE + w_force F_peak +
-    w_loss loss per surface, then the ``robust`` 'mean' or 'worst' over surfaces. ``budget``: the
+    w_loss loss per surface (``objective`` 'topography': the squared topography RMSE [nm^2] in
+    place of the ISE, `tuning.Problem`), then the ``robust`` 'mean' or 'worst' over surfaces. ``budget``: the
     sample budget (`Budget`, or a number: the most energy [aJ] the sample may take per drive
     period on any surface; None: none); a surface over a bound has its term multiplied by 1 +
     `BUDGET_PENALTY` x the relative excess (a factor per bound), so that tuners keep to it
     (a penalty, not a wall: the smoothed and sampled tuners need a slope to come back)."""
-    per = metrics[:, 0] + weights[0] * metrics[:, 1] + weights[1] * metrics[:, 3] + weights[2] * metrics[:, 2]
+    error = metrics[:, 1] ** 2 if objective == "topography" else metrics[:, 0]
+    per = error + weights[0] * metrics[:, 1] + weights[1] * metrics[:, 3] + weights[2] * metrics[:, 2]
     for excess in _excesses(metrics, as_budget(budget), jnp):
         per = per * (1.0 + BUDGET_PENALTY * excess)
     if robust == "mean":
@@ -347,7 +349,7 @@ def objective(prep: Prepared, names, values, *, robust: str = "mean", weights=(0
     def one(p):
         tuned, control = configured(p, tuple(names), values)
         metrics = surface_metrics(tuned, control, truncate=truncate)
-        return combine(metrics, robust=robust, weights=weights, budget=prep.budget)
+        return combine(metrics, robust=robust, weights=weights, budget=prep.budget, objective=p.problem.objective)
 
     return over_envelope(prep, one)
 

@@ -44,6 +44,7 @@ __all__ = [
     "LINE_SHIFT",
     "JUDGED_FROM",
     "is_block",
+    "OBJECTIVES",
     "first_line",
 ]
 
@@ -82,7 +83,10 @@ class Problem:
     the problem alone); ``specimen``: the problem is a measured image's row blocks
     (`tuning.specimen`): ``surfaces`` are blocks of ``lines`` consecutive scan lines (each
     `afmjax.Surface` leaf with a leading line axis, every line its own row), and the held-out
-    conditions are the specimen's other blocks (None: calibration lines)."""
+    conditions are the specimen's other blocks (None: calibration lines); ``objective``: what
+    the tuners minimise per surface, 'ise' (the amplitude error's ISE [nm^2 s]) or 'topography'
+    (the squared topography RMSE [nm^2], what the image shows: on tall features the tip leaves
+    the sample, where the amplitude error is capped at A_f - A_r whatever the loop does)."""
 
     preset: str = "tapping"
     surfaces: tuple = ("flat", "ramp", "square")
@@ -106,6 +110,10 @@ class Problem:
     line_shift: float | None = None
     envelope: tuple | None = None
     specimen: object = None
+    objective: str = "ise"
+
+
+OBJECTIVES = ("ise", "topography")
 
 
 def is_block(surface) -> bool:
@@ -274,6 +282,8 @@ def make_problem(**kw) -> Problem:
         raise aj.ParameterError("impact", problem.impact, f"one of {', '.join(aj.run.IMPACTS)} (or None: the preset's)")
     if not problem.surfaces:
         raise aj.ParameterError("surfaces", "", "at least one surface")
+    if problem.objective not in OBJECTIVES:
+        raise aj.ParameterError("objective", problem.objective, f"one of {', '.join(OBJECTIVES)}")
     for s in problem.surfaces:
         if not isinstance(s, aj.Surface):
             parse_spec(s)

@@ -81,6 +81,13 @@ def add_problem_flags(p, *, lines: int = 1, envelope: bool = True):
     p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8)")
     p.add_argument("--robust", default="mean", help="mean or worst over the surfaces (default mean)")
     p.add_argument(
+        "--objective",
+        default=None,
+        help="what the tuners minimise per surface: ise (the amplitude error's, the default on calibration lines) or "
+        "topography (the squared topography RMSE, what the image shows; the default with --sample, where the tip "
+        "leaves tall features and the amplitude error is capped while it is off)",
+    )
+    p.add_argument(
         "--replica-noise",
         default="instrument",
         help="what makes replicas differ: instrument (default: the thermal force and the detector's noise, "
@@ -243,7 +250,12 @@ def _checked_instrument(args):
 
 def _common_fields(args, params) -> dict:
     """The `tuning.Problem` fields that calibration lines and measured images share."""
+    from ..problem import OBJECTIVES
+
+    objective = args.objective or ("topography" if getattr(args, "sample", None) else "ise")
+    common.choice("--objective", objective, OBJECTIVES)
     return dict(
+        objective=objective,
         envelope=parse_envelope(getattr(args, "envelope", "off"), args.lines),
         impact=args.impact,
         preset=args.preset,
