@@ -144,3 +144,17 @@ def test_the_topography_objective_is_the_squared_rmse():
     assert float(combine(metrics, objective="topography", robust="worst")) == pytest.approx(16.0)
     with pytest.raises(aj.ParameterError, match="objective"):
         tuning.make_problem(objective="image")
+
+
+def test_the_probe_loss_bound_penalises_time_off_the_sample():
+    from tuning.objective import BUDGET_PENALTY, METRICS, Budget, combine, over_budget
+
+    metrics = np.zeros((2, len(METRICS)))
+    metrics[:, 1] = [2.0, 4.0]
+    metrics[:, METRICS.index("probe_loss_fraction")] = [0.0, 0.02]
+    # a bound of 0: the excess is relative to 1 % of the run (2x over), the second surface only
+    budget = Budget(probe_loss=0.0)
+    expected = (4.0 + 16.0 * (1 + BUDGET_PENALTY * 2.0)) / 2
+    assert float(combine(metrics, objective="topography", budget=budget)) == pytest.approx(expected)
+    assert over_budget(metrics, budget).tolist() == [False, True]
+    assert over_budget(metrics, Budget(probe_loss=0.05)).tolist() == [False, False]

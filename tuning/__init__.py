@@ -3,7 +3,8 @@
 from .autotune import GRADIENTS, TuneResult, autotune, raced, value_and_gradient
 from .calibration import CALIBRATION, calibration_surface, calibration_surfaces
 from .cmaes import CMAResult, cma_tune
-from .compare import DEFAULT_METHODS, LINE_METHODS, METHODS, Comparison, Judged, compare, evaluate
+from .compare import DEFAULT_METHODS, LINE_METHODS, METHODS, Comparison, compare
+from .judge import Judged, evaluate
 from .methods import REGISTRY, Context, MethodResult, register
 from .objective import (
     INSTRUMENT,
@@ -31,11 +32,14 @@ from .problem import (
     replicate,
     surface_labels,
 )
+from .specimen import Specimen, sample_problem
 from .stats import paired_ratio
 from .sweep import REGIMES, log_grid, regimes, sweep
 from .zn import Ultimate, decay_ratio, oscillation_period, ultimate_gain, zn_rules
 
 __all__ = [
+    "sample_problem",
+    "Specimen",
     "METHODS",
     "DEFAULT_METHODS",
     "LINE_METHODS",

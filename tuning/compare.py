@@ -276,17 +276,23 @@ def compare(
     # the sample budget: given, or what ZN-PI's loop gives the sample on the instrument without
     # Q-control (its largest surface), so that no tuned loop treats the sample harder than the
     # manual method does
-    dissipation, manual = max_dissipation_aj, None
-    if dissipation is None:
+    # manual method does; tuned on the topography, which a loop can lower by leaving the tip off
+    # the falling side of tall features, the tip may be off no longer than under ZN-PI either
+    dissipation, manual, loss = max_dissipation_aj, None, None
+    if dissipation is None or problem.objective == "topography":
         t1 = time.perf_counter()
         plain = context(None, None)
         r = REGISTRY["zn"](plain)
         runs = judged_at(None, {k: float(v) for k, v in r.gains.items()})
-        dissipation = float(np.max(runs.metrics[:, METRICS.index("dissipation_aJ_per_period")]))
+        if dissipation is None:
+            dissipation = float(np.max(runs.metrics[:, METRICS.index("dissipation_aJ_per_period")]))
+        if problem.objective == "topography":
+            loss = float(np.max(runs.metrics[:, METRICS.index("probe_loss_fraction")]))
         manual = (r, runs, time.perf_counter() - t1)
-    budget = Budget(dissipation, max_force_nn)
+    budget = Budget(dissipation, max_force_nn, loss)
     extra["budget_aJ_per_period"] = dissipation
     extra["budget_force_nN"] = max_force_nn
+    extra["budget_probe_loss"] = loss
     ctx = context(problem.q_effective, budget)
     bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:

@@ -292,11 +292,19 @@ BUDGET_PENALTY = 30.0  # a surface 10 % over the sample budget counts 4x its err
 
 class Budget(NamedTuple):
     """The sample budget: the most energy [aJ] the sample may take per drive period
-    (``dissipation_aj``) and the largest contact force [nN] (``force_nn``, meaningful only
-    where contact is resolved: impact 'none'), on any surface; None: that one unbounded."""
+    (``dissipation_aj``), the largest contact force [nN] (``force_nn``, meaningful only
+    where contact is resolved: impact 'none') and the largest fraction of the run the tip may
+    spend off the sample (``probe_loss``, its excess relative to the bound or to `LOSS_FLOOR`,
+    the larger), on any surface; None: that one unbounded."""
 
     dissipation_aj: float | None = None
     force_nn: float | None = None
+    probe_loss: float | None = None
+
+
+# a probe-loss bound's excess is relative to the bound or to 1 % of the run, the larger: a bound
+# of 0 (the manual loop never lost the tip) still has a slope to come back along
+LOSS_FLOOR = 0.01
 
 
 def as_budget(budget) -> Budget:
@@ -312,6 +320,9 @@ def _excesses(metrics, budget: Budget, xp):
     for bound, key in ((budget.dissipation_aj, "dissipation_aJ_per_period"), (budget.force_nn, "peak_force_nN")):
         if bound is not None:
             out.append(xp.maximum(metrics[:, METRICS.index(key)] / bound - 1.0, 0.0))
+    if budget.probe_loss is not None:
+        loss = metrics[:, METRICS.index("probe_loss_fraction")]
+        out.append(xp.maximum((loss - budget.probe_loss) / max(budget.probe_loss, LOSS_FLOOR), 0.0))
     return out
 
 

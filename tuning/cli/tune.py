@@ -227,6 +227,7 @@ def run(args) -> int:
         "results": comp.results,
         "budget_aJ_per_period": comp.extra["budget_aJ_per_period"],
         "budget_force_nN": comp.extra["budget_force_nN"],
+        "budget_probe_loss": comp.extra.get("budget_probe_loss"),
         "wall_s": time.perf_counter() - t0,
         "provenance": aj.provenance.provenance(argv=args.argv, params=comp.judge.params),
     }
@@ -313,6 +314,8 @@ def _print_references(comp):
     """The sample budget, and each Q-controlled pick against the better ZN-PI and the grid on its instrument."""
     force = comp.extra.get("budget_force_nN")
     also = f" and {force:.4g} nN peak force" if force is not None else ""
+    loss = comp.extra.get("budget_probe_loss")
+    also += f", the tip off the sample {100 * loss:.2g} % of the run at most" if loss is not None else ""
     print(f"sample budget {comp.extra['budget_aJ_per_period']:.4g} aJ per period{also} on any surface ('*': over it)")
     envelope = comp.judge.problem.envelope
     if envelope is not None:
