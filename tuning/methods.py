@@ -11,6 +11,8 @@ import os
 from collections.abc import Callable
 from typing import NamedTuple
 
+import numpy as np
+
 import afmjax as aj
 from afmjax.loop import FEEDFORWARD_DEFAULTS
 
@@ -208,7 +210,16 @@ def _grad_ff(ctx: Context) -> MethodResult:
     # starts where zn-ff stands (ZN-PI's gains, the untuned feedforward, a lead to be tuned in log
     # space) and shapes feedback and feedforward together: what tuning adds over the structure
     _needs_lines(ctx, "grad-ff")
-    start = dict(ctx.options["start"]) | {k: v for k, v in _zn(ctx).gains.items() if k in ("kp", "ki")} | FF_START
+    feedback = {k: v for k, v in _zn(ctx).gains.items() if k in ("kp", "ki")}
+    grid = ctx.shared.get("grid")
+    if ctx.problem.objective == "topography" and grid is not None:
+        # a topography tune keeps the tip off the sample no longer than under ZN-PI: ZN-PI's own
+        # point sits on that bound's edge, where the penalty's slope swamps the error's (measured
+        # on a measured image: grad-ff from there ended level with ZN-PI). It starts from the
+        # grid's pick instead, where the grid ran before it
+        best = int(np.argmin(grid["objective"]))
+        feedback = dict(zip(grid["names"], np.asarray(grid["values"])[best].tolist(), strict=True))
+    start = dict(ctx.options["start"]) | feedback | FF_START
     return _gradient(ctx, start, "history_ff")
 
 

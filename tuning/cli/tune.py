@@ -267,7 +267,8 @@ def _write_loops(comp, problem, folder):
         gains = dict(e["gains"])
         q = gains.pop("q_effective", None)
         control = dataclasses.replace(comp.judge.control, **gains)
-        note = f"afmjax tune: method {e['method']}, objective {e['objective']:.4g} nm^2 s"
+        unit = "nm^2 (topography)" if problem.objective == "topography" else "nm^2 s"
+        note = f"afmjax tune: method {e['method']}, objective {e['objective']:.4g} {unit}"
         kw = dict(preset=problem.preset, params=plain, base=base, q_effective=q, drive_limit=problem.drive_limit)
         paths = [os.path.join(folder, "loops", f"{e['method']}.toml")]
         if e is best:
