@@ -127,17 +127,17 @@ def _read_grid(path: str, suffix: str, channel: str):
 
 
 def _read_instrument(path: str, suffix: str, channel: str | None):
+    """(image, pixel size, the channel read): ``channel``, or the first of the format's
+    `HEIGHT_CHANNELS` that the file has."""
     names = HEIGHT_CHANNELS[suffix] if channel is None else (channel,)
-    for i, name in enumerate(names):
+    for name in names:
         try:
             return (*_read_channel(path, suffix, name), name)
         except ParameterError as err:
-            if err.name != "channel" or i == len(names) - 1:
-                if channel is None and err.name == "channel":
-                    raise ParameterError(
-                        "channel", None, f"a height channel ({', '.join(names)} not in this file; --channel names one)"
-                    ) from None
+            if err.name != "channel" or channel is not None:
                 raise
+            found = err.allowed
+    raise ParameterError("channel", None, f"a height channel: none of {', '.join(names)} ({found}); --channel")
 
 
 def _read_channel(path: str, suffix: str, channel: str):
