@@ -158,3 +158,27 @@ def test_the_probe_loss_bound_penalises_time_off_the_sample():
     assert float(combine(metrics, objective="topography", budget=budget)) == pytest.approx(expected)
     assert over_budget(metrics, budget).tolist() == [False, True]
     assert over_budget(metrics, Budget(probe_loss=0.05)).tolist() == [False, False]
+
+
+@pytest.mark.parametrize("objective", ["ise", "topography"])
+def test_grad_ff_starts_from_the_grids_pick_on_a_topography_tune(monkeypatch, objective):
+    # ZN-PI's own time off the sample bounds a topography tune: its point sits on the bound's
+    # edge, so grad-ff starts from the grid's pick there (where the grid ran), from ZN-PI's else
+    import types
+
+    from tuning import methods
+    from tuning.zn import Ultimate, zn_rules
+
+    problem = tuning.make_problem(lines=2, objective=objective)
+    stub = types.SimpleNamespace(params=aj.get_preset("tapping").params, problem=problem)
+    grid = {"names": ["kp", "ki"], "values": np.array([[1.0, 1e4], [2.5, 3e3], [9.0, 1e5]]), "objective": [3, 1, 2]}
+    ultimate = Ultimate(20.0, 1e-4, 0)
+    shared = {"ultimate": ultimate, "grid": grid}
+    ctx = methods.Context(problem, stub, stub, {}, 2, "mean", {"start": dict(methods.DEFAULT_START)}, False, shared)
+    seen = {}
+    monkeypatch.setattr(methods, "_gradient", lambda ctx, start, history: seen.setdefault("start", start))
+    methods.REGISTRY["grad-ff"](ctx)
+    zn_pi = zn_rules(ultimate.ku, ultimate.tu)["pi"]
+    expected = {"kp": 2.5, "ki": 3e3} if objective == "topography" else {"kp": zn_pi["kp"], "ki": zn_pi["ki"]}
+    assert {k: seen["start"][k] for k in ("kp", "ki")} == pytest.approx(expected)
+    assert seen["start"]["ff_gain"] == methods.FF_START["ff_gain"]
