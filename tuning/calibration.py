@@ -19,7 +19,15 @@ import numpy as np
 
 import afmjax as aj
 
-__all__ = ["CALIBRATION", "SIZES", "calibration_surface", "calibration_surfaces", "surface_label", "parse_spec"]
+__all__ = [
+    "CALIBRATION",
+    "SIZES",
+    "calibration_surface",
+    "calibration_surfaces",
+    "surface_label",
+    "parse_spec",
+    "is_block",
+]
 
 NM, UM = 1e-9, 1e-6
 CALIBRATION = ("flat", "ramp", "square", "step", "sine", "profile")
@@ -111,10 +119,16 @@ def calibration_surface(spec: str, length: float, scan_speed: float) -> aj.Surfa
     return aj.profile(x, z, scan_speed=scan_speed)
 
 
+def is_block(surface) -> bool:
+    """Whether ``surface`` is a block of lines (`afmjax.Surface` leaves with a leading line axis:
+    `tuning.specimen`'s measured lines; inside a vmap over surfaces, one surface's)."""
+    return isinstance(surface, aj.Surface) and np.ndim(surface.p) == 2
+
+
 def calibration_surfaces(surfaces, length: float, scan_speed: float) -> list:
     """Every one of ``surfaces`` (specs, or `afmjax.Surface` profiles used as they are) as a
     profile of one table length, scanned at ``scan_speed`` [m/s] over ``length`` [m]."""
-    if surfaces and all(isinstance(s, aj.Surface) and np.ndim(s.p) == 2 for s in surfaces):
+    if surfaces and all(is_block(s) for s in surfaces):
         # blocks of measured lines (`tuning.specimen`): one table size already, each line at the speed
         return [dataclasses.replace(s, scan_speed=np.full(np.shape(s.p)[0], float(scan_speed))) for s in surfaces]
     points = []

@@ -18,7 +18,7 @@ import numpy as np
 
 import afmjax as aj
 
-from .problem import JUDGED_FROM, Prepared, engaged_initial, line_shift_of, q_floor_of
+from .problem import JUDGED_FROM, Prepared, engaged_initial, is_block, line_shift_of, q_floor_of
 
 __all__ = [
     "Budget",
@@ -205,7 +205,7 @@ def _lines_row(prep: Prepared, params, control, surface, y0, key=None):
     row); the sums are those of every scan (trace and retrace) from line `JUDGED_FROM` on, the
     late spread that of the last scan."""
     n = prep.problem.lines
-    if jnp.ndim(surface.p) == 2:
+    if is_block(surface):
         lines = surface
     else:
         shift = line_shift_of(prep.problem)

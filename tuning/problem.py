@@ -18,7 +18,7 @@ import numpy as np
 import afmjax as aj
 from afmjax.loop import Control, LoopSpec, make_control
 
-from .calibration import calibration_surfaces, parse_spec, surface_label
+from .calibration import calibration_surfaces, is_block, parse_spec, surface_label
 
 __all__ = [
     "Problem",
@@ -114,11 +114,6 @@ class Problem:
 
 
 OBJECTIVES = ("ise", "topography")
-
-
-def is_block(surface) -> bool:
-    """Whether ``surface`` is a block of lines (`afmjax.Surface` leaves with a leading line axis)."""
-    return isinstance(surface, aj.Surface) and np.ndim(surface.p) == 2
 
 
 def first_line(surface):
