@@ -248,6 +248,33 @@ def _specimen(record: dict) -> str:
     return head + "\n".join(rows)
 
 
+def _seeds(record: dict) -> str:
+    def ci(value, bounds):
+        return f"{value:.3g} [{bounds[0]:.3g}, {bounds[1]:.3g}]"
+
+    rows = [
+        "| seed | final pick: Kp / Ki [1/s] / L | x ZN-PI [95 % CI] | held out x ZN-PI [95 % CI] | finalist picked "
+        "(0: the search's own best) | within the sample budget | the search's own best: x ZN-PI / held out |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in record["rows"]:
+        f, s, g = r["final"], r["search"], r["final"]["gains"]
+        rows.append(
+            f"| {r['seed']} | {g['kp']:.3g} / {g['ki']:.3g} / {g.get('ff_gain', float('nan')):.2f} | "
+            f"{ci(f['ratio'], f['ci95'])} | {ci(f['held_out'], f['held_out_ci95'])} | {f['picked']} | "
+            f"{f['within_budget']} | {s['ratio']:.3g} / {s['held_out']:.3g} |"
+        )
+    lines = []
+    for which, label in (("final", "final pick"), ("search", "the search's own best")):
+        m = record["summary"][which]
+        lines.append(
+            f"- {label}: median {m['median']:.3g} x ZN-PI, seeds from -{100 * m['below']:.0f} % to "
+            f"+{100 * m['above']:.0f} % of it; held out median {m['held_out_median']:.3g}, worst "
+            f"{m['held_out_worst']:.3g}"
+        )
+    return "\n".join(rows) + "\n\n" + "\n".join(lines)
+
+
 RECORDS = {
     "tuner_comparison.json": (
         "Every tuning method on the one-line problem, judged on the same runs",
@@ -297,6 +324,11 @@ RECORDS = {
         "Tuned on a measured specimen: the held-out row blocks; the default tune's loop on every image",
         "python experiments/specimen_tune.py --files DIR --default-loop tuned/loop.toml",
         _specimen,
+    ),
+    "tune_seeds.json": (
+        "The default tune's grad-ff over seeds: the final pick on fresh runs beside the search's own best",
+        "python experiments/tune_seeds.py",
+        _seeds,
     ),
     "held_out_split.json": (
         "The held-out conditions one at a time: the picks over 4 lines against ZN-PI",

@@ -61,6 +61,16 @@ def test_raced_chains_continue_the_best_and_count_every_evaluation():
     assert raced.history[2]["exact_objective"] == pytest.approx(min(raced.chains), rel=1e-6)  # same point, same runs
     assert raced.objective <= min(raced.chains)
     assert [row["iteration"] for row in raced.history] == list(range(len(raced.history)))
+    # the final pick's candidates, per chain: the loser's race, the winner's race and continuation
+    assert len(raced.points) == 2 and len(raced.points[1 - winner]) == 2
+    assert len(raced.points[winner]) == 2 + len(raced.history[2:])
+    assert min(v for v, _ in raced.points[winner]) == pytest.approx(raced.objective)
+    # race_fraction 1: both chains run every step, nothing goes on alone
+    both = tuning.raced(
+        None, exact, start, starts=2, steps=3, race_fraction=1.0, gradient="smoothing", directions=2, progress=False
+    )
+    assert [len(p) for p in both.points] == [3, 3] and both.evaluations == {"gradients": 0, "exact": 2 * 3 * 5}
+    assert both.objective == pytest.approx(min(both.chains)) and "continued" not in {r["chain"] for r in both.history}
     with pytest.raises(aj.ParameterError, match="starts"):
         tuning.raced(exact, exact, start, starts=0, steps=3, gradient="smoothing", progress=False)
 

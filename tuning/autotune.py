@@ -93,7 +93,9 @@ class TuneResult(NamedTuple):
     """``gains`` {name: SI value} (best in exact mode); ``objective`` its exact robust objective;
     ``history`` one dict per iteration (smooth objective, exact objective where evaluated, gains);
     ``evaluations`` (smooth gradients, exact runs); ``wall_s``; ``chains``: from `raced`, the
-    best objective each raced chain reached (empty for one chain)."""
+    best objective each raced chain reached (empty for one chain); ``points``: per chain, every
+    point it evaluated exactly, as (objective, gains) pairs (`tuning.finalist.final_pick`'s
+    candidates; a raced chain's continuation is its winner's)."""
 
     gains: dict
     objective: float
@@ -101,6 +103,7 @@ class TuneResult(NamedTuple):
     evaluations: dict
     wall_s: float
     chains: tuple = ()
+    points: tuple = ()
 
 
 def autotune(
@@ -299,7 +302,8 @@ def _chain(
     evaluations = {"gradients": n_grad, "exact": n_exact}
     if gradient == "smoothing":  # no surrogate gradients: each iteration is 2 K + 1 exact evaluations
         evaluations = {"gradients": 0, "exact": n_grad * (2 * directions + 1)}
-    return TuneResult(best[1], best[0], history, evaluations, 0.0)
+    points = tuple((row["exact_objective"], row["gains"]) for row in history if row["exact_objective"] is not None)
+    return TuneResult(best[1], best[0], history, evaluations, 0.0, points=(points,))
 
 
 def raced(
@@ -322,7 +326,9 @@ def raced(
     Q_eff tuned, single chains from the same start ended at 0.02-0.05 x ZN for some seeds and at
     0.86-1.2 x ZN for others (a basin at Q_eff ~ 40), and the basins part within the first third
     of the iterations. A race needs 2 iterations per chain (the first is the common start), so
-    below that (fewer than 6 ``steps`` at a third) one chain runs. ``deadline``: as `autotune`'s,
+    below that (fewer than 6 ``steps`` at a third) one chain runs. ``race_fraction`` 1: every
+    chain runs all ``steps`` and none goes on (the best is the best of any chain; ``points`` keeps
+    each chain's for a final pick among them). ``deadline``: as `autotune`'s,
     over the race and what follows it. ``options``: `autotune`'s. Evaluations add up over every
     chain."""
     if not (isinstance(starts, int) and starts >= 1):
@@ -370,6 +376,7 @@ def raced(
     winner = min(chains, key=lambda r: r.objective)
     parts, history = list(chains), [dict(row, chain=chains.index(winner)) for row in winner.history]
     best = winner
+    points = [c.points[0] for c in chains]
     per = (time.perf_counter() - t0) / race  # a race iteration's time (compiling included)
     if steps > race and (deadline is None or time.perf_counter() + per < deadline):
         rest = autotune(
@@ -383,11 +390,18 @@ def raced(
             **options,
         )
         parts.append(rest)
+        points[chains.index(winner)] += rest.points[0]
         history += [dict(row, iteration=row["iteration"] + len(history), chain="continued") for row in rest.history]
         best = min((winner, rest), key=lambda r: r.objective)
     evaluations = {k: sum(r.evaluations[k] for r in parts) for k in winner.evaluations}
     return TuneResult(
-        best.gains, best.objective, history, evaluations, time.perf_counter() - t0, tuple(r.objective for r in chains)
+        best.gains,
+        best.objective,
+        history,
+        evaluations,
+        time.perf_counter() - t0,
+        tuple(r.objective for r in chains),
+        tuple(points),
     )
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 import afmjax as aj
 
+from .finalist import FINALISTS
 from .judge import Judged, evaluate
 from .kept import Kept
 from .methods import FEEDFORWARD_METHODS, LOOP_PREFIX, METHODS, REGISTRY, Context, default_start, loop_method
@@ -96,9 +97,10 @@ def compare(
     ki_range: tuple[float, float] | None = None,
     grid_out: str | None = None,
     start: dict | None = None,
-    steps: int = 24,
+    steps: int = 16,
     learning_rate: float = 1.0,
     starts: int = 2,
+    race_fraction: float = 1.0,
     truncate: float | None = 20.0,
     traces: bool = False,
     progress: bool = True,
@@ -114,6 +116,7 @@ def compare(
     held_out: bool = True,
     seed: int = 0,
     time_budget_s: float | None = None,
+    finalists: int = FINALISTS,
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` and judge every result on the same exact runs.
 
@@ -136,9 +139,13 @@ def compare(
         start: the gradient tuner's start, {setting: SI value} (default Kp 1, Ki 1e4 /s scaled
             like the grid's Ki range to the lever, and the lock-in bandwidth,
             `tuning.methods.default_start`; grad-q adds q_effective).
-        steps: gradient iterations at most.
+        steps: gradient iterations at most, per chain.
         learning_rate: Adam's step in log units.
-        starts: gradient chains racing a third of the steps (`tuning.autotune.raced`).
+        starts: gradient chains (`tuning.autotune.raced`), each from the start with its own
+            random directions.
+        race_fraction: the fraction of ``steps`` the chains race before the best goes on alone;
+            1 (the default): every chain runs all its steps and the final pick chooses among
+            their best points (``finalists``).
         truncate: AD gradients backpropagate through segments of this many periods.
         traces: keep each method's error traces (for the plots).
         progress: progress bars on stderr.
@@ -167,6 +174,9 @@ def compare(
             their iterations by when what is left to do must start (each later pick's judging
             and every pick's held-out judging, at the time the first judging took: `_reserve`),
             keeping their best so far; None: no limit.
+        finalists: the grid and the gradient tuners re-select among their this many best points
+            on fresh runs, `FINAL_REPLICAS` per surface that neither selection nor judging uses
+            (`tuning.finalist`); 0: each keeps its search's own best.
 
     Returns:
         A `Comparison`: ``results`` (one dict per method), the judge's prepared problem and
@@ -199,6 +209,8 @@ def compare(
             "max_dissipation_aj", max_dissipation_aj, "an energy > 0 aJ per period (or None: ZN-PI's)"
         )
     check_force_bound(problem, max_force_nn)
+    if not (isinstance(finalists, int) and not isinstance(finalists, bool) and finalists >= 0):
+        raise aj.ParameterError("finalists", finalists, "a whole number >= 0 of points re-selected (0: off)")
     if time_budget_s is not None and not (np.isfinite(time_budget_s) and time_budget_s > 0):
         raise aj.ParameterError("time_budget_s", time_budget_s, "a time > 0 s (or None: no limit)")
     t_start = time.perf_counter()
@@ -219,6 +231,7 @@ def compare(
         "steps": steps,
         "learning_rate": learning_rate,
         "starts": starts,
+        "race_fraction": race_fraction,
         "truncate": truncate,
         "traces": traces,
         "replica_noise": replica_noise,
@@ -230,6 +243,7 @@ def compare(
         "references": references,
         "held_out": held_out,
         "seed": seed,
+        "finalists": finalists,
     }
     keep = Kept(out, settings) if out is not None else None
     options = dict(
@@ -241,9 +255,11 @@ def compare(
         steps=steps,
         learning_rate=learning_rate,
         starts=starts,
+        race_fraction=race_fraction,
         truncate=truncate,
         gradient=gradient,
         seed=seed,
+        finalists=finalists,
     )
     labels = surface_labels(problem)
     judging = []  # seconds each judged evaluation took, for the time budget's reserve

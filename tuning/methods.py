@@ -8,6 +8,7 @@ lists them in the order `compare` runs them by default. A method picks gains onl
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -19,6 +20,7 @@ from afmjax.loop import FEEDFORWARD_DEFAULTS
 from .autotune import SMOOTHING_DIRECTIONS, raced, raced_iterations
 from .baselines import grid_best, simc, step_run_steps, zn, zn_thesis
 from .cmaes import cma_tune
+from .finalist import final_pick, fresh_runs
 from .problem import KI_RANGE, Prepared, Problem, evaluation_steps, gain_ranges, prepare, replicate
 
 __all__ = [
@@ -169,9 +171,30 @@ def _grid(ctx: Context) -> MethodResult:
         if abs(r["gains"][name] / bound - 1.0) < 1e-6
     ]
     info = {"on_range_bound": edges} if edges else {}
-    return MethodResult(
-        r["gains"], r["evaluations"], r["evaluations"] * _evaluation_steps(ctx, 1), info, {"grid": r["grid"]}
-    )
+    work = r["evaluations"] * _evaluation_steps(ctx, 1)
+    grid = r["grid"]
+    points = zip(np.asarray(grid["objective"]).tolist(), _rows(grid["names"], grid["values"]), strict=True)
+    gains, evaluations, more = _finally(ctx, r["gains"], [list(points)], info)
+    return MethodResult(gains, r["evaluations"] + evaluations, work + more, info, {"grid": grid | {"pick": gains}})
+
+
+def _rows(names, values) -> list:
+    return [dict(zip(names, row, strict=True)) for row in np.asarray(values, dtype=float).tolist()]
+
+
+def _finally(ctx: Context, searched: dict, groups, info: dict, instrument: bool = False):
+    """The search's pick re-selected among its best points on fresh runs (`tuning.finalist`),
+    where the options ask for finalists: (gains, exact evaluations, trajectory-steps); ``info``
+    gets the finalists and the search's own pick."""
+    keep = ctx.options.get("finalists", 0)
+    if not keep:
+        return searched, 0, 0
+    t0 = time.perf_counter()
+    fresh = fresh_runs(ctx.select, ctx.replicas, noise=ctx.noise)
+    gains, final = final_pick(fresh, groups, robust=ctx.robust, keep=keep)
+    info["final"] = final | {"search_pick": dict(searched), "wall_s": time.perf_counter() - t0}
+    ran = keep if final["finalists"] else 0  # the batch is padded to ``keep``: the work is its
+    return gains, len(final["finalists"]), ran * _evaluation_steps(ctx, fresh.replicas, instrument=instrument)
 
 
 def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
@@ -191,13 +214,16 @@ def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
         gradient=o["gradient"],
         seed=o.get("seed", 0),
         deadline=o.get("deadline"),
+        race_fraction=o.get("race_fraction", 1.0),
     )
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
-    work = n_eval * _evaluation_steps(ctx, ctx.select.replicas, instrument="q_effective" in start)
+    instrument = "q_effective" in start
+    work = n_eval * _evaluation_steps(ctx, ctx.select.replicas, instrument=instrument)
     info = {"chains": list(tuned.chains)} if tuned.chains else {}  # each raced chain's best, for the record
     if o.get("deadline") is not None:  # what the time budget left of the planned iterations
         info["iterations"] = [len(tuned.history), o["steps"]]  # the winning path's, run and planned
-    return MethodResult(tuned.gains, n_eval, work, info, {history: tuned.history})
+    gains, more_eval, more = _finally(ctx, tuned.gains, tuned.points, info, instrument)
+    return MethodResult(gains, n_eval + more_eval, work + more, info, {history: tuned.history})
 
 
 @register("grad")
@@ -218,7 +244,7 @@ def _grad_ff(ctx: Context) -> MethodResult:
         # on a measured image: grad-ff from there ended level with ZN-PI). It starts from the
         # grid's pick instead, where the grid ran before it
         best = int(np.argmin(grid["objective"]))
-        feedback = dict(zip(grid["names"], np.asarray(grid["values"])[best].tolist(), strict=True))
+        feedback = grid.get("pick") or dict(zip(grid["names"], np.asarray(grid["values"])[best].tolist(), strict=True))
     start = dict(ctx.options["start"]) | feedback | FF_START
     return _gradient(ctx, start, "history_ff")
 
@@ -232,7 +258,7 @@ def _grad_q(ctx: Context) -> MethodResult:
 def _cma(ctx: Context, factor: int) -> MethodResult:
     # CMA-ES searches grad-q's vector with grad-q's budget of exact evaluations (or a multiple)
     # grad-q's count when it ran; otherwise what it would use at most (smoothing: 2 K + 1 per iteration)
-    iterations = raced_iterations(ctx.options["steps"], ctx.options["starts"])
+    iterations = raced_iterations(ctx.options["steps"], ctx.options["starts"], ctx.options.get("race_fraction", 1.0))
     per = 2 * SMOOTHING_DIRECTIONS + 1 if ctx.options["gradient"] == "smoothing" else None
     fallback = iterations * per if per else iterations + -(-iterations // 3) + 1
     budget = ctx.shared.get("grad_q_evaluations", fallback) * factor

@@ -17,6 +17,7 @@ import afmjax as aj
 from afmjax.cli.app import Command
 
 from ..compare import DEFAULT_METHODS, LINE_METHODS, METHODS, check_force_bound
+from ..finalist import FINAL_REPLICAS, FINALISTS
 from ..methods import LOOP_PREFIX
 from ..problem import envelope_problem, surface_labels
 from . import options
@@ -41,13 +42,20 @@ def add_arguments(p):
         help="Ki range of the grid MIN,MAX [1/s] (default auto: 1e3,1e6 on the tapping lever, scaled by its amplitude "
         "time constant 2Q/w over the lever's; a pick on a range's bound is flagged)",
     )
-    p.add_argument("--steps", type=int, default=24, help="gradient iterations at most (default 24)")
+    p.add_argument("--steps", type=int, default=16, help="gradient iterations at most, per chain (default 16)")
     p.add_argument("--learning-rate", type=float, default=1.0, help="Adam step on log gains (default 1.0)")
     p.add_argument(
         "--starts",
         type=int,
         default=2,
-        help="gradient tuner chains racing a third of --steps; the best goes on (default 2)",
+        help="gradient tuner chains, each on its own random directions (default 2)",
+    )
+    p.add_argument(
+        "--race-fraction",
+        type=float,
+        default=1.0,
+        help="the fraction of --steps the chains race before the best goes on alone (default 1: every chain runs "
+        "its steps, and the final pick chooses among their best points, see --finalists)",
     )
     p.add_argument(
         "--seed",
@@ -89,6 +97,14 @@ def add_arguments(p):
         default=8,
         help="runs per surface that the grid-free tuners (grad, grad-q, cma) select on, disjoint from the judging "
         "ones (default 8)",
+    )
+    p.add_argument(
+        "--finalists",
+        type=int,
+        default=FINALISTS,
+        help=f"the grid and the gradient tuners re-select among their this many best points on {FINAL_REPLICAS} "
+        f"fresh runs per surface that neither selection nor judging uses (default {FINALISTS}; 0: the search's own "
+        "best)",
     )
     p.add_argument(
         "--out",
@@ -179,6 +195,10 @@ def run(args) -> int:
         raise aj.ParameterError("--starts", args.starts, "1 to 16 gradient tuner chains")
     if args.seed < 0:
         raise aj.ParameterError("--seed", args.seed, "a whole number >= 0")
+    if not 0.0 < args.race_fraction <= 1.0:
+        raise aj.ParameterError("--race-fraction", args.race_fraction, "a fraction of --steps in (0, 1]")
+    if not 0 <= args.finalists <= 64:
+        raise aj.ParameterError("--finalists", args.finalists, "0 to 64 points re-selected (0: off)")
     budget = args.max_dissipation_aj
     if budget is not None and not (np.isfinite(budget) and budget > 0):
         raise aj.ParameterError("--max-dissipation-aj", budget, "an energy > 0 aJ per period")
@@ -202,6 +222,7 @@ def run(args) -> int:
         steps=args.steps,
         learning_rate=args.learning_rate,
         starts=args.starts,
+        race_fraction=args.race_fraction,
         seed=args.seed,
         truncate=args.truncate_periods or None,
         traces=bool(args.out),
@@ -213,6 +234,7 @@ def run(args) -> int:
         detector_noise=args.replica_detector_fm * 1e-15,
         gradient=args.gradient,
         select_replicas=args.select_replicas,
+        finalists=args.finalists,
         max_dissipation_aj=budget,
         max_force_nn=force,
         references=not args.no_references,
@@ -396,13 +418,16 @@ def _calibrate(args, problem, methods, start) -> dict:
     exact = prepare(problem)
     select = replicate(exact, args.select_replicas, offset=args.replicas, **noise)
     t = time_rounds(select, first, starts=args.starts, robust=args.robust, seed=args.seed)
-    race = race_length(args.steps, args.starts)
+    race = race_length(args.steps, args.starts, args.race_fraction)
     per_method = race * t["race_s"] + (args.steps - race) * t["single_s"]
     rate = t["single_s"] / t["trajectory_steps"]  # s per trajectory-step, the tuner's batch
     judged = evaluation_steps(replicate(prepare(dataclasses.replace(problem, envelope=None)), args.replicas, **noise))
     work = judged * len(methods) * (1.5 if not args.no_held_out else 1.0)  # held out: half the periods
     if "grid" in methods:
         work += args.grid**2 * evaluation_steps(exact, 1)
+    # the final picks: each searching method's finalists on FINAL_REPLICAS fresh runs per surface
+    searching = sum(m in GRADIENT_METHODS or m == "grid" for m in methods)
+    work += searching * args.finalists * evaluation_steps(exact, FINAL_REPLICAS)
     rest = work * rate * _SMALLER_BATCH
     gradient = per_method * sum(m in GRADIENT_METHODS for m in methods)
     return {
@@ -458,11 +483,14 @@ def _tune_dry_run(args, problem, methods, start):
         if args.gradient == "smoothing":
             from ..autotune import race_length, raced_iterations
 
-            race, total = race_length(args.steps, args.starts), raced_iterations(args.steps, args.starts)
+            race, total = (
+                race_length(args.steps, args.starts, args.race_fraction),
+                raced_iterations(args.steps, args.starts, args.race_fraction),
+            )
             print(
-                f"  gradient tuners: up to {total} iterations ({args.starts} chains race {race}, the best goes on "
-                f"to {args.steps}), each 9 exact evaluations on {args.select_replicas} replicas per surface "
-                "(one vmapped call)"
+                f"  gradient tuners: up to {total} iterations ({args.starts} chains of {args.steps}"
+                + (f", racing {race} before the best goes on alone" if race < args.steps else "")
+                + f"), each 9 exact evaluations on {args.select_replicas} replicas per surface (one vmapped call)"
             )
             if calibrate:
                 c = parts["calibration"]

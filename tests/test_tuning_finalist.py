@@ -1,0 +1,80 @@
+"""The final pick: a search's best points re-selected on fresh runs that neither selection nor
+judging uses (`tuning.finalist`)."""
+
+import numpy as np
+import pytest
+
+import afmjax as aj
+import tuning
+from tuning.finalist import final_pick, finalists, fresh_runs
+
+PROBLEM = dict(surfaces=("flat",), periods=20.0, warm_periods=100.0)
+NOISE = dict(noise="instrument", temperature=300.0, detector_noise=100e-15)
+
+
+def test_the_finalists_are_the_best_distinct_points():
+    a, b, c = {"kp": 1.0, "ki": 1e4}, {"kp": 2.0, "ki": 1e4}, {"kp": 3.0, "ki": 1e4}
+    points = [(0.5, b), (0.2, a), (0.2 + 1e-9, {"kp": 1.0 + 1e-7, "ki": 1e4}), (np.nan, c), (0.9, c)]
+    # the near-copy of a (1e-7 apart) and the non-finite value go; best first
+    assert finalists([points], keep=6) == [(0.2, a), (0.5, b), (0.9, c)]
+    assert finalists([points], keep=2) == [(0.2, a), (0.5, b)]
+    assert finalists([[(np.inf, a)]]) == []
+    # chains take turns: a chain whose every point is worse still has its best among the finalists
+    d, e = {"kp": 4.0, "ki": 1e4}, {"kp": 5.0, "ki": 1e4}
+    assert finalists([[(0.2, a), (0.5, b), (0.9, c)], [(2.0, d), (3.0, e)]], keep=3) == [(0.2, a), (2.0, d), (0.5, b)]
+    # a point another chain has already given is not taken twice
+    assert finalists([[(0.2, a)], [(0.3, dict(a)), (3.0, e)]], keep=3) == [(0.2, a), (3.0, e)]
+
+
+@pytest.fixture(scope="module")
+def runs():
+    # a ramp: a sluggish integral lags it all run long (a flat surface does not tell loops apart)
+    problem = tuning.make_problem(**(PROBLEM | {"surfaces": ("ramp",)}))
+    exact = tuning.prepare(problem)
+    select = tuning.replicate(exact, 2, offset=4, **NOISE)
+    return exact, select, fresh_runs(select, 4, replicas=2, noise=NOISE)
+
+
+def test_fresh_runs_lie_past_the_judging_and_selecting_streams(runs):
+    exact, select, fresh = runs
+    judge = tuning.replicate(exact, 4, **NOISE)
+    assert fresh.replica_offset == 4 + 2 and fresh.replicas == 2 and fresh.noise == "instrument"
+    seen = {tuple(k) for p in (judge, select) for k in np.asarray(p.keys)}
+    assert not seen & {tuple(k) for k in np.asarray(fresh.keys)}
+
+
+def test_the_final_pick_is_the_best_on_the_fresh_runs(runs):
+    # the search's records claim the sluggish loop is best (selecting objective 0): on the fresh
+    # runs it is what it is, and the loop that tracks wins
+    _, _, fresh = runs
+    slow, stiff = {"kp": 0.1, "ki": 1e3}, {"kp": 5.0, "ki": 4e4}
+    gains, info = final_pick(fresh, [[(0.0, slow), (1.0, stiff)]], keep=4)
+    assert gains == stiff and info["picked"] == 1 and info["final_replicas"] == 2
+    scores = [row["fresh"] for row in info["finalists"]]
+    assert [row["gains"] for row in info["finalists"]] == [slow, stiff] and scores[0] > 5 * scores[1]
+    # each finalist's score is the objective on the fresh runs, evaluated alone (the batch and
+    # its padding change float32 rounding only, measured 3e-5 here: the ramp's orbit does not
+    # amplify it)
+    for row in info["finalists"]:
+        alone = float(tuning.objective(fresh, ("kp", "ki"), np.asarray(list(row["gains"].values()))))
+        assert row["fresh"] == pytest.approx(alone, rel=1e-3)
+    # one distinct point: nothing to choose, nothing run
+    gains, info = final_pick(fresh, [[(1.0, stiff)], [(1.1, dict(stiff))]])
+    assert gains == stiff and info["finalists"] == []
+    with pytest.raises(aj.ParameterError, match="points"):
+        final_pick(fresh, [[(np.nan, stiff)]])
+
+
+def test_the_grid_re_selects_its_best_points_in_a_comparison():
+    problem = tuning.make_problem(**PROBLEM)
+    opts = dict(methods=("grid",), grid=2, replicas=2, max_dissipation_aj=1e3, progress=False, held_out=False)
+    on = tuning.compare(problem, finalists=3, **opts).results[0]
+    off = tuning.compare(problem, finalists=0, **opts).results[0]
+    assert "final" not in off and off["evaluations"] == 4
+    final = on["final"]
+    # the search is the same: its own pick is the plain grid's, and the pick one of its 3 best
+    assert final["search_pick"] == pytest.approx(off["gains"]) and len(final["finalists"]) == 3
+    assert on["gains"] == final["finalists"][final["picked"]]["gains"] and on["evaluations"] == 4 + 3
+    assert final["finalists"][0]["gains"] == pytest.approx(off["gains"])
+    with pytest.raises(aj.ParameterError, match="finalists"):
+        tuning.compare(problem, finalists=-1, **opts)

@@ -1,0 +1,95 @@
+"""The final pick: a search's best few points re-selected on fresh runs that no search selected on.
+
+A search keeps the point with the lowest exact objective on its selecting runs. Over an impacting
+orbit that value is a noisy sample of the expectation, and the lowest of many noisy samples is
+biased low (the winner's curse): which point wins then depends on the search path and on the
+last bits of the arithmetic more than on the loop. `final_pick` takes `FINALISTS` distinct
+points, the search chains' best in turn, and re-selects among them by the same objective (budget
+and envelope included) on `FINAL_REPLICAS` fresh runs per surface: the streams past the judging
+and the selecting ones, common to every finalist. The judging runs stay untouched: the pick is still
+judged on runs nothing selected on.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+import afmjax as aj
+
+from .objective import objective
+from .problem import Prepared, replicate
+
+__all__ = ["FINALISTS", "FINAL_REPLICAS", "finalists", "final_pick", "fresh_runs"]
+
+FINALISTS = 6  # points re-selected (one vmapped call, one compiled program per tuned vector)
+FINAL_REPLICAS = 8  # fresh runs per surface: as many as the tuners select on
+
+
+def finalists(groups, *, keep: int = FINALISTS, rtol: float = 1e-6) -> list:
+    """The ``keep`` best distinct points of ``groups``: per search chain, an iterable of
+    (objective, {name: value}) pairs. The chains take turns, each giving its best point not yet
+    taken, so that every chain's region is among the finalists (one chain's late iterates lie
+    within the noise of each other: re-selecting among those alone selects the noise). Points
+    whose every value lies within ``rtol`` of a kept one's are skipped, as are non-finite
+    objectives. Returns (objective, gains) pairs in the order taken."""
+    queues = [sorted((float(v), dict(g)) for v, g in group if np.isfinite(float(v))) for group in groups]
+    kept = []
+
+    def taken(gains):
+        return any(all(abs(gains[n] / g[n] - 1.0) <= rtol for n in gains) for _, g in kept)
+
+    while len(kept) < keep and any(queues):
+        for queue in queues:
+            while queue and taken(queue[0][1]):
+                queue.pop(0)
+            if queue and len(kept) < keep:
+                kept.append(queue.pop(0))
+    return kept
+
+
+def fresh_runs(select: Prepared, judging_replicas: int, replicas: int = FINAL_REPLICAS, noise: dict | None = None):
+    """``select``'s runs on the streams past the judging ones (``judging_replicas``) and the
+    selecting ones: ``replicas`` per surface (`tuning.replicate`'s ``offset``)."""
+    noise = dict(noise or {})
+    return replicate(select, replicas, offset=judging_replicas + select.replicas, **noise)
+
+
+_SCORERS: dict = {}  # (id(prep), names, robust, size) -> (prep, compiled): one per fresh problem
+
+
+def final_pick(fresh: Prepared, groups, *, robust: str = "mean", keep: int = FINALISTS):
+    """Re-select among the ``keep`` `finalists` of ``groups`` (per chain, (selecting objective,
+    gains) pairs, gains {name: SI value}, one tuned vector) on ``fresh`` (`fresh_runs`).
+
+    Returns (gains, info): the finalist with the lowest objective there, and ``info``
+    {'final_replicas', 'finalists': [{gains, selecting, fresh}, ...] in `finalists`' order,
+    'picked': its index}. The batch is padded to ``keep`` points, so that every search of one
+    vector shares one compiled program; a single distinct point is returned without a run
+    (there is nothing to choose)."""
+    chosen = finalists(groups, keep=keep)
+    if not chosen:
+        raise aj.ParameterError("points", groups, "at least one point with a finite objective")
+    if len(chosen) == 1:
+        return chosen[0][1], {"final_replicas": fresh.replicas, "finalists": [], "picked": 0}
+    names = tuple(chosen[0][1])
+    values = np.asarray([[g[n] for n in names] for _, g in chosen], dtype=float)
+    block = np.concatenate([values, np.repeat(values[-1:], keep - len(chosen), axis=0)])
+    scores = np.asarray(_scorer(fresh, names, robust, keep)(block.astype(fresh.initial.dtype)), dtype=float)
+    scores = np.where(np.isfinite(scores), scores, np.inf)[: len(chosen)]
+    best = int(np.argmin(scores))
+    rows = [{"gains": g, "selecting": v, "fresh": float(s)} for (v, g), s in zip(chosen, scores, strict=True)]
+    return chosen[best][1], {"final_replicas": fresh.replicas, "finalists": rows, "picked": best}
+
+
+def _scorer(prep: Prepared, names: tuple, robust: str, size: int):
+    key = (id(prep), names, robust, size)
+    hit = _SCORERS.get(key)
+    if hit is not None and hit[0] is prep:
+        return hit[1]
+    one = lambda v: objective(prep, names, v, robust=robust)  # noqa: E731
+    compiled = jax.jit(aj.devices.spread_vmap(one))
+    if len(_SCORERS) >= 8:
+        _SCORERS.pop(next(iter(_SCORERS)))
+    _SCORERS[key] = (prep, compiled)
+    return compiled
