@@ -253,15 +253,16 @@ def _seeds(record: dict) -> str:
         return f"{value:.3g} [{bounds[0]:.3g}, {bounds[1]:.3g}]"
 
     rows = [
-        "| seed | final pick: Kp / Ki [1/s] / L | x ZN-PI [95 % CI] | held out x ZN-PI [95 % CI] | finalist picked "
-        "(0: the search's own best) | within the sample budget | the search's own best: x ZN-PI / held out |",
+        "| seed | final pick: Kp / Ki [1/s] / L | x ZN-PI [95 % CI] | held out x ZN-PI [95 % CI] | the search's own "
+        "best? | within the sample budget | the search's own best: x ZN-PI / held out |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in record["rows"]:
         f, s, g = r["final"], r["search"], r["final"]["gains"]
         rows.append(
             f"| {r['seed']} | {g['kp']:.3g} / {g['ki']:.3g} / {g.get('ff_gain', float('nan')):.2f} | "
-            f"{ci(f['ratio'], f['ci95'])} | {ci(f['held_out'], f['held_out_ci95'])} | {f['picked']} | "
+            f"{ci(f['ratio'], f['ci95'])} | {ci(f['held_out'], f['held_out_ci95'])} | "
+            f"{'yes' if f['gains'] == s['gains'] else 'no'} | "
             f"{f['within_budget']} | {s['ratio']:.3g} / {s['held_out']:.3g} |"
         )
     lines = []
@@ -327,7 +328,13 @@ RECORDS = {
     ),
     "tune_seeds.json": (
         "The default tune's grad-ff over seeds: the final pick on fresh runs beside the search's own best",
-        "python experiments/tune_seeds.py",
+        "python experiments/tune_seeds.py --seeds 0,2,4",
+        _seeds,
+    ),
+    "tune_seeds_chains_to_the_end.json": (
+        "The same with every chain run to the end (two chains of 16 steps, no race)",
+        'python experiments/tune_seeds.py --args "--steps 16 --race-fraction 1" '
+        "--record results/tune_seeds_chains_to_the_end.json",
         _seeds,
     ),
     "held_out_split.json": (

@@ -38,6 +38,10 @@ __all__ = [
 ]
 
 GRADIENTS = ("reverse", "forward", "smoothing")
+# the share of the steps that `raced`'s chains race before the best goes on alone: measured over
+# five seeds of the default tune, two chains of 16 steps each run to the end judged at a median
+# 0.457x ZN-PI against 0.30-0.40x for a race of 8 then 16 (`experiments/tune_seeds.py`)
+RACE_FRACTION = 1 / 3
 SMOOTHING_DIRECTIONS = 4  # antithetic pairs: 9 evaluations per iteration, one vmapped call
 
 
@@ -314,7 +318,7 @@ def raced(
     starts: int = 1,
     steps: int = 30,
     seed: int = 0,
-    race_fraction: float = 1 / 3,
+    race_fraction: float = RACE_FRACTION,
     progress: bool = True,
     deadline: float | None = None,
     **options,
@@ -502,12 +506,12 @@ def time_rounds(exact: Prepared, start: dict, *, starts: int = 1, robust: str = 
     return out | {"compile_s": compile_s, "trajectory_steps": (2 * SMOOTHING_DIRECTIONS + 1) * evaluation_steps(exact)}
 
 
-def race_length(steps: int, starts: int, race_fraction: float = 1 / 3) -> int:
+def race_length(steps: int, starts: int, race_fraction: float = RACE_FRACTION) -> int:
     """Iterations each of `raced`'s ``starts`` chains runs before the best goes on (0: one chain)."""
     race = int(round(steps * race_fraction))
     return race if starts > 1 and race >= 2 else 0
 
 
-def raced_iterations(steps: int, starts: int, race_fraction: float = 1 / 3) -> int:
+def raced_iterations(steps: int, starts: int, race_fraction: float = RACE_FRACTION) -> int:
     """Iterations `raced` runs in all, every chain counted."""
     return steps + (starts - 1) * race_length(steps, starts, race_fraction)

@@ -17,6 +17,7 @@ import numpy as np
 
 import afmjax as aj
 
+from .autotune import RACE_FRACTION
 from .finalist import FINALISTS
 from .judge import Judged, evaluate
 from .kept import Kept
@@ -97,10 +98,10 @@ def compare(
     ki_range: tuple[float, float] | None = None,
     grid_out: str | None = None,
     start: dict | None = None,
-    steps: int = 16,
+    steps: int = 24,
     learning_rate: float = 1.0,
     starts: int = 2,
-    race_fraction: float = 1.0,
+    race_fraction: float = RACE_FRACTION,
     truncate: float | None = 20.0,
     traces: bool = False,
     progress: bool = True,
@@ -143,9 +144,9 @@ def compare(
         learning_rate: Adam's step in log units.
         starts: gradient chains (`tuning.autotune.raced`), each from the start with its own
             random directions.
-        race_fraction: the fraction of ``steps`` the chains race before the best goes on alone;
-            1 (the default): every chain runs all its steps and the final pick chooses among
-            their best points (``finalists``).
+        race_fraction: the fraction of ``steps`` the chains race before the best goes on alone
+            (default a third); 1: every chain runs all its steps. The final pick chooses among
+            every chain's best points either way (``finalists``).
         truncate: AD gradients backpropagate through segments of this many periods.
         traces: keep each method's error traces (for the plots).
         progress: progress bars on stderr.

@@ -17,7 +17,7 @@ import numpy as np
 import afmjax as aj
 from afmjax.loop import FEEDFORWARD_DEFAULTS
 
-from .autotune import SMOOTHING_DIRECTIONS, raced, raced_iterations
+from .autotune import RACE_FRACTION, SMOOTHING_DIRECTIONS, raced, raced_iterations
 from .baselines import grid_best, simc, step_run_steps, zn, zn_thesis
 from .cmaes import cma_tune
 from .finalist import final_pick, fresh_runs
@@ -214,7 +214,7 @@ def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
         gradient=o["gradient"],
         seed=o.get("seed", 0),
         deadline=o.get("deadline"),
-        race_fraction=o.get("race_fraction", 1.0),
+        race_fraction=o.get("race_fraction", RACE_FRACTION),
     )
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
     instrument = "q_effective" in start
@@ -258,7 +258,9 @@ def _grad_q(ctx: Context) -> MethodResult:
 def _cma(ctx: Context, factor: int) -> MethodResult:
     # CMA-ES searches grad-q's vector with grad-q's budget of exact evaluations (or a multiple)
     # grad-q's count when it ran; otherwise what it would use at most (smoothing: 2 K + 1 per iteration)
-    iterations = raced_iterations(ctx.options["steps"], ctx.options["starts"], ctx.options.get("race_fraction", 1.0))
+    iterations = raced_iterations(
+        ctx.options["steps"], ctx.options["starts"], ctx.options.get("race_fraction", RACE_FRACTION)
+    )
     per = 2 * SMOOTHING_DIRECTIONS + 1 if ctx.options["gradient"] == "smoothing" else None
     fallback = iterations * per if per else iterations + -(-iterations // 3) + 1
     budget = ctx.shared.get("grad_q_evaluations", fallback) * factor

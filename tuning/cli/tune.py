@@ -16,6 +16,7 @@ import numpy as np
 import afmjax as aj
 from afmjax.cli.app import Command
 
+from ..autotune import RACE_FRACTION
 from ..compare import DEFAULT_METHODS, LINE_METHODS, METHODS, check_force_bound
 from ..finalist import FINAL_REPLICAS, FINALISTS
 from ..methods import LOOP_PREFIX
@@ -42,20 +43,21 @@ def add_arguments(p):
         help="Ki range of the grid MIN,MAX [1/s] (default auto: 1e3,1e6 on the tapping lever, scaled by its amplitude "
         "time constant 2Q/w over the lever's; a pick on a range's bound is flagged)",
     )
-    p.add_argument("--steps", type=int, default=16, help="gradient iterations at most, per chain (default 16)")
+    p.add_argument("--steps", type=int, default=24, help="gradient iterations at most (default 24)")
     p.add_argument("--learning-rate", type=float, default=1.0, help="Adam step on log gains (default 1.0)")
     p.add_argument(
         "--starts",
         type=int,
         default=2,
-        help="gradient tuner chains, each on its own random directions (default 2)",
+        help="gradient tuner chains, each on its own random directions, racing --race-fraction of --steps; the best "
+        "goes on (default 2)",
     )
     p.add_argument(
         "--race-fraction",
         type=float,
-        default=1.0,
-        help="the fraction of --steps the chains race before the best goes on alone (default 1: every chain runs "
-        "its steps, and the final pick chooses among their best points, see --finalists)",
+        default=RACE_FRACTION,
+        help="the fraction of --steps the chains race before the best goes on alone (default a third; 1: every "
+        "chain runs all the steps); the final pick chooses among every chain's best points (--finalists)",
     )
     p.add_argument(
         "--seed",
