@@ -22,6 +22,8 @@ def test_the_finalists_are_the_best_distinct_points():
     # chains take turns: a chain whose every point is worse still has its best among the finalists
     d, e = {"kp": 4.0, "ki": 1e4}, {"kp": 5.0, "ki": 1e4}
     assert finalists([[(0.2, a), (0.5, b), (0.9, c)], [(2.0, d), (3.0, e)]], keep=3) == [(0.2, a), (2.0, d), (0.5, b)]
+    # equal objectives keep their order (the grid's points that all lost the tip alike tie)
+    assert finalists([[(0.5, b), (0.5, a), (0.5, c)]], keep=2) == [(0.5, b), (0.5, a)]
     # a point another chain has already given is not taken twice
     assert finalists([[(0.2, a)], [(0.3, dict(a)), (3.0, e)]], keep=3) == [(0.2, a), (3.0, e)]
 

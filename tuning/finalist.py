@@ -33,7 +33,10 @@ def finalists(groups, *, keep: int = FINALISTS, rtol: float = 1e-6) -> list:
     within the noise of each other: re-selecting among those alone selects the noise). Points
     whose every value lies within ``rtol`` of a kept one's are skipped, as are non-finite
     objectives. Returns (objective, gains) pairs in the order taken."""
-    queues = [sorted((float(v), dict(g)) for v, g in group if np.isfinite(float(v))) for group in groups]
+    # by objective alone (stable): equal objectives, e.g. grid points that all lost the tip alike, keep their order
+    queues = [
+        sorted(((float(v), dict(g)) for v, g in group if np.isfinite(float(v))), key=lambda p: p[0]) for group in groups
+    ]
     kept = []
 
     def taken(gains):
