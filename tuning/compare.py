@@ -140,7 +140,7 @@ def compare(
         start: the gradient tuner's start, {setting: SI value} (default Kp 1, Ki 1e4 /s scaled
             like the grid's Ki range to the lever, and the lock-in bandwidth,
             `tuning.methods.default_start`; grad-q adds q_effective).
-        steps: gradient iterations at most, per chain.
+        steps: gradient iterations at most (the winning path's, race included; each chain's with race_fraction 1).
         learning_rate: Adam's step in log units.
         starts: gradient chains (`tuning.autotune.raced`), each from the start with its own
             random directions.
