@@ -1,4 +1,4 @@
-"""The default tune's grad-ff pick over five seeds: the search's own best and the final pick on fresh runs.
+"""The default tune's grad-ff pick over seeds: the search's own best and the final pick on fresh runs.
 
     python experiments/tune_seeds.py [--seeds 0,1,2,3,4] [--args "..."]
 

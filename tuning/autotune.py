@@ -38,9 +38,9 @@ __all__ = [
 ]
 
 GRADIENTS = ("reverse", "forward", "smoothing")
-# the share of the steps that `raced`'s chains race before the best goes on alone: measured over
-# five seeds of the default tune, two chains of 16 steps each run to the end judged at a median
-# 0.457x ZN-PI against 0.30-0.40x for a race of 8 then 16 (`experiments/tune_seeds.py`)
+# the share of the steps that `raced`'s chains race before the best goes on alone: two chains of 16
+# steps each run to the end judged at a median 0.457x ZN-PI over five seeds of the default tune, a
+# race of 8 then 16 at 0.302x over three (`experiments/tune_seeds.py`)
 RACE_FRACTION = 1 / 3
 SMOOTHING_DIRECTIONS = 4  # antithetic pairs: 9 evaluations per iteration, one vmapped call
 

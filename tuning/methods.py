@@ -193,7 +193,7 @@ def _finally(ctx: Context, searched: dict, groups, info: dict, instrument: bool 
     fresh = fresh_runs(ctx.select, ctx.replicas, noise=ctx.noise)
     gains, final = final_pick(fresh, groups, robust=ctx.robust, keep=keep)
     info["final"] = final | {"search_pick": dict(searched), "wall_s": time.perf_counter() - t0}
-    ran = keep if final["finalists"] else 0  # the batch is padded to ``keep``: the work is its
+    ran = keep if final["finalists"] else 0  # the batch run is padded to ``keep`` points
     return gains, len(final["finalists"]), ran * _evaluation_steps(ctx, fresh.replicas, instrument=instrument)
 
 
