@@ -94,6 +94,50 @@ def test_the_grid_selects_on_the_mean_over_the_problem_and_its_corner(problem):
     np.testing.assert_allclose(both, 0.5 * (alone + corner), rtol=1e-6)
 
 
+def test_the_corner_is_charged_against_its_own_budget(problem):
+    # a budget on the corner applies there, the problem's on the problem; without one the corner
+    # takes the problem's. Budgets set to half of what this loop gives the sample at each, so
+    # both are penalised and a mix-up of the two shows
+    from tuning.objective import METRICS, Budget, combine, configured, surface_metrics
+
+    prep = replicate(prepare(problem), 1, noise="offset")
+    names, values = ("kp", "ki"), [3.0, 4e4]
+    col = METRICS.index("dissipation_aJ_per_period")
+
+    def metrics(p):
+        return np.asarray(surface_metrics(*configured(p, names, np.asarray(values))))
+
+    m0, m1 = metrics(prep), metrics(prep.envelope)
+    b0, b1 = 0.5 * float(m0[:, col].max()), 0.25 * float(m1[:, col].max())
+    own = prep._replace(budget=Budget(b0), envelope=prep.envelope._replace(budget=Budget(b1)))
+    at_own, at_shared = float(combine(m1, budget=b1)), float(combine(m1, budget=b0))
+    assert at_own > at_shared * (1 + 1e-2)  # the two budgets tell apart at the corner
+    expected = 0.5 * (float(combine(m0, budget=b0)) + at_own)
+    assert float(objective(own, names, values)) == pytest.approx(expected, rel=1e-5)
+    shared = prep._replace(budget=Budget(b0))
+    expected = 0.5 * (float(combine(m0, budget=b0)) + at_shared)
+    assert float(objective(shared, names, values)) == pytest.approx(expected, rel=1e-5)
+    kw = dict(kp=(3.0, 3.0 * 1.01), ki=(4e4, 4e4 * 1.01), n=2, progress=False)
+    grid = tuning.baselines.grid_best(own, **kw)["grid"]["objective"]
+    assert grid[0] == pytest.approx(float(objective(own, names, values)), rel=1e-4)
+
+
+def test_the_corners_budget_is_zn_pis_own_there(problem):
+    # derived from ZN-PI: its largest surface's dissipation at the corner, on the corner's judging
+    # streams (the replicas' defaults); a bound the user gives holds at both
+    from tuning.objective import METRICS
+
+    opts = dict(methods=("zn",), replicas=2, progress=False, references=False, held_out=False)
+    comp = tuning.compare(problem, **opts)
+    gains = comp.results[0]["gains"]
+    corner = replicate(prepare(envelope_problem(problem)), 2, noise="instrument", temperature=300.0)
+    dissipation = evaluate(corner, gains).metrics[:, METRICS.index("dissipation_aJ_per_period")]
+    assert comp.extra["budget_corner_aJ_per_period"] == pytest.approx(float(np.max(dissipation)), rel=1e-6)
+    assert comp.extra["budget_corner_aJ_per_period"] != pytest.approx(comp.extra["budget_aJ_per_period"], rel=1e-2)
+    given = tuning.compare(problem, max_dissipation_aj=5.0, **opts).extra
+    assert given["budget_aJ_per_period"] == given["budget_corner_aJ_per_period"] == 5.0
+
+
 def test_a_profile_on_an_offset_keeps_its_offset(tmp_path):
     path = tmp_path / "step.csv"
     np.savetxt(path, [[0.0, 20e-9], [1e-7, 20e-9], [1.01e-7, 24e-9], [1e-6, 24e-9]], delimiter=",")

@@ -30,7 +30,7 @@ import afmjax as aj
 from afmjax.engage import moved_to
 
 from .calibration import calibration_surface
-from .objective import combine, over_envelope
+from .objective import budget_at, combine, over_envelope
 from .problem import Prepared, start_heights
 from .sweep import log_grid, sweep
 from .zn import decay_ratio, half_cycles, ultimate_gain, zn_rules
@@ -262,7 +262,8 @@ def grid_best(
         folder = out if p is prep or out is None else os.path.join(out, "envelope")
         swept.append(sweep(p, names, values, chunk=chunk, out=folder, progress=progress)[0])
         value = [
-            float(combine(m, robust=robust, budget=prep.budget, objective=prep.problem.objective)) for m in swept[-1]
+            float(combine(m, robust=robust, budget=budget_at(p, prep), objective=prep.problem.objective))
+            for m in swept[-1]
         ]
         return np.where([np.all(np.isfinite(m)) for m in swept[-1]], value, np.inf)
 

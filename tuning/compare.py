@@ -28,6 +28,7 @@ from .problem import (
     Prepared,
     Problem,
     contact_law,
+    envelope_problem,
     gain_ranges,
     held_out_problem,
     prepare,
@@ -265,11 +266,14 @@ def compare(
     labels = surface_labels(problem)
     judging = []  # seconds each judged evaluation took, for the time budget's reserve
 
-    def context(q, budget):
-        """The methods' context on the instrument at Q_eff ``q`` (the problem's own: its prepared runs)."""
+    def context(q, budget, corner=None):
+        """The methods' context on the instrument at Q_eff ``q`` (the problem's own: its prepared
+        runs) under the sample ``budget``, and ``corner``'s at the envelope's corner (None: ``budget``)."""
         mine = q == problem.q_effective
         own = exact if mine else prepare(dataclasses.replace(problem, q_effective=q))
         own = own._replace(budget=budget)
+        if own.envelope is not None:
+            own = own._replace(envelope=own.envelope._replace(budget=corner))
         # another instrument shares nothing: not ZN's ultimate-gain search, not the grid's folder
         shared, opts = (extra, options) if mine else ({}, dict(options, grid_out=None))
         # methods that pick gains by the exact objective (grid, gradient) pick on runs disjoint from
@@ -292,25 +296,32 @@ def compare(
 
     # the sample budget: given, or what ZN-PI's loop gives the sample on the instrument without
     # Q-control (its largest surface), so that no tuned loop treats the sample harder than the
-    # manual method does
     # manual method does; tuned on the topography, which a loop can lower by leaving the tip off
-    # the falling side of tall features, the tip may be off no longer than under ZN-PI either
+    # the falling side of tall features, the tip may be off no longer than under ZN-PI either.
+    # The envelope's corner gets ZN-PI's own there: faster over taller features, the manual loop
+    # itself takes more than on the problem, and the problem's budget would penalise it
     dissipation, manual, loss = max_dissipation_aj, None, None
+    corner = Budget(max_dissipation_aj, max_force_nn, None)
     if dissipation is None or problem.objective == "topography":
         t1 = time.perf_counter()
         plain = context(None, None)
         r = REGISTRY["zn"](plain)
-        runs = judged_at(None, {k: float(v) for k, v in r.gains.items()})
-        if dissipation is None:
-            dissipation = float(np.max(runs.metrics[:, METRICS.index("dissipation_aJ_per_period")]))
-        if problem.objective == "topography":
-            loss = float(np.max(runs.metrics[:, METRICS.index("probe_loss_fraction")]))
+        gains = {k: float(v) for k, v in r.gains.items()}
+        runs = judged_at(None, gains)
+        dissipation, loss = _manual_bounds(runs, dissipation, problem.objective)
+        if problem.envelope is not None:  # the corner's judging streams (offset 0), no method's
+            at = replicate(prepare(envelope_problem(dataclasses.replace(problem, q_effective=None))), replicas, **noise)
+            at_dissipation, at_loss = _manual_bounds(evaluate(at, gains), max_dissipation_aj, problem.objective)
+            corner = Budget(at_dissipation, max_force_nn, at_loss)
         manual = (r, runs, time.perf_counter() - t1)
     budget = Budget(dissipation, max_force_nn, loss)
     extra["budget_aJ_per_period"] = dissipation
     extra["budget_force_nN"] = max_force_nn
     extra["budget_probe_loss"] = loss
-    ctx = context(problem.q_effective, budget)
+    if problem.envelope is not None:
+        extra["budget_corner_aJ_per_period"] = corner.dissipation_aj
+        extra["budget_corner_probe_loss"] = corner.probe_loss
+    ctx = context(problem.q_effective, budget, corner if problem.envelope is not None else None)
     bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:
         bar.set_postfix_str(method)
@@ -361,6 +372,16 @@ def compare(
     if held_out:
         _held_out(results, problem, replicas, noise, robust, budget, progress)
     return Comparison(results, extra, judge)
+
+
+def _manual_bounds(judged: Judged, dissipation, kind: str):
+    """What ZN-PI's ``judged`` runs give the sample (its largest surface): the dissipation [aJ per
+    period] where ``dissipation`` is None (else that, the user's bound) and, tuned on the
+    topography (``kind``), the fraction of the run the tip was off the sample (else None)."""
+    if dissipation is None:
+        dissipation = float(np.max(judged.metrics[:, METRICS.index("dissipation_aJ_per_period")]))
+    loss = float(np.max(judged.metrics[:, METRICS.index("probe_loss_fraction")])) if kind == "topography" else None
+    return dissipation, loss
 
 
 def _reserve(judging, later: int, n_methods: int, held_out: bool) -> float:

@@ -23,6 +23,7 @@ from .problem import JUDGED_FROM, Prepared, engaged_initial, is_block, line_shif
 __all__ = [
     "Budget",
     "as_budget",
+    "budget_at",
     "over_budget",
     "METRICS",
     "INSTRUMENT",
@@ -355,14 +356,24 @@ def objective(prep: Prepared, names, values, *, robust: str = "mean", weights=(0
     """The robust objective of the gains ``names`` = ``values`` (SI) on ``prep`` (``truncate``: see
     `surface_metrics`): `combine` of its metrics, and with an envelope (``prep.envelope``, see
     `tuning.problem.envelope_problem`) the mean of that and the same on the envelope's corner,
-    each under the sample budget, so that a pick must hold at both."""
+    each under its own sample budget (`budget_at`), so that a pick must hold at both."""
 
     def one(p):
         tuned, control = configured(p, tuple(names), values)
         metrics = surface_metrics(tuned, control, truncate=truncate)
-        return combine(metrics, robust=robust, weights=weights, budget=prep.budget, objective=p.problem.objective)
+        budget = budget_at(p, prep)
+        return combine(metrics, robust=robust, weights=weights, budget=budget, objective=p.problem.objective)
 
     return over_envelope(prep, one)
+
+
+def budget_at(p: Prepared, prep: Prepared):
+    """The sample budget on ``p``, ``prep`` or its envelope's corner: the corner's own
+    (``prep.envelope.budget``, ZN-PI's dissipation there, set by `tuning.compare`) where it has
+    one, else ``prep``'s. A corner faster over taller features takes more energy under any loop
+    (ZN-PI's own loop took 11 % over the problem's budget there on the soft lever), so one budget
+    for both would charge every loop stiff enough to track at the corner."""
+    return p.budget if p.budget is not None else prep.budget
 
 
 def over_envelope(prep: Prepared, score):

@@ -252,6 +252,8 @@ def run(args) -> int:
         "budget_aJ_per_period": comp.extra["budget_aJ_per_period"],
         "budget_force_nN": comp.extra["budget_force_nN"],
         "budget_probe_loss": comp.extra.get("budget_probe_loss"),
+        "budget_corner_aJ_per_period": comp.extra.get("budget_corner_aJ_per_period"),
+        "budget_corner_probe_loss": comp.extra.get("budget_corner_probe_loss"),
         "wall_s": time.perf_counter() - t0,
         "provenance": aj.provenance.provenance(argv=args.argv, params=comp.judge.params),
     }
@@ -348,6 +350,9 @@ def _print_references(comp):
             f"the tuners selected on the problem and its envelope's corner ({envelope[0]:g}x the speed, "
             f"{envelope[1]:g}x the heights); judged on the problem alone"
         )
+        corner = comp.extra.get("budget_corner_aJ_per_period")
+        if corner is not None:
+            print(f"the corner's sample budget {corner:.4g} aJ per period (ZN-PI's there, or the one given)")
     held = [e for e in comp.results if "ratio_to_zn" in e.get("held_out", {})]
     if held:
         h = held[0]["held_out"]
