@@ -67,6 +67,24 @@ def test_the_final_pick_is_the_best_on_the_fresh_runs(runs):
         final_pick(fresh, [[(np.nan, stiff)]])
 
 
+def test_an_incumbent_the_search_cannot_beat_is_returned(runs):
+    # the user's loop (here the stiff one) runs among the finalists in place of the search's
+    # last; where every searched point is worse on the fresh runs, the pick is the incumbent
+    _, _, fresh = runs
+    slow, slower, stiff = {"kp": 0.1, "ki": 1e3}, {"kp": 0.1, "ki": 5e2}, {"kp": 5.0, "ki": 4e4}
+    gains, info = final_pick(fresh, [[(0.0, slow), (0.1, slower)]], keep=2, incumbent=stiff)
+    assert gains == stiff and info["incumbent"] == info["picked"] == 1
+    assert [row["gains"] for row in info["finalists"]] == [slow, stiff] and info["finalists"][1]["selecting"] is None
+    # a search that holds the incumbent already runs it once, where it stands
+    gains, info = final_pick(fresh, [[(0.0, slow), (0.1, dict(stiff))]], keep=3, incumbent=stiff)
+    assert gains == stiff and info["incumbent"] == 1 and len(info["finalists"]) == 2
+    # and beaten, it is not the pick
+    gains, info = final_pick(fresh, [[(0.0, stiff)]], keep=2, incumbent=slow)
+    assert gains == stiff and info["incumbent"] == 1 and info["picked"] == 0
+    with pytest.raises(aj.ParameterError, match="incumbent"):
+        final_pick(fresh, [[(0.0, slow)]], incumbent={"kp": 1.0})
+
+
 def test_the_grid_re_selects_its_best_points_in_a_comparison():
     problem = tuning.make_problem(**PROBLEM)
     opts = dict(methods=("grid",), grid=2, replicas=2, max_dissipation_aj=1e3, progress=False, held_out=False)
@@ -78,5 +96,8 @@ def test_the_grid_re_selects_its_best_points_in_a_comparison():
     assert final["search_pick"] == pytest.approx(off["gains"]) and len(final["finalists"]) == 3
     assert on["gains"] == final["finalists"][final["picked"]]["gains"] and on["evaluations"] == 4 + 3
     assert final["finalists"][0]["gains"] == pytest.approx(off["gains"])
+    # ZN-PI's loop is the last finalist (the grid's 2 best before it): the pick must beat it
+    zn = tuning.compare(problem, **(opts | {"methods": ("zn",)})).results[0]["gains"]
+    assert final["incumbent"] == 2 and final["finalists"][2]["gains"] == pytest.approx(zn)
     with pytest.raises(aj.ParameterError, match="finalists"):
         tuning.compare(problem, finalists=-1, **opts)

@@ -7,7 +7,9 @@ last bits of the arithmetic more than on the loop. `final_pick` takes `FINALISTS
 points, the search chains' best in turn, and re-selects among them by the same objective (budget
 and envelope included) on `FINAL_REPLICAS` fresh runs per surface: the streams past the judging
 and the selecting ones, common to every finalist. The judging runs stay untouched: the pick is still
-judged on runs nothing selected on.
+judged on runs nothing selected on. An ``incumbent``, the loop the user has already (ZN-PI's, in
+the search's vector), runs among the finalists: a search that found nothing better than it on the
+fresh runs returns it, rather than a point that only its selecting runs' luck put first.
 """
 
 from __future__ import annotations
@@ -61,20 +63,34 @@ def fresh_runs(select: Prepared, judging_replicas: int, replicas: int = FINAL_RE
 _SCORERS: dict = {}  # (id(prep), names, robust, size) -> (prep, compiled): one per fresh problem
 
 
-def final_pick(fresh: Prepared, groups, *, robust: str = "mean", keep: int = FINALISTS):
+def final_pick(fresh: Prepared, groups, *, robust: str = "mean", keep: int = FINALISTS, incumbent=None):
     """Re-select among the ``keep`` `finalists` of ``groups`` (per chain, (selecting objective,
     gains) pairs, gains {name: SI value}, one tuned vector) on ``fresh`` (`fresh_runs`).
+    ``incumbent`` ({name: SI value} over the same names, or None): a loop the pick must beat
+    there, run as the last finalist in place of the search's ``keep``-th (unless the search
+    holds it already).
 
     Returns (gains, info): the finalist with the lowest objective there, and ``info``
-    {'final_replicas', 'finalists': [{gains, selecting, fresh}, ...] in `finalists`' order,
-    'picked': its index}. The batch is padded to ``keep`` points, so that every search of one
-    vector shares one compiled program; a single distinct point is returned without a run
-    (there is nothing to choose)."""
+    {'final_replicas', 'finalists': [{gains, selecting, fresh}, ...] in `finalists`' order (the
+    incumbent's selecting None), 'picked': its index, 'incumbent': its index or None}. The
+    batch is padded to ``keep`` points, so that every search of one vector shares one compiled
+    program; a single distinct point is returned without a run (there is nothing to choose)."""
     chosen = finalists(groups, keep=keep)
     if not chosen:
         raise aj.ParameterError("points", groups, "at least one point with a finite objective")
+    at = None
+    if incumbent is not None:
+        if set(incumbent) != set(chosen[0][1]):
+            raise aj.ParameterError("incumbent", sorted(incumbent), f"the search's settings {sorted(chosen[0][1])}")
+        same = [all(np.isclose(g[n], incumbent[n], rtol=1e-6, atol=0) for n in g) for _, g in chosen]
+        held = [i for i, s in enumerate(same) if s]
+        if held:
+            at = held[0]
+        else:
+            chosen = [*chosen[: keep - 1], (None, dict(incumbent))]
+            at = len(chosen) - 1
     if len(chosen) == 1:
-        return chosen[0][1], {"final_replicas": fresh.replicas, "finalists": [], "picked": 0}
+        return chosen[0][1], {"final_replicas": fresh.replicas, "finalists": [], "picked": 0, "incumbent": at}
     names = tuple(chosen[0][1])
     values = np.asarray([[g[n] for n in names] for _, g in chosen], dtype=float)
     block = np.concatenate([values, np.repeat(values[-1:], keep - len(chosen), axis=0)])
@@ -82,7 +98,7 @@ def final_pick(fresh: Prepared, groups, *, robust: str = "mean", keep: int = FIN
     scores = np.where(np.isfinite(scores), scores, np.inf)[: len(chosen)]
     best = int(np.argmin(scores))
     rows = [{"gains": g, "selecting": v, "fresh": float(s)} for (v, g), s in zip(chosen, scores, strict=True)]
-    return chosen[best][1], {"final_replicas": fresh.replicas, "finalists": rows, "picked": best}
+    return chosen[best][1], {"final_replicas": fresh.replicas, "finalists": rows, "picked": best, "incumbent": at}
 
 
 def _scorer(prep: Prepared, names: tuple, robust: str, size: int):

@@ -191,10 +191,22 @@ def _finally(ctx: Context, searched: dict, groups, info: dict, instrument: bool 
         return searched, 0, 0
     t0 = time.perf_counter()
     fresh = fresh_runs(ctx.select, ctx.replicas, noise=ctx.noise)
-    gains, final = final_pick(fresh, groups, robust=ctx.robust, keep=keep)
+    names = next(iter(g for group in groups for _, g in group), {})
+    gains, final = final_pick(fresh, groups, robust=ctx.robust, keep=keep, incumbent=_incumbent(ctx, names))
     info["final"] = final | {"search_pick": dict(searched), "wall_s": time.perf_counter() - t0}
     ran = keep if final["finalists"] else 0  # the batch run is padded to ``keep`` points
     return gains, len(final["finalists"]), ran * _evaluation_steps(ctx, fresh.replicas, instrument=instrument)
+
+
+def _incumbent(ctx: Context, names) -> dict | None:
+    """ZN-PI's loop in the search's settings ``names``: its gains, the feedforward off (gain 0),
+    every other setting the problem's own; None where the vector cannot hold it (a tuned Q_eff,
+    or a ZN gain the search does not set)."""
+    zn_gains = {k: float(v) for k, v in _zn(ctx).gains.items() if float(v) != 0.0}
+    if not names or "q_effective" in names or not set(zn_gains) <= set(names):
+        return None
+    off = {"ff_gain": 0.0}
+    return {n: zn_gains.get(n, off.get(n, float(getattr(ctx.exact.control, n)))) for n in names}
 
 
 def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
