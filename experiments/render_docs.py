@@ -248,6 +248,13 @@ def _specimen(record: dict) -> str:
     return head + "\n".join(rows)
 
 
+def _which(final: dict, search: dict) -> str:
+    """Whether the final pick is the search's own best, another finalist or ZN-PI's loop."""
+    if final.get("incumbent") is not None and final.get("picked") == final["incumbent"]:
+        return "ZN-PI's loop"
+    return "yes" if final["gains"] == search["gains"] else "no"
+
+
 def _seeds(record: dict) -> str:
     def ci(value, bounds):
         return f"{value:.3g} [{bounds[0]:.3g}, {bounds[1]:.3g}]"
@@ -262,7 +269,7 @@ def _seeds(record: dict) -> str:
         rows.append(
             f"| {r['seed']} | {g['kp']:.3g} / {g['ki']:.3g} / {g.get('ff_gain', float('nan')):.2f} | "
             f"{ci(f['ratio'], f['ci95'])} | {ci(f['held_out'], f['held_out_ci95'])} | "
-            f"{'yes' if f['gains'] == s['gains'] else 'no'} | "
+            f"{_which(f, s)} | "
             f"{f['within_budget']} | {s['ratio']:.3g} / {s['held_out']:.3g} |"
         )
     lines = []

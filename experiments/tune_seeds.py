@@ -88,6 +88,7 @@ def main(argv=None):
                 "within_budget": ff["within_budget"],
                 "topography": ff.get("topography_ratio_to_zn"),
                 "picked": ff["final"]["picked"],
+                "incumbent": ff["final"].get("incumbent"),
                 "finalists": ff["final"]["finalists"],
             },
             "search": {

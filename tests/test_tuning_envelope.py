@@ -131,8 +131,13 @@ def test_the_corners_budget_is_zn_pis_own_there(problem):
     comp = tuning.compare(problem, **opts)
     gains = comp.results[0]["gains"]
     corner = replicate(prepare(envelope_problem(problem)), 2, noise="instrument", temperature=300.0)
-    dissipation = evaluate(corner, gains).metrics[:, METRICS.index("dissipation_aJ_per_period")]
-    assert comp.extra["budget_corner_aJ_per_period"] == pytest.approx(float(np.max(dissipation)), rel=1e-6)
+    # the largest surface's mean, plus 2 standard errors of a mean over the 8 selecting runs
+    col = METRICS.index("dissipation_aJ_per_period")
+    judged = evaluate(corner, gains)
+    worst = int(np.argmax(judged.metrics[:, col]))
+    runs = np.asarray(judged.runs[worst, :, col], dtype=float)
+    expected = runs.mean() + 2.0 * runs.std(ddof=1) / np.sqrt(8)
+    assert runs.std() > 0 and comp.extra["budget_corner_aJ_per_period"] == pytest.approx(expected, rel=1e-5)
     assert comp.extra["budget_corner_aJ_per_period"] != pytest.approx(comp.extra["budget_aJ_per_period"], rel=1e-2)
     given = tuning.compare(problem, max_dissipation_aj=5.0, **opts).extra
     assert given["budget_aJ_per_period"] == given["budget_corner_aJ_per_period"] == 5.0

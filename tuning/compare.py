@@ -18,6 +18,7 @@ import numpy as np
 import afmjax as aj
 
 from .autotune import RACE_FRACTION
+from .budget import manual_bounds
 from .finalist import FINALISTS
 from .judge import Judged, evaluate
 from .kept import Kept
@@ -308,10 +309,11 @@ def compare(
         r = REGISTRY["zn"](plain)
         gains = {k: float(v) for k, v in r.gains.items()}
         runs = judged_at(None, gains)
-        dissipation, loss = _manual_bounds(runs, dissipation, problem.objective)
+        dissipation, loss = manual_bounds(runs, dissipation, problem.objective, select_replicas)
         if problem.envelope is not None:  # the corner's judging streams (offset 0), no method's
             at = replicate(prepare(envelope_problem(dataclasses.replace(problem, q_effective=None))), replicas, **noise)
-            at_dissipation, at_loss = _manual_bounds(evaluate(at, gains), max_dissipation_aj, problem.objective)
+            bounds = manual_bounds(evaluate(at, gains), max_dissipation_aj, problem.objective, select_replicas)
+            at_dissipation, at_loss = bounds
             corner = Budget(at_dissipation, max_force_nn, at_loss)
         manual = (r, runs, time.perf_counter() - t1)
     budget = Budget(dissipation, max_force_nn, loss)
@@ -372,16 +374,6 @@ def compare(
     if held_out:
         _held_out(results, problem, replicas, noise, robust, budget, progress)
     return Comparison(results, extra, judge)
-
-
-def _manual_bounds(judged: Judged, dissipation, kind: str):
-    """What ZN-PI's ``judged`` runs give the sample (its largest surface): the dissipation [aJ per
-    period] where ``dissipation`` is None (else that, the user's bound) and, tuned on the
-    topography (``kind``), the fraction of the run the tip was off the sample (else None)."""
-    if dissipation is None:
-        dissipation = float(np.max(judged.metrics[:, METRICS.index("dissipation_aJ_per_period")]))
-    loss = float(np.max(judged.metrics[:, METRICS.index("probe_loss_fraction")])) if kind == "topography" else None
-    return dissipation, loss
 
 
 def _reserve(judging, later: int, n_methods: int, held_out: bool) -> float:
