@@ -335,6 +335,9 @@ def _print_row(entry, surfaces):
         print(
             f"{'':10} ^ on the grid's range bound ({', '.join(entry['on_range_bound'])}): widen --kp-range/--ki-range"
         )
+    final = entry.get("final") or {}
+    if final.get("incumbent") is not None and final.get("picked") == final["incumbent"]:
+        print(f"{'':10} ^ ZN-PI's loop: no point of the search beat it on the final pick's fresh runs")
 
 
 def _print_references(comp):
