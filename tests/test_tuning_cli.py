@@ -235,8 +235,14 @@ def test_a_time_budget_cuts_the_gradient_iterations():
         time_budget_s=1e-3,
     )
     grad = comp.results[1]
-    assert grad["iterations"] == [1, 6] and grad["evaluations"] == 2 * 9  # two chains' first rounds
-    assert grad["gains"] == pytest.approx(DEFAULT_START, rel=1e-5)
+    # two chains' first rounds, then the final pick: the start against ZN-PI's loop (its gains,
+    # the problem's lock-in bandwidth) on fresh runs, the better of the two the pick
+    assert grad["iterations"] == [1, 6] and grad["evaluations"] == 2 * 9 + 2
+    final = grad["final"]
+    assert final["finalists"][0]["gains"] == pytest.approx(DEFAULT_START, rel=1e-5)
+    zn = comp.results[0]["gains"] | {"lockin_bandwidth": problem.lockin_bandwidth}
+    assert final["incumbent"] == 1 and final["finalists"][1]["gains"] == pytest.approx(zn, rel=1e-6)
+    assert grad["gains"] == final["finalists"][final["picked"]]["gains"]
     with pytest.raises(aj.ParameterError, match="time_budget_s"):
         tuning.compare(problem, methods=("zn",), replicas=2, progress=False, time_budget_s=0.0)
 
