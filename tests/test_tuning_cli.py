@@ -154,7 +154,12 @@ def test_tune_any_loop_setting_from_the_command_line(capsys):
     ]
     assert main(args) == 0
     (result,) = json.loads(capsys.readouterr().out)["results"]
-    assert set(result["gains"]) == {"kp", "ki", "kd"} and result["gains"]["kd"] == pytest.approx(1e-8, rel=1e-5)
+    # Kd is tuned: the one step's points carry the start's, and the pick is the final pick's
+    # (those points against ZN-PID's loop, which carries its own Kd)
+    assert set(result["gains"]) == {"kp", "ki", "kd"}
+    final = result["final"]
+    assert any(row["gains"]["kd"] == pytest.approx(1e-8, rel=1e-5) for row in final["finalists"])
+    assert result["gains"] == final["finalists"][final["picked"]]["gains"]
 
 
 def test_tune_and_sweep_dry_runs_estimate_without_running(capsys):
