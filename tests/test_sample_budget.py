@@ -171,6 +171,9 @@ def test_a_q_controlled_pick_is_judged_against_the_better_zn():
     assert lo <= 0.5 <= hi
     r = better_zn(pick, same, plain)  # and the other way round: the same-Q ZN is the better one
     assert r["zn_reference"] == "same_q" and r["ratio_to_zn"] == pytest.approx(0.5)
+    r = better_zn(pick, plain, None)  # ZN found no ultimate gain at that Q_eff: the plain one alone
+    assert r["zn_reference"] == "plain" and r["ratio_to_zn"] == pytest.approx(0.5)
+    assert r["ratio_to_zn_same_q"] is None and r["ratio_to_zn_same_q_ci95"] is None
 
 
 def test_the_held_out_problem_changes_speed_and_square_not_the_line():

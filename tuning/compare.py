@@ -427,7 +427,7 @@ def _held_out(results, problem, replicas, noise, robust, budget, progress):
         }
         if zn_runs is not None:
             same = e.get("references", {}).get("zn")
-            if same is not None:
+            if same is not None and "gains" in same:  # ZN re-tuned at the pick's Q_eff, where it could be
                 r = better_zn(ise, zn_runs[:, :, 0], runs_of(same["gains"]).runs[:, :, 0], robust=robust)
                 r.pop("best")
                 out |= r
@@ -525,7 +525,13 @@ def _references(results, extra, context, judged_at, robust, labels, budget, own_
             ctx = context(q, budget)
             found = {}
             for name in ("zn", "grid"):
-                r = REGISTRY[name](ctx)
+                try:
+                    r = REGISTRY[name](ctx)
+                except aj.ParameterError as e:  # ZN finds no ultimate gain at a low Q_eff: no such reference
+                    if name != "zn":
+                        raise
+                    found[name] = {"failed": str(e)}
+                    continue
                 gains = {k: float(v) for k, v in r.gains.items()}
                 judged = judged_at(q, gains)
                 found[name] = {"gains": gains | {"q_effective": q}, "runs": judged.runs[:, :, 0]} | {
@@ -533,12 +539,12 @@ def _references(results, extra, context, judged_at, robust, labels, budget, own_
                 }
             cache[q] = found
         found = cache[q]
-        ratios = better_zn(runs, zn_plain, found["zn"]["runs"], robust=robust)
+        ratios = better_zn(runs, zn_plain, found["zn"].get("runs"), robust=robust)
         grid = paired_ratio(runs, found["grid"]["runs"], robust=robust)
         best = ratios.pop("best")
         entry |= ratios
         entry["ratio_to_grid_same_q"], entry["ratio_to_grid_same_q_ci95"] = grid["robust"], list(grid["robust_ci"])
-        entry["references"] = {name: f["entry"] for name, f in found.items()}
+        entry["references"] = {name: f.get("entry", f) for name, f in found.items()}
         for s, name in enumerate(labels):
             entry["surfaces"][name]["ratio_to_zn"] = best["surfaces"][s]
             entry["surfaces"][name]["ratio_to_zn_ci95"] = list(best["surfaces_ci"][s])
@@ -547,13 +553,14 @@ def _references(results, extra, context, judged_at, robust, labels, budget, own_
 def better_zn(runs, zn_plain, zn_same_q, *, robust: str = "mean") -> dict:
     """A pick's paired ratios (its judged ISEs ``runs``, (surfaces, replicas)) to ZN-PI on the
     instrument without Q-control and to ZN-PI re-tuned at the pick's Q_eff, and to the better
-    of the two: the one with the lower robust error, so the larger ratio. Returns
+    of the two: the one with the lower robust error, so the larger ratio (``zn_same_q`` None:
+    ZN found no ultimate gain there, the plain one alone). Returns
     {'ratio_to_zn', 'ratio_to_zn_ci95', 'zn_reference' ('plain' or 'same_q'),
     'ratio_to_zn_plain', ..._ci95, 'ratio_to_zn_same_q', ..._ci95, 'best': the better's
     `paired_ratio`}."""
     plain = paired_ratio(runs, zn_plain, robust=robust)
-    same = paired_ratio(runs, zn_same_q, robust=robust)
-    better = "plain" if plain["robust"] >= same["robust"] else "same_q"
+    same = None if zn_same_q is None else paired_ratio(runs, zn_same_q, robust=robust)  # None: ZN failed there
+    better = "plain" if same is None or plain["robust"] >= same["robust"] else "same_q"
     best = plain if better == "plain" else same
     return {
         "ratio_to_zn": best["robust"],
@@ -561,8 +568,8 @@ def better_zn(runs, zn_plain, zn_same_q, *, robust: str = "mean") -> dict:
         "zn_reference": better,
         "ratio_to_zn_plain": plain["robust"],
         "ratio_to_zn_plain_ci95": list(plain["robust_ci"]),
-        "ratio_to_zn_same_q": same["robust"],
-        "ratio_to_zn_same_q_ci95": list(same["robust_ci"]),
+        "ratio_to_zn_same_q": None if same is None else same["robust"],
+        "ratio_to_zn_same_q_ci95": None if same is None else list(same["robust_ci"]),
         "best": best,
     }
 

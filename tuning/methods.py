@@ -201,9 +201,14 @@ def _finally(ctx: Context, searched: dict, groups, info: dict, instrument: bool 
 def _incumbent(ctx: Context, names) -> dict | None:
     """ZN-PI's loop in the search's settings ``names``: its gains, the feedforward off (gain 0),
     every other setting the problem's own; None where the vector cannot hold it (a tuned Q_eff,
-    or a ZN gain the search does not set)."""
-    zn_gains = {k: float(v) for k, v in _zn(ctx).gains.items() if float(v) != 0.0}
-    if not names or "q_effective" in names or not set(zn_gains) <= set(names):
+    or a ZN gain the search does not set) or ZN cannot tune the instrument."""
+    if not names or "q_effective" in names:
+        return None
+    try:
+        zn_gains = {k: float(v) for k, v in _zn(ctx).gains.items() if float(v) != 0.0}
+    except aj.ParameterError:  # ZN finds no ultimate gain on this instrument: no manual loop to beat
+        return None
+    if not set(zn_gains) <= set(names):
         return None
     off = {"ff_gain": 0.0}
     return {n: zn_gains.get(n, off.get(n, float(getattr(ctx.exact.control, n)))) for n in names}

@@ -380,8 +380,12 @@ def _print_references(comp):
             f"{e['method']} at Q_eff {e['gains']['q_effective']:.3g}: x ZN-PI {e['ratio_to_zn']:.3g} "
             f"{ci('ratio_to_zn')} (the better one: {e['zn_reference'].replace('_', ' ')}); "
             f"x ZN-PI without Q-control {e['ratio_to_zn_plain']:.3g} {ci('ratio_to_zn_plain')}, "
-            f"x ZN-PI re-tuned at Q_eff {e['ratio_to_zn_same_q']:.3g} {ci('ratio_to_zn_same_q')}, "
-            f"x PI grid at Q_eff {e['ratio_to_grid_same_q']:.3g} {ci('ratio_to_grid_same_q')}"
+            + (
+                f"x ZN-PI re-tuned at Q_eff {e['ratio_to_zn_same_q']:.3g} {ci('ratio_to_zn_same_q')}, "
+                if e.get("ratio_to_zn_same_q") is not None
+                else "ZN-PI found no ultimate gain at Q_eff, "
+            )
+            + f"x PI grid at Q_eff {e['ratio_to_grid_same_q']:.3g} {ci('ratio_to_grid_same_q')}"
         )
 
 
