@@ -335,7 +335,7 @@ RECORDS = {
     ),
     "tune_seeds.json": (
         "The default tune's grad-ff over seeds: the final pick on fresh runs beside the search's own best",
-        "python experiments/tune_seeds.py --seeds 0,2,4",
+        "python experiments/tune_seeds.py --seeds 0,1,2,3,4",
         _seeds,
     ),
     "tune_seeds_chains_to_the_end.json": (
