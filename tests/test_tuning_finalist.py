@@ -78,9 +78,10 @@ def test_an_incumbent_the_search_cannot_beat_is_returned(runs):
     # a search that holds the incumbent already runs it once, where it stands
     gains, info = final_pick(fresh, [[(0.0, slow), (0.1, dict(stiff))]], keep=3, incumbent=stiff)
     assert gains == stiff and info["incumbent"] == 1 and len(info["finalists"]) == 2
-    # and beaten, it is not the pick
-    gains, info = final_pick(fresh, [[(0.0, stiff)]], keep=2, incumbent=slow)
-    assert gains == stiff and info["incumbent"] == 1 and info["picked"] == 0
+    # and beaten, it is not the pick; with one finalist asked for, the search's best still runs
+    for keep in (2, 1):
+        gains, info = final_pick(fresh, [[(0.0, stiff), (0.1, slower)]], keep=keep, incumbent=slow)
+        assert gains == stiff and info["incumbent"] == 1 and info["picked"] == 0
     with pytest.raises(aj.ParameterError, match="incumbent"):
         final_pick(fresh, [[(0.0, slow)]], incumbent={"kp": 1.0})
 

@@ -87,14 +87,15 @@ def final_pick(fresh: Prepared, groups, *, robust: str = "mean", keep: int = FIN
         if held:
             at = held[0]
         else:
-            chosen = [*chosen[: keep - 1], (None, dict(incumbent))]
+            chosen = [*chosen[: max(keep - 1, 1)], (None, dict(incumbent))]  # the search's best stays
             at = len(chosen) - 1
     if len(chosen) == 1:
         return chosen[0][1], {"final_replicas": fresh.replicas, "finalists": [], "picked": 0, "incumbent": at}
     names = tuple(chosen[0][1])
     values = np.asarray([[g[n] for n in names] for _, g in chosen], dtype=float)
-    block = np.concatenate([values, np.repeat(values[-1:], keep - len(chosen), axis=0)])
-    scores = np.asarray(_scorer(fresh, names, robust, keep)(block.astype(fresh.initial.dtype)), dtype=float)
+    size = max(keep, len(chosen))  # keep 1: the search's best and the incumbent
+    block = np.concatenate([values, np.repeat(values[-1:], size - len(chosen), axis=0)])
+    scores = np.asarray(_scorer(fresh, names, robust, size)(block.astype(fresh.initial.dtype)), dtype=float)
     scores = np.where(np.isfinite(scores), scores, np.inf)[: len(chosen)]
     best = int(np.argmin(scores))
     rows = [{"gains": g, "selecting": v, "fresh": float(s)} for (v, g), s in zip(chosen, scores, strict=True)]

@@ -194,7 +194,7 @@ def _finally(ctx: Context, searched: dict, groups, info: dict, instrument: bool 
     names = next(iter(g for group in groups for _, g in group), {})
     gains, final = final_pick(fresh, groups, robust=ctx.robust, keep=keep, incumbent=_incumbent(ctx, names))
     info["final"] = final | {"search_pick": dict(searched), "wall_s": time.perf_counter() - t0}
-    ran = keep if final["finalists"] else 0  # the batch run is padded to ``keep`` points
+    ran = max(keep, len(final["finalists"])) if final["finalists"] else 0  # padded to ``keep`` points
     return gains, len(final["finalists"]), ran * _evaluation_steps(ctx, fresh.replicas, instrument=instrument)
 
 
