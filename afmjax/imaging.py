@@ -180,7 +180,7 @@ def line_surfaces(smp: Sample, ys, *, scan_speed: float, lead: float, e_base: fl
         if smp.modulus is not None:
             s = surf.with_material(s, x, smp.modulus(x, np.full_like(x, y), e_base))
         lines.append(s)
-    return jax.tree.map(lambda *leaves: np.stack(leaves), *lines)
+    return surf.stack(lines)
 
 
 class Image(NamedTuple):

@@ -36,6 +36,7 @@ __all__ = [
     "interp",
     "modulus",
     "position",
+    "stack",
 ]
 
 SURFACE_KINDS = ("flat", "ramp", "step", "square", "sinusoid", "profile")
@@ -49,7 +50,10 @@ class Surface:
 
     ``p``: shape-(5,) kind parameters (see the constructors), ``table_x``/``table_h``: sampled
     profile (kind 'profile'), ``scan_speed`` [m/s], ``x_start`` [m], ``material_x`` /
-    ``material_E``: optional sampled sample modulus E_s(x) [m, Pa] (``has_material`` static).
+    ``material_E``: optional sampled sample modulus E_s(x) [m, Pa] (``has_material`` static);
+    ``uniform`` / ``material_uniform`` (static): the table's positions are evenly spaced and
+    longer than a select chain, so `interp` finds a segment by one multiply (set by `profile`
+    and `with_material` from the positions given).
     """
 
     p: np.ndarray
@@ -61,6 +65,22 @@ class Surface:
     material_E: np.ndarray
     kind: str = dataclasses.field(default="flat", metadata=dict(static=True))
     has_material: bool = dataclasses.field(default=False, metadata=dict(static=True))
+    uniform: bool = dataclasses.field(default=False, metadata=dict(static=True))
+    material_uniform: bool = dataclasses.field(default=False, metadata=dict(static=True))
+
+
+# evenly spaced to this relative tolerance: np.linspace's positions differ from an exact grid
+# by a few ulps, an image line's pixels not at all
+_UNIFORM_RTOL = 1e-9
+
+
+def _is_uniform(x) -> bool:
+    """Whether a table's positions ``x`` are evenly spaced and too many for a select chain."""
+    x = np.asarray(x, dtype=float)
+    if x.size <= _SELECT_CHAIN_MAX:
+        return False
+    d = np.diff(x)
+    return bool(np.all(np.abs(d - d.mean()) <= _UNIFORM_RTOL * d.mean()))
 
 
 def _make(kind, p, *, scan_speed=0.0, x_start=0.0, table=None):
@@ -80,6 +100,7 @@ def _make(kind, p, *, scan_speed=0.0, x_start=0.0, table=None):
         material_E=np.ones(2),
         kind=kind,
         has_material=False,
+        uniform=_is_uniform(tx) if table is not None else False,
     )
 
 
@@ -142,7 +163,18 @@ def with_material(surface: Surface, x, E) -> Surface:
         raise ParameterError("material", f"{x.shape} vs {E.shape}", "increasing x and E of equal length >= 2")
     if not np.all(np.isfinite(E)) or np.any(E <= 0):
         raise ParameterError("material_E", E.tolist(), "finite moduli > 0 Pa")
-    return dataclasses.replace(surface, material_x=x, material_E=E, has_material=True)
+    return dataclasses.replace(surface, material_x=x, material_E=E, has_material=True, material_uniform=_is_uniform(x))
+
+
+def stack(surfaces) -> Surface:
+    """One pytree of ``surfaces`` (leading axis: surface) for a vmap over them: profiles of one
+    table length, every leaf stacked; evenly spaced tables keep their one-multiply lookup only
+    if all of them are evenly spaced (a static flag is one for the stack)."""
+    surfaces = list(surfaces)
+    uniform = all(s.uniform for s in surfaces)
+    material_uniform = all(s.material_uniform for s in surfaces)
+    same = [dataclasses.replace(s, uniform=uniform, material_uniform=material_uniform) for s in surfaces]
+    return jax.tree.map(lambda *leaves: np.stack(leaves), *same)
 
 
 def named_surface(name: str, length: float, *, scan_speed: float) -> Surface:
@@ -219,7 +251,7 @@ def height(surface: Surface, x):
     if kind == "sinusoid":
         return p[0] + p[1] * jnp.sin(2 * jnp.pi * x / p[2] + p[3])
     if kind == "profile":
-        return interp(x, surface.table_x, surface.table_h)[0]
+        return interp(x, surface.table_x, surface.table_h, uniform=surface.uniform)[0]
     raise ValueError(f"unknown surface kind {kind!r}")
 
 
@@ -227,20 +259,33 @@ def height_and_slope(surface: Surface, x):
     """(sigma, d sigma / dx) at ``x``: the slope of a profile in closed form, of the other kinds by
     forward-mode differentiation (closed forms too, so both fuse into the step's kernel)."""
     if surface.kind == "profile":
-        return interp(x, surface.table_x, surface.table_h)
+        return interp(x, surface.table_x, surface.table_h, uniform=surface.uniform)
     return jax.jvp(lambda xx: height(surface, xx), (x,), (jnp.ones_like(x),))
 
 
 _SELECT_CHAIN_MAX = 32  # table sizes up to which `interp` is a chain of selects
 
 
-def interp(x, xp, fp):
+def interp(x, xp, fp, *, uniform: bool = False):
     """Linear interpolation of the table (``xp`` increasing, ``fp``) at ``x``, constant beyond
     the ends, with its slope: (value, slope). A short table (<= 32 points, the calibration
-    profiles) is a chain of selects over its segments, which fuses into the step's kernel; a
-    longer one (an image line) the binary search of `jnp.interp`, a loop of its own but
-    logarithmic in the table's size."""
+    profiles) is a chain of selects over its segments, which fuses into the step's kernel; an
+    evenly spaced one (``uniform``: an image line's pixels) finds its segment by one multiply; any
+    other the binary search of `jnp.interp`, a loop of its own but logarithmic in its size."""
     n = xp.shape[-1]
+    if uniform and n > _SELECT_CHAIN_MAX:
+        # the segment from the mean spacing; interpolating with that segment's own end points keeps
+        # the value exact to rounding even where rounding picks the neighbouring segment at a knot
+        first, last = xp[..., 0], xp[..., n - 1]
+        s = (x - first) * ((n - 1) / (last - first))
+        i = jnp.clip(jnp.floor(s), 0, n - 2).astype(jnp.int32)
+        xp, fp = jnp.asarray(xp), jnp.asarray(fp)
+        at = (lambda t, j: t[j]) if xp.ndim == 1 else (lambda t, j: jnp.take_along_axis(t, j[..., None], -1)[..., 0])
+        x0, x1, f0, f1 = at(xp, i), at(xp, i + 1), at(fp, i), at(fp, i + 1)
+        slope = (f1 - f0) / (x1 - x0)
+        inside = (x >= first) & (x < last)
+        value = jnp.where(inside, f0 + slope * (x - x0), jnp.where(x < first, fp[..., 0], fp[..., n - 1]))
+        return value, jnp.where(inside, slope, 0.0)
     if n > _SELECT_CHAIN_MAX:
         value, slope = jax.jvp(lambda xx: jnp.interp(xx, xp, fp), (x,), (jnp.ones_like(x),))
         return value, slope
@@ -258,7 +303,7 @@ def interp(x, xp, fp):
 
 def modulus(surface: Surface, x):
     """Sample Young's modulus at ``x`` from the material map (only if ``has_material``)."""
-    return interp(x, surface.material_x, surface.material_E)[0]
+    return interp(x, surface.material_x, surface.material_E, uniform=surface.material_uniform)[0]
 
 
 def read_profile(path: str, *, flag: str = "--surface profile") -> Surface:

@@ -106,3 +106,38 @@ def test_profile_lookup_matches_numpy_interp(size):
     grad = jax.vmap(jax.grad(lambda xx: jnp.interp(xx, jnp.asarray(xp), jnp.asarray(fp))))(jnp.asarray(x))
     inside = np.all(np.abs(x[:, None] - xp[None, :]) > 1e-6, axis=1)  # away from the knots
     np.testing.assert_allclose(np.asarray(slope)[inside], np.asarray(grad)[inside], rtol=1e-4, atol=1e-5)
+
+
+def test_evenly_spaced_lookup_matches_numpy_interp():
+    """An evenly spaced table (an image line) finds its segment by one multiply: the value and
+    slope of numpy's interpolation (float32 rounding: 1e-5 of values of order 1), also for a
+    table stacked under vmap and just past either end."""
+    rng = np.random.default_rng(4)
+    xp = np.linspace(-3.0, 7.0, 200)
+    fp = rng.normal(size=xp.size)
+    x = np.concatenate([rng.uniform(-5.0, 9.0, 500), xp, [xp[0] - 1e-3, xp[-1] + 1e-3]])
+    value, slope = aj.surfaces.interp(jnp.asarray(x), jnp.asarray(xp), jnp.asarray(fp), uniform=True)
+    np.testing.assert_allclose(np.asarray(value), np.interp(x, xp, fp), rtol=1e-5, atol=1e-5)
+    seg = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, xp.size - 2)
+    want = np.where((x >= xp[0]) & (x < xp[-1]), (fp[seg + 1] - fp[seg]) / (xp[seg + 1] - xp[seg]), 0.0)
+    inside = np.all(np.abs(x[:, None] - xp[None, :]) > 1e-6, axis=1)  # at a knot either segment's slope is right
+    np.testing.assert_allclose(np.asarray(slope)[inside], want[inside], rtol=1e-4, atol=1e-4)
+    two = jax.vmap(lambda f: aj.surfaces.interp(jnp.asarray(x), jnp.asarray(xp), f, uniform=True)[0])(
+        jnp.stack([jnp.asarray(fp), -jnp.asarray(fp)])
+    )
+    np.testing.assert_allclose(np.asarray(two[1]), -np.interp(x, xp, fp), rtol=1e-5, atol=1e-5)
+
+
+def test_profiles_say_when_their_tables_are_evenly_spaced():
+    x = np.linspace(0.0, 1e-6, 100)
+    even = aj.profile(x, np.zeros_like(x))
+    assert even.uniform
+    assert not aj.profile(x[:20], np.zeros(20)).uniform  # a select chain's size: no need
+    bent = x.copy()
+    bent[50] += 0.1 * (x[1] - x[0])
+    assert not aj.profile(bent, np.zeros_like(x)).uniform
+    assert aj.surfaces.with_material(even, x, np.full_like(x, 1e9)).material_uniform
+    # one flag for a stack: an uneven table among them takes every one by the binary search
+    both = aj.surfaces.stack([even, aj.profile(bent, np.zeros_like(x))])
+    assert not both.uniform and both.table_x.shape == (2, 100)
+    assert aj.surfaces.stack([even, even]).uniform

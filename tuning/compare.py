@@ -323,7 +323,7 @@ def compare(
     if problem.envelope is not None:
         extra["budget_corner_aJ_per_period"] = corner.dissipation_aj
         extra["budget_corner_probe_loss"] = corner.probe_loss
-    ctx = context(problem.q_effective, budget, corner if problem.envelope is not None else None)
+    ctx = context(problem.q_effective, budget, corner)
     bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:
         bar.set_postfix_str(method)
@@ -369,7 +369,9 @@ def compare(
         if "ratio_to_zn" not in entry:
             _ratio_to_zn(entry, extra.get("runs", {}).get(entry["method"]), extra, robust, labels)
     if references:
-        args = (results, extra, context, judged_at, robust, labels, budget, problem.q_effective, progress)
+        # the references at another Q_eff select under the same budgets, the corner's included
+        at_q = lambda q, b: context(q, b, corner)  # noqa: E731
+        args = (results, extra, at_q, judged_at, robust, labels, budget, problem.q_effective, progress)
         _references(*args, problem.objective)
     if held_out:
         _held_out(results, problem, replicas, noise, robust, budget, progress)

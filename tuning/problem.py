@@ -410,7 +410,7 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
     heights = _heights(surfaces)
     run_in = _engaging_run(problem, plain, spec, mode, batched=mode == "exact" and problem.q_effective is not None)
     initial = aj.engage(params, control, spec, dt=problem.dt, height=heights, run=run_in)
-    stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *surfaces)
+    stacked = aj.surfaces.stack(surfaces)
     corner = None if problem.envelope is None else prepare(envelope_problem(problem), mode=mode)
     return Prepared(problem, params, run, spec, control, stacked, initial, mode, plain=plain, envelope=corner)
 
