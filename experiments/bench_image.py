@@ -86,11 +86,12 @@ def main(argv=None):
     base = {r["lookup"]: r["wall_s"] for r in rows if r["order"] == "independent"}
     for r in rows:
         r["x_independent"] = r["wall_s"] / base[r["lookup"]]
-    print(f"{'order':12} {'lookup':14} {'first [s]':>9} {'again [s]':>9} {'x indep.':>8} {'compiles':>8} {'RMSE nm':>8}")
+    head = ("first [s]", "again [s]", "x indep.", "compiles", "RMSE nm")
+    print(f"{'order':12} {'lookup':14} " + " ".join(f"{h:>9}" for h in head))
     for r in rows:
         print(
-            f"{r['order']:12} {r['lookup']:14} {r['first_s']:9.2f} {r['wall_s']:9.2f} {r['x_independent']:8.2f} "
-            f"{r['compiles']:8d} {r['topography_rmse_nm']:8.3f}"
+            f"{r['order']:12} {r['lookup']:14} {r['first_s']:9.2f} {r['wall_s']:9.2f} {r['x_independent']:9.2f} "
+            f"{r['compiles']:9d} {r['topography_rmse_nm']:9.3f}"
         )
     path = args.out or results_path("bench_image.json")
     save_record(path, {"meta": machine_info(), "settings": vars(args) | {"kp": KP, "ki": KI}, "rows": rows})

@@ -102,3 +102,49 @@ def test_the_grid_re_selects_its_best_points_in_a_comparison():
     assert final["incumbent"] == 2 and final["finalists"][2]["gains"] == pytest.approx(zn)
     with pytest.raises(aj.ParameterError, match="finalists"):
         tuning.compare(problem, finalists=-1, **opts)
+
+
+def test_run_scores_average_to_the_objective(runs):
+    # each run's share, paired run by run between loops, must add up to the objective itself,
+    # with the budget charging (a bound far below what the ramp takes) and on the topography;
+    # float32 sums in another order: 1e-5
+    from tuning.objective import Budget, combine, combine_runs, run_scores
+
+    _, _, fresh = runs
+    values = np.asarray([5.0, 4e4])
+    charged = fresh._replace(budget=Budget(dissipation_aj=1e-3))
+    for prep in (fresh, charged):
+        for robust in ("mean", "worst"):
+            scores = np.asarray(run_scores(prep, ("kp", "ki"), values, robust=robust))
+            whole = float(tuning.objective(prep, ("kp", "ki"), values, robust=robust))
+            assert scores.shape == (2,) and np.mean(scores) == pytest.approx(whole, rel=1e-5)
+    plain = float(tuning.objective(fresh, ("kp", "ki"), values))
+    assert float(tuning.objective(charged, ("kp", "ki"), values)) > 2 * plain
+    metrics = np.asarray(tuning.surface_metrics(fresh, fresh.control, per_replica=True))
+    runs_t = np.asarray(combine_runs(metrics, objective="topography"))
+    mean_t = float(combine(metrics.mean(axis=1), objective="topography"))
+    assert np.mean(runs_t) == pytest.approx(mean_t, rel=1e-5)
+
+
+def test_a_finalist_replaces_the_incumbent_only_by_a_resolved_margin(monkeypatch, runs):
+    from tuning import finalist
+
+    assert finalist.paired_margin([1.0, 2.0, 3.0], [2.0, 3.0, 4.1])["resolved_better"]  # 1 lower every run
+    noisy = finalist.paired_margin([1.0, 3.0, 1.5], [2.0, 2.0, 2.0])  # lower on average, not resolved
+    assert noisy["mean"] == pytest.approx(-0.5 / 3) and not noisy["resolved_better"]
+    assert not finalist.paired_margin([np.nan, 1.0], [2.0, 2.0])["resolved_better"]
+    _, _, fresh = runs
+    a, b, zn = {"kp": 1.0, "ki": 1e4}, {"kp": 2.0, "ki": 1e4}, {"kp": 3.0, "ki": 1e4}
+    table = {
+        "unresolved": np.array([[1.0, 3.0], [1.5, 2.0], [2.0, 2.1]]),  # a's mean lowest, its runs split
+        "resolved": np.array([[1.0, 1.1], [1.5, 2.0], [2.0, 2.1]]),  # a lower on both runs
+    }
+    for case, rows in table.items():
+        monkeypatch.setattr(finalist, "_scorer", lambda *_, rows=rows: lambda block: rows[: len(block)])
+        gains, info = final_pick(fresh, [[(0.0, a), (0.1, b)]], keep=3, incumbent=zn)
+        assert [r["fresh"] for r in info["finalists"]] == pytest.approx(rows.mean(axis=1))
+        assert info["incumbent"] == 2 and "margin" in info
+        if case == "resolved":
+            assert gains == a and info["picked"] == 0 and info["margin"]["resolved_better"]
+        else:
+            assert gains == zn and info["picked"] == 2 and not info["margin"]["resolved_better"]

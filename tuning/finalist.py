@@ -9,7 +9,11 @@ and envelope included) on `FINAL_REPLICAS` fresh runs per surface: the streams p
 and the selecting ones, common to every finalist. The judging runs stay untouched: the pick is still
 judged on runs nothing selected on. An ``incumbent``, the loop the user has already (ZN-PI's, in
 the search's vector), runs among the finalists: a search that found nothing better than it on the
-fresh runs returns it, rather than a point that only its selecting runs' luck put first.
+fresh runs returns it, rather than a point that only its selecting runs' luck put first; and
+it replaces the incumbent only where it is better by a resolved margin: its run-by-run scores
+(`tuning.objective.run_scores`, paired on the common runs) lower by more than `RESOLVE_Z`
+standard errors of the mean difference. A search that cannot tell its best from the manual loop
+on as many runs as it selected on has not found a better loop.
 """
 
 from __future__ import annotations
@@ -19,13 +23,25 @@ import numpy as np
 
 import afmjax as aj
 
-from .objective import objective
+from .objective import run_scores
 from .problem import Prepared, replicate
 
-__all__ = ["FINALISTS", "FINAL_REPLICAS", "finalists", "final_pick", "fresh_runs"]
+__all__ = ["FINALISTS", "FINAL_REPLICAS", "RESOLVE_Z", "finalists", "final_pick", "fresh_runs", "paired_margin"]
 
 FINALISTS = 6  # points re-selected (one vmapped call, one compiled program per tuned vector)
 FINAL_REPLICAS = 8  # fresh runs per surface: as many as the tuners select on
+RESOLVE_Z = 2.0  # standard errors by which a finalist must beat the incumbent (the budget's own margin)
+
+
+def paired_margin(mine, theirs) -> dict:
+    """The mean run-by-run difference ``mine`` - ``theirs`` (two loops' scores on the same runs)
+    and its standard error: {'mean', 'se', 'resolved_better'} (the mean below -`RESOLVE_Z` se)."""
+    d = np.asarray(mine, float) - np.asarray(theirs, float)
+    if not np.all(np.isfinite(d)):
+        return {"mean": float("nan"), "se": float("nan"), "resolved_better": False}
+    se = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("inf")
+    mean = float(np.mean(d))
+    return {"mean": mean, "se": se, "resolved_better": bool(mean + RESOLVE_Z * se < 0.0)}
 
 
 def finalists(groups, *, keep: int = FINALISTS, rtol: float = 1e-6) -> list:
@@ -68,11 +84,13 @@ def final_pick(fresh: Prepared, groups, *, robust: str = "mean", keep: int = FIN
     gains) pairs, gains {name: SI value}, one tuned vector) on ``fresh`` (`fresh_runs`).
     ``incumbent`` ({name: SI value} over the same names, or None): a loop the pick must beat
     there, run as the last finalist in place of the search's ``keep``-th (unless the search
-    holds it already).
+    holds it already), and kept unless the best finalist beats it by a resolved margin
+    (`paired_margin`).
 
-    Returns (gains, info): the finalist with the lowest objective there, and ``info``
-    {'final_replicas', 'finalists': [{gains, selecting, fresh}, ...] in `finalists`' order (the
-    incumbent's selecting None), 'picked': its index, 'incumbent': its index or None}. The
+    Returns (gains, info): the finalist with the lowest objective there (or the incumbent), and
+    ``info`` {'final_replicas', 'finalists': [{gains, selecting, fresh}, ...] in `finalists`'
+    order (the incumbent's selecting None), 'picked': its index, 'incumbent': its index or None,
+    and with an incumbent 'margin': `paired_margin` of the best finalist against it}. The
     batch is padded to ``keep`` points, so that every search of one vector shares one compiled
     program; a single distinct point is returned without a run (there is nothing to choose)."""
     chosen = finalists(groups, keep=keep)
@@ -95,11 +113,18 @@ def final_pick(fresh: Prepared, groups, *, robust: str = "mean", keep: int = FIN
     values = np.asarray([[g[n] for n in names] for _, g in chosen], dtype=float)
     size = max(keep, len(chosen))  # keep 1: the search's best and the incumbent
     block = np.concatenate([values, np.repeat(values[-1:], size - len(chosen), axis=0)])
-    scores = np.asarray(_scorer(fresh, names, robust, size)(block.astype(fresh.initial.dtype)), dtype=float)
-    scores = np.where(np.isfinite(scores), scores, np.inf)[: len(chosen)]
+    runs = np.asarray(_scorer(fresh, names, robust, size)(block.astype(fresh.initial.dtype)), dtype=float)
+    runs = runs[: len(chosen)]  # (finalists, replicas): each run's share of the objective
+    scores = np.mean(runs, axis=1)
+    scores = np.where(np.isfinite(scores), scores, np.inf)
     best = int(np.argmin(scores))
     rows = [{"gains": g, "selecting": v, "fresh": float(s)} for (v, g), s in zip(chosen, scores, strict=True)]
-    return chosen[best][1], {"final_replicas": fresh.replicas, "finalists": rows, "picked": best, "incumbent": at}
+    info = {"final_replicas": fresh.replicas, "finalists": rows, "picked": best, "incumbent": at}
+    if at is not None and best != at:
+        info["margin"] = paired_margin(runs[best], runs[at])
+        if not info["margin"]["resolved_better"]:
+            best = info["picked"] = at
+    return chosen[best][1], info
 
 
 def _scorer(prep: Prepared, names: tuple, robust: str, size: int):
@@ -107,7 +132,7 @@ def _scorer(prep: Prepared, names: tuple, robust: str, size: int):
     hit = _SCORERS.get(key)
     if hit is not None and hit[0] is prep:
         return hit[1]
-    one = lambda v: objective(prep, names, v, robust=robust)  # noqa: E731
+    one = lambda v: run_scores(prep, names, v, robust=robust)  # noqa: E731
     compiled = jax.jit(aj.devices.spread_vmap(one))
     if len(_SCORERS) >= 8:
         _SCORERS.pop(next(iter(_SCORERS)))

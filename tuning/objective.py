@@ -39,7 +39,9 @@ __all__ = [
     "surface_metrics",
     "over_envelope",
     "combine",
+    "combine_runs",
     "objective",
+    "run_scores",
 ]
 
 METRICS = (
@@ -333,6 +335,27 @@ def over_budget(metrics, budget) -> np.ndarray:
     return np.any(np.stack(ex) > 0, axis=0) if ex else np.zeros(np.shape(metrics)[0], bool)
 
 
+def _terms(metrics, weights, objective: str, scale=None):
+    """Per surface the objective's term of (surfaces, ..., METRICS) ``metrics`` before the budget:
+    ISE (or the squared topography RMSE) + the weighted RMSE, peak force and probe loss.
+    ``scale``: the RMSE each run's own is multiplied by for the squared one (per surface, the
+    mean's), so that the runs' terms average to the mean's."""
+    rmse = metrics[..., 1]
+    if objective == "topography":
+        error = rmse**2 if scale is None else rmse * scale
+    else:
+        error = metrics[..., 0]
+    return error + weights[0] * rmse + weights[1] * metrics[..., 3] + weights[2] * metrics[..., 2]
+
+
+def _charged(per, metrics, budget, axis=()):
+    """``per`` (per surface, with ``axis`` appended to the factors) times the budget's factors of
+    (surfaces, METRICS) ``metrics``: 1 + `BUDGET_PENALTY` x the relative excess, one per bound."""
+    for excess in _excesses(metrics, as_budget(budget), jnp):
+        per = per * jnp.expand_dims(1.0 + BUDGET_PENALTY * excess, axis)
+    return per
+
+
 def combine(metrics, *, robust: str = "mean", weights=(0.0, 0.0, 0.0), budget=None, objective: str = "ise"):
     """One objective from (surfaces, METRICS) ``metrics``: ISE + w_rmse RMSE + w_force F_peak +
     w_loss loss per surface (``objective`` 'topography': the squared topography RMSE [nm^2] in
@@ -341,14 +364,27 @@ def combine(metrics, *, robust: str = "mean", weights=(0.0, 0.0, 0.0), budget=No
     period on any surface; None: none); a surface over a bound has its term multiplied by 1 +
     `BUDGET_PENALTY` x the relative excess (a factor per bound), so that tuners keep to it
     (a penalty, not a wall: the smoothed and sampled tuners need a slope to come back)."""
-    error = metrics[:, 1] ** 2 if objective == "topography" else metrics[:, 0]
-    per = error + weights[0] * metrics[:, 1] + weights[1] * metrics[:, 3] + weights[2] * metrics[:, 2]
-    for excess in _excesses(metrics, as_budget(budget), jnp):
-        per = per * (1.0 + BUDGET_PENALTY * excess)
+    per = _charged(_terms(metrics, weights, objective), metrics, budget)
     if robust == "mean":
         return jnp.mean(per)
     if robust == "worst":
         return jnp.max(per)
+    raise aj.ParameterError("robust", robust, "mean or worst")
+
+
+def combine_runs(runs, *, robust: str = "mean", weights=(0.0, 0.0, 0.0), budget=None, objective: str = "ise"):
+    """Per run, the share of `combine`'s objective from (surfaces, replicas, METRICS) ``runs``:
+    (replicas,) scores whose mean is `combine` of the replicas' mean metrics. Run r's score is
+    its own term on every surface (run r of each: common random numbers) times the budget's
+    factor of the mean, then the mean over surfaces (``robust`` 'worst': the surface worst on
+    the mean). Two loops' scores on the same runs pair run by run."""
+    mean = jnp.mean(runs, axis=1)
+    scale = mean[:, 1][:, None] if objective == "topography" else None
+    per = _charged(_terms(runs, weights, objective, scale), mean, budget, axis=(1,))
+    if robust == "mean":
+        return jnp.mean(per, axis=0)
+    if robust == "worst":
+        return per[jnp.argmax(_charged(_terms(mean, weights, objective), mean, budget))]
     raise aj.ParameterError("robust", robust, "mean or worst")
 
 
@@ -363,6 +399,20 @@ def objective(prep: Prepared, names, values, *, robust: str = "mean", weights=(0
         metrics = surface_metrics(tuned, control, truncate=truncate)
         budget = budget_at(p, prep)
         return combine(metrics, robust=robust, weights=weights, budget=budget, objective=p.problem.objective)
+
+    return over_envelope(prep, one)
+
+
+def run_scores(prep: Prepared, names, values, *, robust: str = "mean", weights=(0.0, 0.0, 0.0)):
+    """Per replica, the share of `objective`'s value (`combine_runs`; with an envelope the mean
+    of the problem's and the corner's, replica r of each): (replicas,) scores whose mean is the
+    objective, for comparing two loops run by run on the same runs."""
+
+    def one(p):
+        tuned, control = configured(p, tuple(names), values)
+        runs = surface_metrics(tuned, control, per_replica=True)
+        budget = budget_at(p, prep)
+        return combine_runs(runs, robust=robust, weights=weights, budget=budget, objective=p.problem.objective)
 
     return over_envelope(prep, one)
 

@@ -18,7 +18,7 @@ from afmjax.cli.app import Command
 
 from ..autotune import RACE_FRACTION
 from ..compare import DEFAULT_METHODS, LINE_METHODS, METHODS, check_force_bound
-from ..finalist import FINAL_REPLICAS, FINALISTS
+from ..finalist import FINAL_REPLICAS, FINALISTS, RESOLVE_Z
 from ..methods import LOOP_PREFIX
 from ..problem import envelope_problem, surface_labels
 from . import options
@@ -337,7 +337,13 @@ def _print_row(entry, surfaces):
         )
     final = entry.get("final") or {}
     if final.get("incumbent") is not None and final.get("picked") == final["incumbent"]:
-        print(f"{'':10} ^ ZN-PI's loop: no point of the search beat it on the final pick's fresh runs")
+        m = final.get("margin")
+        by = (
+            f" by a resolved margin (the best by {-m['mean']:.3g} +- {m['se']:.3g} a run, < {RESOLVE_Z:g} se)"
+            if m and m["mean"] < 0
+            else ""
+        )
+        print(f"{'':10} ^ ZN-PI's loop: no point of the search beat it{by} on the final pick's fresh runs")
 
 
 def _print_references(comp):
