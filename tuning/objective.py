@@ -394,13 +394,10 @@ def objective(prep: Prepared, names, values, *, robust: str = "mean", weights=(0
     `tuning.problem.envelope_problem`) the mean of that and the same on the envelope's corner,
     each under its own sample budget (`budget_at`), so that a pick must hold at both."""
 
-    def one(p):
-        tuned, control = configured(p, tuple(names), values)
-        metrics = surface_metrics(tuned, control, truncate=truncate)
-        budget = budget_at(p, prep)
-        return combine(metrics, robust=robust, weights=weights, budget=budget, objective=p.problem.objective)
+    def score(metrics, budget, kind):
+        return combine(metrics, robust=robust, weights=weights, budget=budget, objective=kind)
 
-    return over_envelope(prep, one)
+    return _scored(prep, names, values, score, truncate=truncate)
 
 
 def run_scores(prep: Prepared, names, values, *, robust: str = "mean", weights=(0.0, 0.0, 0.0)):
@@ -408,11 +405,19 @@ def run_scores(prep: Prepared, names, values, *, robust: str = "mean", weights=(
     of the problem's and the corner's, replica r of each): (replicas,) scores whose mean is the
     objective, for comparing two loops run by run on the same runs."""
 
+    def score(runs, budget, kind):
+        return combine_runs(runs, robust=robust, weights=weights, budget=budget, objective=kind)
+
+    return _scored(prep, names, values, score, per_replica=True)
+
+
+def _scored(prep: Prepared, names, values, score, **metrics):
+    """``score(metrics, budget, objective)`` of the gains on ``prep`` (`surface_metrics` with the
+    ``metrics`` options), over the envelope, each part under its own budget."""
+
     def one(p):
         tuned, control = configured(p, tuple(names), values)
-        runs = surface_metrics(tuned, control, per_replica=True)
-        budget = budget_at(p, prep)
-        return combine_runs(runs, robust=robust, weights=weights, budget=budget, objective=p.problem.objective)
+        return score(surface_metrics(tuned, control, **metrics), budget_at(p, prep), p.problem.objective)
 
     return over_envelope(prep, one)
 
