@@ -70,7 +70,7 @@ def estimate(
     per_chunk = run.chunk * (3 * state + 3 + n_modes + (2 * sums if run.observe == "full" else 0))
     per_traj = item * (per_chunk + records * columns + 3 * run.max_impacts + 2 * state)
     memory = int(trajectories * per_traj * 2 + extra_bytes)  # x2: XLA's temporaries beside the live arrays
-    batched = _NS_BATCHED_LOOP if run.observe == "loop" else _NS_BATCHED
+    batched = _NS_BATCHED_LOOP if run.observe in ("loop", "image") else _NS_BATCHED
     rate = slowdown * (batched + (_NS_SINGLE - batched) / trajectories)  # dispatch shared by the batch
     return Estimate(int(run.n_steps), int(trajectories), memory, run.n_steps * trajectories * rate * 1e-9)
 

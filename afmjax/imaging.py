@@ -255,6 +255,7 @@ def image_runs(
         loop=spec,
         records=max(1, n_steps // record),
         chunk=chunk,
+        observe="image",  # the loop's records and their harmonics, summed in the step loop
         progress=progress,
     )
     return warm_run, run, lead

@@ -22,7 +22,20 @@ from .model import Model
 if TYPE_CHECKING:
     from .run import Run
 
-__all__ = ["Acc", "Window", "LoopSums", "step_terms", "loop_terms", "sample_work", "weights", "tone_taper", "BIG"]
+__all__ = [
+    "Acc",
+    "Window",
+    "LoopSums",
+    "step_terms",
+    "loop_terms",
+    "sample_work",
+    "weights",
+    "tone_taper",
+    "record_taper",
+    "record_harmonics",
+    "record_scale",
+    "BIG",
+]
 
 BIG = 1e30  # the start of a running maximum
 
@@ -330,3 +343,28 @@ def weights(n, run: Run, A: Acc, dtype):
             jnp.broadcast_to(w, (len(A.LOOP) if A.controlled else 0,)),
         ]
     )
+
+
+def record_taper(m, k: int, dtype):
+    """The Hann weight of a trace record's ``m``-th step (of ``k``): sin^2(pi (m + 1/2) / k)."""
+    return jnp.sin(jnp.pi * (jnp.asarray(m).astype(dtype) + 0.5) / k) ** 2
+
+
+def record_scale(k: int) -> float:
+    """2 / the sum of a record's Hann weights: what turns the weighted sums into amplitudes."""
+    return 2.0 / float(np.sum(np.sin(np.pi * (np.arange(k) + 0.5) / k) ** 2))
+
+
+def record_harmonics(ys, z_tip, layout: Layout, k: int):
+    """First harmonic of the deflection at each tone over each trace record of ``k`` steps,
+    Hann-tapered (so that a strong tone does not leak into a weak one): (records, K, 2) as
+    (A cos phi, A sin phi) per tone, the phase convention of `afmjax.observables`. Meaningful
+    when a record spans several periods of the tone: these are an image's material channels.
+    ``ys`` the emitted states (records x k, state), ``z_tip`` their deflections."""
+    rec = ys.shape[0] // k
+    w = record_taper(jnp.arange(k), k, z_tip.dtype)
+    wz = (w * z_tip.reshape(rec, k))[:, :, None]
+    sn = jnp.sum(wz * ys[:, layout.sin].reshape(rec, k, -1), axis=1)
+    cs = jnp.sum(wz * ys[:, layout.cos].reshape(rec, k, -1), axis=1)
+    scale = 2.0 / jnp.sum(w)
+    return jnp.stack([scale * sn, scale * cs], axis=2)

@@ -35,7 +35,7 @@ MAX_STEPS = 2**31 - 1  # the step counter is int32
 MODES = ("exact", "smooth")
 IMPACTS = ("reset", "none")
 STARTS = ("rest", "free", "thermal")
-OBSERVE = ("full", "loop", "tones")
+OBSERVE = ("full", "loop", "tones", "image")
 NOISE = ("thermal", "detector")
 MAX_OMEGA_DT = 0.1  # >= 63 steps per period of the fastest mode or tone
 
@@ -126,7 +126,8 @@ def make_run(
             loop sums, the step count, impacts and peak force; the rest NaN / empty). 'loop' is
             what tuning reads, several times faster batched; or 'tones' (the tip deflection's
             first harmonic at each tone over the window, `afmjax.tone_lockin`, and the step
-            count only: an APD sweep's, at about the step's own cost).
+            count only: an APD sweep's, at about the step's own cost); or 'image' ('loop' and
+            each trace record's tone harmonics, summed in the step loop: what an image reads).
         progress: report the steps done to the bar of `afmjax.progress.tracking`.
         noise: the random sources to compile, from `NOISE` ('thermal', 'detector'); None:
             those that ``params`` switch on. A source not compiled is off whatever the
@@ -167,7 +168,7 @@ def make_run(
     ):
         if val not in allowed:
             raise ParameterError(name, val, f"one of {', '.join(allowed)}")
-    if observe == "loop" and loop is None:
+    if observe in ("loop", "image") and loop is None:
         raise ParameterError("observe", observe, "'full' for a run without a feedback loop (loop=None)")
     if not (np.isfinite(dt) and dt > 0):
         raise ParameterError("dt", dt, "a finite time step > 0 s")

@@ -34,7 +34,18 @@ from .loop import Control, feedforward_at, loop_amplitude, loop_consts, loop_ini
 from .model import Model, build_model, free_lockin
 from .params import Params
 from .progress import report_steps
-from .reductions import BIG, Acc, loop_terms, sample_work, step_terms, tone_taper, weights
+from .reductions import (
+    BIG,
+    Acc,
+    loop_terms,
+    record_harmonics,
+    record_scale,
+    record_taper,
+    sample_work,
+    step_terms,
+    tone_taper,
+    weights,
+)
 from .result import Result, Trace, empty_trace, join_traces
 from .run import NOISE, Run
 
@@ -99,20 +110,6 @@ def _scan_held(step, carry, z, xs, length: int, hold: int):
         carry, tail = jax.lax.scan(lambda c, r: step(c, last, r), carry, tail_xs, length=rest)
         ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, tail)
     return carry, ys
-
-
-def _record_harmonics(ys, z_tip, layout: Layout, k):
-    """First harmonic of the deflection at each tone over each trace record of ``k`` steps,
-    Hann-tapered (so that a strong tone does not leak into a weak one): (records, K, 2) as
-    (A cos phi, A sin phi) per tone, the phase convention of `afmjax.observables`. Meaningful
-    when a record spans several periods of the tone: these are an image's material channels."""
-    rec = ys.shape[0] // k
-    w = jnp.sin(jnp.pi * (jnp.arange(k, dtype=z_tip.dtype) + 0.5) / k) ** 2
-    wz = (w * z_tip.reshape(rec, k))[:, :, None]
-    sn = jnp.sum(wz * ys[:, layout.sin].reshape(rec, k, -1), axis=1)
-    cs = jnp.sum(wz * ys[:, layout.cos].reshape(rec, k, -1), axis=1)
-    scale = 2.0 / jnp.sum(w)
-    return jnp.stack([scale * sn, scale * cs], axis=2)
 
 
 def _simulate(
@@ -270,7 +267,7 @@ def _simulate(
             hits,
             base,
             estimate,
-            _record_harmonics(ys[: rec * k], z_tip[: rec * k], layout, k),
+            record_harmonics(ys[: rec * k], z_tip[: rec * k], layout, k),
         )
         return (y_end, (sums, extrema), ibuf, counters), trace
 
@@ -286,7 +283,7 @@ def _simulate(
         y0 = project_onto_surface(model, y0, layout)  # a start inside the sample is carried onto it
     if run.observe != "full":
         parts = lambda x: _parts(x, thermal, detector)  # noqa: E731
-        if run.observe == "loop":
+        if run.observe in ("loop", "image"):
             return _observe_loop(model, surface, run, layout, A, consts, y0, step_opts, step_noise, parts, step_inputs)
         return _observe_tones(model, surface, run, layout, A, y0, step_opts, step_noise, parts, step_inputs)
     carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
@@ -328,8 +325,9 @@ def _observed_records(run: Run, one_step, y0, extra, n_sums: int, row, width: in
     record's ``n_sums`` scalar sums (each a scalar of its own: a packed vector updated by slices
     costs ~2x); a record's sums start from zero and are added to the run's totals with a Kahan
     compensation at its end (float32 error ~1e-5 of a record's sum, none growing with the run;
-    a compensation in every step measured ~1.4x the cost of the whole step). ``row(y, totals)``:
-    the record's trace row, ``width`` values. Returns ((y, n, extra), totals, rows (records, width))."""
+    a compensation in every step measured ~1.4x the cost of the whole step). ``row(y, totals,
+    sums)``: the record's trace row, ``width`` values, from the state, the run's totals and the
+    record's own sums. Returns ((y, n, extra), totals, rows (records, width))."""
     dtype = run.dtype
     k = run.record_every
     zeros = (jnp.zeros((), dtype),) * n_sums
@@ -343,17 +341,17 @@ def _observed_records(run: Run, one_step, y0, extra, n_sums: int, row, width: in
         (y, n, sums, extra), _ = _scan_held(one_step, (y, n, zeros, extra), z, inputs, length, run.noise_hold)
         y = jnp.stack(y) if run.batched else y
         added = [kahan_add(a, q, c) for a, q, c in zip(totals, sums, comps, strict=True)]
-        return ((y, n, extra), tuple(a for a, _ in added), tuple(c for _, c in added))
+        return ((y, n, extra), tuple(a for a, _ in added), tuple(c for _, c in added)), sums
 
     def record(carry, _):
-        carry = block(carry, k)
-        return carry, row(carry[0][0], carry[1])
+        carry, sums = block(carry, k)
+        return carry, row(carry[0][0], carry[1], sums)
 
     def steps(carry, length):
         """``length`` steps: whole records (rows), then any steps past the last record (no row)."""
         carry, out = jax.lax.scan(record, carry, None, length=length // k)
         if length % k:
-            carry = block(carry, length % k)
+            carry = block(carry, length % k)[0]
         return carry, out
 
     n0 = jnp.zeros((), jax.dtypes.canonicalize_dtype(np.int64))
@@ -388,10 +386,11 @@ def _observe_loop(
 ) -> Result:
     """The ``observe='loop'`` scan (`_observed_records`): the loop's window sums, the step count,
     impacts and the peak force carried through the step loop (no state is emitted but one per
-    record)."""
+    record); ``observe='image'`` also each record's tone harmonics, summed in the step loop."""
     dtype = run.dtype
     dt = model.dt
     n_terms = 4 + len(A.LOOP)  # count, impacts, their speeds, the sample's loss, then the loop block
+    k, tones = run.record_every, layout.n_tones if run.observe == "image" else 0
 
     def one_step(carry, x, row):
         y, n, sums, peak = carry
@@ -404,30 +403,40 @@ def _observe_loop(
         w = inside.astype(dtype)
         loss = sample_work(model, layout, y, y1, rec, force, l, run.viscous, step_opts["force_model"])[4]
         terms = (jnp.ones((), dtype), rec[0], rec[0] * rec[2], loss, *loop_terms(run, layout, consts, y, n, dt))
-        sums = tuple(a + w * q for a, q in zip(sums, terms, strict=True))
+        window = tuple(a + w * q for a, q in zip(sums[:n_terms], terms, strict=True))
+        if tones:  # the emitted state's deflection on each tone, Hann-tapered over its record
+            wz = record_taper(n % k, k, dtype) * sum(y1[i] for i in range(layout.z.start, layout.z.stop))
+            tapered = [wz * y1[s.start + j] for s in (layout.sin, layout.cos) for j in range(tones)]
+            window += tuple(a + q for a, q in zip(sums[n_terms:], tapered, strict=True))
+        sums = window
         peak = jnp.maximum(peak, jnp.where(inside, force, -BIG))
         return (y1, n + 1, sums, peak), None
 
-    def row(y, totals):
+    def row(y, totals, sums):
         estimate = loop_amplitude(run.loop, y[layout.loop], y[layout.sigma])
-        return jnp.stack([jnp.sum(y[layout.z]), y[layout.sigma], totals[1], y[layout.loop.start], estimate])
+        values = [jnp.sum(y[layout.z]), y[layout.sigma], totals[1], y[layout.loop.start], estimate]
+        return jnp.stack(values + [record_scale(k) * q for q in sums[n_terms:]])
 
     peak0 = jnp.asarray(-BIG, dtype)
-    (y, _, peak), sums, rows = _observed_records(run, one_step, y0, peak0, n_terms, row, 5, step_noise, step_inputs)
-    # impacts per record from the running count; the tone harmonics are not observed
+    width, all_terms = 5 + 2 * tones, n_terms + 2 * tones
+    (y, _, peak), sums, rows = _observed_records(
+        run, one_step, y0, peak0, all_terms, row, width, step_noise, step_inputs
+    )
+    # impacts per record from the running count; the tone harmonics only with observe='image'
     hits = jnp.diff(rows[:, 2], prepend=jnp.zeros((1,), dtype))
+    harmonics = rows[:, 5:].reshape(-1, 2, tones).transpose(0, 2, 1) if tones else None
     trace = Trace(
         rows[:, 0],
         rows[:, 1],
         hits,
         rows[:, 3],
         rows[:, 4],
-        jnp.full((rows.shape[0], layout.n_tones, 2), jnp.nan, dtype),
+        jnp.full((rows.shape[0], layout.n_tones, 2), jnp.nan, dtype) if harmonics is None else harmonics,
     )
     acc = jnp.full(A.n_sums + len(A.EXTREMA), jnp.nan, dtype)
     for i, name in enumerate(("count", "impacts", "sum_speed", "sample_loss")):
         acc = acc.at[A.index(name)].set(sums[i])
-    acc = acc.at[A.block("loop")].set(jnp.stack(sums[4:])).at[A.index("max_force")].set(peak)
+    acc = acc.at[A.block("loop")].set(jnp.stack(sums[4:n_terms])).at[A.index("max_force")].set(peak)
     diverged = _diverged_at(run, rows[:, 0], jnp.sum(y[layout.z]), rows[:, 3], y[layout.loop.start])
     counters = jnp.stack([jnp.asarray(run.n_steps), sums[1].astype(jnp.int32), diverged]).astype(jnp.int32)
     return Result(y, acc, jnp.zeros((run.max_impacts, 3), dtype), counters, trace, model)
@@ -456,7 +465,7 @@ def _observe_tones(
             terms += [w, w * z_tip * y[layout.sin.start + j], w * z_tip * y[layout.cos.start + j]]
         return (y1, n + 1, tuple(a + q for a, q in zip(sums, terms, strict=True)), extra), None
 
-    def row(y, totals):
+    def row(y, totals, sums):
         return jnp.stack([jnp.sum(y[layout.z]), y[layout.sigma]])
 
     (y, _, _), sums, rows = _observed_records(run, one_step, y0, (), 1 + 3 * n_tones, row, 2, step_noise, step_inputs)

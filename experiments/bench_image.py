@@ -1,4 +1,4 @@
-"""Benchmark: what a 64 x 64 image costs, lines in order against independent lines, and the lines' look-up.
+"""Benchmark: what a 64 x 64 image costs, lines in order against independent lines, and what it is made of.
 
 Run: python experiments/bench_image.py [--lines 64] [--pixels 64] [--repeat 2]. Prints a table
 and writes results/bench_image.json with the machine and versions. Side by side in one process:
@@ -8,10 +8,13 @@ problem, quiet), scanned
 - in order (trace then retrace of every line, the loop's state carried: twice the scans), and
 - with independent lines (every trace from the engaged state, all at once under vmap),
 
-each with the lines' 1024-point height tables looked up by one multiply (they are evenly
-spaced, `afmjax.surfaces.interp`) and, for comparison, by the binary search that a table of
-uneven spacing takes. Each case is compiled first (its compile count and seconds by
-`afmjax.compiles`), then timed ``--repeat`` times with the cases interleaved, the best kept.
+each as shipped (the lines' 1024-point height tables looked up by one multiply, they are evenly
+spaced, `afmjax.surfaces.interp`; the records and their tone harmonics summed in the step loop,
+``observe='image'``) and with one of the two undone: the binary search that a table of uneven
+spacing takes, and ``observe='full'`` (every step's state emitted and the records' harmonics
+and impacts recomputed from them, vectorised). Each case is compiled first (its compile count
+and seconds by `afmjax.compiles`), then timed ``--repeat`` times with the cases interleaved,
+the best kept.
 """
 
 from __future__ import annotations
@@ -46,30 +49,39 @@ def main(argv=None):
     control, spec = aj.make_control("pi", kp=KP, ki=KI, setpoint=0.9)
     smp = imaging.sample("grating", 4e-6)
     opts = dict(dt=8e-9, scan_speed=1e-3, lines=args.lines, pixels=args.pixels, warm_periods=800)
-    evenly = imaging.line_surfaces
+    evenly, make_run = imaging.line_surfaces, imaging.make_run
 
     def by_search(*a, **k):  # the same tables, taken as unevenly spaced
         return dataclasses.replace(evenly(*a, **k), uniform=False, material_uniform=False)
 
-    cases = [(order, lookup) for order in ("sequential", "independent") for lookup in ("index", "binary search")]
+    def observe_full(*a, **k):  # every state emitted, the records' harmonics recomputed
+        return make_run(*a, **(k | {"observe": "full"}))
 
-    def image(order, lookup):
-        imaging.line_surfaces = evenly if lookup == "index" else by_search
+    variants = {
+        "as shipped": {},
+        "binary search": {"line_surfaces": by_search},
+        "observe full": {"make_run": observe_full},
+    }
+    cases = [(order, variant) for order in ("sequential", "independent") for variant in variants]
+
+    def image(order, variant):
+        for name, fn in variants[variant].items():
+            setattr(imaging, name, fn)
         try:
             return imaging.scan_image(params, smp, control, spec, **opts, order=order)
         finally:
-            imaging.line_surfaces = evenly
+            imaging.line_surfaces, imaging.make_run = evenly, make_run
 
     rows = []
-    for order, lookup in cases:
+    for order, variant in cases:
         with aj.compiles.counting() as c:
             t0 = time.perf_counter()
-            im = image(order, lookup)
+            im = image(order, variant)
             first = time.perf_counter() - t0
         rows.append(
             dict(
                 order=order,
-                lookup=lookup,
+                variant=variant,
                 first_s=first,
                 compiles=c.compiles,
                 compile_s=c.compile_s,
@@ -77,20 +89,20 @@ def main(argv=None):
                 topography_rmse_nm=im.topography_rmse_nm,
             )
         )
-        print(f"  compiled: {order}, {lookup} ({first:.1f} s)", file=sys.stderr, flush=True)
+        print(f"  compiled: {order}, {variant} ({first:.1f} s)", file=sys.stderr, flush=True)
     for _ in range(args.repeat):
         for row in rows:
             t0 = time.perf_counter()
-            image(row["order"], row["lookup"])
+            image(row["order"], row["variant"])
             row["wall_s"] = min(row["wall_s"], time.perf_counter() - t0)
-    base = {r["lookup"]: r["wall_s"] for r in rows if r["order"] == "independent"}
+    base = {r["variant"]: r["wall_s"] for r in rows if r["order"] == "independent"}
     for r in rows:
-        r["x_independent"] = r["wall_s"] / base[r["lookup"]]
+        r["x_independent"] = r["wall_s"] / base[r["variant"]]
     head = ("first [s]", "again [s]", "x indep.", "compiles", "RMSE nm")
-    print(f"{'order':12} {'lookup':14} " + " ".join(f"{h:>9}" for h in head))
+    print(f"{'order':12} {'variant':14} " + " ".join(f"{h:>9}" for h in head))
     for r in rows:
         print(
-            f"{r['order']:12} {r['lookup']:14} {r['first_s']:9.2f} {r['wall_s']:9.2f} {r['x_independent']:9.2f} "
+            f"{r['order']:12} {r['variant']:14} {r['first_s']:9.2f} {r['wall_s']:9.2f} {r['x_independent']:9.2f} "
             f"{r['compiles']:9d} {r['topography_rmse_nm']:9.3f}"
         )
     path = args.out or results_path("bench_image.json")

@@ -317,9 +317,11 @@ RECORDS = {
         _step,
     ),
     "bench_image.json": (
-        "A 64 x 64 image of the grating, lines in order against independent lines, the lines' look-up",
+        "A 64 x 64 image of the grating, lines in order against independent lines, and what it is made of",
         "python experiments/bench_image.py",
-        _rows(["order", "lookup", "first_s", "wall_s", "x_independent", "compiles", "compile_s", "topography_rmse_nm"]),
+        _rows(
+            ["order", "variant", "first_s", "wall_s", "x_independent", "compiles", "compile_s", "topography_rmse_nm"]
+        ),
     ),
     "image_speed.json": ("Image error against scan speed", "python experiments/image_speed.py", _rows()),
     "fit_apd.json": ("Fitting synthetic APD curves", "python experiments/fit_apd.py", _fit),

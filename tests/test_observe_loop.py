@@ -48,6 +48,33 @@ def test_loop_observation_matches_the_full_one(prepared):
         assert np.all(np.isnan(np.asarray(lean.trace.harmonics)))
 
 
+def test_image_observation_adds_the_records_harmonics(prepared):
+    # observe='image' is 'loop' with each record's tone harmonics summed in the step loop: the
+    # trajectory and the loop's sums are the loop observation's bit for bit, the harmonics the full
+    # one's to float32 summation order (a record's 2 x k products summed in another order:
+    # ~1e-6 of the amplitude, 1e-5 allows 10x)
+    prep = prepared
+    control = dataclasses.replace(prep.control, kp=14.1, ki=6.6e4)
+    runs = {o: dataclasses.replace(prep.run, observe=o) for o in ("full", "loop", "image")}
+    hits = 0
+    for i in range(prep.initial.shape[0]):
+        surface = jax.tree.map(lambda a, i=i: a[i], prep.surfaces)
+        res = {
+            o: aj.simulate(prep.params, surface, r, initial=prep.initial[i], control=control) for o, r in runs.items()
+        }
+        for a, b in zip(res["loop"].trace[:5], res["image"].trace[:5], strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(res["loop"].acc), np.asarray(res["image"].acc))
+        np.testing.assert_array_equal(np.asarray(res["full"].counters), np.asarray(res["image"].counters))
+        full, image = np.asarray(res["full"].trace.harmonics), np.asarray(res["image"].trace.harmonics)
+        assert image.shape == full.shape and np.all(np.isfinite(image))
+        np.testing.assert_allclose(image, full, rtol=0, atol=1e-5 * np.max(np.abs(full)))
+        hits += int(np.sum(np.asarray(res["image"].trace.impacts)))
+    assert hits > 0  # the runs tap: the harmonics are those of an impacting orbit
+    with pytest.raises(aj.ParameterError, match="observe"):
+        aj.make_run(prep.params, dt=prep.run.dt, periods=5.0, observe="image")
+
+
 @pytest.mark.parametrize("preset", ["tapping", "thesis-bimodal"])
 def test_tones_observation_matches_the_full_one(preset):
     # a free lever over a flat sample close enough to tap: one tone, and bimodal's two
