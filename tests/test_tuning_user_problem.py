@@ -84,6 +84,7 @@ def test_a_lever_that_is_not_a_preset_prepares_and_records(tmp_path):
         tuning.make_problem(surfaces=[aj.flat(0.0)])  # not a profile: cannot stack with the others
 
 
+@pytest.mark.slow  # a whole CLI tune compiled from nothing: 141 s of a cold default suite's 1034 s
 def test_cli_tunes_the_users_lever(tmp_path, capsys):
     lever = tmp_path / "lever.toml"
     lever.write_text("\n".join(f"{k} = {v!r}" for k, v in SOFT.items()))
