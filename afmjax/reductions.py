@@ -366,5 +366,5 @@ def record_harmonics(ys, z_tip, layout: Layout, k: int):
     wz = (w * z_tip.reshape(rec, k))[:, :, None]
     sn = jnp.sum(wz * ys[:, layout.sin].reshape(rec, k, -1), axis=1)
     cs = jnp.sum(wz * ys[:, layout.cos].reshape(rec, k, -1), axis=1)
-    scale = 2.0 / jnp.sum(w)
+    scale = record_scale(k)
     return jnp.stack([scale * sn, scale * cs], axis=2)

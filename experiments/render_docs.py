@@ -351,6 +351,18 @@ RECORDS = {
         "--record results/tune_seeds_chains_to_the_end.json",
         _seeds,
     ),
+    "tune_seeds_screen.json": (
+        "Screened first: 128 points of the box on one run per surface, chains from the best (seeds 0-2)",
+        'python experiments/tune_seeds.py --args "--screen 128 --learning-rate 0.3 --steps 12" '
+        "--record results/tune_seeds_screen.json",
+        _seeds,
+    ),
+    "tune_seeds_screen_scaled.json": (
+        "Screened first, the envelope's parts as ratios to ZN-PI's objective on each",
+        'python experiments/tune_seeds.py --args "--screen 128 --learning-rate 0.3 --steps 12" '
+        "--record results/tune_seeds_screen_scaled.json",
+        _seeds,
+    ),
     "held_out_split.json": (
         "The held-out conditions one at a time: the picks over 4 lines against ZN-PI",
         "python experiments/held_out_split.py",

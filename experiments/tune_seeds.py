@@ -3,7 +3,7 @@
     python experiments/tune_seeds.py [--seeds 0,1,2,3,4] [--args "..."]
 
 Each seed runs `afmjax tune`'s problem and search (its flags parsed as the CLI parses them,
-``--args`` added: the problem's flags, --steps, --starts, --race-fraction, --finalists) with
+``--args`` added: the problem's flags, --steps, --starts, --race-fraction, --finalists, --screen, --learning-rate) with
 methods zn and grad-ff, in this process: ZN-PI first (the sample budget and grad-ff's start),
 then grad-ff, whose search does not depend on the grid or zn-ff (on the ISE objective), so its pick
 is the default tune's. Each pick is judged as the tune judges it (32 runs per surface, paired to
@@ -66,6 +66,7 @@ def main(argv=None):
     for seed in (int(s) for s in args.seeds.split(",") if s):
         t0 = time.perf_counter()
         how = dict(steps=flags.steps, starts=flags.starts, race_fraction=flags.race_fraction, finalists=flags.finalists)
+        how |= dict(screen=flags.screen, learning_rate=flags.learning_rate)
         comp = tuning.compare(problem, methods=("zn", "grad-ff"), seed=seed, progress=False, **how)
         wall = time.perf_counter() - t0
         zn, ff = comp.results

@@ -74,6 +74,9 @@ def test_the_objective_is_the_mean_over_the_problem_and_its_corner(problem):
     corner = float(objective(prep.envelope, names, values))
     assert both == pytest.approx(0.5 * (alone + corner), rel=1e-6)
     assert corner != pytest.approx(alone, rel=1e-3)  # another scan: the corner counts
+    # each part divided by its scale (ZN-PI's objective there, set by `tuning.compare`)
+    scaled = prep._replace(scale=2.0, envelope=prep.envelope._replace(scale=4.0))
+    assert float(objective(scaled, names, values)) == pytest.approx(0.5 * (alone / 2.0 + corner / 4.0), rel=1e-6)
 
 
 def test_judging_leaves_the_envelope_out(problem):
@@ -139,8 +142,21 @@ def test_the_corners_budget_is_zn_pis_own_there(problem):
     expected = runs.mean() + 2.0 * runs.std(ddof=1) / np.sqrt(8)
     assert runs.std() > 0 and comp.extra["budget_corner_aJ_per_period"] == pytest.approx(expected, rel=1e-5)
     assert comp.extra["budget_corner_aJ_per_period"] != pytest.approx(comp.extra["budget_aJ_per_period"], rel=1e-2)
+    # the envelope's parts are ratios to ZN-PI's objective on each, under each part's budget
+    from tuning.objective import Budget, combine
+
+    on_problem = comp.extra["runs"]["zn"]  # ZN-PI's judged ISE per surface and run
+    budget = Budget(comp.extra["budget_aJ_per_period"])
+    problem_runs = evaluate(replicate(prepare(problem), 2, noise="instrument", temperature=300.0), gains)
+    np.testing.assert_allclose(problem_runs.runs[:, :, 0], on_problem, rtol=1e-6)  # the same judging runs
+    expected = [
+        float(combine(problem_runs.metrics, budget=budget)),
+        float(combine(judged.metrics, budget=Budget(comp.extra["budget_corner_aJ_per_period"]))),
+    ]
+    assert comp.extra["objective_scales"] == pytest.approx(expected, rel=1e-5)
     given = tuning.compare(problem, max_dissipation_aj=5.0, **opts).extra
     assert given["budget_aJ_per_period"] == given["budget_corner_aJ_per_period"] == 5.0
+    assert len(given["objective_scales"]) == 2  # a bound given, the parts still ratios to ZN-PI's
 
 
 def test_a_profile_on_an_offset_keeps_its_offset(tmp_path):

@@ -85,8 +85,49 @@ def test_lockstep_chains_are_the_chains_alone():
     start = {"kp": 1.0, "ki": 1e4}
     opts = dict(robust="mean", weights=(0.0, 0.0, 0.0), truncate=None, gradient="smoothing", directions=2, sigma=0.1)
     evaluators = _evaluators(None, exact, tuple(start), **opts)
-    together = _lockstep(exact, start, evaluators, starts=2, steps=3, seed=5, progress=False, directions=2)
+    together = _lockstep(exact, [start, start], evaluators, starts=2, steps=3, seed=5, progress=False, directions=2)
     for k in range(2):
         alone = tuning.autotune(None, exact, start, steps=3, seed=5 + k, evaluators=evaluators, progress=False, **opts)
         assert [r["gains"] for r in together[k].history] == [r["gains"] for r in alone.history]
         assert together[k].objective == alone.objective
+
+
+def test_a_rejected_step_is_taken_back_half_way_without_rerunning_its_origin():
+    # the chain as a generator, sent the values and gradients of f(x) = |x - 3|^2 in log units:
+    # Adam's first step of learning rate 8 moves each coordinate ~8, past the minimum, and raises f
+    import jax.numpy as jnp
+
+    from tuning.autotune import _chain
+
+    target = np.array([3.0, -1.0])
+    f = lambda x: float(np.sum((np.asarray(x) - target) ** 2))  # noqa: E731
+    grad = lambda x: jnp.asarray(2.0 * (np.asarray(x) - target), jnp.float32)  # noqa: E731
+    lower, upper = jnp.full(2, -20.0), jnp.full(2, 20.0)
+    chain = _chain(
+        None,
+        ("kp", "ki"),
+        {"kp": 1.0, "ki": 1.0},
+        lower,
+        upper,
+        jnp.float32,
+        steps=4,
+        learning_rate=8.0,
+        clip=1e9,
+        eval_every=1,
+        patience=10,
+        gradient="smoothing",
+        directions=2,
+        progress=False,
+    )
+    asked = []
+    x, _ = next(chain)
+    try:
+        while True:
+            asked.append(np.asarray(x, float))
+            x, _ = chain.send((jnp.float32(f(x)), grad(x)))
+    except StopIteration as stop:
+        result = stop.value
+    x0, x1, x2 = asked[:3]
+    assert f(x1) > 1.02 * f(x0)  # the first step overshot
+    np.testing.assert_allclose(x2, 0.5 * (x0 + x1), rtol=1e-6)  # back half way, x0 not asked again
+    assert len(asked) == 4 and result.objective == pytest.approx(min(f(a) for a in asked), rel=1e-6)  # float32

@@ -5,7 +5,7 @@ from .calibration import CALIBRATION, calibration_surface, calibration_surfaces
 from .cmaes import CMAResult, cma_tune
 from .compare import DEFAULT_METHODS, LINE_METHODS, METHODS, Comparison, compare
 from .judge import Judged, evaluate
-from .methods import REGISTRY, Context, MethodResult, register
+from .methods import REGISTRY, Context, MethodResult, register, search_defaults
 from .objective import (
     INSTRUMENT,
     METRICS,
@@ -32,12 +32,17 @@ from .problem import (
     replicate,
     surface_labels,
 )
+from .screen import SCREEN_POINTS, screen_points
 from .specimen import Specimen, sample_problem
 from .stats import paired_ratio
-from .sweep import REGIMES, log_grid, regimes, sweep
+from .sweep import REGIMES, log_grid, objectives, regimes, sweep
 from .zn import Ultimate, decay_ratio, oscillation_period, ultimate_gain, zn_rules
 
 __all__ = [
+    "SCREEN_POINTS",
+    "screen_points",
+    "search_defaults",
+    "objectives",
     "sample_problem",
     "Specimen",
     "METHODS",

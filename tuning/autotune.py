@@ -289,12 +289,14 @@ def _chain(
         if stale >= patience:
             break
         # the forward value is the whole run's (only the gradient is truncated): a step that raised
-        # it (by more than its 2 % scatter) or left it non-finite is undone and the step size halved
+        # it (by more than its 2 % scatter) or left it non-finite is taken back half way and the step
+        # size halved. The point it came from is not run again: on the same runs its value is the
+        # one already had, and a rerun only to draw new directions cost a round after every
+        # rejected step (8 of the default tune's 24 rounds, 2026-12-24)
         if not finite or float(value) > 1.02 * best_smooth:
             if previous is None:
                 break  # no finite point to back off to
-            log_g, step_scale = previous, 0.5 * step_scale
-            state = optimiser.init(log_g)
+            log_g, step_scale = previous + 0.5 * (log_g - previous), 0.5 * step_scale
             continue
         best_smooth, previous = float(value), log_g
         updates, state = optimiser.update(grad / scale, state, log_g)
@@ -321,6 +323,7 @@ def raced(
     race_fraction: float = RACE_FRACTION,
     progress: bool = True,
     deadline: float | None = None,
+    origins=None,
     **options,
 ) -> TuneResult:
     """`autotune` from ``starts`` independent chains: each runs ``race_fraction`` of ``steps``
@@ -333,15 +336,22 @@ def raced(
     below that (fewer than 6 ``steps`` at a third) one chain runs. ``race_fraction`` 1: every
     chain runs all ``steps`` and none goes on (the best is the best of any chain; ``points`` keeps
     each chain's for a final pick among them). ``deadline``: as `autotune`'s,
-    over the race and what follows it. ``options``: `autotune`'s. Evaluations add up over every
-    chain."""
+    over the race and what follows it. ``origins``: each chain's start, a list of ``starts``
+    dicts over ``start``'s names (None: every chain at ``start``). ``options``: `autotune`'s.
+    Evaluations add up over every chain."""
     if not (isinstance(starts, int) and starts >= 1):
         raise aj.ParameterError("starts", starts, "a whole number of tuner chains >= 1")
     if not (0.0 < race_fraction <= 1.0):
         raise aj.ParameterError("race_fraction", race_fraction, "a fraction of the steps in (0, 1]")
+    origins = [dict(start)] * starts if origins is None else list(origins)
+    if len(origins) != starts or any(set(o) != set(start) for o in origins):
+        raise aj.ParameterError("origins", origins, f"{starts} starting points over {', '.join(start)}")
+    origins = [{n: float(o[n]) for n in start} for o in origins]  # in the start's order
     race = race_length(steps, starts, race_fraction)
     if race == 0:
-        return autotune(smooth, exact, start, steps=steps, seed=seed, progress=progress, deadline=deadline, **options)
+        return autotune(
+            smooth, exact, origins[0], steps=steps, seed=seed, progress=progress, deadline=deadline, **options
+        )
     t0 = time.perf_counter()
     # one compilation for every chain (each would otherwise trace and compile its own objective)
     defaults = {k: v.default for k, v in inspect.signature(autotune).parameters.items()}
@@ -352,7 +362,7 @@ def raced(
     if chosen["gradient"] == "smoothing":  # every chain's probes in one call per round
         chains = _lockstep(
             exact,
-            start,
+            origins,
             evaluators,
             starts=starts,
             steps=race,
@@ -366,7 +376,7 @@ def raced(
             autotune(
                 smooth,
                 exact,
-                start,
+                origins[k],
                 steps=race,
                 seed=seed + k,
                 progress=progress,
@@ -409,22 +419,22 @@ def raced(
     )
 
 
-def _lockstep(exact: Prepared, start: dict, evaluators, *, starts, steps, seed, progress, deadline=None, **options):
-    """``starts`` smoothing chains of ``steps`` (seeds ``seed``, ``seed`` + 1, ...), every
+def _lockstep(exact: Prepared, origins, evaluators, *, starts, steps, seed, progress, deadline=None, **options):
+    """``starts`` smoothing chains of ``steps`` from ``origins`` (seeds ``seed``, ``seed`` + 1, ...), every
     round's probes of every chain one vmapped call (the batch padded to ``starts`` chains with
     copies, so that one compilation serves every round): as many calls as one chain makes.
     Each chain's numbers are those it has run alone."""
     t0 = time.perf_counter()
     defaults = {k: v.default for k, v in inspect.signature(autotune).parameters.items()}
     opts = {k: options.get(k, defaults[k]) for k in ("learning_rate", "clip", "eval_every", "patience", "directions")}
-    names = tuple(start)
+    names = tuple(origins[0])
     lower, upper = (jnp.asarray(b, exact.initial.dtype) for b in log_bounds(names))
     exact_loss, _, many = evaluators
     chains = [
         _chain(
             exact_loss,
             names,
-            start,
+            origins[k],
             lower,
             upper,
             exact.initial.dtype,

@@ -21,7 +21,6 @@ oscillation.
 from __future__ import annotations
 
 import dataclasses
-import os
 
 import jax
 import numpy as np
@@ -30,9 +29,8 @@ import afmjax as aj
 from afmjax.engage import moved_to
 
 from .calibration import calibration_surface
-from .objective import budget_at, combine, over_envelope
 from .problem import Prepared, start_heights
-from .sweep import log_grid, sweep
+from .sweep import log_grid, objectives
 from .zn import decay_ratio, half_cycles, ultimate_gain, zn_rules
 
 __all__ = ["zn", "zn_thesis", "simc", "grid_best", "disturbance_trace", "step_run_steps"]
@@ -255,20 +253,7 @@ def grid_best(
     envelope, `tuning.objective.objective`'s mean over the problem and the envelope's corner, the
     corner's sweep kept in ``out``/envelope)."""
     names, values = log_grid(kp=(*kp, n), ki=(*ki, n))
-
-    swept = []  # the problem's metrics, then the corner's
-
-    def scores(p):
-        folder = out if p is prep or out is None else os.path.join(out, "envelope")
-        swept.append(sweep(p, names, values, chunk=chunk, out=folder, progress=progress)[0])
-        value = [
-            float(combine(m, robust=robust, budget=budget_at(p, prep), objective=prep.problem.objective))
-            for m in swept[-1]
-        ]
-        return np.where([np.all(np.isfinite(m)) for m in swept[-1]], value, np.inf)
-
-    objective = over_envelope(prep, scores)
-    metrics = swept[0]
+    objective, metrics, _ = objectives(prep, names, values, robust=robust, chunk=chunk, out=out, progress=progress)
     best = int(np.argmin(objective))
     return {
         "gains": dict(zip(names, values[best].tolist(), strict=True)),

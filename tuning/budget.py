@@ -7,9 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .objective import METRICS
+import afmjax as aj
 
-__all__ = ["BUDGET_Z", "manual_bounds"]
+from .objective import METRICS
+from .problem import Problem, contact_law
+
+__all__ = ["BUDGET_Z", "manual_bounds", "check_force_bound"]
 
 # A bound derived from ZN-PI's runs sits this many standard errors of a selecting mean above
 # ZN-PI's own mean: a loop that gives the sample what ZN-PI gives is then charged on ~2 % of the
@@ -37,3 +40,20 @@ def manual_bounds(judged, dissipation, kind: str, replicas: int):
     if dissipation is None:
         dissipation = bound("dissipation_aJ_per_period")
     return dissipation, bound("probe_loss_fraction") if kind == "topography" else None
+
+
+def check_force_bound(problem: Problem, max_force_nn: float | None, name: str = "max_force_nn") -> None:
+    """Refuse a force bound that is not a force > 0 [nN], or one on a problem whose contact is not
+    resolved (with the impact law the contact is an impulse the peak force leaves out);
+    ``name``: the parameter the error names."""
+    if max_force_nn is None:
+        return
+    if not (np.isfinite(max_force_nn) and max_force_nn > 0):
+        raise aj.ParameterError(name, max_force_nn, "a force > 0 nN")
+    if contact_law(problem) != "none":
+        raise aj.ParameterError(
+            name,
+            max_force_nn,
+            "a problem whose contact is resolved (impact 'none'): with the impact law the contact is an "
+            "impulse the peak force leaves out; bound the dissipation instead",
+        )

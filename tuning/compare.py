@@ -18,17 +18,25 @@ import numpy as np
 import afmjax as aj
 
 from .autotune import RACE_FRACTION
-from .budget import manual_bounds
+from .budget import check_force_bound, manual_bounds
 from .finalist import FINALISTS
 from .judge import Judged, evaluate
 from .kept import Kept
-from .methods import FEEDFORWARD_METHODS, LOOP_PREFIX, METHODS, REGISTRY, Context, default_start, loop_method
+from .methods import (
+    FEEDFORWARD_METHODS,
+    LOOP_PREFIX,
+    METHODS,
+    REGISTRY,
+    Context,
+    default_start,
+    loop_method,
+    search_defaults,
+)
 from .objective import METRICS, SAMPLE_METRICS, Budget, combine, over_budget
 from .problem import (
     DETECTOR_NOISE,
     Prepared,
     Problem,
-    contact_law,
     envelope_problem,
     gain_ranges,
     held_out_problem,
@@ -71,23 +79,6 @@ class Comparison(NamedTuple):
     judge: Prepared
 
 
-def check_force_bound(problem: Problem, max_force_nn: float | None, name: str = "max_force_nn") -> None:
-    """Refuse a force bound that is not a force > 0 [nN], or one on a problem whose contact is not
-    resolved (with the impact law the contact is an impulse the peak force leaves out);
-    ``name``: the parameter the error names."""
-    if max_force_nn is None:
-        return
-    if not (np.isfinite(max_force_nn) and max_force_nn > 0):
-        raise aj.ParameterError(name, max_force_nn, "a force > 0 nN")
-    if contact_law(problem) != "none":
-        raise aj.ParameterError(
-            name,
-            max_force_nn,
-            "a problem whose contact is resolved (impact 'none'): with the impact law the contact is an "
-            "impulse the peak force leaves out; bound the dissipation instead",
-        )
-
-
 def compare(
     problem: Problem,
     *,
@@ -100,8 +91,8 @@ def compare(
     ki_range: tuple[float, float] | None = None,
     grid_out: str | None = None,
     start: dict | None = None,
-    steps: int = 24,
-    learning_rate: float = 1.0,
+    steps: int | None = None,
+    learning_rate: float | None = None,
     starts: int = 2,
     race_fraction: float = RACE_FRACTION,
     truncate: float | None = 20.0,
@@ -120,6 +111,7 @@ def compare(
     seed: int = 0,
     time_budget_s: float | None = None,
     finalists: int = FINALISTS,
+    screen: int | None = None,
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` and judge every result on the same exact runs.
 
@@ -142,8 +134,9 @@ def compare(
         start: the gradient tuner's start, {setting: SI value} (default Kp 1, Ki 1e4 /s scaled
             like the grid's Ki range to the lever, and the lock-in bandwidth,
             `tuning.methods.default_start`; grad-q adds q_effective).
-        steps: gradient iterations at most (the winning path's, race included; each chain's with race_fraction 1).
-        learning_rate: Adam's step in log units.
+        steps: gradient iterations at most (the winning path's, race included; each chain's with
+            race_fraction 1); None: `search_defaults`'.
+        learning_rate: Adam's step in log units; None: `search_defaults`'.
         starts: gradient chains (`tuning.autotune.raced`), each from the start with its own
             random directions.
         race_fraction: the fraction of ``steps`` the chains race before the best goes on alone
@@ -180,6 +173,9 @@ def compare(
         finalists: the grid and the gradient tuners re-select among their this many best points
             on fresh runs, `FINAL_REPLICAS` per surface that neither selection nor judging uses
             (`tuning.finalist`); 0: each keeps its search's own best.
+        screen: grad-ff first screens this many points of its search box on one run per surface
+            and starts its chains from the best (`tuning.screen`); 0: every chain at ZN-PI's point;
+            None: `search_defaults`'.
 
     Returns:
         A `Comparison`: ``results`` (one dict per method), the judge's prepared problem and
@@ -204,6 +200,10 @@ def compare(
     if robust not in ("mean", "worst"):
         raise aj.ParameterError("robust", robust, "mean or worst")
     start = default_start(problem) if start is None else dict(start)
+    given = dict(steps=steps, learning_rate=learning_rate, screen=screen)
+    steps, learning_rate, screen = (v if v is not None else search_defaults(problem)[k] for k, v in given.items())
+    if not (isinstance(screen, int) and (screen == 0 or screen >= 2)):
+        raise aj.ParameterError("screen", screen, "0 (no screen) or a whole number >= 2 of points screened")
     auto_kp, auto_ki = gain_ranges(problem)
     kp_range = auto_kp if kp_range is None else kp_range
     ki_range = auto_ki if ki_range is None else ki_range
@@ -247,6 +247,7 @@ def compare(
         "held_out": held_out,
         "seed": seed,
         "finalists": finalists,
+        "screen": screen,
     }
     keep = Kept(out, settings) if out is not None else None
     options = dict(
@@ -263,18 +264,20 @@ def compare(
         gradient=gradient,
         seed=seed,
         finalists=finalists,
+        screen=screen,
     )
     labels = surface_labels(problem)
     judging = []  # seconds each judged evaluation took, for the time budget's reserve
 
-    def context(q, budget, corner=None):
+    def context(q, budget, corner=None, scales=(1.0, 1.0)):
         """The methods' context on the instrument at Q_eff ``q`` (the problem's own: its prepared
-        runs) under the sample ``budget``, and ``corner``'s at the envelope's corner (None: ``budget``)."""
+        runs) under the sample ``budget``, and ``corner``'s at the envelope's corner (None:
+        ``budget``); ``scales``: the problem's and the corner's divisors (`over_envelope`)."""
         mine = q == problem.q_effective
         own = exact if mine else prepare(dataclasses.replace(problem, q_effective=q))
-        own = own._replace(budget=budget)
+        own = own._replace(budget=budget, scale=scales[0])
         if own.envelope is not None:
-            own = own._replace(envelope=own.envelope._replace(budget=corner))
+            own = own._replace(envelope=own.envelope._replace(budget=corner, scale=scales[1]))
         # another instrument shares nothing: not ZN's ultimate-gain search, not the grid's folder
         shared, opts = (extra, options) if mine else ({}, dict(options, grid_out=None))
         # methods that pick gains by the exact objective (grid, gradient) pick on runs disjoint from
@@ -301,9 +304,9 @@ def compare(
     # the falling side of tall features, the tip may be off no longer than under ZN-PI either.
     # The envelope's corner gets ZN-PI's own there: faster over taller features, the manual loop
     # itself takes more than on the problem, and the problem's budget would penalise it
-    dissipation, manual, loss = max_dissipation_aj, None, None
+    dissipation, manual, loss, at_zn = max_dissipation_aj, None, None, None
     corner = Budget(max_dissipation_aj, max_force_nn, None)
-    if dissipation is None or problem.objective == "topography":
+    if dissipation is None or problem.objective == "topography" or problem.envelope is not None:
         t1 = time.perf_counter()
         plain = context(None, None)
         r = REGISTRY["zn"](plain)
@@ -312,8 +315,8 @@ def compare(
         dissipation, loss = manual_bounds(runs, dissipation, problem.objective, select_replicas)
         if problem.envelope is not None:  # the corner's judging streams (offset 0), no method's
             at = replicate(prepare(envelope_problem(dataclasses.replace(problem, q_effective=None))), replicas, **noise)
-            bounds = manual_bounds(evaluate(at, gains), max_dissipation_aj, problem.objective, select_replicas)
-            at_dissipation, at_loss = bounds
+            at_zn = evaluate(at, gains)
+            at_dissipation, at_loss = manual_bounds(at_zn, max_dissipation_aj, problem.objective, select_replicas)
             corner = Budget(at_dissipation, max_force_nn, at_loss)
         manual = (r, runs, time.perf_counter() - t1)
     budget = Budget(dissipation, max_force_nn, loss)
@@ -323,7 +326,12 @@ def compare(
     if problem.envelope is not None:
         extra["budget_corner_aJ_per_period"] = corner.dissipation_aj
         extra["budget_corner_probe_loss"] = corner.probe_loss
-    ctx = context(problem.q_effective, budget, corner)
+    scales = (1.0, 1.0)
+    if at_zn is not None:  # the envelope's two parts as ratios to ZN-PI's objective on each
+        kind = dict(robust=robust, objective=problem.objective)
+        scales = tuple(float(combine(j.metrics, budget=b, **kind)) for j, b in ((runs, budget), (at_zn, corner)))
+        extra["objective_scales"] = list(scales)
+    ctx = context(problem.q_effective, budget, corner, scales)
     bar = aj.progress.bar(len(methods), desc="tune", unit="method", quiet=not progress)
     for method in methods:
         bar.set_postfix_str(method)
@@ -370,7 +378,7 @@ def compare(
             _ratio_to_zn(entry, extra.get("runs", {}).get(entry["method"]), extra, robust, labels)
     if references:
         # the references at another Q_eff select under the same budgets, the corner's included
-        at_q = lambda q, b: context(q, b, corner)  # noqa: E731
+        at_q = lambda q, b: context(q, b, corner, scales)  # noqa: E731
         args = (results, extra, at_q, judged_at, robust, labels, budget, problem.q_effective, progress)
         _references(*args, problem.objective)
     if held_out:

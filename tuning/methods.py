@@ -22,6 +22,7 @@ from .baselines import grid_best, simc, step_run_steps, zn, zn_thesis
 from .cmaes import cma_tune
 from .finalist import final_pick, fresh_runs
 from .problem import KI_RANGE, Prepared, Problem, evaluation_steps, gain_ranges, prepare, replicate
+from .screen import SCREEN_KEEP, SCREEN_POINTS, screen
 
 __all__ = [
     "Context",
@@ -31,6 +32,7 @@ __all__ = [
     "register",
     "DEFAULT_START",
     "default_start",
+    "search_defaults",
     "Q_START",
     "FF_START",
     "FEEDFORWARD_METHODS",
@@ -47,6 +49,15 @@ def default_start(problem) -> dict:
     this one's), so that a slow lever does not start at ten times its integral gain."""
     _, (ki_lo, _) = gain_ranges(problem)
     return DEFAULT_START | {"ki": DEFAULT_START["ki"] * ki_lo / KI_RANGE[0]}
+
+
+def search_defaults(problem: Problem) -> dict:
+    """The gradient search's defaults on ``problem``: over several lines grad-ff screens
+    `tuning.screen.SCREEN_POINTS` points first and its chains refine from the best (12 steps
+    of 0.3 in log units); on one line, where no method screens, 24 steps of 1.0 from the start."""
+    if problem.lines > 1:
+        return {"steps": 12, "learning_rate": 0.3, "screen": SCREEN_POINTS}
+    return {"steps": 24, "learning_rate": 1.0, "screen": 0}
 
 
 # grad-ff's feedforward start (its gains start at ZN-PI's): the untuned defaults
@@ -214,8 +225,18 @@ def _incumbent(ctx: Context, names) -> dict | None:
     return {n: zn_gains.get(n, off.get(n, float(getattr(ctx.exact.control, n)))) for n in names}
 
 
-def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
+def _gradient(ctx: Context, start: dict, history: str, screened: dict | None = None) -> MethodResult:
+    """A raced gradient tuner from ``start``, or with ``screened`` (`tuning.screen.screen`'s) its
+    chains from the screen's best points, whose confirmed scores join the final pick's candidates."""
     o = ctx.options
+    origins, groups, n_screen, screen_work = None, [], 0, 0
+    if screened is not None:
+        kept = [g for _, g in screened["kept"]]
+        origins = [kept[k % len(kept)] for k in range(o["starts"])]
+        groups = [screened["kept"]]
+        n_screen = screened["evaluations"]
+        keep = len(screened["kept"])
+        screen_work = (n_screen - keep) * _evaluation_steps(ctx, 1) + keep * _evaluation_steps(ctx, ctx.select.replicas)
     # the smoothing gradient runs the exact model only: no surrogate to engage (~4 s)
     smooth = None if o["gradient"] == "smoothing" else prepare(ctx.problem, mode="smooth")
     tuned = raced(
@@ -232,14 +253,18 @@ def _gradient(ctx: Context, start: dict, history: str) -> MethodResult:
         seed=o.get("seed", 0),
         deadline=o.get("deadline"),
         race_fraction=o.get("race_fraction", RACE_FRACTION),
+        origins=origins,
     )
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
     instrument = "q_effective" in start
-    work = n_eval * _evaluation_steps(ctx, ctx.select.replicas, instrument=instrument)
+    work = n_eval * _evaluation_steps(ctx, ctx.select.replicas, instrument=instrument) + screen_work
+    n_eval += n_screen
     info = {"chains": list(tuned.chains)} if tuned.chains else {}  # each raced chain's best, for the record
+    if screened is not None:
+        info["screen"] = {"points": n_screen - len(groups[0]), "best": groups[0][0][0], "wall_s": screened["wall_s"]}
     if o.get("deadline") is not None:  # what the time budget left of the planned iterations
         info["iterations"] = [len(tuned.history), o["steps"]]  # the winning path's, run and planned
-    gains, more_eval, more = _finally(ctx, tuned.gains, tuned.points, info, instrument)
+    gains, more_eval, more = _finally(ctx, tuned.gains, [*tuned.points, *groups], info, instrument)
     return MethodResult(gains, n_eval + more_eval, work + more, info, {history: tuned.history})
 
 
@@ -263,7 +288,22 @@ def _grad_ff(ctx: Context) -> MethodResult:
         best = int(np.argmin(grid["objective"]))
         feedback = grid.get("pick") or dict(zip(grid["names"], np.asarray(grid["values"])[best].tolist(), strict=True))
     start = dict(ctx.options["start"]) | feedback | FF_START
-    return _gradient(ctx, start, "history_ff")
+    n = ctx.options.get("screen", 0)
+    if not n:
+        return _gradient(ctx, start, "history_ff")
+    t0 = time.perf_counter()
+    cheap = replicate(ctx.exact, 1, offset=ctx.replicas, **ctx.noise)  # the grid's runs
+    found = screen(
+        cheap,
+        ctx.select,
+        start,
+        n=n,
+        keep=min(SCREEN_KEEP, n),
+        seed=ctx.options.get("seed", 0),
+        robust=ctx.robust,
+        progress=ctx.progress,
+    )
+    return _gradient(ctx, start, "history_ff", found | {"wall_s": time.perf_counter() - t0})
 
 
 @register("grad-q")

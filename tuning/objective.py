@@ -433,6 +433,12 @@ def budget_at(p: Prepared, prep: Prepared):
 
 def over_envelope(prep: Prepared, score):
     """``score(prep)``, or with an envelope (``prep.envelope``) the mean of it and
-    ``score(prep.envelope)``: the one rule by which every tuner selects over the envelope."""
+    ``score(prep.envelope)``, each divided by its part's ``scale`` (`tuning.compare` sets ZN-PI's
+    objective there, so that the mean is of ratios to the manual loop): the one rule by which
+    every tuner selects over the envelope. Faster over taller features, the corner's error is
+    the larger (ZN-PI's ~3x the problem's on the default problem), and the plain mean of the two
+    selected for the corner: five seeds' picks then judged 0.51-0.58x ZN-PI on the problem."""
     value = score(prep)
-    return value if prep.envelope is None else 0.5 * (value + score(prep.envelope))
+    if prep.envelope is None:
+        return value
+    return 0.5 * (value / prep.scale + score(prep.envelope) / prep.envelope.scale)

@@ -350,6 +350,9 @@ class Prepared(NamedTuple):
     # the envelope's corner (`envelope_problem`), prepared alike and replicated with these runs:
     # what the tuners select on besides (`tuning.objective.objective`); None: no envelope
     envelope: object = None
+    # the manual loop's objective on these runs' part (the problem, or the corner), by which an
+    # envelope's mean divides each part (`tuning.objective.over_envelope`); 1: as they are
+    scale: float = 1.0
 
 
 def tracking_run(problem: Problem, params: aj.Params, spec: LoopSpec, *, mode: str = "exact") -> aj.Run:

@@ -24,10 +24,10 @@ import numpy as np
 
 import afmjax as aj
 
-from .objective import METRICS, surface_metrics, with_gains
+from .objective import METRICS, budget_at, combine, over_envelope, surface_metrics, with_gains
 from .problem import Prepared, problem_dict
 
-__all__ = ["log_grid", "sweep", "run_chunk", "regimes", "REGIMES"]
+__all__ = ["log_grid", "sweep", "objectives", "run_chunk", "regimes", "REGIMES"]
 
 REGIMES = ("settled", "oscillating", "probe loss", "diverged")
 
@@ -197,6 +197,24 @@ def _remove_debris(out: str) -> None:
                 os.remove(os.path.join(out, name))
             except FileNotFoundError:
                 pass
+
+
+def objectives(prep: Prepared, names, values, *, robust: str = "mean", chunk: int = 64, out=None, progress=True):
+    """The robust objective (`tuning.objective.combine`, each part under its own budget, over the
+    envelope as every tuner selects) of every point of ``values`` (points, len(names)) by one
+    `sweep` of ``prep`` and one of its envelope's corner (kept in ``out``/envelope): (objective
+    (points,), inf where a run is not finite; the problem's metrics, the corner's or None)."""
+    swept = []
+
+    def scores(p):
+        folder = out if p is prep or out is None else os.path.join(out, "envelope")
+        swept.append(sweep(p, names, values, chunk=chunk, out=folder, progress=progress)[0])
+        kind = prep.problem.objective
+        value = [float(combine(m, robust=robust, budget=budget_at(p, prep), objective=kind)) for m in swept[-1]]
+        return np.where([np.all(np.isfinite(m)) for m in swept[-1]], value, np.inf)
+
+    value = over_envelope(prep, scores)
+    return np.asarray(value, dtype=float), swept[0], swept[1] if len(swept) > 1 else None
 
 
 _EVALUATORS = {}  # compiled chunk evaluators of this process, by sweep

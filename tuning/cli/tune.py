@@ -19,7 +19,7 @@ from afmjax.cli.app import Command
 from ..autotune import RACE_FRACTION
 from ..compare import DEFAULT_METHODS, LINE_METHODS, METHODS, check_force_bound
 from ..finalist import FINAL_REPLICAS, FINALISTS, RESOLVE_Z
-from ..methods import LOOP_PREFIX
+from ..methods import LOOP_PREFIX, search_defaults
 from ..problem import envelope_problem, surface_labels
 from . import options
 
@@ -43,8 +43,18 @@ def add_arguments(p):
         help="Ki range of the grid MIN,MAX [1/s] (default auto: 1e3,1e6 on the tapping lever, scaled by its amplitude "
         "time constant 2Q/w over the lever's; a pick on a range's bound is flagged)",
     )
-    p.add_argument("--steps", type=int, default=24, help="gradient iterations at most (default 24)")
-    p.add_argument("--learning-rate", type=float, default=1.0, help="Adam step on log gains (default 1.0)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="gradient iterations at most (default 12 over several lines, after grad-ff's screen; 24 on one line)",
+    )
+    p.add_argument(
+        "--learning-rate",
+        type=float,
+        default=None,
+        help="Adam step on log gains (default 0.3 over several lines, refining from grad-ff's screen; 1.0 on one line)",
+    )
     p.add_argument(
         "--starts",
         type=int,
@@ -109,6 +119,13 @@ def add_arguments(p):
         "best)",
     )
     p.add_argument(
+        "--screen",
+        type=int,
+        default=None,
+        help="grad-ff first scores this many points of its search box (ZN-PI's point x/÷ 8) on one run per surface "
+        "and starts its chains from the best, confirmed on the selecting runs (0: from ZN-PI's point; default 128)",
+    )
+    p.add_argument(
         "--out",
         help="folder for the plots and results.json; finished methods are kept there and a "
         "rerun of the same command resumes",
@@ -162,6 +179,9 @@ def run(args) -> int:
     from ..compare import compare
 
     problem = options.problem_from_flags(args)
+    for name, value in search_defaults(problem).items():  # the defaults follow the problem's lines
+        if getattr(args, name) is None:
+            setattr(args, name, value)
     default = LINE_METHODS if problem.lines > 1 else DEFAULT_METHODS
     methods = list(default) if args.methods is None else [m for m in args.methods.split(",") if m]
     for m in methods:
@@ -199,6 +219,8 @@ def run(args) -> int:
         raise aj.ParameterError("--seed", args.seed, "a whole number >= 0")
     if not 0.0 < args.race_fraction <= 1.0:
         raise aj.ParameterError("--race-fraction", args.race_fraction, "a fraction of --steps in (0, 1]")
+    if not (args.screen == 0 or 16 <= args.screen <= 4096):
+        raise aj.ParameterError("--screen", args.screen, "0 (off) or 16 to 4096 points screened")
     if not 0 <= args.finalists <= 64:
         raise aj.ParameterError("--finalists", args.finalists, "0 to 64 points re-selected (0: off)")
     budget = args.max_dissipation_aj
@@ -237,6 +259,7 @@ def run(args) -> int:
         gradient=args.gradient,
         select_replicas=args.select_replicas,
         finalists=args.finalists,
+        screen=args.screen,
         max_dissipation_aj=budget,
         max_force_nn=force,
         references=not args.no_references,
@@ -427,6 +450,7 @@ def _calibrate(args, problem, methods, start) -> dict:
     from ..autotune import race_length, time_rounds
     from ..methods import FF_START, Q_START, default_start
     from ..problem import evaluation_steps, prepare, replicate
+    from ..screen import SCREEN_KEEP
 
     method = next(m for m in methods if m in GRADIENT_METHODS)
     first = default_start(problem) if start is None else dict(start)
@@ -445,6 +469,8 @@ def _calibrate(args, problem, methods, start) -> dict:
     work = judged * len(methods) * (1.5 if not args.no_held_out else 1.0)  # held out: half the periods
     if "grid" in methods:
         work += args.grid**2 * evaluation_steps(exact, 1)
+    if "grad-ff" in methods and args.screen:  # its screen: one run per surface, the best again on the selecting runs
+        work += args.screen * evaluation_steps(exact, 1) + SCREEN_KEEP * evaluation_steps(exact, args.select_replicas)
     # the final picks: each searching method's finalists on FINAL_REPLICAS fresh runs per surface
     searching = sum(m in GRADIENT_METHODS or m == "grid" for m in methods)
     work += searching * args.finalists * evaluation_steps(exact, FINAL_REPLICAS)
@@ -499,6 +525,10 @@ def _tune_dry_run(args, problem, methods, start):
     if "grid" in parts:
         g = parts["grid"]
         print(f"  grid: {args.grid}^2 points, {g['trajectories']} trajectories, ~{g['seconds']:.3g} s")
+    if "grad-ff" in methods and args.screen:
+        print(
+            f"  grad-ff's screen: {args.screen} points on one run per surface, the best 8 again on the selecting runs"
+        )
     if {"grad", "grad-q", "grad-ff"} & set(methods):
         if args.gradient == "smoothing":
             from ..autotune import race_length, raced_iterations
