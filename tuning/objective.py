@@ -436,8 +436,9 @@ def over_envelope(prep: Prepared, score):
     ``score(prep.envelope)``, each divided by its part's ``scale`` (`tuning.compare` sets ZN-PI's
     objective there, so that the mean is of ratios to the manual loop): the one rule by which
     every tuner selects over the envelope. Faster over taller features, the corner's error is
-    the larger (ZN-PI's ~3x the problem's on the default problem), and the plain mean of the two
-    selected for the corner: five seeds' picks then judged 0.51-0.58x ZN-PI on the problem."""
+    the larger under any loop, and the plain mean of the two selected for the corner: three
+    seeds of the screened default tune then judged 0.50-0.58x ZN-PI on the problem
+    (`experiments/tune_seeds.py`, docs/tuning.md)."""
     value = score(prep)
     if prep.envelope is None:
         return value
