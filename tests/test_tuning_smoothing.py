@@ -95,8 +95,6 @@ def test_lockstep_chains_are_the_chains_alone():
 def test_a_rejected_step_is_taken_back_half_way_without_rerunning_its_origin():
     # the chain as a generator, sent the values and gradients of f(x) = |x - 3|^2 in log units:
     # Adam's first step of learning rate 8 moves each coordinate ~8, past the minimum, and raises f
-    import jax.numpy as jnp
-
     from tuning.autotune import _chain
 
     target = np.array([3.0, -1.0])
