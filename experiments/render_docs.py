@@ -23,7 +23,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GENERATED = os.path.join(ROOT, "docs", "_generated")
 README = os.path.join(ROOT, "README.md")
 MARK = ("<!-- tuning-table:start -->", "<!-- tuning-table:end -->")
-README_TABLE = "tuner_comparison_lines_4.json"  # the default afmjax tune's comparison
+README_TABLE = "tuner_comparison_lines_4_family.json"  # the default afmjax tune's comparison
 
 
 def stamp(meta: dict, name: str, command: str) -> str:
@@ -75,6 +75,13 @@ def _tuning(record: dict) -> str:
 
     # records from before the envelope carry no such setting: they selected on the problem alone
     envelope = parse_envelope(settings.get("envelope", "off"), settings.get("lines", 1))
+    from tuning.family import FAMILY_AXES, parse_family
+
+    # records from before the family carry no such setting: their runs scanned the shapes as given
+    family = parse_family(settings.get("family", "off"), settings.get("lines", 1))
+    if family is not None:
+        ranges = ", ".join(f"{a} {getattr(family, a)[0]:g}-{getattr(family, a)[1]:g}" for a in FAMILY_AXES)
+        noise += f"; every run (judging, selecting) its own specimen drawn from the family ({ranges})"
     if envelope is not None:
         noise += (
             f"; the tuners selected on the problem and its envelope's corner ({envelope[0]:g}x the speed, "
@@ -295,9 +302,21 @@ RECORDS = {
         "python experiments/tuner_comparison.py --lines 4 --methods zn,zn-ff,grid,grad,grad-ff",
         _tuning,
     ),
+    "tuner_comparison_lines_4_family.json": (
+        "The default afmjax tune's methods over 4 lines, every run its own specimen of the default family",
+        "python experiments/tuner_comparison.py --lines 4 --methods zn,zn-ff,grid,grad-ff "
+        "--record results/tuner_comparison_lines_4_family.json",
+        _tuning,
+    ),
     "feedforward_images.json": (
         "Held-out images, lines in order: ZN-PI against the tuned feedforward loop; the cost of scanning in order",
         "python experiments/feedforward_images.py",
+        _images,
+    ),
+    "feedforward_images_family.json": (
+        "The same images with the family-tuned loop (the default tune's comparison over the family)",
+        "python experiments/feedforward_images.py --record results/tuner_comparison_lines_4_family.json "
+        "--out results/feedforward_images_family.json --plot docs/img/feedforward_images_family.png",
         _images,
     ),
     "bench_cli.json": (
@@ -361,6 +380,16 @@ RECORDS = {
         "Screened first, the envelope's parts as ratios to ZN-PI's objective on each",
         'python experiments/tune_seeds.py --args "--screen 128 --learning-rate 0.3 --steps 12" '
         "--record results/tune_seeds_screen_scaled.json",
+        _seeds,
+    ),
+    "tune_seeds_family.json": (
+        "Tuned over the family alone (every run its own specimen, no envelope corner): seed 0",
+        'python experiments/tune_seeds.py --seeds 0 --args "--envelope off" --record results/tune_seeds_family.json',
+        _seeds,
+    ),
+    "tune_seeds_family_corner.json": (
+        "Tuned over the family and the envelope's corner (the default): five seeds",
+        "python experiments/tune_seeds.py --record results/tune_seeds_family_corner.json",
         _seeds,
     ),
     "held_out_split.json": (

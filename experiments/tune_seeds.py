@@ -16,6 +16,7 @@ and writes results/tune_seeds.json with the machine and versions after every see
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import sys
@@ -43,6 +44,11 @@ def main(argv=None):
     ap.add_argument("--seeds", default="0,1,2,3,4", help="comma separated (default 0,1,2,3,4)")
     ap.add_argument("--args", default="", help="further flags of afmjax tune, quoted (default: none)")
     ap.add_argument("--record", default=results_path("tune_seeds.json"))
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the seeds the record already holds (run with the same --args) and run only the others",
+    )
     args = ap.parse_args(argv)
 
     import afmjax as aj
@@ -63,7 +69,16 @@ def main(argv=None):
     topo = METRICS.index("topography_rmse_nm")
     rows, zn_held = [], None
     record = {"machine": machine_info("optax"), "settings": vars(args), "rows": rows}
+    if args.resume and os.path.exists(args.record):
+        with open(args.record) as fh:
+            old = json.load(fh)
+        if old["settings"].get("args", "") != args.args:
+            sys.exit(f"error: {args.record} was run with --args {old['settings'].get('args')!r}, not {args.args!r}")
+        rows += [r for r in old["rows"] if str(r["seed"]) in args.seeds.split(",")]
+        record["machines"] = [old["machine"], *old.get("machines", [])]  # where the kept seeds ran
     for seed in (int(s) for s in args.seeds.split(",") if s):
+        if any(r["seed"] == seed for r in rows):
+            continue
         t0 = time.perf_counter()
         how = dict(steps=flags.steps, starts=flags.starts, race_fraction=flags.race_fraction, finalists=flags.finalists)
         how |= dict(screen=flags.screen, learning_rate=flags.learning_rate)

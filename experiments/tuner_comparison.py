@@ -43,6 +43,9 @@ def main(argv=None):
     ap.add_argument(
         "--envelope", default="auto", help="what tuners also select on, as afmjax tune --envelope (default auto)"
     )
+    ap.add_argument(
+        "--family", default="auto", help="the specimens the runs draw, as afmjax tune --family (default auto)"
+    )
     ap.add_argument("--record", default=None, help="default results/tuner_comparison.json (lines_4 added over lines)")
     ap.add_argument("--out", default=None, help="folder keeping each finished method (resume)")
     args = ap.parse_args(argv)
@@ -60,9 +63,11 @@ def main(argv=None):
     default = ",".join(tuning.LINE_METHODS) if args.lines > 1 else "zn,grad-q,cma,cma-4x"
     methods = [m for m in (args.methods or default).split(",") if m]
     from tuning.cli.options import parse_envelope
+    from tuning.family import parse_family
 
     envelope = parse_envelope(args.envelope, args.lines)
-    problem = tuning.make_problem(periods=args.periods, lines=args.lines, envelope=envelope)
+    family = parse_family(args.family, args.lines)
+    problem = tuning.make_problem(periods=args.periods, lines=args.lines, envelope=envelope, family=family)
     t0 = time.perf_counter()
     comp = tuning.compare(problem, methods=methods, replicas=args.replicas, progress=True, out=args.out)
     wall = time.perf_counter() - t0

@@ -110,6 +110,9 @@ def test_sweep_resumes_from_its_folder(capsys, tmp_path):
         (["tune", "--line-shift-nm", "-2"], "line_shift"),
         (["tune", "--envelope", "0.5,1"], "--envelope"),
         (["tune", "--envelope", "fast"], "--envelope"),
+        (["tune", "--family", "speed=2:1"], "--family"),
+        (["tune", "--family", "colour=1:2"], "--family"),
+        (["tune", "--sample", "absent.npy", "--family", "height=1:2"], "--family"),
         (["tune", "--seed", "-1"], "--seed"),
         (["tune", "--starts", "0"], "--starts"),
         (["sweep", "--out", "x", "--chunk", "0"], "--chunk"),
@@ -167,13 +170,17 @@ def test_tune_and_sweep_dry_runs_estimate_without_running(capsys):
     est = json.loads(capsys.readouterr().out)["dry_run"]
     assert "calibration" not in est
     # the default problem: 3 surfaces x 32 replicas judged, a 12 x 12 grid on single runs over the
-    # problem and its envelope's corner, each trajectory 4 lines of trace and retrace
+    # problem and its envelope's corner, each trajectory 4 lines of trace and retrace, every run
+    # its own specimen of the default family
     assert est["judged_evaluation"]["trajectories"] == 96 and est["grid"]["trajectories"] == 2 * 432
+    assert est["family"] == tuning.family.family_dict(tuning.Family())
     f_drive = float(aj.get_preset("tapping").params.drive_frequency[0])
     assert est["judged_evaluation"]["steps"] == 8 * round(600 / f_drive / 8e-9)
     # the corner: 1.5x the speed over the same line, 1/1.5 of the periods, on 3 x 8 selecting runs
     assert est["envelope"]["factors"] == [1.5, 1.3] and est["envelope"]["trajectories"] == 24
     assert est["envelope"]["steps"] == 8 * round(400 / f_drive / 8e-9)
+    assert main(["tune", "--dry-run", "--no-calibrate", "--json", "--family", "off"]) == 0
+    assert json.loads(capsys.readouterr().out)["dry_run"]["family"] is None
     assert main(["sweep", "--out", "unused", "--dry-run", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["dry_run"]["trajectories"] == 432
 

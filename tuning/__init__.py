@@ -4,6 +4,7 @@ from .autotune import GRADIENTS, TuneResult, autotune, raced, value_and_gradient
 from .calibration import CALIBRATION, calibration_surface, calibration_surfaces
 from .cmaes import CMAResult, cma_tune
 from .compare import DEFAULT_METHODS, LINE_METHODS, METHODS, Comparison, compare
+from .family import Family, draw_surfaces
 from .judge import Judged, evaluate
 from .methods import REGISTRY, Context, MethodResult, register, search_defaults
 from .objective import (
@@ -39,6 +40,8 @@ from .sweep import REGIMES, log_grid, objectives, regimes, sweep
 from .zn import Ultimate, decay_ratio, oscillation_period, ultimate_gain, zn_rules
 
 __all__ = [
+    "Family",
+    "draw_surfaces",
     "SCREEN_POINTS",
     "screen_points",
     "search_defaults",

@@ -102,7 +102,7 @@ def _closed(x, z, length):
     return (x + [length], z + [z[-1]]) if length > x[-1] else (x, z)
 
 
-def _padded(x, z, size: int, length: float) -> aj.Surface:
+def pad_table(x, z, size: int, length: float) -> aj.Surface:
     """The profile padded to ``size`` points by a constant continuation past its end."""
     x, z = np.asarray(x, float), np.asarray(z, float)
     pad = size - len(x)
@@ -115,7 +115,7 @@ def _padded(x, z, size: int, length: float) -> aj.Surface:
 def calibration_surface(spec: str, length: float, scan_speed: float) -> aj.Surface:
     """The surface of ``spec`` over a line of ``length`` [m] scanned at ``scan_speed`` [m/s]."""
     x, z = _points(spec, length)
-    x, z = _padded(x, z, max(_TABLE, len(x)), length)
+    x, z = pad_table(x, z, max(_TABLE, len(x)), length)
     return aj.profile(x, z, scan_speed=scan_speed)
 
 
@@ -140,7 +140,7 @@ def calibration_surfaces(surfaces, length: float, scan_speed: float) -> list:
         else:
             points.append(_points(s, length))
     size = max([_TABLE] + [len(x) for x, _ in points])
-    return [aj.profile(*_padded(x, z, size, length), scan_speed=scan_speed) for x, z in points]
+    return [aj.profile(*pad_table(x, z, size, length), scan_speed=scan_speed) for x, z in points]
 
 
 def surface_label(surface, index: int) -> str:

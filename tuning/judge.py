@@ -67,6 +67,8 @@ def _judging(prep: Prepared, names: tuple, traces: bool):
 
         first = slice(None, None, tuned.replicas)
         single = jax.tree.map(lambda a: a[first], tuned.surfaces)
+        if np.ndim(single.p) == 3:  # blocks of lines (a family's or a specimen's): the first line's trace
+            single = jax.tree.map(lambda a: a[:, 0], single)
         keys = () if tuned.keys is None else (jnp.asarray(tuned.keys[first]),)
         return runs, jax.vmap(one)(single, tuned.initial[first], *keys)
 

@@ -269,7 +269,7 @@ def surface_metrics(
         raise aj.ParameterError("truncate", truncate, "None over several lines (or the smoothing gradient)")
     if truncate is not None and truncate < prep.problem.periods:
         runs = jax.vmap(lambda s, y0, *key: _truncated_run(prep, params, control, s, y0, truncate, *key))(*args)
-    elif by_surface:
+    elif by_surface and (prep.problem.family is None or prep.replicas == 1):  # a family's runs differ
         r = prep.replicas
         runs = jnp.concatenate(
             [

@@ -19,6 +19,7 @@ import afmjax as aj
 from afmjax.loop import Control, LoopSpec, make_control
 
 from .calibration import calibration_surfaces, is_block, parse_spec, surface_label
+from .family import check_family, draw_surfaces, family_dict
 
 __all__ = [
     "Problem",
@@ -86,7 +87,11 @@ class Problem:
     conditions are the specimen's other blocks (None: calibration lines); ``objective``: what
     the tuners minimise per surface, 'ise' (the amplitude error's ISE [nm^2 s]) or 'topography'
     (the squared topography RMSE [nm^2], what the image shows: on tall features the tip leaves
-    the sample, where the amplitude error is capped at A_f - A_r whatever the loop does)."""
+    the sample, where the amplitude error is capped at A_f - A_r whatever the loop does);
+    ``family``: a `tuning.family.Family`: every replicated run (`replicate`) scans its own draw
+    of the calibration shapes (heights, pitch, edges, drift between lines, speed), keyed by its
+    stream, so that the tuners select on a sample of specimens rather than on three lines (None:
+    the shapes as given; not with an ``envelope``, whose corner the default family spans)."""
 
     preset: str = "tapping"
     surfaces: tuple = ("flat", "ramp", "square")
@@ -111,6 +116,7 @@ class Problem:
     envelope: tuple | None = None
     specimen: object = None
     objective: str = "ise"
+    family: object = None
 
 
 OBJECTIVES = ("ise", "topography")
@@ -180,6 +186,7 @@ def problem_dict(problem: Problem) -> dict:
     out["surfaces"] = list(surface_labels(problem))
     if problem.specimen is not None:
         out["specimen"] = problem.specimen.record()
+    out["family"] = family_dict(problem.family)
     return out
 
 
@@ -225,6 +232,7 @@ def held_out_problem(problem: Problem) -> Problem:
         line_length=line,
         surfaces=tuple(surfaces),
         envelope=None,
+        family=None,
     )
 
 
@@ -258,6 +266,7 @@ def envelope_problem(problem: Problem) -> Problem:
         line_shift=line_shift_of(problem),
         surfaces=profiles,
         envelope=None,
+        family=None,
     )
 
 
@@ -324,6 +333,13 @@ def make_problem(**kw) -> Problem:
         numbers = isinstance(env, tuple) and len(env) == 2 and all(isinstance(v, (int, float)) for v in env)
         if not (numbers and all(np.isfinite(v) and v >= 1 for v in env)):
             raise aj.ParameterError("envelope", env, "(speed factor, height factor), each >= 1 (or None: off)")
+    if problem.family is not None:
+        check_family(problem.family)
+        if problem.specimen is not None:
+            raise aj.ParameterError("family", "with a specimen", "calibration shapes (a specimen holds out its rows)")
+        for s in problem.surfaces:
+            if not isinstance(s, str) or parse_spec(s)[0] == "profile":
+                raise aj.ParameterError("family", surface_label(s, 0), "calibration shapes by name (flat, ramp, ...)")
     for name in ("dt", "periods", "warm_periods", "scan_speed"):
         value = getattr(problem, name)
         if not (np.isfinite(value) and value > 0):
@@ -482,10 +498,17 @@ def replicate(
     noisy = dict(temperature=float(temperature), detector_noise=float(density))
     params = aj.replace(prep.params, **noisy)
     plain = None if prep.plain is None else aj.replace(prep.plain, **noisy)
-    single = jax.tree.map(
-        lambda a: np.asarray(a).reshape(n_surfaces, prep.replicas, *np.shape(a)[1:])[:, 0], prep.surfaces
-    )
-    surfaces = jax.tree.map(lambda a: np.repeat(a, replicas, axis=0), single)
+    if prep.problem.family is not None:  # every run its own specimen, drawn on its stream
+        line = line_of(prep.problem)
+        drawn = draw_surfaces(
+            prep.problem, line, prep.problem.scan_speed, seed=seed, streams=offset + np.arange(replicas)
+        )
+        surfaces = aj.surfaces.stack([s for row in drawn for s in row])
+    else:
+        single = jax.tree.map(
+            lambda a: np.asarray(a).reshape(n_surfaces, prep.replicas, *np.shape(a)[1:])[:, 0], prep.surfaces
+        )
+        surfaces = jax.tree.map(lambda a: np.repeat(a, replicas, axis=0), single)
     run = dataclasses.replace(prep.run, noise=sources)
     kw = dict(offset=offset, noise=noise, temperature=temperature, detector_noise=detector_noise, seed=seed)
     corner = None if prep.envelope is None else replicate(prep.envelope, replicas, **kw)

@@ -78,6 +78,15 @@ def add_problem_flags(p, *, lines: int = 1, envelope: bool = True):
             "(default auto: 1.5,1.3 over several lines, where a learned feedforward ties a loop to one speed; off "
             "over one line)",
         )
+        p.add_argument(
+            "--family",
+            default="auto",
+            help="the specimens the tuners select on: every run its own draw of the calibration shapes, "
+            "AXIS=LOW:HIGH,... over height (a factor), pitch (a factor), edge (a fraction of the pitch), drift "
+            "(a fraction of the line per line, either way) and speed (a factor); off: the shapes as given "
+            "(default auto: height=0.6:1.3,pitch=0.8:1.25,edge=0.005:0.03,drift=0:0.01,speed=0.7:1.5 over several "
+            "lines of named shapes, in place of the envelope; off over one line)",
+        )
     p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8)")
     p.add_argument("--robust", default="mean", help="mean or worst over the surfaces (default mean)")
     p.add_argument(
@@ -209,14 +218,26 @@ def problem_from_flags(args):
     if line and not speed:  # the run spans the line
         speed = line / (periods / f_low)
     extra = {} if speed is None else {"scan_speed": speed * 1e-6}
+    fields = _common_fields(args, params)
+    fields["family"] = _family(args, surfaces)
     return make_problem(
         surfaces=surfaces,
         periods=periods,
         line_length=None if line is None else line * 1e-6,
         line_shift=None if args.line_shift_nm is None else args.line_shift_nm * 1e-9,
-        **_common_fields(args, params),
+        **fields,
         **extra,
     )
+
+
+def _family(args, surfaces):
+    """``--family`` (`tuning.family.parse_family`); 'auto' is off where a surface is a profile file."""
+    from ..family import parse_family
+
+    text = getattr(args, "family", "off")
+    if text == "auto" and any(s.startswith("profile") for s in surfaces):
+        return None
+    return parse_family(text, args.lines)
 
 
 def _checked_instrument(args):
@@ -280,6 +301,7 @@ def _sample_problem(args):
         ("--periods", args.periods),
         ("--line-um", args.line_um),
         ("--line-shift-nm", args.line_shift_nm),
+        ("--family", None if getattr(args, "family", "auto") in ("auto", "off") else args.family),
     ):
         if value is not None:
             raise aj.ParameterError(flag, value, "left out with --sample (the images give the lines and their width)")

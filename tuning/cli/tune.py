@@ -18,6 +18,7 @@ from afmjax.cli.app import Command
 
 from ..autotune import RACE_FRACTION
 from ..compare import DEFAULT_METHODS, LINE_METHODS, METHODS, check_force_bound
+from ..family import family_dict
 from ..finalist import FINAL_REPLICAS, FINALISTS, RESOLVE_Z
 from ..methods import LOOP_PREFIX, search_defaults
 from ..problem import envelope_problem, surface_labels
@@ -385,6 +386,9 @@ def _print_references(comp):
         corner = comp.extra.get("budget_corner_aJ_per_period")
         if corner is not None:
             print(f"the corner's sample budget {corner:.4g} aJ per period (ZN-PI's there, or the one given)")
+    family = comp.judge.problem.family
+    if family is not None:
+        print(f"every run its own specimen, drawn from the family {_family_text(family)}; held out lies beyond it")
     held = [e for e in comp.results if "ratio_to_zn" in e.get("held_out", {})]
     if held:
         h = held[0]["held_out"]
@@ -491,9 +495,14 @@ def _calibrate(args, problem, methods, start) -> dict:
     }
 
 
+def _family_text(family) -> str:
+    """The family's ranges as the ``--family`` flag writes them."""
+    return ",".join(f"{axis}={lo:g}:{hi:g}" for axis, (lo, hi) in family_dict(family).items())
+
+
 def _tune_dry_run(args, problem, methods, start):
     judge = options.tracking_estimate(problem, len(problem.surfaces) * args.replicas)
-    parts = {"judged_evaluation": judge.as_dict()}
+    parts = {"judged_evaluation": judge.as_dict(), "family": family_dict(problem.family)}
     # the tuners' selecting runs, the envelope's corner besides (`tuning.problem.envelope_problem`)
     selected = [problem] if problem.envelope is None else [problem, envelope_problem(problem)]
     if problem.envelope is not None:
@@ -522,6 +531,8 @@ def _tune_dry_run(args, problem, methods, start):
             f"  envelope {e['factors'][0]:g}x the speed, {e['factors'][1]:g}x the heights: every selecting "
             f"evaluation also runs its corner ({e['trajectories']} trajectories, ~{e['seconds']:.3g} s more)"
         )
+    if problem.family is not None:
+        print(f"  family: every run its own specimen, {_family_text(problem.family)}")
     if "grid" in parts:
         g = parts["grid"]
         print(f"  grid: {args.grid}^2 points, {g['trajectories']} trajectories, ~{g['seconds']:.3g} s")

@@ -1,0 +1,218 @@
+"""A family of calibration specimens: every run its own draw of heights, pitch, edges, drift and speed.
+
+Three calibration lines at one speed are one point of what a user scans; a loop tuned on them
+holds there and, measured, not much beyond (held out 0.24-0.76x ZN-PI over five seeds of one
+command). A `Family` states ranges instead: a factor on every shape's height, one on the square
+and sine pitch, the edge width as a fraction of the pitch, the features' drift from one line to
+the next (a fraction of the line, either way) and a factor on the scan speed. `draw_surfaces`
+gives every run of a replicated problem (`tuning.problem.replicate`) its own draw, keyed by the
+run's stream exactly as its noise is: every gain set meets the same draws (common random
+numbers), and the judging, selecting and fresh runs, which sit on disjoint streams, meet
+disjoint draws. The selection is so on a sample of the family and the final pick on another
+(`tuning.finalist`), the judging on a third.
+
+A run lasts the problem's periods whatever its speed (one compiled program serves every draw):
+a faster draw covers more of the specimen in that time, its features at the same places, the
+square continuing over the longer line. Heights and pitches are log-uniform over their ranges,
+edges and drift uniform. The default ranges span a realistic scan about the problem's shapes
+and stop short of the held-out conditions (`tuning.problem.held_out_problem`: twice the speed,
+a square 1.6x as high at 0.7x the pitch), which stay outside them on every axis they move.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+import afmjax as aj
+
+from .calibration import pad_table, parse_spec
+
+__all__ = ["Family", "FAMILY_AXES", "draw_factors", "draw_surfaces", "family_dict", "parse_family", "check_family"]
+
+NM, UM = 1e-9, 1e-6
+FAMILY_AXES = ("height", "pitch", "edge", "drift", "speed")
+_LOG_AXES = ("height", "pitch", "speed")  # factors, drawn log-uniform
+_TAG = 0x46414D  # the draws' own stream, apart from the noise's under the same seed
+_TABLE = 16  # as the calibration profiles': short tables take the look-up's fast path
+
+
+@dataclasses.dataclass(frozen=True)
+class Family:
+    """Ranges (low, high) the runs' specimens are drawn from: ``height`` a factor on every shape's
+    height, ``pitch`` a factor on the square's and sine's pitch, ``edge`` the square's edge width
+    (and the step's) as a fraction of the pitch, ``drift`` the features' move from one line to the
+    next as a fraction of the line (its sign drawn too), ``speed`` a factor on the scan speed. The
+    defaults: 0.6-1.3x the heights, 0.8-1.25x the pitch, edges 0.5-3 % of it, 0-1 % of the line per
+    line, 0.7-1.5x the speed (the envelope's corner, 1.5x faster over features 1.3x higher, is
+    the family's far corner; held out lie beyond it)."""
+
+    height: tuple = (0.6, 1.3)
+    pitch: tuple = (0.8, 1.25)
+    edge: tuple = (0.005, 0.03)
+    drift: tuple = (0.0, 0.01)
+    speed: tuple = (0.7, 1.5)
+
+
+_ALLOWED = {
+    "height": "factors 0 < LOW <= HIGH <= 10",
+    "pitch": "factors 0.2 <= LOW <= HIGH <= 5",
+    "edge": "fractions of the pitch 0 < LOW <= HIGH <= 0.2",
+    "drift": "fractions of the line 0 <= LOW <= HIGH <= 0.05",
+    "speed": "factors 0.2 <= LOW <= HIGH <= 5",
+}
+_LIMITS = {
+    "height": (0.0, 10.0, False),
+    "pitch": (0.2, 5.0, True),
+    "edge": (0.0, 0.2, False),
+    "drift": (0.0, 0.05, True),
+    "speed": (0.2, 5.0, True),
+}  # (lowest, highest, lowest allowed itself)
+
+
+def check_family(family: Family) -> Family:
+    """``family`` if every range is (low, high) within its axis's limits; else
+    `afmjax.ParameterError` naming the axis."""
+    if not isinstance(family, Family):
+        raise aj.ParameterError("family", type(family).__name__, "tuning.Family (or None: off)")
+    for axis in FAMILY_AXES:
+        rng = getattr(family, axis)
+        lo_lim, hi_lim, closed = _LIMITS[axis]
+        ok = isinstance(rng, tuple) and len(rng) == 2 and all(isinstance(v, (int, float)) for v in rng)
+        ok = ok and all(np.isfinite(v) for v in rng) and rng[0] <= rng[1] <= hi_lim
+        ok = ok and (rng[0] >= lo_lim if closed else rng[0] > lo_lim)
+        if not ok:
+            raise aj.ParameterError(f"family {axis}", rng, _ALLOWED[axis])
+    return family
+
+
+def parse_family(text: str, lines: int) -> Family | None:
+    """``--family``: 'auto' (the default `Family` over several lines, off over one), 'off', or
+    'AXIS=LOW:HIGH,...' over `FAMILY_AXES` (the axes not named keep the defaults; LOW alone: that
+    value only)."""
+    if text == "auto":
+        return Family() if lines > 1 else None
+    if text == "off":
+        return None
+    ranges = {}
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        axis, _, span = item.partition("=")
+        if axis not in FAMILY_AXES or not span:
+            raise aj.ParameterError(
+                "--family", item, f"auto, off or AXIS=LOW:HIGH with AXIS one of {', '.join(FAMILY_AXES)}"
+            )
+        try:
+            values = tuple(float(v) for v in span.split(":"))
+        except ValueError:
+            raise aj.ParameterError("--family", item, f"{axis}=LOW:HIGH, numbers ({_ALLOWED[axis]})") from None
+        if len(values) not in (1, 2):
+            raise aj.ParameterError("--family", item, f"{axis}=LOW:HIGH ({_ALLOWED[axis]})")
+        ranges[axis] = values if len(values) == 2 else values * 2
+    try:
+        return check_family(Family(**ranges))
+    except aj.ParameterError as err:
+        raise aj.ParameterError("--family", f"{err.name.split()[-1]}={err.value}", err.allowed) from None
+
+
+def family_dict(family: Family | None) -> dict | None:
+    """``family`` as plain values (JSON)."""
+    return None if family is None else {axis: list(getattr(family, axis)) for axis in FAMILY_AXES}
+
+
+def draw_factors(family: Family, seed: int, surface: int, stream: int) -> dict:
+    """One run's draw {axis: value}: the run on stream ``stream`` of surface ``surface`` under
+    ``seed`` (its own generator, so a run's draw is the same in any batch it is part of)."""
+    rng = np.random.default_rng([_TAG, int(seed), int(surface), int(stream)])
+    out = {}
+    for axis in FAMILY_AXES:
+        lo, hi = getattr(family, axis)
+        u = rng.random()
+        out[axis] = (
+            float(np.exp(np.log(lo) + u * (np.log(hi) - np.log(lo)))) if axis in _LOG_AXES else lo + u * (hi - lo)
+        )
+    out["drift"] *= 1.0 if rng.random() < 0.5 else -1.0
+    return out
+
+
+def _nominal(spec: str, line: float) -> tuple[str, float, float]:
+    """(shape, height [m], pitch [m]) of a calibration ``spec`` on a line of ``line`` [m] (the
+    calibration defaults where the spec gives no sizes)."""
+    name, args = parse_spec(spec)
+    if name == "profile":
+        raise aj.ParameterError(
+            "family", spec, "calibration shapes (flat, ramp, square, step, sine), not a profile file"
+        )
+    height = {"flat": 0.0, "ramp": 10 * NM}.get(name, 5 * NM)
+    pitch = {"square": line / 2, "sine": line / 4}.get(name, line / 2)
+    if args:
+        height = args[0] * NM
+        pitch = args[1] * UM if len(args) > 1 else pitch
+    return name, height, pitch
+
+
+def _points(name: str, h: float, p: float, edge: float, line: float, covered: float):
+    """(x, z) [m] of one drawn profile: features at their places on the nominal ``line``, periodic
+    shapes continued over the ``covered`` one (longer for a faster draw)."""
+    end = max(line, covered)
+    if name == "flat":
+        return [0.0, end], [0.0, 0.0]
+    if name == "ramp":
+        return [0.0, 0.2 * line, 0.8 * line, end], [0.0, 0.0, h, h]
+    if name == "step":
+        x0 = 0.25 * line
+        return [0.0, x0, x0 + edge * p, end], [0.0, 0.0, h, h]
+    if name == "square":
+        e = edge * p
+        count = max(int(np.floor((0.9 * covered - 0.1 * line - p / 2 - e) / p)) + 1, 1)
+        x, z = [0.0], [0.0]
+        for k in range(count):
+            x0 = 0.1 * line + k * p
+            x += [x0, x0 + e, x0 + p / 2, x0 + p / 2 + e]
+            z += [0.0, h, h, 0.0]
+        return (x + [end], z + [0.0]) if end > x[-1] else (x, z)
+    count = max(int(np.floor((0.9 * covered - 0.1 * line) / p)), 1)  # sine
+    u = np.linspace(0.0, count, count * 16 + 1)
+    x = [0.0, *(0.1 * line + u * p)]
+    z = [0.0, *(0.5 * h * (1.0 - np.cos(2 * np.pi * u)))]
+    return (x + [end], z + [z[-1]]) if end > x[-1] else (x, z)
+
+
+def table_size(family: Family, specs, line: float) -> int:
+    """The table length every draw of ``specs`` is padded to: the longest at the family's
+    fastest speed and finest pitch (one size for every batch, so that they share programs)."""
+    worst = []
+    for spec in specs:
+        name, h, p = _nominal(spec, line)
+        x, _ = _points(name, h, p * family.pitch[0], family.edge[0], line, line * family.speed[1])
+        worst.append(len(x))
+    return max([_TABLE, *worst])
+
+
+def draw_surfaces(problem, line: float, scan_speed: float, *, seed: int, streams) -> list:
+    """Per surface of ``problem`` (calibration specs) and per stream in ``streams``, the drawn
+    run's surface (`draw_factors` of ``problem.family``): a profile scanned at its drawn speed
+    (``scan_speed`` [m/s] times the factor) over the nominal ``line`` [m], and over several lines
+    (``problem.lines``) a block of them, line k's features moved k x the drawn drift. Returns
+    [surface][stream] `afmjax.Surface` values of one table length."""
+    family = problem.family
+    size = table_size(family, problem.surfaces, line)
+    out = []
+    for s, spec in enumerate(problem.surfaces):
+        if not isinstance(spec, str):
+            raise aj.ParameterError(
+                "family", "a surface profile", "calibration shapes given by name (flat, square, ...)"
+            )
+        name, height, pitch = _nominal(spec, line)
+        row = []
+        for stream in streams:
+            f = draw_factors(family, seed, s, stream)
+            speed = scan_speed * f["speed"]
+            x, z = _points(name, height * f["height"], pitch * f["pitch"], f["edge"], line, line * f["speed"])
+            one = aj.profile(*pad_table(x, z, size, max(line, line * f["speed"])), scan_speed=speed)
+            if problem.lines > 1:
+                shifts = -f["drift"] * line * np.arange(problem.lines)
+                one = aj.surfaces.stack([dataclasses.replace(one, x_start=float(x0)) for x0 in shifts])
+            row.append(one)
+        out.append(row)
+    return out
