@@ -359,6 +359,12 @@ RECORDS = {
         "python experiments/specimen_tune.py --files DIR --default-loop tuned/loop.toml",
         _specimen,
     ),
+    "specimen_tune_family.json": (
+        "The family-tuned default loop (the comparison's grad-ff) on every measured image, beside ZN-PI",
+        "python experiments/specimen_tune.py --files DIR --default-loop grad-ff.toml --methods zn "
+        "--out results/specimen_tune_family.json",
+        _specimen,
+    ),
     "tune_seeds.json": (
         "The default tune's grad-ff over seeds: the final pick on fresh runs beside the search's own best",
         "python experiments/tune_seeds.py --seeds 0,1,2,3,4",

@@ -91,7 +91,7 @@ class Problem:
     ``family``: a `tuning.family.Family`: every replicated run (`replicate`) scans its own draw
     of the calibration shapes (heights, pitch, edges, drift between lines, speed), keyed by its
     stream, so that the tuners select on a sample of specimens rather than on three lines (None:
-    the shapes as given; not with an ``envelope``, whose corner the default family spans)."""
+    the shapes as given; an ``envelope``'s corner keeps them as given)."""
 
     preset: str = "tapping"
     surfaces: tuple = ("flat", "ramp", "square")
