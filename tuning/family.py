@@ -193,8 +193,8 @@ def draw_surfaces(problem, line: float, scan_speed: float, *, seed: int, streams
     """Per surface of ``problem`` (calibration specs) and per stream in ``streams``, the drawn
     run's surface (`draw_factors` of ``problem.family``): a profile scanned at its drawn speed
     (``scan_speed`` [m/s] times the factor) over the nominal ``line`` [m], and over several lines
-    (``problem.lines``) a block of them, line k's features moved k x the drawn drift. Returns
-    [surface][stream] `afmjax.Surface` values of one table length."""
+    (``problem.lines``) a block of them, line k's features moved k x the drawn drift. Returns a
+    list per surface of one `afmjax.Surface` per stream, all of one table length."""
     family = problem.family
     size = table_size(family, problem.surfaces, line)
     out = []
