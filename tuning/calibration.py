@@ -36,8 +36,8 @@ _USAGE = (
     "flat, ramp[:HEIGHT_NM], square[:HEIGHT_NM,PITCH_UM], step[:HEIGHT_NM], sine[:HEIGHT_NM,PITCH_UM] or "
     "profile:FILE.csv"
 )
-_TABLE = 16  # the calibration profiles' table length (short tables take the look-up's fast path)
-_SINE_POINTS = 16  # per period
+TABLE = 16  # the calibration profiles' table length (short tables take the look-up's fast path)
+SINE_POINTS = 16  # per period
 
 
 def parse_spec(spec: str) -> tuple[str, tuple]:
@@ -62,20 +62,33 @@ def parse_spec(spec: str) -> tuple[str, tuple]:
     return name, values
 
 
+def shape_sizes(spec: str, length: float) -> tuple[str, float, float]:
+    """(shape, height [m], pitch [m]) of a calibration ``spec`` on a line of ``length`` [m]: its
+    sizes, or the defaults (5 nm features, a 10 nm ramp, a square of pitch ``length`` / 2, a sine
+    of ``length`` / 4; a shape without a pitch gets ``length`` / 2). Not for ``profile`` specs."""
+    name, args = parse_spec(spec)
+    if name == "profile":
+        raise aj.ParameterError("surfaces", spec, "a calibration shape (flat, ramp, square, step, sine)")
+    height = args[0] * NM if args else {"flat": 0.0, "ramp": 10 * NM}.get(name, 5 * NM)
+    pitch = args[1] * UM if len(args) > 1 else {"sine": length / 4}.get(name, length / 2)
+    return name, height, pitch
+
+
 def _points(spec: str, length: float):
     """The profile's (x [m], z [m]) over a line of ``length`` [m]."""
     name, args = parse_spec(spec)
     L = length
+    if name == "profile":
+        surface = aj.surfaces.read_profile(args[0], flag="--surfaces profile")
+        return np.asarray(surface.table_x, float), np.asarray(surface.table_h, float)
+    _, h, p = shape_sizes(spec, L)
     if name == "flat":
         return [0.0, L], [0.0, 0.0]
     if name == "ramp":
-        h = args[0] * NM if args else 10 * NM
         return [0.0, 0.2 * L, 0.8 * L, L], [0.0, 0.0, h, h]
     if name == "step":
-        h = args[0] * NM if args else 5 * NM
         return [0.0, 0.25 * L, 0.25 * L + 1e-3 * L, L], [0.0, 0.0, h, h]
     if name == "square":
-        h, p = (args[0] * NM, args[1] * UM) if args else (5 * NM, L / 2)
         e = 0.01 * p
         count = int(np.floor((0.9 * L - p / 2 - e) / p)) + 1
         if count < 1:
@@ -87,14 +100,12 @@ def _points(spec: str, length: float):
             z += [0.0, h, h, 0.0]
         return _closed(x, z, L)
     if name == "sine":
-        h, p = (args[0] * NM, args[1] * UM) if args else (5 * NM, L / 4)
         count = int(np.floor(0.9 * L / p))
         if count < 1:
             raise aj.ParameterError("surfaces", spec, f"a pitch of at most {0.9 * L / UM:.3g} um on this line")
-        u = np.linspace(0.0, count, count * _SINE_POINTS + 1)
+        u = np.linspace(0.0, count, count * SINE_POINTS + 1)
         return _closed([0.0, *(0.1 * L + u * p)], [0.0, *(0.5 * h * (1.0 - np.cos(2 * np.pi * u)))], L)
-    surface = aj.surfaces.read_profile(args[0], flag="--surfaces profile")
-    return np.asarray(surface.table_x, float), np.asarray(surface.table_h, float)
+    raise AssertionError(name)  # every shape of `SIZES` is built above
 
 
 def _closed(x, z, length):
@@ -115,7 +126,7 @@ def pad_table(x, z, size: int, length: float) -> aj.Surface:
 def calibration_surface(spec: str, length: float, scan_speed: float) -> aj.Surface:
     """The surface of ``spec`` over a line of ``length`` [m] scanned at ``scan_speed`` [m/s]."""
     x, z = _points(spec, length)
-    x, z = pad_table(x, z, max(_TABLE, len(x)), length)
+    x, z = pad_table(x, z, max(TABLE, len(x)), length)
     return aj.profile(x, z, scan_speed=scan_speed)
 
 
@@ -139,7 +150,7 @@ def calibration_surfaces(surfaces, length: float, scan_speed: float) -> list:
             points.append((np.asarray(s.table_x, float), np.asarray(s.table_h, float)))
         else:
             points.append(_points(s, length))
-    size = max([_TABLE] + [len(x) for x, _ in points])
+    size = max([TABLE] + [len(x) for x, _ in points])
     return [aj.profile(*pad_table(x, z, size, length), scan_speed=scan_speed) for x, z in points]
 
 

@@ -27,7 +27,7 @@ import numpy as np
 
 import afmjax as aj
 
-from .calibration import pad_table, parse_spec
+from .calibration import SINE_POINTS, TABLE, pad_table, shape_sizes
 
 __all__ = ["Family", "FAMILY_AXES", "draw_factors", "draw_surfaces", "family_dict", "parse_family", "check_family"]
 
@@ -35,7 +35,6 @@ NM, UM = 1e-9, 1e-6
 FAMILY_AXES = ("height", "pitch", "edge", "drift", "speed")
 _LOG_AXES = ("height", "pitch", "speed")  # factors, drawn log-uniform
 _TAG = 0x46414D  # the draws' own stream, apart from the noise's under the same seed
-_TABLE = 16  # as the calibration profiles': short tables take the look-up's fast path
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,20 +54,19 @@ class Family:
     speed: tuple = (0.7, 1.5)
 
 
-_ALLOWED = {
-    "height": "factors 0 < LOW <= HIGH <= 10",
-    "pitch": "factors 0.2 <= LOW <= HIGH <= 5",
-    "edge": "fractions of the pitch 0 < LOW <= HIGH <= 0.2",
-    "drift": "fractions of the line 0 <= LOW <= HIGH <= 0.05",
-    "speed": "factors 0.2 <= LOW <= HIGH <= 5",
-}
+# per axis (lowest, highest, the lowest allowed itself, what the values are)
 _LIMITS = {
-    "height": (0.0, 10.0, False),
-    "pitch": (0.2, 5.0, True),
-    "edge": (0.0, 0.2, False),
-    "drift": (0.0, 0.05, True),
-    "speed": (0.2, 5.0, True),
-}  # (lowest, highest, lowest allowed itself)
+    "height": (0.0, 10.0, False, "factors"),
+    "pitch": (0.2, 5.0, True, "factors"),
+    "edge": (0.0, 0.2, False, "fractions of the pitch"),
+    "drift": (0.0, 0.05, True, "fractions of the line"),
+    "speed": (0.2, 5.0, True, "factors"),
+}
+
+
+def _allowed(axis: str) -> str:
+    lo, hi, closed, what = _LIMITS[axis]
+    return f"{what} {lo:g} {'<=' if closed else '<'} LOW <= HIGH <= {hi:g}"
 
 
 def check_family(family: Family) -> Family:
@@ -78,12 +76,12 @@ def check_family(family: Family) -> Family:
         raise aj.ParameterError("family", type(family).__name__, "tuning.Family (or None: off)")
     for axis in FAMILY_AXES:
         rng = getattr(family, axis)
-        lo_lim, hi_lim, closed = _LIMITS[axis]
+        lo_lim, hi_lim, closed, _ = _LIMITS[axis]
         ok = isinstance(rng, tuple) and len(rng) == 2 and all(isinstance(v, (int, float)) for v in rng)
         ok = ok and all(np.isfinite(v) for v in rng) and rng[0] <= rng[1] <= hi_lim
         ok = ok and (rng[0] >= lo_lim if closed else rng[0] > lo_lim)
         if not ok:
-            raise aj.ParameterError(f"family {axis}", rng, _ALLOWED[axis])
+            raise aj.ParameterError(f"family {axis}", rng, _allowed(axis))
     return family
 
 
@@ -105,9 +103,9 @@ def parse_family(text: str, lines: int) -> Family | None:
         try:
             values = tuple(float(v) for v in span.split(":"))
         except ValueError:
-            raise aj.ParameterError("--family", item, f"{axis}=LOW:HIGH, numbers ({_ALLOWED[axis]})") from None
+            raise aj.ParameterError("--family", item, f"{axis}=LOW:HIGH, numbers ({_allowed(axis)})") from None
         if len(values) not in (1, 2):
-            raise aj.ParameterError("--family", item, f"{axis}=LOW:HIGH ({_ALLOWED[axis]})")
+            raise aj.ParameterError("--family", item, f"{axis}=LOW:HIGH ({_allowed(axis)})")
         ranges[axis] = values if len(values) == 2 else values * 2
     try:
         return check_family(Family(**ranges))
@@ -135,22 +133,6 @@ def draw_factors(family: Family, seed: int, surface: int, stream: int) -> dict:
     return out
 
 
-def _nominal(spec: str, line: float) -> tuple[str, float, float]:
-    """(shape, height [m], pitch [m]) of a calibration ``spec`` on a line of ``line`` [m] (the
-    calibration defaults where the spec gives no sizes)."""
-    name, args = parse_spec(spec)
-    if name == "profile":
-        raise aj.ParameterError(
-            "family", spec, "calibration shapes (flat, ramp, square, step, sine), not a profile file"
-        )
-    height = {"flat": 0.0, "ramp": 10 * NM}.get(name, 5 * NM)
-    pitch = {"square": line / 2, "sine": line / 4}.get(name, line / 2)
-    if args:
-        height = args[0] * NM
-        pitch = args[1] * UM if len(args) > 1 else pitch
-    return name, height, pitch
-
-
 def _points(name: str, h: float, p: float, edge: float, line: float, covered: float):
     """(x, z) [m] of one drawn profile: features at their places on the nominal ``line``, periodic
     shapes continued over the ``covered`` one (longer for a faster draw)."""
@@ -172,7 +154,7 @@ def _points(name: str, h: float, p: float, edge: float, line: float, covered: fl
             z += [0.0, h, h, 0.0]
         return (x + [end], z + [0.0]) if end > x[-1] else (x, z)
     count = max(int(np.floor((0.9 * covered - 0.1 * line) / p)), 1)  # sine
-    u = np.linspace(0.0, count, count * 16 + 1)
+    u = np.linspace(0.0, count, count * SINE_POINTS + 1)
     x = [0.0, *(0.1 * line + u * p)]
     z = [0.0, *(0.5 * h * (1.0 - np.cos(2 * np.pi * u)))]
     return (x + [end], z + [z[-1]]) if end > x[-1] else (x, z)
@@ -183,10 +165,10 @@ def table_size(family: Family, specs, line: float) -> int:
     fastest speed and finest pitch (one size for every batch, so that they share programs)."""
     worst = []
     for spec in specs:
-        name, h, p = _nominal(spec, line)
+        name, h, p = shape_sizes(spec, line)
         x, _ = _points(name, h, p * family.pitch[0], family.edge[0], line, line * family.speed[1])
         worst.append(len(x))
-    return max([_TABLE, *worst])
+    return max([TABLE, *worst])
 
 
 def draw_surfaces(problem, line: float, scan_speed: float, *, seed: int, streams) -> list:
@@ -199,11 +181,7 @@ def draw_surfaces(problem, line: float, scan_speed: float, *, seed: int, streams
     size = table_size(family, problem.surfaces, line)
     out = []
     for s, spec in enumerate(problem.surfaces):
-        if not isinstance(spec, str):
-            raise aj.ParameterError(
-                "family", "a surface profile", "calibration shapes given by name (flat, square, ...)"
-            )
-        name, height, pitch = _nominal(spec, line)
+        name, height, pitch = shape_sizes(spec, line)
         row = []
         for stream in streams:
             f = draw_factors(family, seed, s, stream)

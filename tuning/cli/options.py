@@ -85,7 +85,7 @@ def add_problem_flags(p, *, lines: int = 1, envelope: bool = True):
             "AXIS=LOW:HIGH,... over height (a factor), pitch (a factor), edge (a fraction of the pitch), drift "
             "(a fraction of the line per line, either way) and speed (a factor); off: the shapes as given "
             "(default auto: height=0.6:1.3,pitch=0.8:1.25,edge=0.005:0.03,drift=0:0.01,speed=0.7:1.5 over several "
-            "lines of named shapes, in place of the envelope; off over one line)",
+            "lines of named shapes, beside the envelope's corner; off over one line)",
         )
     p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8)")
     p.add_argument("--robust", default="mean", help="mean or worst over the surfaces (default mean)")
