@@ -8,6 +8,7 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 # `devices.use_host_cores()`, the compile cache `cache.use_compile_cache()`, each called by the
 # console script (tests/test_xla_loops.py checks that no import starts JAX's backend).
 from . import (
+    batching,
     cache,
     compiles,
     controllers,
@@ -66,6 +67,7 @@ from .xla_loops import configure_xla
 __version__ = "0.1.0"
 
 __all__ = [
+    "batching",
     "cache",
     "compiles",
     "controllers",

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from . import units
+from .batching import batched_like
 from .controllers import PIDState
 from .errors import ParameterError
 from .feedforward import Profile, learn, line_profile, record_times
@@ -156,7 +157,8 @@ def raster(
 
     dtype = jnp.asarray(initial).dtype
     points = template.values.shape[0] if ff else 1
-    carry = (jnp.asarray(initial), jnp.zeros((ways, points), dtype), jnp.zeros((), dtype))
+    # the learned profiles start batched where the state is (`afmjax.batching`)
+    carry = (jnp.asarray(initial), *batched_like((jnp.zeros((ways, points), dtype), jnp.zeros((), dtype)), initial))
     (state, profiles, _), out = jax.lax.scan(body, carry, (scans, jnp.arange(n_scans)))
     return RasterResult(
         out[0],

@@ -18,6 +18,7 @@ import numpy as np
 
 from . import noise
 from . import surfaces as surf
+from .batching import batched_like
 from .errors import ParameterError, SimulationDiverged
 from .feedforward import Profile, zero_profile
 from .integrator import (
@@ -286,7 +287,8 @@ def _simulate(
         if run.observe in ("loop", "image"):
             return _observe_loop(model, surface, run, layout, A, consts, y0, step_opts, step_noise, parts, step_inputs)
         return _observe_tones(model, surface, run, layout, A, y0, step_opts, step_noise, parts, step_inputs)
-    carry = (y0, A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
+    starts = (A.init(dtype), jnp.zeros((run.max_impacts, 3), dtype), jnp.array([0, 0, -1], dtype=jnp.int32))
+    carry = (y0, *batched_like(starts, y0))  # the sums, impacts and counters (`afmjax.batching`)
     # chunks that end before the window need no observables: a static split, so that vmap
     # (which would turn a traced condition into computing both branches) keeps the saving
     n_chunks = run.n_steps // run.chunk
@@ -338,7 +340,8 @@ def _observed_records(run: Run, one_step, y0, extra, n_sums: int, row, width: in
         inputs = step_inputs(n + jnp.arange(length, dtype=n.dtype))
         # batched, the steps carry the state as a tuple of slots (see `step_ahead`), packed per record
         y = tuple(y) if run.batched else y
-        (y, n, sums, extra), _ = _scan_held(one_step, (y, n, zeros, extra), z, inputs, length, run.noise_hold)
+        start = batched_like(zeros, y)  # a record's sums (see `afmjax.batching`)
+        (y, n, sums, extra), _ = _scan_held(one_step, (y, n, start, extra), z, inputs, length, run.noise_hold)
         y = jnp.stack(y) if run.batched else y
         added = [kahan_add(a, q, c) for a, q, c in zip(totals, sums, comps, strict=True)]
         return ((y, n, extra), tuple(a for a, _ in added), tuple(c for _, c in added)), sums
@@ -355,7 +358,7 @@ def _observed_records(run: Run, one_step, y0, extra, n_sums: int, row, width: in
         return carry, out
 
     n0 = jnp.zeros((), jax.dtypes.canonicalize_dtype(np.int64))
-    carry = ((y0, n0, extra), zeros, zeros)
+    carry = ((y0, n0, batched_like(extra, y0)), *batched_like((zeros, zeros), y0))
     n_chunks = run.n_steps // run.chunk
     pieces = []
     if n_chunks:

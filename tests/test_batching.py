@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import afmjax as aj
 
@@ -40,3 +41,69 @@ def test_vmap_over_surface_heights_matches_single_runs():
     single = np.array([float(amplitude(h)) for h in heights])
     np.testing.assert_allclose(out, single, rtol=1e-5)
     assert out[0] > out[1] > out[2]  # a higher sample squeezes the oscillation
+
+
+def test_batched_like_keeps_values_and_batches_where_the_reference_is():
+    value = (jnp.zeros(3), jnp.array(2.5), jnp.array([1, -1], jnp.int32))
+    refs = jnp.array([[1.0, np.nan], [np.inf, 0.0]])  # a non-finite reference changes nothing
+    out = jax.vmap(lambda r: aj.batching.batched_like(value, r))(refs)
+    for got, want in zip(out, value, strict=True):
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, np.broadcast_to(want, (2, *want.shape)))
+    # batched under vmap: a value vmap must not return unbatched; unbatched outside any vmap
+    with pytest.raises(ValueError):
+        jax.vmap(lambda r: aj.batching.batched_like(value, r), out_axes=None)(refs)
+    jax.vmap(lambda r: value, out_axes=None)(refs)
+    assert all(a is not None for a in aj.batching.batched_like(value, refs[0]))
+
+
+def _carry_changes(f, *args):
+    """(changed, scans): of the scans holding scans of their own, how many had carries that vmap
+    had to batch beyond their start while tracing ``f`` (each one: its body, and every scan inside
+    it, batched once more; a lone scan, such as a binary search's, costs one small body more).
+    None where this JAX's scan batching rule is not where it was (0.10)."""
+    try:
+        from jax._src.interpreters import batching
+        from jax._src.lax.control_flow import loops
+    except ImportError:
+        return None
+    table = batching.fancy_primitive_batchers if loops.scan_p in batching.fancy_primitive_batchers else None
+    table = batching.primitive_batchers if table is None else table
+    rule = table.get(loops.scan_p)
+    if rule is not loops._scan_batching_rule:
+        return None
+    changes = []
+
+    def counting(axis_data, args, dims, reverse, length, jaxpr, num_consts, num_carry, unroll):
+        start = [d is not None for d in dims[num_consts : num_consts + num_carry]]
+        outs, out_dims = rule(axis_data, args, dims, reverse, length, jaxpr, num_consts, num_carry, unroll)
+        if any(e.primitive is loops.scan_p for e in jaxpr.jaxpr.eqns):
+            changes.append([d is not None for d in out_dims[:num_carry]] != start)
+        return outs, out_dims
+
+    table[loops.scan_p] = counting
+    try:
+        jax.make_jaxpr(f)(*args)
+    finally:
+        table[loops.scan_p] = rule
+    return sum(changes), len(changes)
+
+
+def test_vmapped_raster_batches_every_scan_in_one_pass():
+    # the closed-loop raster nests five scans; a carry starting unbatched doubled the tracing at
+    # every level (the default tune's objective: 68 scan batchings, 25 after)
+    p = aj.get_preset("tapping").params
+    control, spec = aj.loop.make_control("pi", kp=0.5, ki=3e4, setpoint=0.9, feedforward=True, ff_gain=0.5)
+    run = aj.make_run(p, dt=8e-9, periods=6, window=6, loop=spec, records=6, observe="loop", noise=("thermal",))
+    x = np.linspace(0.0, 60e-9, 61)
+    line = aj.profile(x, np.where(x > 30e-9, 2e-9, 0.0), scan_speed=1e-3)
+    lines = jax.tree.map(lambda a: np.stack([a, a]), line)
+    engaged = aj.engage(p, control, spec, dt=8e-9, height=0.0, periods=20)
+    start = jnp.broadcast_to(engaged, (3, engaged.shape[0]))
+    keys = jax.random.split(jax.random.key(0), 3)
+    f = jax.vmap(lambda y0, k: aj.raster(p, lines, run, y0, control, key=k).acc)
+    counted = _carry_changes(f, start, keys)
+    if counted is None:
+        pytest.skip("this JAX's scan batching rule is elsewhere")
+    changed, scans = counted
+    assert scans >= 3 and changed == 0

@@ -195,7 +195,7 @@ def _truncated_run(prep: Prepared, params, control, surface, y0, truncate: float
         sums = jnp.concatenate([sums[:N_ADDED] + s[:N_ADDED], jnp.maximum(sums[N_ADDED:], s[N_ADDED:])])
         return (result.state, sums), result.trace.estimate[-1]
 
-    zero = jnp.zeros(N_ADDED + 1, y0.dtype)
+    zero = aj.batching.batched_like(jnp.zeros(N_ADDED + 1, y0.dtype), y0)
     (_, sums), estimate = jax.lax.scan(segment, (y0, zero), jnp.arange(n_seg, dtype=y0.dtype))
     late = estimate[-max(2, n_seg // 5) :]
     return _metrics_row(sums, params, prep.run.dt, late)

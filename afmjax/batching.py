@@ -1,0 +1,30 @@
+"""Scan carries that start batched where their scan's body will batch them.
+
+Under `jax.vmap` a `lax.scan` whose initial carry holds an unbatched value (a sum starting from
+zero) that its body makes batched (the sum of batched states) is traced twice: vmap's scan rule
+batches the body, finds the carry's batching changed, and batches it again. Nested scans double
+that at every level: the closed-loop raster's five levels traced its step 32 times (measured on
+the default tune's objective: 68 scan batchings and 5.9 s of tracing for two rasters).
+`batched_like` makes such a start batched exactly where a reference is, so every level settles
+in one pass; the values, and so the numbers computed, are unchanged.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["batched_like"]
+
+
+def batched_like(tree, ref):
+    """``tree`` (a pytree of arrays), each leaf's value as it is, batched under `jax.vmap`
+    wherever ``ref`` (an array or a pytree of them: its first leaf) is. A select with a constant
+    true predicate: no arithmetic reaches the values, so a non-finite ``ref`` changes nothing."""
+    anchor = jnp.ravel(jnp.asarray(jax.tree.leaves(ref)[0]))[0]
+
+    def one(leaf):
+        leaf = jnp.asarray(leaf)
+        return jnp.where(True, leaf, anchor.astype(leaf.dtype))
+
+    return jax.tree.map(one, tree)
