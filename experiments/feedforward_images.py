@@ -17,6 +17,13 @@ topography RMSE and amplitude error with the ratio tuned / ZN-PI. Then the cost:
 image of the grating, sequential against independent (every line from the engaged state at
 once), wall time and trajectory-steps. Writes ``results/feedforward_images.json`` (machine and
 versions) and ``docs/img/feedforward_images.png`` (``afmjax image --compare``'s figure).
+
+``--seeds N`` images each sample N times more with the instrument's noise on, as the tuner's
+judging has it (the thermal force at 300 K, the detector's 100 fm/sqrt(Hz)), image k of both loops
+on the same noise streams (key k), and records each loop's mean topography RMSE and probe loss
+over them with the paired ratio tuned / ZN-PI and its 95 % bootstrap interval
+(`tuning.stats.paired_ratio`): an image over an impacting orbit is one sample of the loop's
+expected error, and a ratio quoted without its interval is no result.
 """
 
 from __future__ import annotations
@@ -57,6 +64,49 @@ def _loop(gains, problem):
     return dataclasses.replace(control, **{k: float(v) for k, v in gains.items()}), spec
 
 
+def _noisy(seeds, params, loops, tuned, opts, size) -> list:
+    """Each sample imaged ``seeds`` times by every loop with the instrument's noise, image k of
+    every loop on key k; per sample the loops' mean topography RMSE and probe loss, the paired
+    ratio tuned / ZN-PI with its interval, and every image's numbers."""
+    import jax
+
+    import afmjax as aj
+    from afmjax.imaging import sample, scan_image
+    from tuning.problem import DETECTOR_NOISE, REPLICA_TEMPERATURE
+    from tuning.stats import paired_ratio
+
+    noisy = aj.replace(params, temperature=REPLICA_TEMPERATURE, detector_noise=DETECTOR_NOISE)
+    out = []
+    for name in ("rotated", "spheres"):
+        smp = sample(name, size)
+        rmse = {m: [] for m in loops}
+        loss = {m: [] for m in loops}
+        for k in range(seeds):
+            for method, (control, spec) in loops.items():
+                im = scan_image(noisy, smp, control, spec, **opts, key=jax.random.key(k))
+                rmse[method].append(im.topography_rmse_nm)
+                loss[method].append(im.probe_loss_fraction)
+        ratio = paired_ratio(np.asarray([rmse[tuned]]), np.asarray([rmse["zn"]]))
+        out.append(
+            {
+                "sample": name,
+                "seeds": seeds,
+                "topography_rmse_nm": {m: float(np.mean(v)) for m, v in rmse.items()},
+                "probe_loss_fraction": {m: float(np.mean(v)) for m, v in loss.items()},
+                "topography_ratio_to_zn": float(ratio["robust"]),
+                "topography_ratio_to_zn_ci95": [float(c) for c in ratio["robust_ci"]],
+                "per_image": {"topography_rmse_nm": rmse, "probe_loss_fraction": loss},
+            }
+        )
+        lo, hi = out[-1]["topography_ratio_to_zn_ci95"]
+        print(
+            f"{name:8} with noise, {seeds} images each: topography {tuned} / zn {ratio['robust']:.3g} "
+            f"[{lo:.3g}, {hi:.3g}], probe loss zn {np.mean(loss['zn']):.3%}, {tuned} {np.mean(loss[tuned]):.3%}",
+            flush=True,
+        )
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--record", default=results_path("tuner_comparison_lines_4.json"))
@@ -66,6 +116,7 @@ def main(argv=None):
     ap.add_argument(
         "--size-um", type=float, default=4.0, help="side of the samples [um] (default 4: 1 um grating pitch)"
     )
+    ap.add_argument("--seeds", type=int, default=0, help="noisy images per sample and loop, paired (default 0)")
     ap.add_argument("--out", default=results_path("feedforward_images.json"))
     ap.add_argument("--plot", default=os.path.join(HERE, "..", "docs", "img", "feedforward_images.png"))
     args = ap.parse_args(argv)
@@ -117,6 +168,7 @@ def main(argv=None):
             flush=True,
         )
         figures[name] = images
+    noisy = _noisy(args.seeds, params, loops, tuned, opts, size) if args.seeds else []
     os.makedirs(os.path.dirname(os.path.abspath(args.plot)), exist_ok=True)
     plot_image_compare(
         [figures["rotated"]["zn"], figures["rotated"][tuned]],
@@ -150,6 +202,7 @@ def main(argv=None):
             "machine": machine_info(),
             "settings": vars(args) | {"tuned": tuned, "scan_speed_m_s": 1e-3, "size_m": size},
             "images": rows,
+            "noisy": noisy,
             "cost": cost,
         },
     )

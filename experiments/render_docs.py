@@ -107,6 +107,25 @@ def _images(record: dict) -> str:
     s = record["settings"]
     size = s.get("size_um", 1.0)
     text = [table(rows), "", f"{s['lines']} x {s['pixels']} pixels of {size:g} um at 1 mm/s, 8 ns steps.", ""]
+    noisy = [
+        {
+            "sample": r["sample"],
+            "images a loop": r["seeds"],
+            "topography RMSE [nm], ZN-PI / tuned": [r["topography_rmse_nm"]["zn"], r["topography_rmse_nm"][s["tuned"]]],
+            "tuned / ZN-PI": r["topography_ratio_to_zn"],
+            "95 % interval": r["topography_ratio_to_zn_ci95"],
+            "probe loss, ZN-PI / tuned": [r["probe_loss_fraction"]["zn"], r["probe_loss_fraction"][s["tuned"]]],
+        }
+        for r in record.get("noisy", [])
+    ]
+    if noisy:
+        text += [
+            "With the instrument's noise (300 K, 100 fm/sqrt(Hz)), every loop's image k on the same noise streams; "
+            "the ratio of the mean RMSEs, with its paired bootstrap interval:",
+            "",
+            table(noisy, list(noisy[0])),
+            "",
+        ]
     cost = [
         {"64 x 64 grating": c["order"], "first [s] (compiling)": c["first_s"], "again [s]": c["again_s"]}
         for c in record["cost"]
@@ -319,10 +338,21 @@ RECORDS = {
         "--out results/feedforward_images_family.json --plot docs/img/feedforward_images_family.png",
         _images,
     ),
+    "feedforward_images_family_noisy.json": (
+        "The same images with the instrument's noise, several a loop, paired (the family-tuned loop)",
+        "python experiments/feedforward_images.py --record results/tuner_comparison_lines_4_family.json --seeds 8 "
+        "--out results/feedforward_images_family_noisy.json --plot /tmp/feedforward_images_noisy.png",
+        _images,
+    ),
     "bench_cli.json": (
         "The afmjax console script, whole commands (no compile cache)",
         "python experiments/bench_cli.py",
         _rows(["command", "tree", "best_s", "median_s", "walls_s"]),
+    ),
+    "bench_compile.json": (
+        "The default tune's programs before they run: tracing, lowering, compiling (best of the runs, no cache)",
+        "python experiments/bench_compile.py --tree before=DIR",
+        _rows(["program", "tree", "trace_s", "lower_s", "compile_s", "run_s"]),
     ),
     "bench_simulate.json": (
         "One trajectory and batches at a fixed base, against SciPy and numba",
