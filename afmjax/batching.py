@@ -1,10 +1,11 @@
 """Scan carries that start batched where their scan's body will batch them.
 
 Under `jax.vmap` a `lax.scan` whose initial carry holds an unbatched value (a sum starting from
-zero) that its body makes batched (the sum of batched states) is traced twice: vmap's scan rule
-batches the body, finds the carry's batching changed, and batches it again. Nested scans double
-that at every level: the closed-loop raster's five levels traced its step 32 times (measured on
-the default tune's objective: 68 scan batchings and 5.9 s of tracing for two rasters).
+zero) that its body makes batched (the sum of batched states) is batched twice: vmap's scan rule
+batches the body, finds the carry's batching changed, and batches the body again. Nested scans
+repeat that at every level, each pass of a level re-batching every scan inside it: the
+closed-loop raster nests five, and the default tune's objective took 68 scan batchings and
+5.7 s to trace (25 and 3.0 s with its carries started batched, `experiments/bench_compile.py`).
 `batched_like` makes such a start batched exactly where a reference is, so every level settles
 in one pass; the values, and so the numbers computed, are unchanged.
 """

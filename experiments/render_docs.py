@@ -428,6 +428,11 @@ RECORDS = {
         "python experiments/tune_seeds.py --record results/tune_seeds_family_corner.json",
         _seeds,
     ),
+    "tune_seeds_steps_8.json": (
+        "The same with 8 search steps instead of 12 (a race of 3, then 5): five seeds",
+        'python experiments/tune_seeds.py --args "--steps 8" --record results/tune_seeds_steps_8.json',
+        _seeds,
+    ),
     "held_out_split.json": (
         "The held-out conditions one at a time: the picks over 4 lines against ZN-PI",
         "python experiments/held_out_split.py",
