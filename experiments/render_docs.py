@@ -429,7 +429,7 @@ RECORDS = {
         _seeds,
     ),
     "tune_seeds_steps_8.json": (
-        "The same with 8 search steps instead of 12 (a race of 3, then 5): five seeds",
+        "The same with 8 search steps instead of 12 (a race of 3, then 5): seeds 0-2, stopped there",
         'python experiments/tune_seeds.py --args "--steps 8" --record results/tune_seeds_steps_8.json',
         _seeds,
     ),
