@@ -19,7 +19,7 @@ import sys
 import tempfile
 import time
 
-from machine import machine_info, results_path, save_record
+from machine import machine_info, results_path, save_record, tree_commit
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -46,16 +46,6 @@ def _time(tree: str, args: list[str]) -> float:
         return time.perf_counter() - t0
 
 
-def _commit(tree: str) -> str:
-    """The tree's git commit (with a + where it has changes not committed), or '?'."""
-    run = lambda *a: subprocess.run(["git", "-C", tree, *a], capture_output=True, text=True)  # noqa: E731
-    head = run("rev-parse", "--short", "HEAD")
-    if head.returncode:
-        return "?"
-    dirty = run("status", "--porcelain", "--untracked-files=no").stdout.strip()
-    return head.stdout.strip() + ("+" if dirty else "")
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
@@ -69,7 +59,7 @@ def main(argv=None):
     ap.add_argument("--out", default=results_path("bench_cli.json"), help="the JSON record")
     args = ap.parse_args(argv)
     trees = {"this tree": HERE} | dict(t.split("=", 1) for t in args.tree)
-    commits = {name: _commit(tree) for name, tree in trees.items()}
+    commits = {name: tree_commit(tree) for name, tree in trees.items()}
     rows = []
     for label, command in COMMANDS:
         walls = {name: [] for name in trees}

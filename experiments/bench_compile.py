@@ -21,7 +21,7 @@ import statistics
 import subprocess
 import sys
 
-from machine import machine_info, results_path, save_record
+from machine import machine_info, results_path, save_record, tree_commit
 
 import afmjax
 
@@ -74,16 +74,6 @@ def _case(tree: str, case: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _commit(tree: str) -> str:
-    """The tree's git commit (with a + where it has changes not committed), or '?'."""
-    run = lambda *a: subprocess.run(["git", "-C", tree, *a], capture_output=True, text=True)  # noqa: E731
-    head = run("rev-parse", "--short", "HEAD")
-    if head.returncode:
-        return "?"
-    dirty = run("status", "--porcelain", "--untracked-files=no").stdout.strip()
-    return head.stdout.strip() + ("+" if dirty else "")
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tree", action="append", default=[], metavar="NAME=DIR", help="another source tree (repeatable)")
@@ -91,7 +81,7 @@ def main(argv=None):
     ap.add_argument("--out", default=results_path("bench_compile.json"), help="the JSON record")
     args = ap.parse_args(argv)
     trees = {"this tree": HERE} | dict(t.split("=", 1) for t in args.tree)
-    commits = {name: _commit(tree) for name, tree in trees.items()}
+    commits = {name: tree_commit(tree) for name, tree in trees.items()}
     rows = []
     print(f"{'program':22s} {'tree':24s} {'trace s':>8s} {'lower s':>8s} {'compile s':>9s} {'run s':>7s}")
     for case in CASES:

@@ -6,6 +6,7 @@ import importlib
 import json
 import os
 import platform
+import subprocess
 import time
 
 
@@ -54,3 +55,14 @@ def save_record(path: str, record: dict) -> None:
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     with open(path, "w") as fh:
         json.dump(record, fh, indent=2, default=float)
+
+
+def tree_commit(tree: str) -> str:
+    """A source tree's git commit (with a + where it has changes not committed), or '?': what a
+    benchmark that runs several trees side by side names each by."""
+    run = lambda *a: subprocess.run(["git", "-C", tree, *a], capture_output=True, text=True)  # noqa: E731
+    head = run("rev-parse", "--short", "HEAD")
+    if head.returncode:
+        return "?"
+    dirty = run("status", "--porcelain", "--untracked-files=no").stdout.strip()
+    return head.stdout.strip() + ("+" if dirty else "")
