@@ -19,7 +19,7 @@ import sys
 import tempfile
 import time
 
-from machine import machine_info, results_path, save_record, tree_commit
+from machine import machine_info, results_path, save_record, side_by_side, tree_commit
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -62,10 +62,7 @@ def main(argv=None):
     commits = {name: tree_commit(tree) for name, tree in trees.items()}
     rows = []
     for label, command in COMMANDS:
-        walls = {name: [] for name in trees}
-        for _ in range(args.repeat):  # interleaved: a slow spell of the machine hits every tree alike
-            for name, tree in trees.items():
-                walls[name].append(_time(tree, command))
+        walls = side_by_side(trees, args.repeat, lambda tree, command=command: _time(tree, command))
         for name in trees:
             rows.append(
                 {

@@ -21,7 +21,7 @@ import statistics
 import subprocess
 import sys
 
-from machine import machine_info, results_path, save_record, tree_commit
+from machine import machine_info, results_path, save_record, side_by_side, tree_commit
 
 import afmjax
 
@@ -85,10 +85,7 @@ def main(argv=None):
     rows = []
     print(f"{'program':22s} {'tree':24s} {'trace s':>8s} {'lower s':>8s} {'compile s':>9s} {'run s':>7s}")
     for case in CASES:
-        runs = {name: [] for name in trees}
-        for _ in range(args.repeat):
-            for name, tree in trees.items():
-                runs[name].append(_case(tree, case))
+        runs = side_by_side(trees, args.repeat, lambda tree, case=case: _case(tree, case))
         for name in trees:
             best = {k: min(r[k] for r in runs[name]) for k in ("trace_s", "lower_s", "compile_s", "run_s")}
             median = {k: statistics.median(r[k] for r in runs[name]) for k in best}

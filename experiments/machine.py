@@ -66,3 +66,13 @@ def tree_commit(tree: str) -> str:
         return "?"
     dirty = run("status", "--porcelain", "--untracked-files=no").stdout.strip()
     return head.stdout.strip() + ("+" if dirty else "")
+
+
+def side_by_side(trees: dict, repeat: int, measure) -> dict:
+    """``measure(tree)`` ``repeat`` times for every tree of ``trees`` ({name: folder}), the
+    trees interleaved so that a slow spell of the machine hits each alike: {name: [results]}."""
+    out = {name: [] for name in trees}
+    for _ in range(repeat):
+        for name, tree in trees.items():
+            out[name].append(measure(tree))
+    return out
