@@ -332,7 +332,7 @@ def _observed_records(run: Run, one_step, y0, extra, n_sums: int, row, width: in
     record's own sums. Returns ((y, n, extra), totals, rows (records, width))."""
     dtype = run.dtype
     k = run.record_every
-    zeros = (jnp.zeros((), dtype),) * n_sums
+    zeros = batched_like((jnp.zeros((), dtype),) * n_sums, y0)  # batched where y0 is (`afmjax.batching`)
 
     def block(carry, length):
         (y, n, extra), totals, comps = carry
@@ -340,8 +340,7 @@ def _observed_records(run: Run, one_step, y0, extra, n_sums: int, row, width: in
         inputs = step_inputs(n + jnp.arange(length, dtype=n.dtype))
         # batched, the steps carry the state as a tuple of slots (see `step_ahead`), packed per record
         y = tuple(y) if run.batched else y
-        start = batched_like(zeros, y)  # a record's sums (see `afmjax.batching`)
-        (y, n, sums, extra), _ = _scan_held(one_step, (y, n, start, extra), z, inputs, length, run.noise_hold)
+        (y, n, sums, extra), _ = _scan_held(one_step, (y, n, zeros, extra), z, inputs, length, run.noise_hold)
         y = jnp.stack(y) if run.batched else y
         added = [kahan_add(a, q, c) for a, q, c in zip(totals, sums, comps, strict=True)]
         return ((y, n, extra), tuple(a for a, _ in added), tuple(c for _, c in added)), sums
@@ -358,7 +357,7 @@ def _observed_records(run: Run, one_step, y0, extra, n_sums: int, row, width: in
         return carry, out
 
     n0 = jnp.zeros((), jax.dtypes.canonicalize_dtype(np.int64))
-    carry = ((y0, n0, batched_like(extra, y0)), *batched_like((zeros, zeros), y0))
+    carry = ((y0, n0, batched_like(extra, y0)), zeros, zeros)
     n_chunks = run.n_steps // run.chunk
     pieces = []
     if n_chunks:
