@@ -5,7 +5,7 @@ zero) that its body makes batched (the sum of batched states) is batched twice: 
 batches the body, finds the carry's batching changed, and batches the body again. Nested scans
 repeat that at every level, each pass of a level re-batching every scan inside it: the
 closed-loop raster nests five, and the default tune's objective took 68 scan batchings and
-5.7 s to trace (25 and 3.0 s with its carries started batched, `experiments/bench_compile.py`).
+about 5 s to trace (25 and 2.5-3 s with its carries started batched, `experiments/bench_compile.py`).
 `batched_like` makes such a start batched exactly where a reference is, so every level settles
 in one pass; the values, and so the numbers computed, are unchanged.
 """
