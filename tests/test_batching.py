@@ -54,7 +54,9 @@ def test_batched_like_keeps_values_and_batches_where_the_reference_is():
     with pytest.raises(ValueError):
         jax.vmap(lambda r: aj.batching.batched_like(value, r), out_axes=None)(refs)
     jax.vmap(lambda r: value, out_axes=None)(refs)
-    assert all(a is not None for a in aj.batching.batched_like(value, refs[0]))
+    for got, want in zip(aj.batching.batched_like(value, refs[0]), value, strict=True):
+        assert got.shape == want.shape and got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
 
 
 def _carry_changes(f, *args):
