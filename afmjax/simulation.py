@@ -334,13 +334,19 @@ def _observed_records(run: Run, one_step, y0, extra, n_sums: int, row, width: in
     k = run.record_every
     zeros = batched_like((jnp.zeros((), dtype),) * n_sums, y0)  # batched where y0 is (`afmjax.batching`)
 
+    def stepping(carry, x, inputs):
+        if run.n_steps % run.chunk == 0:
+            return one_step(carry, x, inputs)
+        new, _ = one_step(carry, x, inputs)
+        return jax.tree.map(lambda a, b: jnp.where(carry[1] < run.n_steps, a, b), new, carry), None
+
     def block(carry, length):
         (y, n, extra), totals, comps = carry
         z = step_noise(n, length)  # the record's draws
         inputs = step_inputs(n + jnp.arange(length, dtype=n.dtype))
         # batched, the steps carry the state as a tuple of slots (see `step_ahead`), packed per record
         y = tuple(y) if run.batched else y
-        (y, n, sums, extra), _ = _scan_held(one_step, (y, n, zeros, extra), z, inputs, length, run.noise_hold)
+        (y, n, sums, extra), _ = _scan_held(stepping, (y, n, zeros, extra), z, inputs, length, run.noise_hold)
         y = jnp.stack(y) if run.batched else y
         added = [kahan_add(a, q, c) for a, q, c in zip(totals, sums, comps, strict=True)]
         return ((y, n, extra), tuple(a for a, _ in added), tuple(c for _, c in added)), sums
@@ -349,26 +355,15 @@ def _observed_records(run: Run, one_step, y0, extra, n_sums: int, row, width: in
         carry, sums = block(carry, k)
         return carry, row(carry[0][0], carry[1], sums)
 
-    def steps(carry, length):
-        """``length`` steps: whole records (rows), then any steps past the last record (no row)."""
-        carry, out = jax.lax.scan(record, carry, None, length=length // k)
-        if length % k:
-            carry = block(carry, length % k)[0]
-        return carry, out
-
     n0 = jnp.zeros((), jax.dtypes.canonicalize_dtype(np.int64))
     carry = ((y0, n0, batched_like(extra, y0)), zeros, zeros)
-    n_chunks = run.n_steps // run.chunk
-    pieces = []
-    if n_chunks:
-        carry, rows = jax.lax.scan(jax.checkpoint(lambda c, _: steps(c, run.chunk)), carry, None, length=n_chunks)
-        pieces.append(rows.reshape(-1, width))
-    tail = run.n_steps - n_chunks * run.chunk
-    if tail:
-        carry, rows = steps(carry, tail)
-        pieces.append(rows)
-    rows = jnp.concatenate(pieces) if pieces else jnp.zeros((0, width), dtype)
-    return carry[0], carry[1], rows
+    # whole chunks, the last one's steps past the run's end leaving the carry as it was (the draws
+    # and the sums are per step, so the numbers are those of a shorter last chunk): one copy of the
+    # step in the program, where a remainder scanned apart made up to three more (measured: the
+    # tuners' objective compiled in ~0.6x the time and traced in ~0.5x)
+    body = jax.checkpoint(lambda c, _: jax.lax.scan(record, c, None, length=run.chunk // k))
+    carry, rows = jax.lax.scan(body, carry, None, length=-(-run.n_steps // run.chunk))
+    return carry[0], carry[1], rows.reshape(-1, width)[: run.n_steps // k]
 
 
 def _diverged_at(run: Run, z_rows, z_end, b_rows=None, b_end=None):

@@ -6,7 +6,8 @@ a fresh process with no compile cache, from this source tree and from every ``--
 machine hits each alike. A case builds the default ``afmjax tune`` problem (4 lines a surface
 there and back, the family, the envelope's corner, instrument noise) on its 8 selecting runs a
 surface and takes one program through `jax.jit`'s stages, each timed: tracing to a jaxpr,
-lowering to XLA, compiling, then one run. The programs: the tuners' objective, and one
+lowering to XLA, compiling, the first run, then the best of two more runs (what every later
+round costs; the value printed, to tell the trees' numbers apart). The programs: the tuners' objective, and one
 iteration of the smoothing gradient (9 evaluations of it in one call, what every round of
 grad-ff runs). Prints a table and writes results/bench_compile.json with the machine and
 versions.
@@ -58,10 +59,14 @@ else:
 t0 = time.perf_counter(); traced = program.trace(*args)
 t1 = time.perf_counter(); lowered = traced.lower()
 t2 = time.perf_counter(); compiled = lowered.compile()
-t3 = time.perf_counter(); jax.block_until_ready(compiled(*args))
-t4 = time.perf_counter()
-print(json.dumps({"trace_s": t1 - t0, "lower_s": t2 - t1, "compile_s": t3 - t2, "run_s": t4 - t3,
-                  "equations": len(traced.jaxpr.eqns)}))
+t3 = time.perf_counter(); first = np.asarray(jax.tree.leaves(compiled(*args))[0])
+t4 = time.perf_counter(); runs = []
+for _ in range(2):  # the same call again: what every later round costs
+    t = time.perf_counter(); again = np.asarray(jax.tree.leaves(compiled(*args))[0])
+    runs.append(time.perf_counter() - t)
+print(json.dumps({"trace_s": t1 - t0, "lower_s": t2 - t1, "compile_s": t3 - t2, "first_run_s": t4 - t3,
+                  "run_s": min(runs), "equations": len(traced.jaxpr.eqns), "value": first.ravel()[0].item(),
+                  "same": bool(np.array_equal(first, again, equal_nan=True))}))
 """
 
 
@@ -83,17 +88,20 @@ def main(argv=None):
     trees = {"this tree": HERE} | dict(t.split("=", 1) for t in args.tree)
     commits = {name: tree_commit(tree) for name, tree in trees.items()}
     rows = []
-    print(f"{'program':22s} {'tree':24s} {'trace s':>8s} {'lower s':>8s} {'compile s':>9s} {'run s':>7s}")
+    head = f"{'program':22s} {'tree':24s} {'trace s':>8s} {'lower s':>8s} {'compile s':>9s} {'1st run s':>9s}"
+    print(f"{head} {'run s':>7s}")
     for case in CASES:
         runs = side_by_side(trees, args.repeat, lambda tree, case=case: _case(tree, case))
         for name in trees:
-            best = {k: min(r[k] for r in runs[name]) for k in ("trace_s", "lower_s", "compile_s", "run_s")}
+            stages = ("trace_s", "lower_s", "compile_s", "first_run_s", "run_s")
+            best = {k: min(r[k] for r in runs[name]) for k in stages}
             median = {k: statistics.median(r[k] for r in runs[name]) for k in best}
             label = f"{name} ({commits[name]})"
-            rows.append({"program": case, "tree": label} | best | {"median": median, "runs": runs[name]})
+            value = {"value": runs[name][0]["value"], "repeatable": all(r["same"] for r in runs[name])}
+            rows.append({"program": case, "tree": label} | best | value | {"median": median, "runs": runs[name]})
             print(
                 f"{case:22s} {label:24s} {best['trace_s']:8.2f} {best['lower_s']:8.2f} "
-                f"{best['compile_s']:9.2f} {best['run_s']:7.2f}",
+                f"{best['compile_s']:9.2f} {best['first_run_s']:9.2f} {best['run_s']:7.2f}  {value['value']!r}",
                 flush=True,
             )
     save_record(

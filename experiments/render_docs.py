@@ -352,7 +352,7 @@ RECORDS = {
     "bench_compile.json": (
         "The default tune's programs before they run: tracing, lowering, compiling (best of the runs, no cache)",
         "python experiments/bench_compile.py --tree before=DIR",
-        _rows(["program", "tree", "trace_s", "lower_s", "compile_s", "run_s"]),
+        _rows(["program", "tree", "trace_s", "lower_s", "compile_s", "first_run_s", "run_s", "value"]),
     ),
     "bench_simulate.json": (
         "One trajectory and batches at a fixed base, against SciPy and numba",
