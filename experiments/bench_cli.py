@@ -1,17 +1,21 @@
 """Benchmark of the ``afmjax`` console script: whole commands, wall time from process start to exit.
 
-Run: python experiments/bench_cli.py [--tree NAME=DIR ...] [--repeat N]. Each command of
+Run: python experiments/bench_cli.py [--tree NAME=DIR ...] [--repeat N] [--default-tune]. Each command of
 `COMMANDS` runs as ``python -m tuning.cli ...`` in a fresh process with no compile cache, so
 that every run compiles what it needs (the work a new user's first run does). With ``--tree``,
 the same commands run from other source trees too (their packages first on ``PYTHONPATH``),
 interleaved with this one's, so that two versions of the code are compared side by side in one
 run on one machine. Prints a table and writes results/bench_cli.json with the machine and
-versions.
+versions. ``--default-tune`` times the default ``afmjax tune`` instead, twice per tree in a row on
+one compile cache of its own: first with the cache empty (cold), then with what the first run
+left in it (warm); grad-ff's judged ratios are recorded beside the times, so that trees whose
+numbers differ are seen to (results/bench_cli_tune.json).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
@@ -20,6 +24,12 @@ import tempfile
 import time
 
 from machine import machine_info, results_path, save_record, side_by_side, tree_commit
+
+import afmjax
+
+# afmjax's XLA options in this process's XLA_FLAGS, which the record's stamp reads and every
+# command inherits (the console script would set the same ones itself)
+afmjax.configure_xla()
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -46,6 +56,38 @@ def _time(tree: str, args: list[str]) -> float:
         return time.perf_counter() - t0
 
 
+def _tune_cold_warm(tree: str) -> dict:
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        env = os.environ | {"AFMJAX_COMPILE_CACHE": os.path.join(tmp, "cache"), "PYTHONPATH": tree, "MPLBACKEND": "Agg"}
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        for run in ("cold", "warm"):
+            folder = os.path.join(tmp, run)
+            t0 = time.perf_counter()
+            argv = [sys.executable, "-m", "tuning.cli", "tune", "--out", folder, "--quiet"]
+            subprocess.run(argv, cwd=tmp, env=env, check=True, capture_output=True)
+            out[f"{run}_s"] = time.perf_counter() - t0
+            with open(os.path.join(folder, "results.json")) as fh:
+                entry = next(e for e in json.load(fh)["results"] if e["method"] == "grad-ff")
+            out[f"{run}_grad_ff"] = [entry["ratio_to_zn"], entry["held_out"]["ratio_to_zn"]]
+    return out
+
+
+def _default_tune(trees, commits, repeat, path):
+    runs = side_by_side(trees, repeat, _tune_cold_warm)
+    rows = []
+    for name in trees:
+        cold, warm = ([r[f"{k}_s"] for r in runs[name]] for k in ("cold", "warm"))
+        ratios = runs[name][0]["cold_grad_ff"]
+        rows.append(
+            {"command": "afmjax tune (the default)", "tree": f"{name} ({commits[name]})", "cold_s": min(cold)}
+            | {"warm_s": min(warm), "grad_ff_x_zn": ratios[0], "held_out_x_zn": ratios[1], "runs": runs[name]}
+        )
+        print(f"{name:14s} cold {min(cold):7.1f} s  warm {min(warm):7.1f} s  grad-ff x ZN-PI {ratios}", flush=True)
+    save_record(path, {"meta": machine_info(), "trees": trees, "commits": commits, "repeat": repeat, "rows": rows})
+    print(f"written: {path}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
@@ -56,10 +98,15 @@ def main(argv=None):
         help="another source tree to time beside this one (repeatable)",
     )
     ap.add_argument("--repeat", type=int, default=3, help="runs of each command per tree (default 3)")
-    ap.add_argument("--out", default=results_path("bench_cli.json"), help="the JSON record")
+    ap.add_argument(
+        "--out", default=None, help="the JSON record (default results/bench_cli.json or bench_cli_tune.json)"
+    )
+    ap.add_argument("--default-tune", action="store_true", help="the default afmjax tune, cold then warm, instead")
     args = ap.parse_args(argv)
     trees = {"this tree": HERE} | dict(t.split("=", 1) for t in args.tree)
     commits = {name: tree_commit(tree) for name, tree in trees.items()}
+    if args.default_tune:
+        return _default_tune(trees, commits, args.repeat, args.out or results_path("bench_cli_tune.json"))
     rows = []
     for label, command in COMMANDS:
         walls = side_by_side(trees, args.repeat, lambda tree, command=command: _time(tree, command))
@@ -80,9 +127,10 @@ def main(argv=None):
                 flush=True,
             )
     save_record(
-        args.out, {"meta": machine_info(), "trees": trees, "commits": commits, "repeat": args.repeat, "rows": rows}
+        args.out or results_path("bench_cli.json"),
+        {"meta": machine_info(), "trees": trees, "commits": commits, "repeat": args.repeat, "rows": rows},
     )
-    print(f"written: {args.out}")
+    print(f"written: {args.out or results_path('bench_cli.json')}")
 
 
 if __name__ == "__main__":

@@ -349,6 +349,11 @@ RECORDS = {
         "python experiments/bench_cli.py",
         _rows(["command", "tree", "best_s", "median_s", "walls_s"]),
     ),
+    "bench_cli_tune.json": (
+        "The default afmjax tune, whole, its compile cache empty (cold) then filled by that run (warm)",
+        "python experiments/bench_cli.py --default-tune --tree before=DIR --repeat 1",
+        _rows(["command", "tree", "cold_s", "warm_s", "grad_ff_x_zn", "held_out_x_zn"]),
+    ),
     "bench_compile.json": (
         "The default tune's programs before they run: tracing, lowering, compiling (best of the runs, no cache)",
         "python experiments/bench_compile.py --tree before=DIR",
@@ -432,6 +437,11 @@ RECORDS = {
         "The same with 8 search steps instead of 12 (a race of 3, then 5): seeds 0-2, stopped there",
         'python experiments/tune_seeds.py --args "--steps 8" --record results/tune_seeds_steps_8.json',
         _seeds,
+    ),
+    "step_fidelity.json": (
+        "grad-ff's screen points scored at coarser time steps: does the ranking hold? (24 points, 8 runs a surface)",
+        "python experiments/step_fidelity.py --dt-ns 8,12,16",
+        _rows(["dt", "spearman", "ratio_median", "ratio_range", "heat_ratio_median", "top8_kept", "wall_s"]),
     ),
     "held_out_split.json": (
         "The held-out conditions one at a time: the picks over 4 lines against ZN-PI",
