@@ -22,6 +22,9 @@ def prepared():
 
 def test_loop_observation_matches_the_full_one(prepared):
     prep = prepared
+    # a run that ends inside a chunk: the lean scan runs whole chunks, its last one's steps past
+    # the end leaving the carry as it was, which must give the full scan's numbers bit for bit
+    assert prep.run.n_steps % prep.run.chunk != 0
     control = dataclasses.replace(prep.control, kp=14.1, ki=6.6e4)  # ZN-like: impacts and motion
     runs = {o: dataclasses.replace(prep.run, observe=o) for o in ("full", "loop")}
     A = Acc(prep.params.n_modes, prep.params.n_tones, True)
