@@ -9,7 +9,9 @@ run on one machine. Prints a table and writes results/bench_cli.json with the ma
 versions. ``--default-tune`` times the default ``afmjax tune`` instead, twice per tree in a row on
 one compile cache of its own: first with the cache empty (cold), then with what the first run
 left in it (warm); grad-ff's judged ratios are recorded beside the times, so that trees whose
-numbers differ are seen to (results/bench_cli_tune.json).
+numbers differ are seen to (results/bench_cli_tune.json); with ``--compile-log`` also what JAX's
+compile log counts in each run: programs compiled, cache hits, seconds compiling, tracing and
+lowering (results/bench_cli_tune_log.json).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -56,25 +59,46 @@ def _time(tree: str, args: list[str]) -> float:
         return time.perf_counter() - t0
 
 
-def _tune_cold_warm(tree: str) -> dict:
+def compile_log(text: str) -> dict:
+    """What JAX's compile log (``JAX_LOG_COMPILES=1``) says a process did: programs compiled and
+    the seconds, persistent-cache hits, and the seconds tracing and lowering."""
+
+    def seconds(pattern):
+        return [float(v) for v in re.findall(pattern + r" in ([0-9.eE+-]+) sec", text)]
+
+    compiled = seconds(r"Finished XLA compilation of \S+")
+    return {
+        "compiles": len(compiled),
+        "compile_s": sum(compiled),
+        "cache_hits": len(re.findall(r"[Pp]ersistent compilation cache hit", text)),
+        "trace_s": sum(seconds(r"Finished tracing (?:\+ transforming )?\S+ for \S+")),
+        "lower_s": sum(seconds(r"Finished jaxpr to MLIR module conversion \S+")),
+    }
+
+
+def _tune_cold_warm(tree: str, log: bool = False) -> dict:
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         env = os.environ | {"AFMJAX_COMPILE_CACHE": os.path.join(tmp, "cache"), "PYTHONPATH": tree, "MPLBACKEND": "Agg"}
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        if log:
+            env["JAX_LOG_COMPILES"] = "1"
         for run in ("cold", "warm"):
             folder = os.path.join(tmp, run)
             t0 = time.perf_counter()
             argv = [sys.executable, "-m", "tuning.cli", "tune", "--out", folder, "--quiet"]
-            subprocess.run(argv, cwd=tmp, env=env, check=True, capture_output=True)
+            done = subprocess.run(argv, cwd=tmp, env=env, check=True, capture_output=True, text=True)
             out[f"{run}_s"] = time.perf_counter() - t0
+            if log:
+                out[f"{run}_log"] = compile_log(done.stderr)
             with open(os.path.join(folder, "results.json")) as fh:
                 entry = next(e for e in json.load(fh)["results"] if e["method"] == "grad-ff")
             out[f"{run}_grad_ff"] = [entry["ratio_to_zn"], entry["held_out"]["ratio_to_zn"]]
     return out
 
 
-def _default_tune(trees, commits, repeat, path):
-    runs = side_by_side(trees, repeat, _tune_cold_warm)
+def _default_tune(trees, commits, repeat, path, log=False):
+    runs = side_by_side(trees, repeat, lambda tree: _tune_cold_warm(tree, log))
     rows = []
     for name in trees:
         cold, warm = ([r[f"{k}_s"] for r in runs[name]] for k in ("cold", "warm"))
@@ -83,6 +107,10 @@ def _default_tune(trees, commits, repeat, path):
             {"command": "afmjax tune (the default)", "tree": f"{name} ({commits[name]})", "cold_s": min(cold)}
             | {"warm_s": min(warm), "grad_ff_x_zn": ratios[0], "held_out_x_zn": ratios[1], "runs": runs[name]}
         )
+        if log:  # the first run's compile logs
+            first = runs[name][0]
+            for k in ("cold", "warm"):
+                rows[-1] |= {f"{k}_{key}": value for key, value in first[f"{k}_log"].items()}
         print(f"{name:14s} cold {min(cold):7.1f} s  warm {min(warm):7.1f} s  grad-ff x ZN-PI {ratios}", flush=True)
     save_record(path, {"meta": machine_info(), "trees": trees, "commits": commits, "repeat": repeat, "rows": rows})
     print(f"written: {path}")
@@ -102,11 +130,17 @@ def main(argv=None):
         "--out", default=None, help="the JSON record (default results/bench_cli.json or bench_cli_tune.json)"
     )
     ap.add_argument("--default-tune", action="store_true", help="the default afmjax tune, cold then warm, instead")
+    ap.add_argument(
+        "--compile-log",
+        action="store_true",
+        help="with --default-tune: JAX's compile log on, its counts and seconds recorded (the logging costs a little)",
+    )
     args = ap.parse_args(argv)
     trees = {"this tree": HERE} | dict(t.split("=", 1) for t in args.tree)
     commits = {name: tree_commit(tree) for name, tree in trees.items()}
     if args.default_tune:
-        return _default_tune(trees, commits, args.repeat, args.out or results_path("bench_cli_tune.json"))
+        path = args.out or results_path("bench_cli_tune_log.json" if args.compile_log else "bench_cli_tune.json")
+        return _default_tune(trees, commits, args.repeat, path, log=args.compile_log)
     rows = []
     for label, command in COMMANDS:
         walls = side_by_side(trees, args.repeat, lambda tree, command=command: _time(tree, command))

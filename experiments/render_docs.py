@@ -354,6 +354,14 @@ RECORDS = {
         "python experiments/bench_cli.py --default-tune --tree before=DIR --repeat 1",
         _rows(["command", "tree", "cold_s", "warm_s", "grad_ff_x_zn", "held_out_x_zn"]),
     ),
+    "bench_cli_tune_log.json": (
+        "The default afmjax tune cold then warm, with JAX's compile log: programs compiled, cache hits, seconds",
+        "python experiments/bench_cli.py --default-tune --compile-log --repeat 1",
+        _rows(
+            ["tree", "cold_s", "cold_compiles", "cold_compile_s", "cold_trace_s", "warm_s", "warm_compiles"]
+            + ["warm_cache_hits", "warm_compile_s", "warm_trace_s", "warm_lower_s", "grad_ff_x_zn"]
+        ),
+    ),
     "bench_compile.json": (
         "The default tune's programs before they run: tracing, lowering, compiling (best of the runs, no cache)",
         "python experiments/bench_compile.py --tree before=DIR",
