@@ -334,11 +334,11 @@ def _observed_records(run: Run, one_step, y0, extra, n_sums: int, row, width: in
     k = run.record_every
     zeros = batched_like((jnp.zeros((), dtype),) * n_sums, y0)  # batched where y0 is (`afmjax.batching`)
 
-    def stepping(carry, x, inputs):
-        if run.n_steps % run.chunk == 0:
-            return one_step(carry, x, inputs)
+    def masked(carry, x, inputs):  # a step past the run's end leaves the carry as it was
         new, _ = one_step(carry, x, inputs)
         return jax.tree.map(lambda a, b: jnp.where(carry[1] < run.n_steps, a, b), new, carry), None
+
+    stepping = one_step if run.n_steps % run.chunk == 0 else masked
 
     def block(carry, length):
         (y, n, extra), totals, comps = carry
