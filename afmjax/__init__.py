@@ -8,6 +8,7 @@ Data flow: `Params` (SI) + `Surface` -> `make_run` (static settings) -> `simulat
 # `devices.use_host_cores()`, the compile cache `cache.use_compile_cache()`, each called by the
 # console script (tests/test_xla_loops.py checks that no import starts JAX's backend).
 from . import (
+    adaptation,
     batching,
     cache,
     compiles,
@@ -75,6 +76,7 @@ __all__ = [
     "dynamics",
     "estimators",
     "feedforward",
+    "adaptation",
     "interrupt",
     "loopfile",
     "progress",

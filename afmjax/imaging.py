@@ -132,6 +132,28 @@ def _spheres(size):
     return Sample("spheres", size, h, description="3 spherical caps, 8 nm high, on a flat")
 
 
+def _caps(x, y, size, caps, cap_r):
+    """Spherical caps (x, y, height as fractions of the side and metres) of base radius ``cap_r``."""
+    out = np.zeros(np.broadcast(x, y).shape)
+    for a, b, cap_h in caps:
+        radius = (cap_r**2 + cap_h**2) / (2 * cap_h)  # sphere through the cap's rim and top
+        rho2 = (x - a * size) ** 2 + (y - b * size) ** 2
+        out = np.maximum(out, np.sqrt(np.maximum(radius**2 - rho2, 0.0)) - (radius - cap_h))
+    return out
+
+
+def _mixed(size):
+    caps = [(0.2, 0.84, 20 * NM), (0.5, 0.83, 30 * NM), (0.8, 0.85, 25 * NM)]
+
+    def h(x, y):  # along the slow axis: a flat third, then 2 nm terraces, then 20-30 nm particles
+        x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        u = x / size * 4.0
+        terraces = 2 * NM * np.clip(np.floor(u) + _ramp((u - np.floor(u) - 0.98) / 0.02), 0, 3)
+        return np.where(y < size / 3, 0.0, np.where(y < 2 * size / 3, terraces, _caps(x, y, size, caps, size / 12)))
+
+    return Sample("mixed", size, h, description="flat, then 2 nm terraces, then 20-30 nm particles along y")
+
+
 def _material(size):
     centres = [(0.3, 0.3), (0.7, 0.7), (0.3, 0.7), (0.7, 0.3)]
     radius = size / 6
@@ -154,6 +176,7 @@ SAMPLES = {
     "rotated": _rotated,
     "spheres": _spheres,
     "material": _material,
+    "mixed": _mixed,
 }
 
 
@@ -187,7 +210,9 @@ class Image(NamedTuple):
     """Images (lines, pixels), nm unless named: ``topography`` b - A_r, ``truth`` the sample's
     height, ``error`` A_r - A, ``tone_amplitude`` and ``tone_phase_deg`` (lines, pixels, K);
     ``x_nm``, ``y_nm`` pixel centres; ``topography_rmse_nm`` and ``offset_nm`` (see the module);
-    ``probe_loss_fraction`` of records with the estimate above (A_r + A_f)/2."""
+    ``probe_loss_fraction`` of records with the estimate above (A_r + A_f)/2; ``schedule`` per
+    scan (trace 0, retrace 0, trace 1, ...) the (theta, Kp, Ki [1/s], feedforward gain) a
+    self-retuning loop ran with (`afmjax.adaptation`; None for a fixed loop)."""
 
     topography: np.ndarray
     truth: np.ndarray
@@ -199,6 +224,7 @@ class Image(NamedTuple):
     topography_rmse_nm: float
     offset_nm: float
     probe_loss_fraction: float
+    schedule: np.ndarray | None = None
 
 
 _MAX_RECORD = 4096
@@ -305,8 +331,9 @@ def scan_image(
     """
     if order not in ORDERS:
         raise ParameterError("order", order, f"one of {', '.join(ORDERS)}")
-    if order == "independent" and spec.feedforward:
-        raise ParameterError("order", order, "sequential for a loop with feedforward (it learns from the last line)")
+    if order == "independent" and (spec.feedforward or spec.adapt):
+        wanted = "sequential for a loop that learns from the last line (feedforward or adapt)"
+        raise ParameterError("order", order, wanted)
     warm_bar, line_bar = (None, None) if progress is None else progress
     warm_run, run, lead = image_runs(
         params,
@@ -337,7 +364,9 @@ def scan_image(
             start = moved_to(warm.state, params, warm_run, float(first[0]))
             scanned = jax.block_until_ready(_raster_jit(params, stacked, run, start, control, key))
             counters, trace = scanned.counters, jax.tree.map(lambda a: a[0::2], scanned.trace)
+            schedule = None if scanned.schedule is None else np.asarray(scanned.schedule, dtype=float)
         else:
+            schedule = None
             initial = moved_to(warm.state, params, warm_run, first)
             keys = None if key is None else jax.random.split(key, lines)
             result = jax.vmap(lambda s, y0, k: simulate(params, s, run, initial=y0, control=control, key=k))(
@@ -378,4 +407,5 @@ def scan_image(
         topography_rmse_nm=float(np.sqrt(np.mean((topo - offset - truth) ** 2))),
         offset_nm=offset,
         probe_loss_fraction=float(lost),
+        schedule=schedule,
     )

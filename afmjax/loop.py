@@ -77,7 +77,10 @@ class Control:
     `afmjax.qcontrol`); line-to-line feedforward (`afmjax.feedforward`, used when
     `LoopSpec.feedforward`): ``ff_gain`` the learning gain L [-] (0: nothing learned),
     ``ff_lead`` how far ahead the last line's correction is applied [s] (0: none),
-    ``ff_bandwidth`` the corner of the profile's zero-phase low-pass [Hz] (0: unfiltered)."""
+    ``ff_bandwidth`` the corner of the profile's zero-phase low-pass [Hz] (0: unfiltered);
+    self-retuning gains (`afmjax.adaptation`, used when `LoopSpec.adapt`): the tall set
+    ``kp_tall`` [-], ``ki_tall`` [1/s], ``ff_gain_tall`` [-], the measured height scale
+    ``adapt_height`` [m] half way between the sets (0: off) and ``adapt_width`` [-] (log units)."""
 
     kp: float
     ki: float
@@ -99,6 +102,11 @@ class Control:
     ff_gain: float = 0.0
     ff_lead: float = 0.0
     ff_bandwidth: float = 0.0
+    kp_tall: float = 0.0
+    ki_tall: float = 0.0
+    ff_gain_tall: float = 0.0
+    adapt_height: float = 0.0
+    adapt_width: float = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,7 +116,9 @@ class LoopSpec:
     ``every`` [steps], ``piezo``: second-order actuator dynamics on or off; ``reference``: a
     second, fixed lock-in (`REFERENCE_BANDWIDTH`, `REFERENCE_ORDER`) on the same input, which the
     loop never reads and the window's error sums (ISE, IAE, ITAE, probe loss) are taken from, so
-    that loops whose own detectors differ are measured alike."""
+    that loops whose own detectors differ are measured alike; ``feedforward``: line-to-line
+    feedforward (`afmjax.feedforward`); ``adapt``: gains scheduled from line to line over the
+    measured height (`afmjax.adaptation`, in `afmjax.raster`)."""
 
     form: str = "pi"
     estimator: str = "lockin"
@@ -118,6 +128,7 @@ class LoopSpec:
     piezo: bool = False
     reference: bool = False
     feedforward: bool = False
+    adapt: bool = False
 
 
 REFERENCE_BANDWIDTH = 20e3  # [Hz] the reference detector: the default loop's own lock-in
@@ -158,6 +169,12 @@ def make_control(
     ff_gain: float | None = None,
     ff_lead: float | None = None,
     ff_bandwidth: float | None = None,
+    adapt: bool = False,
+    kp_tall: float | None = None,
+    ki_tall: float | None = None,
+    ff_gain_tall: float | None = None,
+    adapt_height: float = 0.0,
+    adapt_width: float = 0.5,
 ) -> tuple[Control, LoopSpec]:
     """The feedback loop: its numeric settings (`Control`, traced, differentiable) and its static
     choices (`LoopSpec`, compiled into the run by ``make_run(..., loop=spec)``).
@@ -191,6 +208,13 @@ def make_control(
         ff_gain: the learning gain L [-] (None: `FEEDFORWARD_DEFAULTS` with ``feedforward``, else 0).
         ff_lead: the lead of the learned correction [s] (None: as ``ff_gain``).
         ff_bandwidth: the profile's low-pass corner [Hz], 0 unfiltered (None: as ``ff_gain``).
+        adapt: schedule Kp, Ki and the feedforward gain from line to line over the height
+            scale each scan measured (`afmjax.adaptation`; run by `afmjax.raster`).
+        kp_tall: Kp over tall features [-] (None: ``kp``, with ``adapt``).
+        ki_tall: Ki over tall features [1/s] (None: ``ki``).
+        ff_gain_tall: the feedforward gain over tall features [-] (None: ``ff_gain``).
+        adapt_height: the measured height scale [m] half way between the two sets (0: off).
+        adapt_width: the schedule's width in natural-log units of the height scale, > 0.
 
     Returns:
         (`Control`, `LoopSpec`).
@@ -232,6 +256,9 @@ def make_control(
             raise ParameterError(name, value, "a finite value >= 0 (0: off)")
         elif value != 0 and not feedforward:
             raise ParameterError(name, value, "0 without feedforward (make_control(..., feedforward=True))")
+    tall = _tall_set(adapt, form, kp, ki, ff["ff_gain"], kp_tall, ki_tall, ff_gain_tall, adapt_height, adapt_width)
+    if tall[2] != 0 and not feedforward:
+        raise ParameterError("ff_gain_tall", tall[2], "0 without feedforward (make_control(..., feedforward=True))")
     control = Control(
         kp,
         ki,
@@ -253,6 +280,7 @@ def make_control(
         ff["ff_gain"],
         ff["ff_lead"],
         ff["ff_bandwidth"],
+        *tall,
     )
     spec = LoopSpec(
         form,
@@ -263,8 +291,36 @@ def make_control(
         piezo_frequency > 0,
         bool(reference),
         bool(feedforward),
+        bool(adapt),
     )
     return control, spec
+
+
+def _tall_set(adapt, form, kp, ki, ff_gain, kp_tall, ki_tall, ff_gain_tall, adapt_height, adapt_width):
+    """(kp_tall, ki_tall, ff_gain_tall, adapt_height, adapt_width), checked."""
+    given = {"kp_tall": kp_tall, "ki_tall": ki_tall, "ff_gain_tall": ff_gain_tall}
+    if not adapt:
+        for name, value in given.items():
+            if value is not None and value != 0:
+                raise ParameterError(name, value, "0 without self-retuning gains (make_control(..., adapt=True))")
+        if adapt_height != 0:
+            raise ParameterError("adapt_height", adapt_height, "0 without self-retuning gains (adapt=True)")
+        return 0.0, 0.0, 0.0, 0.0, float(adapt_width)
+    if form == "hybrid":
+        raise ParameterError("adapt", adapt, "False for the hybrid controller (it switches gain sets itself)")
+    own = {"kp_tall": kp, "ki_tall": ki, "ff_gain_tall": ff_gain}
+    for name, value in given.items():
+        value = own[name] if value is None else value
+        if not (math.isfinite(value) and value >= 0):
+            raise ParameterError(name, value, "a finite gain >= 0")
+        if name != "ff_gain_tall" and (value > 0) != (own[name] > 0):
+            raise ParameterError(name, value, f"> 0 exactly where {name[:-5]} is (the gains blend geometrically)")
+        given[name] = float(value)
+    if not (math.isfinite(adapt_height) and adapt_height >= 0):
+        raise ParameterError("adapt_height", adapt_height, "a height scale >= 0 m (0: the schedule off)")
+    if not (math.isfinite(adapt_width) and adapt_width > 0):
+        raise ParameterError("adapt_width", adapt_width, "a width > 0 (natural-log units)")
+    return given["kp_tall"], given["ki_tall"], given["ff_gain_tall"], float(adapt_height), float(adapt_width)
 
 
 class LoopConsts(NamedTuple):

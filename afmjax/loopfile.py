@@ -3,7 +3,9 @@
 A TOML file of three tables: ``[loop]`` the controller and detector (`make_control`'s keywords,
 SI: gains ``kp`` [-], ``ki`` [1/s], ``kii`` [1/s^2], ``kd`` [s], ``setpoint`` A_r / A_f,
 ``lockin_bandwidth`` [Hz], ..., and with ``feedforward = true`` the line-to-line feedforward's
-``ff_gain`` [-], ``ff_lead`` [s], ``ff_bandwidth`` [Hz]); ``[instrument]`` the preset it was tuned on and its Q-control
+``ff_gain`` [-], ``ff_lead`` [s], ``ff_bandwidth`` [Hz]; with ``adapt = true`` the self-retuning
+gains' tall set ``kp_tall``, ``ki_tall``, ``ff_gain_tall`` and ``adapt_height`` [m],
+``adapt_width``, `afmjax.adaptation`); ``[instrument]`` the preset it was tuned on and its Q-control
 (``q_effective``, absent: off; ``drive_limit``); ``[params]`` the instrument's parameter
 fields that differ from the preset's (SI, as ``--set`` takes them).
 """
@@ -49,7 +51,14 @@ LOOP_KEYS = (
     "ff_gain",
     "ff_lead",
     "ff_bandwidth",
+    "adapt",
+    "kp_tall",
+    "ki_tall",
+    "ff_gain_tall",
+    "adapt_height",
+    "adapt_width",
 )
+_ADAPT_KEYS = ("kp_tall", "ki_tall", "ff_gain_tall", "adapt_height", "adapt_width")
 
 
 class LoopFile(NamedTuple):
@@ -86,8 +95,12 @@ def write_loop(
     loop |= {"anti_windup": spec.anti_windup, "every": spec.every}
     if spec.feedforward:
         loop["feedforward"] = True
+    if spec.adapt:
+        loop["adapt"] = True
     for f in dataclasses.fields(Control):
-        if f.name in LOOP_KEYS and (spec.feedforward or not f.name.startswith("ff_")):
+        if f.name not in LOOP_KEYS or (f.name in _ADAPT_KEYS and not spec.adapt):
+            continue
+        if spec.feedforward or not f.name.startswith("ff_"):
             loop[f.name] = float(np.asarray(getattr(control, f.name)))
     instrument = {} if preset is None else {"preset": preset}
     if q_effective is not None:

@@ -14,6 +14,11 @@ scan's command left off: the difference moves into the controller's integral (it
 its first integral shift together), so the base does not jump between scans, as the hybrid
 controller's switch does not (bumpless); a zero profile shifts nothing.
 
+With self-retuning gains (``LoopSpec.adapt``) each scan runs with Kp, Ki and the feedforward
+gain scheduled from the height scale the scan before it measured (`afmjax.adaptation`): the
+schedule reads the records of the base and the loop's amplitude estimate only, never the
+sample, and a change of Kp moves into the integral at the scan's end (bumpless).
+
 All scans are one `jax.lax.scan` over a stacked pytree of line surfaces, so the raster
 compiles one closed-loop run and is differentiable end to end (gains and feedforward settings).
 """
@@ -27,6 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from . import units
+from .adaptation import bumpless_shift, height_scale, schedule_weight, scheduled
 from .batching import batched_like
 from .controllers import PIDState
 from .errors import ParameterError
@@ -47,7 +53,8 @@ class RasterResult(NamedTuple):
     `afmjax.Result`): ``trace`` the records, ``acc`` the packed window sums, ``counters``; then
     the ``state`` the last scan ended in and the feedforward ``profiles`` [m] (trace, retrace)
     after the last update (None without feedforward), and per scan the ``profile`` [m] it ran
-    with (None without feedforward)."""
+    with (None without feedforward) and the ``schedule`` it ran with, rows (theta, Kp, Ki [1/s],
+    feedforward gain) (None without ``LoopSpec.adapt``)."""
 
     trace: Trace
     acc: jnp.ndarray
@@ -55,6 +62,7 @@ class RasterResult(NamedTuple):
     state: jnp.ndarray
     profiles: tuple | None
     profile: jnp.ndarray | None
+    schedule: jnp.ndarray | None = None
 
 
 def retrace_of(surface: Surface, duration: float) -> Surface:
@@ -121,7 +129,7 @@ def raster(
     scans = interleaved(lines, duration) if retrace else lines
     n_scans = jax.tree.leaves(scans)[0].shape[0]
     ways = 2 if retrace else 1
-    ff = run.loop.feedforward
+    ff, adapt = run.loop.feedforward, run.loop.adapt
     times = record_times(run)
     if ff and times.size < 2:
         raise ParameterError("run records", times.size, ">= 2 trace records per scan to learn a profile from")
@@ -132,9 +140,10 @@ def raster(
     i1_index = n_state - loop_size(run.loop) + PIDState._fields.index("i1")  # the output follows it
 
     def body(carry, xs):
-        state, profiles, last_u = carry
+        state, profiles, last_u, theta = carry
         surface, k = xs
         way = k % ways
+        ctl = scheduled(control, theta) if adapt else control
         run_key = None if key is None else jax.random.fold_in(key, k)
         profile = None
         if ff:
@@ -143,23 +152,33 @@ def raster(
             # bumpless: the controller takes over what the new profile's start differs by
             jump = (last_u - values[0]) / units.LENGTH
             state = state.at[fb_index].add(jump.astype(state.dtype)).at[i1_index].add(jump.astype(state.dtype))
-        result = simulate(params, surface, run, initial=state, control=control, key=run_key, feedforward=profile)
+        result = simulate(params, surface, run, initial=state, control=ctl, key=run_key, feedforward=profile)
         if run.progress:  # the bar counts the raster's steps; a scan's own reports stay below them
             jax.debug.callback(report_steps, (k + 1) * run.n_steps)
         out = (result.trace, result.acc, result.counters)
+        end, nxt, new_theta = result.state, ctl, theta
+        if adapt:  # the next scan's gains from what this one measured (b, A: never the sample)
+            scale = height_scale(result.trace.base, result.trace.estimate, setpoint) * units.LENGTH
+            new_theta = schedule_weight(control, scale).astype(theta.dtype)
+            nxt = scheduled(control, new_theta)
+            shift = bumpless_shift(ctl.kp, nxt.kp, setpoint - result.trace.estimate[..., -1])
+            end = end.at[..., i1_index].add(jnp.asarray(shift, end.dtype))
         if ff:
             error = (setpoint - result.trace.estimate) * units.LENGTH
-            new = learn(profile, result.trace.base * units.LENGTH, control, times, error)
+            new = learn(profile, result.trace.base * units.LENGTH, nxt, times, error)
             profiles = profiles.at[way].set(new.values.astype(profiles.dtype))
             last_u = values[-1]
             out = out + (values,)
-        return (result.state, profiles, last_u), out
+        if adapt:
+            out = out + (jnp.stack([jnp.asarray(g, theta.dtype) for g in (theta, ctl.kp, ctl.ki, ctl.ff_gain)]),)
+        return (end, profiles, last_u, new_theta), out
 
     dtype = jnp.asarray(initial).dtype
     points = template.values.shape[0] if ff else 1
     # the learned profiles start batched where the state is (`afmjax.batching`)
-    carry = (jnp.asarray(initial), *batched_like((jnp.zeros((ways, points), dtype), jnp.zeros((), dtype)), initial))
-    (state, profiles, _), out = jax.lax.scan(body, carry, (scans, jnp.arange(n_scans)))
+    zeros = (jnp.zeros((ways, points), dtype), jnp.zeros((), dtype), jnp.zeros((), dtype))
+    carry = (jnp.asarray(initial), *batched_like(zeros, initial))
+    (state, profiles, _, _), out = jax.lax.scan(body, carry, (scans, jnp.arange(n_scans)))
     return RasterResult(
         out[0],
         out[1],
@@ -167,4 +186,5 @@ def raster(
         state,
         tuple(profiles) if ff else None,
         out[3] if ff else None,
+        out[-1] if adapt else None,
     )

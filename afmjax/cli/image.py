@@ -167,6 +167,7 @@ def run(args) -> int:
         "topography_offset_nm": im.offset_nm,
         "amplitude_error_mean_abs_nm": float(np.mean(np.abs(im.error))),
         "probe_loss_fraction": im.probe_loss_fraction,
+        "schedule": _schedule(im),
         "noise": {"temperature_k": float(params.temperature), "detector_fm": float(params.detector_noise) * 1e15}
         | ({"seed": args.seed} if opts["key"] is not None else {}),
         "wall_s": wall,
@@ -185,7 +186,7 @@ def run(args) -> int:
     )
     out["provenance"] = common.provenance_of(args, params, **settings, loop=common.loop_record(control, spec))
     if args.npz:
-        arrays = {k: np.asarray(v) for k, v in im._asdict().items()}
+        arrays = {k: np.asarray(v) for k, v in im._asdict().items() if v is not None}
         np.savez(args.npz, **arrays, provenance=np.array(json.dumps(out["provenance"])))
     if args.plot:
         from ..plotting import plot_image
@@ -211,10 +212,25 @@ def run(args) -> int:
             f"mean |amplitude error| {out['amplitude_error_mean_abs_nm']:.3f} nm, "
             f"probe loss {im.probe_loss_fraction:.3f}; {wall:.1f} s"
         )
+        if out["schedule"] is not None:
+            sched = out["schedule"]
+            print(
+                "  self-retuning gains over the scans: "
+                + ", ".join(f"{k} {min(v):.4g}-{max(v):.4g}" for k, v in sched.items() if k != "theta")
+                + f" (theta {min(sched['theta']):.2f}-{max(sched['theta']):.2f})"
+            )
         for path in (args.plot, args.npz):
             if path:
                 print(f"written: {path}")
     return 0
+
+
+def _schedule(im):
+    """A self-retuning loop's gains per scan (trace 0, retrace 0, ...) as lists; None for a fixed loop."""
+    if im.schedule is None:
+        return None
+    rows = np.asarray(im.schedule, dtype=float)
+    return {name: rows[:, i].tolist() for i, name in enumerate(("theta", "kp", "ki_per_s", "ff_gain"))}
 
 
 COMMAND = Command("image", "raster-scan a 2-D sample with the feedback loop and save the images", add_arguments, run)
