@@ -191,6 +191,38 @@ def _step(record: dict) -> str:
     return f"{steps}\n\nThe noise's generation alone, a record's draws at a time:\n\n{gen}"
 
 
+def _adaptive(record: dict) -> str:
+    rows = []
+    for r in record["rows"]:
+        reg = " / ".join(f"{r['regions_rmse_nm'][k]:.3g}" for k in ("flat", "terraces", "particles"))
+        ci = r.get("adapt_over_this_ci95")
+        ratio = "-" if ci is None else f"{r['adapt_over_this']:.3g} [{ci[0]:.3g}, {ci[1]:.3g}]"
+        rows.append(
+            {
+                "loop": r["method"],
+                "topography RMSE [nm]": r["topography_rmse_nm"],
+                "flat / terraces / particles [nm]": reg,
+                "tip off the sample": f"{r['probe_loss_fraction']:.2%}",
+                "grad-adapt / this [95 %]": ratio,
+            }
+        )
+    s = record["settings"]
+    theta = next(r["theta_per_line"] for r in record["rows"] if r["method"] == "grad-adapt")
+    return "\n".join(
+        [
+            table(rows, list(rows[0])),
+            "",
+            f"{s['lines']} x {s['pixels']} pixels of {s['size_um']:g} um at {s['speed_um_s']:g} um/s, lines in order, "
+            f"8 ns steps; {s['seeds']} images a loop with the instrument's noise (300 K, 100 fm/sqrt(Hz)), image k of "
+            f"every loop on key k; the specimen's own fixed loop the best of a {len(s['grid_kp'])} x "
+            f"{len(s['grid_ki'])} (Kp, Ki) grid on {s['select_seeds']} images a point on keys no judged image uses. "
+            "grad-adapt's schedule weight theta per line (mean of trace and retrace over the images): "
+            + ", ".join(f"{t:.2f}" for t in theta)
+            + ".",
+        ]
+    )
+
+
 def _rows(columns=None):
     return lambda record: table(record["rows"], columns)
 
@@ -386,6 +418,12 @@ RECORDS = {
         ),
     ),
     "image_speed.json": ("Image error against scan speed", "python experiments/image_speed.py", _rows()),
+    "adaptive_images.json": (
+        "Self-retuning gains against fixed loops on the mixed sample (flat, 2 nm terraces, 20-30 nm particles)",
+        "python experiments/adaptive_images.py --record results/adapt_tune/results.json "
+        "--default-record results/default_tune/results.json",
+        _adaptive,
+    ),
     "fit_apd.json": ("Fitting synthetic APD curves", "python experiments/fit_apd.py", _fit),
     "time_budget.json": (
         "The default tune under a time budget (each run a fresh process, the compile cache warm)",

@@ -169,3 +169,25 @@ def test_loop_file_keeps_the_schedule(tmp_path, setup):
     assert spec.adapt and spec == run.loop
     for name in ("kp_tall", "ki_tall", "ff_gain_tall", "adapt_height", "adapt_width"):
         assert getattr(control, name) == pytest.approx(float(getattr(adaptive, name)))
+
+
+def test_cli_images_and_prints_a_self_retuning_loop(tmp_path, capsys):
+    import json
+
+    from afmjax.cli import main
+
+    control, spec = aj.make_control("pi", setpoint=0.9, **FLAT, adapt=True, **TALL, adapt_height=0.5 * NM)
+    path = str(tmp_path / "adaptive.toml")
+    aj.write_loop(path, control, spec, preset="tapping")
+    small = ["--sample", "mixed", "--size-um", "0.05", "--lines", "3", "--pixels", "4", "--warm-periods", "50"]
+    small += ["--lead-periods", "10", "--scan-speed-um-s", "50", "--quiet"]
+    assert main(["image", "--loop", path, *small, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    sched = out["schedule"]
+    assert len(sched["theta"]) == 6 and sched["theta"][0] == 0.0  # trace and retrace of 3 lines, flat set first
+    assert all(0.5 * (1 - 1e-6) <= kp <= 2.0 * (1 + 1e-6) for kp in sched["kp"])
+    assert main(["image", "--loop", path, *small, "--order", "independent"]) == 2
+    assert "sequential" in capsys.readouterr().err
+    assert main(["loop", path]) == 0
+    text = capsys.readouterr().out
+    assert "self-retuning" in text and text.count("Kp") >= 2

@@ -36,6 +36,8 @@ __all__ = [
     "Q_START",
     "FF_START",
     "FEEDFORWARD_METHODS",
+    "ADAPT_METHODS",
+    "ADAPT_START",
     "LOOP_PREFIX",
     "loop_method",
 ]
@@ -290,7 +292,7 @@ def _grad_ff(ctx: Context) -> MethodResult:
     start = dict(ctx.options["start"]) | feedback | FF_START
     n = ctx.options.get("screen", 0)
     if not n:
-        return _gradient(ctx, start, "history_ff")
+        return _picked(_gradient(ctx, start, "history_ff"))
     t0 = time.perf_counter()
     cheap = replicate(ctx.exact, 1, offset=ctx.replicas, **ctx.noise)  # the grid's runs
     found = screen(
@@ -303,7 +305,43 @@ def _grad_ff(ctx: Context) -> MethodResult:
         robust=ctx.robust,
         progress=ctx.progress,
     )
-    return _gradient(ctx, start, "history_ff", found | {"wall_s": time.perf_counter() - t0})
+    return _picked(_gradient(ctx, start, "history_ff", found | {"wall_s": time.perf_counter() - t0}))
+
+
+def _picked(r: MethodResult) -> MethodResult:
+    # grad-ff's pick, for grad-adapt to start its flat set from
+    return r._replace(parts=r.parts | {"grad_ff_pick": dict(r.gains)})
+
+
+# grad-adapt's start beside its flat set: the tall set's feedforward gain a quarter of the flat
+# set's (the last line mispredicts features that change from line to line) and the schedule's
+# midpoint at 2 nm, between the calibration shapes' 5 nm features and their few-angstrom noise
+ADAPT_START = {"ff_gain_factor": 0.25, "adapt_height": 2e-9}
+
+
+@register("grad-adapt")
+def _grad_adapt(ctx: Context) -> MethodResult:
+    # self-retuning gains (`afmjax.adaptation`): the flat set starts at grad-ff's pick (ZN-PI's
+    # gains and the untuned feedforward where grad-ff did not run), the tall set at the grid's
+    # feedback (twice the flat set's where the grid did not run), and both sets and the
+    # schedule's midpoint are tuned together over the problem's family
+    _needs_lines(ctx, "grad-adapt")
+    if not ctx.exact.spec.adapt:
+        raise aj.ParameterError("methods", "grad-adapt", "a problem with adapt=True (the CLI sets it)")
+    flat = ctx.shared.get("grad_ff_pick")
+    if flat is None:
+        zn_gains = {k: v for k, v in _zn(ctx).gains.items() if k in ("kp", "ki")}
+        flat = dict(ctx.options["start"]) | zn_gains | FF_START
+    flat = {k: float(v) for k, v in flat.items()}
+    grid = ctx.shared.get("grid")
+    tall = dict(grid["pick"]) if grid is not None and grid.get("pick") else {"kp": 2 * flat["kp"], "ki": 2 * flat["ki"]}
+    start = flat | {
+        "kp_tall": float(tall["kp"]),
+        "ki_tall": float(tall["ki"]),
+        "ff_gain_tall": ADAPT_START["ff_gain_factor"] * flat["ff_gain"],
+        "adapt_height": ADAPT_START["adapt_height"],
+    }
+    return _gradient(ctx, start, "history_adapt")
 
 
 @register("grad-q")
@@ -344,11 +382,13 @@ def _cma_4x(ctx: Context) -> MethodResult:
 
 
 METHODS = tuple(REGISTRY)
-FEEDFORWARD_METHODS = ("zn-ff", "grad-ff")
+FEEDFORWARD_METHODS = ("zn-ff", "grad-ff", "grad-adapt")
+ADAPT_METHODS = ("grad-adapt",)  # methods that need the problem's ``adapt``
 LOOP_PREFIX = "loop:"
 # what a loop file's [loop] table may set that the judge applies to the problem's loop (its
 # numeric settings); the structure (form, estimator, anti-windup, ...) must be the problem's
 LOOP_GAINS = ("kp", "ki", "kii", "kd", "lockin_bandwidth", "derivative_tau", "ff_gain", "ff_lead", "ff_bandwidth")
+LOOP_GAINS += ("kp_tall", "ki_tall", "ff_gain_tall", "adapt_height", "adapt_width")  # with ``adapt = true``
 
 
 def loop_method(path: str, problem: Problem) -> tuple[str, Callable[[Context], MethodResult]]:
@@ -364,6 +404,8 @@ def loop_method(path: str, problem: Problem) -> tuple[str, Callable[[Context], M
         same = abs(have - want) <= 1e-6 if key == "setpoint" else have == want  # a file holds float32's digits
         if not same:
             raise aj.ParameterError("--methods", spec, f"a loop file with the problem's {key} {want} (it has {have})")
+    if loop.loop.get("adapt", False) and not problem.adapt:
+        raise aj.ParameterError("--methods", spec, "a problem with adapt=True for its self-retuning gains")
     gains = {k: float(v) for k, v in loop.loop.items() if k in LOOP_GAINS}
     if any(k.startswith("ff_") for k in gains) and problem.lines < 2:
         raise aj.ParameterError("--methods", spec, "a problem over >= 2 lines (--lines N) for its feedforward")

@@ -77,6 +77,12 @@ BOUNDS = {
     "ff_gain": (1e-3, 2.0),
     "ff_lead": (1e-8, 1e-3),
     "ff_bandwidth": (10.0, 1e6),
+    # self-retuning gains (`afmjax.adaptation`): the tall set within the flat set's bounds; the
+    # schedule's midpoint from 0.1 nm (below it every line is "tall") to 100 nm
+    "kp_tall": (1e-3, 1e3),
+    "ki_tall": (1.0, 1e8),
+    "ff_gain_tall": (1e-3, 2.0),
+    "adapt_height": (1e-10, 1e-7),
 }
 
 

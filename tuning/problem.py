@@ -91,7 +91,8 @@ class Problem:
     ``family``: a `tuning.family.Family`: every replicated run (`replicate`) scans its own draw
     of the calibration shapes (heights, pitch, edges, drift between lines, speed), keyed by its
     stream, so that the tuners select on a sample of specimens rather than on three lines (None:
-    the shapes as given; an ``envelope``'s corner keeps them as given)."""
+    the shapes as given; an ``envelope``'s corner keeps them as given); ``adapt``: the loop can
+    retune its gains from line to line (`afmjax.adaptation`; off unless a method sets it)."""
 
     preset: str = "tapping"
     surfaces: tuple = ("flat", "ramp", "square")
@@ -117,6 +118,7 @@ class Problem:
     specimen: object = None
     objective: str = "ise"
     family: object = None
+    adapt: bool = False
 
 
 OBJECTIVES = ("ise", "topography")
@@ -414,6 +416,7 @@ def prepare(problem: Problem, *, mode: str = "exact") -> Prepared:
         free_amplitude=free,
         reference=problem.reference,
         feedforward=problem.lines > 1,
+        adapt=problem.adapt,
         ff_gain=0.0,
         ff_lead=0.0,
         ff_bandwidth=0.0,

@@ -43,6 +43,11 @@ def run(args) -> int:
         setpoint_m=setpoint * free,
         sensitivity_v_per_m=None if sens is None else sens * 1e-3 / 1e-9,
     )
+    adapt = bool(loop.loop.get("adapt", False))
+    tall = None
+    if adapt:  # the self-retuning loop's tall set, in the same forms
+        kw = dict(setpoint_m=setpoint * free, sensitivity_v_per_m=None if sens is None else sens * 1e-3 / 1e-9)
+        tall = controller_forms(float(loop.loop["kp_tall"]), float(loop.loop["ki_tall"]), **kw)
     out = {
         "file": args.file,
         "setpoint_amplitude_m": setpoint * free,
@@ -50,17 +55,33 @@ def run(args) -> int:
         "forms": rows,
         "self_referencing": SELF_REFERENCING,
     }
+    if adapt:
+        out["tall_forms"] = tall
+        out["schedule"] = {k: float(loop.loop[k]) for k in ("adapt_height", "adapt_width", "ff_gain", "ff_gain_tall")}
     if args.json:
         print(json.dumps(out))
         return 0
     print(f"afmjax loop {args.file}: PI at A_r = {setpoint:g} x {free * 1e9:.4g} nm = {setpoint * free * 1e9:.4g} nm")
-    for r in rows:
-        value = "x 1/S (give --sensitivity-mv-per-nm)" if r["value"] is None else f"{r['value']:.4g} {r['unit']}"
-        print(f"  {r['controller']:37} {r['parameter']:18} {value:26} [{r['source']}]")
+    _print_forms(rows)
+    if adapt:
+        sched = out["schedule"]
+        print(
+            f"  self-retuning (afmjax.adaptation): the set above over low features, this one over tall ones, blended "
+            f"line by line at the measured height scale {sched['adapt_height'] * 1e9:.3g} nm (width "
+            f"{sched['adapt_width']:.3g} in log units; feedforward gain {sched['ff_gain']:.3g} -> "
+            f"{sched['ff_gain_tall']:.3g}); a controller without gain scheduling runs one set:"
+        )
+        _print_forms(tall)
     for name, why in SELF_REFERENCING.items():
         print(f"  {name}: {why}")
     print("  the sign: the base retracts when the amplitude falls; set it by the controller's polarity, not a gain")
     return 0
+
+
+def _print_forms(rows):
+    for r in rows:
+        value = "x 1/S (give --sensitivity-mv-per-nm)" if r["value"] is None else f"{r['value']:.4g} {r['unit']}"
+        print(f"  {r['controller']:37} {r['parameter']:18} {value:26} [{r['source']}]")
 
 
 COMMAND = Command("loop", "a loop file's gains in the forms that instrument controllers take", add_arguments, run)

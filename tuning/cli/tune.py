@@ -20,7 +20,7 @@ from ..autotune import RACE_FRACTION
 from ..compare import DEFAULT_METHODS, LINE_METHODS, METHODS, check_force_bound
 from ..family import family_dict
 from ..finalist import FINAL_REPLICAS, FINALISTS, RESOLVE_Z
-from ..methods import LOOP_PREFIX, search_defaults
+from ..methods import ADAPT_METHODS, LOOP_PREFIX, search_defaults
 from ..problem import envelope_problem, surface_labels
 from . import options
 
@@ -210,7 +210,10 @@ def run(args) -> int:
 
     if args.gradient not in GRADIENTS:
         raise aj.ParameterError("--gradient", args.gradient, f"one of {', '.join(GRADIENTS)}")
-    if {"grad", "grad-q", "grad-ff"} & set(methods) and not (isinstance(args.steps, int) and args.steps >= 1):
+    if set(ADAPT_METHODS) & set(methods) or any(_adaptive_file(m) for m in methods):
+        problem = dataclasses.replace(problem, adapt=True)  # the loop can retune itself: judged alike
+    gradient_methods = {"grad", "grad-q", "grad-ff", "grad-adapt"}
+    if gradient_methods & set(methods) and not (isinstance(args.steps, int) and args.steps >= 1):
         raise aj.ParameterError("--steps", args.steps, "at least 1 gradient iteration (or leave grad out of --methods)")
     if not (np.isfinite(args.learning_rate) and args.learning_rate > 0):
         raise aj.ParameterError("--learning-rate", args.learning_rate, "a finite step > 0")
@@ -298,6 +301,13 @@ def run(args) -> int:
     return 0
 
 
+def _adaptive_file(method: str) -> bool:
+    """Whether ``loop:FILE`` names a loop file with self-retuning gains (``adapt = true``)."""
+    if not method.startswith(LOOP_PREFIX):
+        return False
+    return bool(aj.read_loop(method[len(LOOP_PREFIX) :], flag="--methods loop:").loop.get("adapt", False))
+
+
 def _write_loops(comp, problem, folder):
     """Every method's loop as ``folder/loops/METHOD.toml`` and the best one within the sample
     budget (lowest objective) as ``folder/loop.toml``, for `afmjax simulate/image --loop`;
@@ -317,6 +327,9 @@ def _write_loops(comp, problem, folder):
         gains = dict(e["gains"])
         q = gains.pop("q_effective", None)
         control = dataclasses.replace(comp.judge.control, **gains)
+        # a loop whose schedule is off (every method but grad-adapt) is written as the fixed loop it is
+        spec = comp.judge.spec
+        spec = spec if gains.get("adapt_height", 0.0) > 0 else dataclasses.replace(spec, adapt=False)
         unit = "nm^2 (topography)" if problem.objective == "topography" else "nm^2 s"
         note = f"afmjax tune: method {e['method']}, objective {e['objective']:.4g} {unit}"
         kw = dict(preset=problem.preset, params=plain, base=base, q_effective=q, drive_limit=problem.drive_limit)
@@ -324,7 +337,7 @@ def _write_loops(comp, problem, folder):
         if e is best:
             paths.append(os.path.join(folder, "loop.toml"))
         for path in paths:
-            write_loop(path, control, comp.judge.spec, comment=note, **kw)
+            write_loop(path, control, spec, comment=note, **kw)
     return {"file": os.path.join(folder, "loop.toml"), "method": best["method"]}
 
 

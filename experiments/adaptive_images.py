@@ -1,0 +1,195 @@
+"""Self-retuning gains against fixed loops on a specimen that changes character within one image.
+
+    python experiments/adaptive_images.py --record results/adapt_tune/results.json
+        [--default-record results/default_tune/results.json] [--seeds 6] [--lines 16]
+        [--pixels 48] [--size-um 0.5] [--speed-um-s 250]
+
+The ``mixed`` sample (`afmjax.imaging`): along the slow axis a flat third, then 2 nm terraces,
+then 20-30 nm particles, so that no fixed loop is right for all of it. Imaged, lines in order,
+with every pick of a tune that ran ``grad-adapt`` (``--record``: ZN-PI, the grid, grad-ff and the
+self-retuning grad-adapt, all tuned on one family), the default tune's grad-ff
+(``--default-record``), and a fixed feedback-only loop tuned on this very specimen: the best
+(Kp, Ki) of a log grid imaged with noise on selection keys that no judged image uses.
+
+Every loop is imaged ``--seeds`` times with the instrument's noise as the tuner judges with
+(300 K, 100 fm/sqrt(Hz)), image k of every loop on key k (common random numbers), and the paired
+ratio of the mean topography RMSEs grad-adapt / each loop with its 95 % bootstrap interval
+(`tuning.stats.paired_ratio`). Per loop also the RMSE over each third (one offset per image),
+the tip's time off the sample, and for grad-adapt the schedule's weight theta per line.
+Writes ``results/adaptive_images.json`` and ``docs/img/adaptive_images.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+import numpy as np  # noqa: E402
+from machine import machine_info, results_path, save_record  # noqa: E402
+
+import afmjax  # noqa: E402
+
+afmjax.configure_xla()
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REGIONS = ("flat", "terraces", "particles")  # the mixed sample's thirds along y
+SELECT_KEYS = 1000  # the specimen-tuned grid selects on keys from here: none judged
+GRID_KP = np.geomspace(1.0, 20.0, 7)
+GRID_KI = np.geomspace(1e3, 1e5, 7)
+
+
+def _loops(record_path, default_path):
+    """{label: gains} of the tune's picks (and the default tune's grad-ff)."""
+    loops = {}
+    with open(record_path) as fh:
+        for e in json.load(fh)["results"]:
+            loops[e["method"]] = dict(e["gains"])
+    if default_path:
+        with open(default_path) as fh:
+            picks = {e["method"]: e["gains"] for e in json.load(fh)["results"]}
+        loops["grad-ff (default tune)"] = dict(picks["grad-ff"])
+    return loops
+
+
+def _control(template, gains):
+    # every loop on the one self-retuning spec (one compiled program): a fixed loop is the
+    # schedule off (adapt_height 0), its tall set its own gains
+    tall = {"kp_tall": gains.get("kp", 1.0), "ki_tall": gains.get("ki", 1.0), "adapt_height": 0.0}
+    return dataclasses.replace(template, **(tall | {k: float(v) for k, v in gains.items()}))
+
+
+def _regions(im, size):
+    err = im.topography - im.offset_nm - im.truth
+    y = im.y_nm * 1e-9 / size
+    masks = (y < 1 / 3, (y >= 1 / 3) & (y < 2 / 3), y >= 2 / 3)
+    return {name: float(np.sqrt(np.mean(err[m] ** 2))) for name, m in zip(REGIONS, masks, strict=True)}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--record", default=results_path("adapt_tune/results.json"))
+    ap.add_argument("--default-record", default=None)
+    ap.add_argument("--seeds", type=int, default=6)
+    ap.add_argument("--select-seeds", type=int, default=3, help="noisy images per grid point for its selection")
+    ap.add_argument("--lines", type=int, default=16)
+    ap.add_argument("--pixels", type=int, default=48)
+    ap.add_argument("--size-um", type=float, default=0.5)
+    ap.add_argument("--speed-um-s", type=float, default=250.0)
+    ap.add_argument("--out", default=results_path("adaptive_images.json"))
+    ap.add_argument("--plot", default=os.path.join(HERE, "..", "docs", "img", "adaptive_images.png"))
+    args = ap.parse_args(argv)
+
+    import jax
+
+    import afmjax as aj
+    from afmjax.imaging import sample, scan_image
+    from afmjax.plotting import plot_image_compare
+    from tuning.problem import DETECTOR_NOISE, REPLICA_TEMPERATURE
+    from tuning.stats import paired_ratio
+
+    tapping = aj.get_preset("tapping")
+    params = aj.replace(tapping.params, base=tapping.base_height)
+    noisy = aj.replace(params, temperature=REPLICA_TEMPERATURE, detector_noise=DETECTOR_NOISE)
+    template, spec = aj.make_control(
+        "pi", kp=1.0, ki=1.0, setpoint=0.9, feedforward=True, ff_gain=0.0, ff_lead=0.0, ff_bandwidth=0.0, adapt=True
+    )
+    size = args.size_um * 1e-6
+    smp = sample("mixed", size)
+    opts = dict(dt=8e-9, scan_speed=args.speed_um_s * 1e-6, lines=args.lines, pixels=args.pixels, warm_periods=800)
+    loops = _loops(args.record, args.default_record)
+    if "grad-adapt" not in loops:
+        raise SystemExit(f"{args.record}: no grad-adapt pick (tune with --methods ...,grad-adapt)")
+
+    def image(gains, key):
+        return scan_image(noisy, smp, _control(template, gains), spec, **opts, key=jax.random.key(key))
+
+    # the fixed loop tuned on this specimen: the grid's best mean RMSE on the selection keys
+    t0 = time.perf_counter()
+    scores = {}
+    for kp in GRID_KP:
+        for ki in GRID_KI:
+            g = {"kp": float(kp), "ki": float(ki)}
+            rmse = [image(g, SELECT_KEYS + k).topography_rmse_nm for k in range(args.select_seeds)]
+            scores[(float(kp), float(ki))] = float(np.mean(rmse))
+    best = min(scores, key=scores.get)
+    loops["fixed, tuned on this specimen"] = {"kp": best[0], "ki": best[1]}
+    grid_s = time.perf_counter() - t0
+    print(
+        f"specimen grid ({GRID_KP.size} x {GRID_KI.size}, {args.select_seeds} images each): Kp {best[0]:.3g}, "
+        f"Ki {best[1]:.3g} /s, {scores[best]:.3f} nm; {grid_s:.0f} s",
+        flush=True,
+    )
+
+    runs = {m: [] for m in loops}
+    rows, first = {}, {}
+    for k in range(args.seeds):
+        for m, gains in loops.items():
+            im = image(gains, k)
+            runs[m].append(im)
+            if k == 0:
+                first[m] = im
+    for m, ims in runs.items():
+        rows[m] = {
+            "method": m,
+            "gains": loops[m],
+            "topography_rmse_nm": float(np.mean([im.topography_rmse_nm for im in ims])),
+            "regions_rmse_nm": {r: float(np.mean([_regions(im, size)[r] for im in ims])) for r in REGIONS},
+            "probe_loss_fraction": float(np.mean([im.probe_loss_fraction for im in ims])),
+            "per_image_rmse_nm": [im.topography_rmse_nm for im in ims],
+        }
+    adapt = np.asarray([rows["grad-adapt"]["per_image_rmse_nm"]])
+    for m, row in rows.items():
+        if m == "grad-adapt":
+            continue
+        ratio = paired_ratio(adapt, np.asarray([row["per_image_rmse_nm"]]))
+        row["adapt_over_this"] = float(ratio["robust"])
+        row["adapt_over_this_ci95"] = [float(c) for c in ratio["robust_ci"]]
+    theta = np.asarray([im.schedule[:, 0] for im in runs["grad-adapt"]])  # (seeds, scans)
+    rows["grad-adapt"]["theta_per_line"] = theta.reshape(theta.shape[0], -1, 2).mean(axis=(0, 2)).tolist()
+
+    print(f"{'loop':32} {'RMSE nm':>8} {'flat':>6} {'terr.':>6} {'part.':>6} {'tip off':>8}  grad-adapt / this [95 %]")
+    for m, row in rows.items():
+        reg = row["regions_rmse_nm"]
+        ratio = (
+            ""
+            if m == "grad-adapt"
+            else (
+                f"{row['adapt_over_this']:.3f} [{row['adapt_over_this_ci95'][0]:.3f}, {row['adapt_over_this_ci95'][1]:.3f}]"
+            )
+        )
+        print(
+            f"{m:32} {row['topography_rmse_nm']:8.3f} {reg['flat']:6.3f} {reg['terraces']:6.3f} "
+            f"{reg['particles']:6.3f} {row['probe_loss_fraction']:8.2%}  {ratio}"
+        )
+    print("grad-adapt's theta per line:", np.round(rows["grad-adapt"]["theta_per_line"], 2).tolist())
+    fixed = [m for m in rows if m not in ("grad-adapt", "fixed, tuned on this specimen")]
+    best_fixed = min(fixed, key=lambda m: rows[m]["topography_rmse_nm"])
+    os.makedirs(os.path.dirname(os.path.abspath(args.plot)), exist_ok=True)
+    plot_image_compare(
+        [first[best_fixed], first["grad-adapt"]],
+        [f"{best_fixed} (fixed)", "grad-adapt (self-retuning)"],
+        args.plot,
+        title=f"the mixed sample, {args.size_um:g} um at {args.speed_um_s:g} um/s, lines in order, with noise",
+    )
+    save_record(
+        args.out,
+        {
+            "machine": machine_info(),
+            "settings": vars(args) | {"grid_kp": GRID_KP.tolist(), "grid_ki": GRID_KI.tolist()},
+            "specimen_grid": {"best": list(best), "best_rmse_nm": scores[best], "wall_s": grid_s},
+            "best_fixed_from_the_family": best_fixed,
+            "rows": list(rows.values()),
+        },
+    )
+    print(f"written: {args.out}, {args.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
