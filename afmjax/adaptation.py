@@ -1,35 +1,40 @@
-"""Gains that retune themselves from line to line: a schedule over the height the loop measured.
+"""Gains that retune themselves from line to line: a schedule over how much the specimen changed.
 
 A loop with ``LoopSpec.adapt`` runs every scan of a raster (`afmjax.raster`) with gains set
-from the scan before it. From that scan's records of the base b and the amplitude error
+from the scans before it. From each scan's records of the base b and the amplitude error
 e = A_r - A (both measured by the instrument; never the true surface) it takes the height
-estimate h = b + e (the one `afmjax.feedforward` learns from), removes its least-squares line
-(the tilt the integrator follows anyway) and keeps its RMS s [m]: the height scale of what the
-tip just crossed. Then
+estimate h = b + e (the one `afmjax.feedforward` learns from) and compares it with the one the
+previous scan in the same direction recorded (trace with trace, retrace with retrace): the RMS
+s [m] of the difference about its least-squares line is how much the specimen changed from one
+line to the next. Then
 
     theta = sigmoid(ln(s / adapt_height) / adapt_width)                  in (0, 1)
     Kp = Kp_flat^(1 - theta) Kp_tall^theta,   Ki likewise,
-    L  = (1 - theta) L_flat + theta L_tall                               (feedforward gain)
+    L  = L_flat + theta (L_tall - L_flat)                                (feedforward gain)
 
-`afmjax.Control`'s ``kp``, ``ki``, ``ff_gain`` are the flat set, ``kp_tall``, ``ki_tall``,
-``ff_gain_tall`` the tall set, ``adapt_height`` [m] the scale half way between them and
-``adapt_width`` the schedule's width in natural-log units of s.
+`afmjax.Control`'s ``kp``, ``ki``, ``ff_gain`` are the flat set (for lines that repeat),
+``kp_tall``, ``ki_tall``, ``ff_gain_tall`` the tall set (for lines that change),
+``adapt_height`` [m] the change half way between them and ``adapt_width`` the schedule's width
+in natural-log units of s.
 
-Why the height scale: it is a property of the specimen, nearly independent of the gains that
-measured it, so the schedule has no line-to-line loop of its own that could go unstable (a
-schedule on the error would: gains up, error down, gains down). Why two sets: on low features
-the feedback can be gentle and the feedforward learned from the line before does most of the
-work; over tall features that change from line to line (particles: each line crosses them at
-another chord) the last line's profile mispredicts, and a tip that falls off a tall edge comes
-back only as fast as the integral gain drives it (the error saturates at A_f - A_r).
+Why the change between lines: the line-to-line feedforward rests on neighbouring lines being
+alike. Where they are (a flat, terraces, a grating along the slow axis), the profile learned
+from the line before does most of the work and the feedback can be gentle; where they are not
+(particles, whose every line crosses them at another chord), the last line's profile
+mispredicts and the feedback must carry the line. The change is the specimen's, seen through
+the loop: what the loop does alike on both lines (its lag at an edge, a ringing locked to the
+features) cancels in the difference, so the schedule reads little of its own gains (a schedule
+on the height scale of one line measured the loop's own ringing on flat lines and fed it back:
+measured, its weight climbed over the flat third of the mixed sample). The first scan in each
+direction has nothing to compare with and runs with the flat set (theta 0).
 
 Bounds: every scheduled gain lies between its two set values (a geometric or linear blend), so a
 loop is as bounded as its two sets. Bumpless: at a change of Kp, the change of the P term at the
 scan's last error moves into the controller's integral, so the command does not jump (as the
-hybrid's switch, `afmjax.controllers`). The first scan runs with the flat set (the loop engaged
-over a flat). With ``adapt_height`` 0 the schedule is off: theta = 0 and every gain is the flat
-set's, and the loop runs bit for bit as the fixed one with those gains as arrays (as the tuners
-pass them; gains given as Python numbers a fixed loop converts in double precision).
+hybrid's switch, `afmjax.controllers`). With ``adapt_height`` 0 the schedule is off: theta = 0
+and every gain is the flat set's, and the loop runs bit for bit as the fixed one with those
+gains as arrays (as the tuners pass them; gains given as Python numbers a fixed loop converts
+in double precision).
 """
 
 from __future__ import annotations
@@ -39,16 +44,37 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-__all__ = ["ADAPTED", "height_scale", "schedule_weight", "scheduled", "scheduled_gains", "bumpless_shift"]
+__all__ = [
+    "ADAPTED",
+    "height_estimate",
+    "height_scale",
+    "line_change",
+    "schedule_weight",
+    "scheduled",
+    "scheduled_gains",
+    "bumpless_shift",
+]
 
 ADAPTED = ("kp", "ki", "ff_gain")  # the Control fields the schedule sets, in `scheduled_gains`' order
+
+
+def height_estimate(base, estimate, setpoint):
+    """The height estimate b + (A_r - A) of records of the base ``base``, the loop's amplitude
+    ``estimate`` and the set-point ``setpoint`` (one length unit)."""
+    return base + (setpoint - estimate)
+
+
+def line_change(height, before):
+    """How much a line's ``height`` estimate changed from ``before`` (the last scan in the same
+    direction, `height_estimate`, records on the last axis): `height_scale` of the difference."""
+    return height_scale(height - before, jnp.zeros_like(height), 0.0)
 
 
 def height_scale(base, estimate, setpoint):
     """The RMS of a scan's height estimate b + (A_r - A) about its least-squares line, over its
     records (last axis): ``base`` b, ``estimate`` A, ``setpoint`` A_r, all in one length unit,
     which the result is in."""
-    h = base + (setpoint - estimate)
+    h = height_estimate(base, estimate, setpoint)
     n = h.shape[-1]
     t = jnp.linspace(-1.0, 1.0, n, dtype=h.dtype)
     centred = h - jnp.mean(h, axis=-1, keepdims=True)
@@ -57,7 +83,7 @@ def height_scale(base, estimate, setpoint):
 
 
 def schedule_weight(control, scale):
-    """theta in [0, 1) for a measured height ``scale`` [m] (`height_scale`): 0 where the
+    """theta in [0, 1) for a measured change ``scale`` [m] (`line_change`): 0 where the
     schedule is off (``control.adapt_height`` 0)."""
     ref = jnp.asarray(control.adapt_height)
     on = ref > 0
@@ -80,7 +106,8 @@ def scheduled_gains(control, theta):
     kp = _geometric(control.kp, control.kp_tall, theta)
     ki = _geometric(control.ki, control.ki_tall, theta)
     ff = jnp.asarray(control.ff_gain)
-    ff = jnp.where(theta > 0, (1.0 - theta) * ff + theta * jnp.asarray(control.ff_gain_tall), ff)
+    # L + theta (L_tall - L): exactly L where the two are equal, whatever theta
+    ff = jnp.where(theta > 0, ff + theta * (jnp.asarray(control.ff_gain_tall) - ff), ff)
     return kp, ki, ff
 
 

@@ -15,9 +15,10 @@ its first integral shift together), so the base does not jump between scans, as 
 controller's switch does not (bumpless); a zero profile shifts nothing.
 
 With self-retuning gains (``LoopSpec.adapt``) each scan runs with Kp, Ki and the feedforward
-gain scheduled from the height scale the scan before it measured (`afmjax.adaptation`): the
-schedule reads the records of the base and the loop's amplitude estimate only, never the
-sample, and a change of Kp moves into the integral at the scan's end (bumpless).
+gain scheduled from how much the scan before it changed from the last one in its direction
+(`afmjax.adaptation`): the schedule reads the records of the base and the loop's amplitude
+estimate only, never the sample, and a change of Kp moves into the integral at the scan's end
+(bumpless).
 
 All scans are one `jax.lax.scan` over a stacked pytree of line surfaces, so the raster
 compiles one closed-loop run and is differentiable end to end (gains and feedforward settings).
@@ -32,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from . import units
-from .adaptation import bumpless_shift, height_scale, schedule_weight, scheduled
+from .adaptation import bumpless_shift, height_estimate, line_change, schedule_weight, scheduled
 from .batching import batched_like
 from .controllers import PIDState
 from .errors import ParameterError
@@ -140,7 +141,7 @@ def raster(
     i1_index = n_state - loop_size(run.loop) + PIDState._fields.index("i1")  # the output follows it
 
     def body(carry, xs):
-        state, profiles, last_u, theta = carry
+        state, profiles, last_u, theta, heights = carry
         surface, k = xs
         way = k % ways
         ctl = scheduled(control, theta) if adapt else control
@@ -158,8 +159,11 @@ def raster(
         out = (result.trace, result.acc, result.counters)
         end, nxt, new_theta = result.state, ctl, theta
         if adapt:  # the next scan's gains from what this one measured (b, A: never the sample)
-            scale = height_scale(result.trace.base, result.trace.estimate, setpoint) * units.LENGTH
-            new_theta = schedule_weight(control, scale).astype(theta.dtype)
+            h = height_estimate(result.trace.base, result.trace.estimate, setpoint).astype(heights.dtype)
+            change = line_change(h, heights[way]) * units.LENGTH
+            first = k < ways  # nothing to compare with yet: the flat set
+            new_theta = jnp.where(first, 0.0, schedule_weight(control, change)).astype(theta.dtype)
+            heights = heights.at[way].set(h)
             nxt = scheduled(control, new_theta)
             shift = bumpless_shift(ctl.kp, nxt.kp, setpoint - result.trace.estimate[..., -1])
             end = end.at[..., i1_index].add(jnp.asarray(shift, end.dtype))
@@ -171,14 +175,15 @@ def raster(
             out = out + (values,)
         if adapt:
             out = out + (jnp.stack([jnp.asarray(g, theta.dtype) for g in (theta, ctl.kp, ctl.ki, ctl.ff_gain)]),)
-        return (end, profiles, last_u, new_theta), out
+        return (end, profiles, last_u, new_theta, heights), out
 
     dtype = jnp.asarray(initial).dtype
     points = template.values.shape[0] if ff else 1
     # the learned profiles start batched where the state is (`afmjax.batching`)
-    zeros = (jnp.zeros((ways, points), dtype), jnp.zeros((), dtype), jnp.zeros((), dtype))
+    rows = times.size if adapt else 1  # the last height estimate per direction, for the schedule
+    zeros = (jnp.zeros((ways, points), dtype), jnp.zeros((), dtype), jnp.zeros((), dtype), jnp.zeros((ways, rows), dtype))
     carry = (jnp.asarray(initial), *batched_like(zeros, initial))
-    (state, profiles, _, _), out = jax.lax.scan(body, carry, (scans, jnp.arange(n_scans)))
+    (state, profiles, _, _, _), out = jax.lax.scan(body, carry, (scans, jnp.arange(n_scans)))
     return RasterResult(
         out[0],
         out[1],

@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 import afmjax as aj
-from afmjax.adaptation import bumpless_shift, height_scale, schedule_weight, scheduled, scheduled_gains
+from afmjax.adaptation import (
+    bumpless_shift,
+    height_estimate,
+    height_scale,
+    line_change,
+    schedule_weight,
+    scheduled,
+    scheduled_gains,
+)
 from afmjax.raster import raster
 
 NM = 1e-9
@@ -51,6 +59,21 @@ def test_height_scale_is_the_rms_about_the_fitted_line():
     assert got == pytest.approx(1.5, rel=2e-3)
 
 
+def test_line_change_is_the_rms_of_the_difference_about_its_line():
+    # a step that moved: the difference is a pulse of height 2 over a fifth of the line, plus a
+    # tilt and an offset (removed): its RMS about the fitted line, computed directly
+    x = np.linspace(0.0, 1.0, 500)
+    before = np.where(x > 0.4, 2.0, 0.0)
+    after = np.where(x > 0.6, 2.0, 0.0) + 0.3 + 0.8 * x
+    d = after - before
+    t = np.linspace(-1.0, 1.0, x.size)
+    fit = np.polyval(np.polyfit(t, d, 1), t)
+    want = np.sqrt(np.mean((d - fit) ** 2))
+    assert float(line_change(jnp.asarray(after), jnp.asarray(before))) == pytest.approx(want, rel=1e-4)
+    # a line like the one before changes nothing, whatever its features
+    assert float(line_change(jnp.asarray(before + 0.5), jnp.asarray(before))) == pytest.approx(0.0, abs=1e-6)
+
+
 def test_schedule_stays_between_the_two_gain_sets():
     control, _ = aj.make_control("pi", setpoint=0.9, **FLAT, adapt=True, **TALL, adapt_height=2 * NM)
     scales = jnp.asarray(np.geomspace(1e-13, 1e-6, 200))
@@ -71,6 +94,16 @@ def test_schedule_off_is_the_flat_set_exactly():
     assert float(theta) == 0.0
     out = scheduled(control, theta)
     assert (out.kp, out.ki, out.ff_gain) == (control.kp, control.ki, control.ff_gain)
+
+
+def test_equal_sets_are_the_fixed_loop_at_any_weight():
+    # grad-adapt starts with the tall set equal to the flat one: that start is the fixed loop
+    same = dict(kp_tall=FLAT["kp"], ki_tall=3e4, ff_gain_tall=FLAT["ff_gain"])
+    control, _ = aj.make_control("pi", setpoint=0.9, **FLAT, adapt=True, **same, adapt_height=2 * NM)
+    control = dataclasses.replace(control, **{k: jnp.float32(getattr(control, k)) for k in ("kp", "ki", "ff_gain")})
+    for theta in (0.0, 0.3, 0.999):
+        kp, ki, ff = scheduled_gains(control, jnp.float32(theta))
+        assert (float(kp), float(ki), float(ff)) == (float(control.kp), float(control.ki), float(control.ff_gain))
 
 
 def test_bumpless_shift_keeps_the_output():
@@ -120,17 +153,21 @@ def test_schedule_reads_the_last_scan_records_only(setup):
     r = raster(p, _lines([0.0, 3.0, 3.0, 0.0]), run, start, adaptive)
     sched = np.asarray(r.schedule)
     assert sched.shape == (8, 4)
-    np.testing.assert_array_equal(sched[0], [0.0, 0.5, np.float32(3e4), np.float32(0.7)])  # the flat set first
+    # the flat set until a scan has one in its direction to compare with
+    for k in range(3):
+        np.testing.assert_array_equal(sched[k], [0.0, 0.5, np.float32(3e4), np.float32(0.7)])
     setpoint = aj.setpoint_nm(p, adaptive)
-    for k in range(1, 8):
-        # the gains of scan k from the base and the loop's estimate that scan k - 1 recorded:
-        # the sample's height (which the trace also records) is no input
-        scale = height_scale(r.trace.base[k - 1], r.trace.estimate[k - 1], setpoint) * 1e-9
-        theta = schedule_weight(adaptive, scale)
+    h = [height_estimate(r.trace.base[k], r.trace.estimate[k], setpoint) for k in range(8)]
+    for k in range(3, 8):
+        # the gains of scan k from the base and the loop's estimate that scans k - 1 and k - 3
+        # (the one before in its direction) recorded: the sample's height (which the trace
+        # also records) is no input
+        theta = schedule_weight(adaptive, line_change(h[k - 1], h[k - 3]) * 1e-9)
         want = [theta, *scheduled_gains(adaptive, theta)]
         np.testing.assert_allclose(sched[k], np.asarray(want, dtype=float), rtol=1e-5)
-    # the 3 nm steps move the schedule towards the tall set, the flat lines keep it near the flat one
-    assert sched[3:6, 0].min() > 0.5 and sched[1, 0] < 0.2
+    # the step appearing (scans 2, 3) and leaving (scan 6) move the schedule to the tall set;
+    # the line like the one before (scan 4) back towards the flat one
+    assert sched[3, 0] > 0.5 and sched[4, 0] > 0.5 and sched[7, 0] > 0.5 and sched[5, 0] < sched[4, 0]
     assert np.all((sched[:, 1] >= 0.5 * (1 - 1e-6)) & (sched[:, 1] <= 2.0 * (1 + 1e-6)))
 
 
