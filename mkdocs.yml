@@ -12,6 +12,7 @@ nav:
   - Model and validation: model.md
   - Feedback loop and images: loop.md
   - Tuning: tuning.md
+  - Self-retuning gains: adaptive.md
   - Noise and dissipation: noise.md
   - Nonlinear dynamics: dynamics.md
   - Fitting APD curves: fit.md

@@ -79,7 +79,7 @@ class Control:
     ``ff_lead`` how far ahead the last line's correction is applied [s] (0: none),
     ``ff_bandwidth`` the corner of the profile's zero-phase low-pass [Hz] (0: unfiltered);
     self-retuning gains (`afmjax.adaptation`, used when `LoopSpec.adapt`): the tall set
-    ``kp_tall`` [-], ``ki_tall`` [1/s], ``ff_gain_tall`` [-], the measured height scale
+    ``kp_tall`` [-], ``ki_tall`` [1/s], ``ff_gain_tall`` [-], the measured line-to-line change
     ``adapt_height`` [m] half way between the sets (0: off) and ``adapt_width`` [-] (log units)."""
 
     kp: float
@@ -208,13 +208,13 @@ def make_control(
         ff_gain: the learning gain L [-] (None: `FEEDFORWARD_DEFAULTS` with ``feedforward``, else 0).
         ff_lead: the lead of the learned correction [s] (None: as ``ff_gain``).
         ff_bandwidth: the profile's low-pass corner [Hz], 0 unfiltered (None: as ``ff_gain``).
-        adapt: schedule Kp, Ki and the feedforward gain from line to line over the height
-            scale each scan measured (`afmjax.adaptation`; run by `afmjax.raster`).
-        kp_tall: Kp over tall features [-] (None: ``kp``, with ``adapt``).
-        ki_tall: Ki over tall features [1/s] (None: ``ki``).
-        ff_gain_tall: the feedforward gain over tall features [-] (None: ``ff_gain``).
-        adapt_height: the measured height scale [m] half way between the two sets (0: off).
-        adapt_width: the schedule's width in natural-log units of the height scale, > 0.
+        adapt: schedule Kp, Ki and the feedforward gain from line to line over how much the
+            measured height changed between lines (`afmjax.adaptation`; run by `afmjax.raster`).
+        kp_tall: Kp where lines change [-] (None: ``kp``, with ``adapt``).
+        ki_tall: Ki where lines change [1/s] (None: ``ki``).
+        ff_gain_tall: the feedforward gain where lines change [-] (None: ``ff_gain``).
+        adapt_height: the measured change between lines [m] half way between the sets (0: off).
+        adapt_width: the schedule's width in natural-log units of that change, > 0.
 
     Returns:
         (`Control`, `LoopSpec`).
@@ -317,7 +317,7 @@ def _tall_set(adapt, form, kp, ki, ff_gain, kp_tall, ki_tall, ff_gain_tall, adap
             raise ParameterError(name, value, f"> 0 exactly where {name[:-5]} is (the gains blend geometrically)")
         given[name] = float(value)
     if not (math.isfinite(adapt_height) and adapt_height >= 0):
-        raise ParameterError("adapt_height", adapt_height, "a height scale >= 0 m (0: the schedule off)")
+        raise ParameterError("adapt_height", adapt_height, "a change in height >= 0 m (0: the schedule off)")
     if not (math.isfinite(adapt_width) and adapt_width > 0):
         raise ParameterError("adapt_width", adapt_width, "a width > 0 (natural-log units)")
     return given["kp_tall"], given["ki_tall"], given["ff_gain_tall"], float(adapt_height), float(adapt_width)

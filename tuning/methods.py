@@ -313,18 +313,16 @@ def _picked(r: MethodResult) -> MethodResult:
     return r._replace(parts=r.parts | {"grad_ff_pick": dict(r.gains)})
 
 
-# grad-adapt's start beside its flat set: the tall set's feedforward gain a quarter of the flat
-# set's (the last line mispredicts features that change from line to line) and the schedule's
-# midpoint at 2 nm, between the calibration shapes' 5 nm features and their few-angstrom noise
-ADAPT_START = {"ff_gain_factor": 0.25, "adapt_height": 2e-9}
+# grad-adapt's schedule starts with its midpoint at 2 nm, between the calibration shapes' 5 nm
+# features and their few-angstrom noise
+ADAPT_START = {"adapt_height": 2e-9}
 
 
 @register("grad-adapt")
 def _grad_adapt(ctx: Context) -> MethodResult:
-    # self-retuning gains (`afmjax.adaptation`): the flat set starts at grad-ff's pick (ZN-PI's
-    # gains and the untuned feedforward where grad-ff did not run), the tall set at the grid's
-    # feedback (twice the flat set's where the grid did not run), and both sets and the
-    # schedule's midpoint are tuned together over the problem's family
+    # self-retuning gains (`afmjax.adaptation`): both sets start at grad-ff's pick (ZN-PI's gains
+    # and the untuned feedforward where grad-ff did not run), and both sets and the schedule's
+    # midpoint are tuned together over the problem's family
     _needs_lines(ctx, "grad-adapt")
     if not ctx.exact.spec.adapt:
         raise aj.ParameterError("methods", "grad-adapt", "a problem with adapt=True (the CLI sets it)")
@@ -333,14 +331,11 @@ def _grad_adapt(ctx: Context) -> MethodResult:
         zn_gains = {k: v for k, v in _zn(ctx).gains.items() if k in ("kp", "ki")}
         flat = dict(ctx.options["start"]) | zn_gains | FF_START
     flat = {k: float(v) for k, v in flat.items()}
-    grid = ctx.shared.get("grid")
-    tall = dict(grid["pick"]) if grid is not None and grid.get("pick") else {"kp": 2 * flat["kp"], "ki": 2 * flat["ki"]}
-    start = flat | {
-        "kp_tall": float(tall["kp"]),
-        "ki_tall": float(tall["ki"]),
-        "ff_gain_tall": ADAPT_START["ff_gain_factor"] * flat["ff_gain"],
-        "adapt_height": ADAPT_START["adapt_height"],
-    }
+    # the tall set starts equal to the flat one: the start is that fixed loop exactly (the schedule
+    # blends two equal sets), a candidate of the final pick, so the schedule must earn its place;
+    # measured: started at the grid's feedback (ZN-PI's gains on a tall family) it judged 0.55x
+    # ZN-PI where grad-ff's fixed loop judged 0.31x
+    start = flat | {"kp_tall": flat["kp"], "ki_tall": flat["ki"], "ff_gain_tall": flat["ff_gain"]} | ADAPT_START
     return _gradient(ctx, start, "history_adapt")
 
 

@@ -26,7 +26,8 @@ def add_arguments(p):
     p.add_argument(
         "--sample",
         default="grating",
-        help="steps, pits, grating, rotated (the grating turned 3 deg), spheres or material (default grating); or a "
+        help="steps, pits, grating, rotated (the grating turned 3 deg), spheres, material or mixed (a flat, then 2 nm "
+        "terraces, then 20-30 nm particles along y) (default grating); or a "
         "measured image: an instrument's file (.spm, .jpk, .jpk-qi-image, .h5-jpk, .ibw, .gwy, .stp, .top, "
         ".topostats; needs pip install 'afmjax[files]') or heights in nm (.npy, .npz, .csv, with --pixel-nm)",
     )

@@ -67,7 +67,7 @@ def run(args) -> int:
         sched = out["schedule"]
         print(
             f"  self-retuning (afmjax.adaptation): the set above over low features, this one over tall ones, blended "
-            f"line by line at the measured height scale {sched['adapt_height'] * 1e9:.3g} nm (width "
+            f"line by line at a measured change between lines of {sched['adapt_height'] * 1e9:.3g} nm (width "
             f"{sched['adapt_width']:.3g} in log units; feedforward gain {sched['ff_gain']:.3g} -> "
             f"{sched['ff_gain_tall']:.3g}); a controller without gain scheduling runs one set:"
         )
