@@ -181,7 +181,8 @@ def raster(
     points = template.values.shape[0] if ff else 1
     # the learned profiles start batched where the state is (`afmjax.batching`)
     rows = times.size if adapt else 1  # the last height estimate per direction, for the schedule
-    zeros = (jnp.zeros((ways, points), dtype), jnp.zeros((), dtype), jnp.zeros((), dtype), jnp.zeros((ways, rows), dtype))
+    zero = jnp.zeros((), dtype)
+    zeros = (jnp.zeros((ways, points), dtype), zero, zero, jnp.zeros((ways, rows), dtype))
     carry = (jnp.asarray(initial), *batched_like(zeros, initial))
     (state, profiles, _, _, _), out = jax.lax.scan(body, carry, (scans, jnp.arange(n_scans)))
     return RasterResult(

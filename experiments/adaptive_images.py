@@ -156,13 +156,10 @@ def main(argv=None):
     print(f"{'loop':32} {'RMSE nm':>8} {'flat':>6} {'terr.':>6} {'part.':>6} {'tip off':>8}  grad-adapt / this [95 %]")
     for m, row in rows.items():
         reg = row["regions_rmse_nm"]
-        ratio = (
-            ""
-            if m == "grad-adapt"
-            else (
-                f"{row['adapt_over_this']:.3f} [{row['adapt_over_this_ci95'][0]:.3f}, {row['adapt_over_this_ci95'][1]:.3f}]"
-            )
-        )
+        ratio = ""
+        if m != "grad-adapt":
+            lo, hi = row["adapt_over_this_ci95"]
+            ratio = f"{row['adapt_over_this']:.3f} [{lo:.3f}, {hi:.3f}]"
         print(
             f"{m:32} {row['topography_rmse_nm']:8.3f} {reg['flat']:6.3f} {reg['terraces']:6.3f} "
             f"{reg['particles']:6.3f} {row['probe_loss_fraction']:8.2%}  {ratio}"
