@@ -11,6 +11,11 @@ self-retuning grad-adapt, all tuned on one family), the default tune's grad-ff
 (``--default-record``), and a fixed feedback-only loop tuned on this very specimen: the best
 (Kp, Ki) of a log grid imaged with noise on selection keys that no judged image uses.
 
+``--hand``: also the schedule with its sets chosen by hand rather than tuned on a family, to show
+what the structure can do where its two sets are right for the specimen: the flat set the
+default tune's grad-ff, the tall set the specimen's own fixed loop (no feedforward), the
+midpoint 2 nm. It reads the specimen through that tall set, so it is no family-tuned result.
+
 Every loop is imaged ``--seeds`` times with the instrument's noise as the tuner judges with
 (300 K, 100 fm/sqrt(Hz)), image k of every loop on key k (common random numbers), and the paired
 ratio of the mean topography RMSEs grad-adapt / each loop with its 95 % bootstrap interval
@@ -42,6 +47,8 @@ REGIONS = ("flat", "terraces", "particles")  # the mixed sample's thirds along y
 SELECT_KEYS = 1000  # the specimen-tuned grid selects on keys from here: none judged
 GRID_KP = np.geomspace(1.0, 20.0, 7)
 GRID_KI = np.geomspace(1e3, 1e5, 7)
+SHORT = {"grad-ff (default tune)": "default grad-ff", "schedule by hand": "by hand"}  # the figure's row labels
+HAND_HEIGHT = 2e-9  # the hand schedule's midpoint: between the flat third's and the particles' line changes
 
 
 def _loops(record_path, default_path):
@@ -81,6 +88,7 @@ def main(argv=None):
     ap.add_argument("--pixels", type=int, default=48)
     ap.add_argument("--size-um", type=float, default=0.5)
     ap.add_argument("--speed-um-s", type=float, default=250.0)
+    ap.add_argument("--hand", action="store_true", help="also the schedule with sets by hand (needs --default-record)")
     ap.add_argument("--out", default=results_path("adaptive_images.json"))
     ap.add_argument("--plot", default=os.path.join(HERE, "..", "docs", "img", "adaptive_images.png"))
     args = ap.parse_args(argv)
@@ -119,6 +127,10 @@ def main(argv=None):
             scores[(float(kp), float(ki))] = float(np.mean(rmse))
     best = min(scores, key=scores.get)
     loops["fixed, tuned on this specimen"] = {"kp": best[0], "ki": best[1]}
+    if args.hand and "grad-ff (default tune)" in loops:
+        flat = loops["grad-ff (default tune)"]
+        tall = {"kp_tall": best[0], "ki_tall": best[1], "ff_gain_tall": 0.0, "adapt_height": HAND_HEIGHT}
+        loops["schedule by hand"] = flat | tall
     grid_s = time.perf_counter() - t0
     print(
         f"specimen grid ({GRID_KP.size} x {GRID_KI.size}, {args.select_seeds} images each): Kp {best[0]:.3g}, "
@@ -150,8 +162,10 @@ def main(argv=None):
         ratio = paired_ratio(adapt, np.asarray([row["per_image_rmse_nm"]]))
         row["adapt_over_this"] = float(ratio["robust"])
         row["adapt_over_this_ci95"] = [float(c) for c in ratio["robust_ci"]]
-    theta = np.asarray([im.schedule[:, 0] for im in runs["grad-adapt"]])  # (seeds, scans)
-    rows["grad-adapt"]["theta_per_line"] = theta.reshape(theta.shape[0], -1, 2).mean(axis=(0, 2)).tolist()
+    for m in ("grad-adapt", "schedule by hand"):
+        if m in runs:
+            theta = np.asarray([im.schedule[:, 0] for im in runs[m]])  # (seeds, scans)
+            rows[m]["theta_per_line"] = theta.reshape(theta.shape[0], -1, 2).mean(axis=(0, 2)).tolist()
 
     print(f"{'loop':32} {'RMSE nm':>8} {'flat':>6} {'terr.':>6} {'part.':>6} {'tip off':>8}  grad-adapt / this [95 %]")
     for m, row in rows.items():
@@ -164,13 +178,16 @@ def main(argv=None):
             f"{m:32} {row['topography_rmse_nm']:8.3f} {reg['flat']:6.3f} {reg['terraces']:6.3f} "
             f"{reg['particles']:6.3f} {row['probe_loss_fraction']:8.2%}  {ratio}"
         )
-    print("grad-adapt's theta per line:", np.round(rows["grad-adapt"]["theta_per_line"], 2).tolist())
-    fixed = [m for m in rows if m not in ("grad-adapt", "fixed, tuned on this specimen")]
+    for m in ("grad-adapt", "schedule by hand"):
+        if m in rows:
+            print(f"{m}'s theta per line:", np.round(rows[m]["theta_per_line"], 2).tolist())
+    fixed = [m for m in rows if m not in ("grad-adapt", "fixed, tuned on this specimen", "schedule by hand")]
     best_fixed = min(fixed, key=lambda m: rows[m]["topography_rmse_nm"])
     os.makedirs(os.path.dirname(os.path.abspath(args.plot)), exist_ok=True)
+    shown = [best_fixed] + [m for m in ("schedule by hand", "grad-adapt") if m in first]
     plot_image_compare(
-        [first[best_fixed], first["grad-adapt"]],
-        [f"{best_fixed} (fixed)", "grad-adapt (self-retuning)"],
+        [first[m] for m in shown],
+        [SHORT.get(m, m) for m in shown],
         args.plot,
         title=f"the mixed sample, {args.size_um:g} um at {args.speed_um_s:g} um/s, lines in order, with noise",
     )

@@ -192,6 +192,12 @@ def _step(record: dict) -> str:
 
 
 def _adaptive(record: dict) -> str:
+    import numpy as np
+
+    from tuning.stats import paired_ratio
+
+    per = {r["method"]: np.asarray([r["per_image_rmse_nm"]]) for r in record["rows"]}
+    hand = per.get("schedule by hand")
     rows = []
     for r in record["rows"]:
         reg = " / ".join(f"{r['regions_rmse_nm'][k]:.3g}" for k in ("flat", "terraces", "particles"))
@@ -206,8 +212,13 @@ def _adaptive(record: dict) -> str:
                 "grad-adapt / this [95 %]": ratio,
             }
         )
+        if hand is not None:  # the same pairing for the schedule set by hand, from the images' RMSEs
+            q = paired_ratio(hand, per[r["method"]])
+            lo, hi = q["robust_ci"]
+            mine = r["method"] == "schedule by hand"
+            rows[-1]["by hand / this [95 %]"] = "-" if mine else f"{q['robust']:.3g} [{lo:.3g}, {hi:.3g}]"
     s = record["settings"]
-    theta = next(r["theta_per_line"] for r in record["rows"] if r["method"] == "grad-adapt")
+    weights = {r["method"]: r["theta_per_line"] for r in record["rows"] if "theta_per_line" in r}
     return "\n".join(
         [
             table(rows, list(rows[0])),
@@ -216,8 +227,8 @@ def _adaptive(record: dict) -> str:
             f"8 ns steps; {s['seeds']} images a loop with the instrument's noise (300 K, 100 fm/sqrt(Hz)), image k of "
             f"every loop on key k; the specimen's own fixed loop the best of a {len(s['grid_kp'])} x "
             f"{len(s['grid_ki'])} (Kp, Ki) grid on {s['select_seeds']} images a point on keys no judged image uses. "
-            "grad-adapt's schedule weight theta per line (mean of trace and retrace over the images): "
-            + ", ".join(f"{t:.2f}" for t in theta)
+            "The schedule's weight theta per line (mean of trace and retrace over the images): "
+            + "; ".join(f"{m} " + ", ".join(f"{t:.2f}" for t in w) for m, w in weights.items())
             + ".",
         ]
     )
@@ -420,8 +431,8 @@ RECORDS = {
     "image_speed.json": ("Image error against scan speed", "python experiments/image_speed.py", _rows()),
     "adaptive_images.json": (
         "Self-retuning gains against fixed loops on the mixed sample (flat, 2 nm terraces, 20-30 nm particles)",
-        "python experiments/adaptive_images.py --record results/adapt_tune/results.json "
-        "--default-record results/default_tune/results.json",
+        "python experiments/adaptive_images.py --record results/adapt_tune_drift/results.json "
+        "--default-record results/default_tune/results.json --hand",
         _adaptive,
     ),
     "fit_apd.json": ("Fitting synthetic APD curves", "python experiments/fit_apd.py", _fit),
