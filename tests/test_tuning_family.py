@@ -14,7 +14,14 @@ NM = 1e-9
 
 
 def test_draws_lie_in_the_stated_ranges_and_fill_them():
-    family = Family(height=(0.5, 2.0), pitch=(0.8, 1.25), edge=(0.01, 0.02), drift=(0.002, 0.004), speed=(0.7, 1.4))
+    family = Family(
+        height=(0.5, 2.0),
+        pitch=(0.8, 1.25),
+        edge=(0.01, 0.02),
+        drift=(0.002, 0.004),
+        speed=(0.7, 1.4),
+        jitter=(0.1, 0.3),
+    )
     draws = [draw_factors(family, 0, s, k) for s in range(3) for k in range(400)]
     for axis in FAMILY_AXES:
         values = np.abs([d[axis] for d in draws])  # drift: either way, its size in the range
@@ -27,6 +34,29 @@ def test_draws_lie_in_the_stated_ranges_and_fill_them():
     assert abs(np.mean(heights < 1.0) - 0.5) < 0.045
     signs = np.sign([d["drift"] for d in draws])
     assert abs(np.mean(signs > 0) - 0.5) < 0.045
+
+
+def test_jitter_scales_each_line_within_its_bounds_and_leaves_the_other_draws():
+    # each line's heights times its own factor in 1 +- j; without jitter the draws are those of
+    # a family without the axis (the jitter is drawn after the rest)
+    problem = tuning.make_problem(lines=4, family=Family(jitter=(0.4, 0.4)), periods=40.0)
+    line = line_of(problem)
+    blocks = draw_surfaces(problem, line, problem.scan_speed, seed=0, streams=np.arange(3))
+    plain = draw_surfaces(
+        tuning.make_problem(lines=4, family=Family(), periods=40.0),
+        line,
+        problem.scan_speed,
+        seed=0,
+        streams=np.arange(3),
+    )
+    for s in (1, 2):  # the ramp and the square
+        for k in range(3):
+            h, h0 = np.asarray(blocks[s][k].table_h), np.asarray(plain[s][k].table_h)
+            top = h.max(axis=1) / h0.max(axis=1)
+            assert np.all((top >= 0.6 - 1e-9) & (top <= 1.4 + 1e-9)) and np.ptp(top) > 0.05
+            np.testing.assert_allclose(h, h0 * top[:, None], rtol=1e-6, atol=1e-15)
+            np.testing.assert_array_equal(np.asarray(blocks[s][k].x_start), np.asarray(plain[s][k].x_start))
+    assert draw_factors(Family(), 0, 1, 5)["jitter"] == 0.0
 
 
 def test_a_runs_draw_is_its_streams_whatever_the_batch():

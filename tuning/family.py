@@ -4,7 +4,10 @@ Three calibration lines at one speed are one point of what a user scans; a loop 
 holds there and, measured, not much beyond (held out 0.24-0.76x ZN-PI over five seeds of one
 command). A `Family` states ranges instead: a factor on every shape's height, one on the square
 and sine pitch, the edge width as a fraction of the pitch, the features' drift from one line to
-the next (a fraction of the line, either way) and a factor on the scan speed. `draw_surfaces`
+the next (a fraction of the line, either way), a factor on the scan speed and how much the
+features' heights change from one line to the next (``jitter``: each line's heights times its own
+factor in 1 +- j, j drawn per run; particles, which every line crosses at another chord, change
+so; off by default). `draw_surfaces`
 gives every run of a replicated problem (`tuning.problem.replicate`) its own draw, keyed by the
 run's stream exactly as its noise is: every gain set meets the same draws (common random
 numbers), and the judging, selecting and fresh runs, which sit on disjoint streams, meet
@@ -32,7 +35,7 @@ from .calibration import SINE_POINTS, TABLE, pad_table, shape_sizes
 __all__ = ["Family", "FAMILY_AXES", "draw_factors", "draw_surfaces", "family_dict", "parse_family", "check_family"]
 
 NM, UM = 1e-9, 1e-6
-FAMILY_AXES = ("height", "pitch", "edge", "drift", "speed")
+FAMILY_AXES = ("height", "pitch", "edge", "drift", "speed", "jitter")
 _LOG_AXES = ("height", "pitch", "speed")  # factors, drawn log-uniform
 _TAG = 0x46414D  # the draws' own stream, apart from the noise's under the same seed
 
@@ -45,13 +48,15 @@ class Family:
     next as a fraction of the line (its sign drawn too), ``speed`` a factor on the scan speed. The
     defaults: 0.6-1.3x the heights, 0.8-1.25x the pitch, edges 0.5-3 % of it, 0-1 % of the line per
     line, 0.7-1.5x the speed (the envelope's corner, 1.5x faster over features 1.3x higher, is
-    the family's far corner; held out lie beyond it)."""
+    the family's far corner; held out lie beyond it); ``jitter`` j: every line's heights times
+    its own factor drawn uniformly in [1 - j, 1 + j] (default 0: lines alike but for the drift)."""
 
     height: tuple = (0.6, 1.3)
     pitch: tuple = (0.8, 1.25)
     edge: tuple = (0.005, 0.03)
     drift: tuple = (0.0, 0.01)
     speed: tuple = (0.7, 1.5)
+    jitter: tuple = (0.0, 0.0)
 
 
 # per axis (lowest, highest, the lowest allowed itself, what the values are)
@@ -61,6 +66,7 @@ _LIMITS = {
     "edge": (0.0, 0.2, False, "fractions of the pitch"),
     "drift": (0.0, 0.05, True, "fractions of the line"),
     "speed": (0.2, 5.0, True, "factors"),
+    "jitter": (0.0, 0.9, True, "fractions of the height"),
 }
 
 
@@ -123,14 +129,25 @@ def draw_factors(family: Family, seed: int, surface: int, stream: int) -> dict:
     ``seed`` (its own generator, so a run's draw is the same in any batch it is part of)."""
     rng = np.random.default_rng([_TAG, int(seed), int(surface), int(stream)])
     out = {}
-    for axis in FAMILY_AXES:
+    for axis in FAMILY_AXES[:-1]:  # the jitter's draws come after the rest: those stay as they were
         lo, hi = getattr(family, axis)
         u = rng.random()
         out[axis] = (
             float(np.exp(np.log(lo) + u * (np.log(hi) - np.log(lo)))) if axis in _LOG_AXES else lo + u * (hi - lo)
         )
     out["drift"] *= 1.0 if rng.random() < 0.5 else -1.0
+    lo, hi = family.jitter
+    out["jitter"] = lo + rng.random() * (hi - lo) if hi > 0 else 0.0
     return out
+
+
+def line_factors(family: Family, draw: dict, seed: int, surface: int, stream: int, lines: int) -> np.ndarray:
+    """Each of ``lines`` lines' height factor in the run ``draw`` (`draw_factors`): 1 +- its
+    jitter, uniform, from the run's own generator (all ones without jitter)."""
+    if draw["jitter"] == 0:
+        return np.ones(lines)
+    rng = np.random.default_rng([_TAG, int(seed), int(surface), int(stream), lines])
+    return 1.0 + draw["jitter"] * (2.0 * rng.random(lines) - 1.0)
 
 
 def _points(name: str, h: float, p: float, edge: float, line: float, covered: float):
@@ -190,7 +207,15 @@ def draw_surfaces(problem, line: float, scan_speed: float, *, seed: int, streams
             one = aj.profile(*pad_table(x, z, size, max(line, line * f["speed"])), scan_speed=speed)
             if problem.lines > 1:
                 shifts = -f["drift"] * line * np.arange(problem.lines)
-                one = aj.surfaces.stack([dataclasses.replace(one, x_start=float(x0)) for x0 in shifts])
+                scale = line_factors(family, f, seed, s, stream, problem.lines)
+                one = aj.surfaces.stack(
+                    [
+                        dataclasses.replace(one, x_start=float(x0), table_h=one.table_h * float(c))
+                        if c != 1
+                        else dataclasses.replace(one, x_start=float(x0))
+                        for x0, c in zip(shifts, scale, strict=True)
+                    ]
+                )
             row.append(one)
         out.append(row)
     return out
