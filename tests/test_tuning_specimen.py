@@ -176,8 +176,14 @@ def test_grad_ff_starts_from_the_grids_pick_on_a_topography_tune(monkeypatch, ob
     shared = {"ultimate": ultimate, "grid": grid}
     ctx = methods.Context(problem, stub, stub, {}, 2, "mean", {"start": dict(methods.DEFAULT_START)}, False, shared)
     seen = {}
-    monkeypatch.setattr(methods, "_gradient", lambda ctx, start, history: seen.setdefault("start", start))
-    methods.REGISTRY["grad-ff"](ctx)
+
+    def gradient(ctx, start, history):  # what the tuner would return, its start recorded
+        seen["start"] = start
+        return methods.MethodResult(dict(start), 0, 0, {}, {})
+
+    monkeypatch.setattr(methods, "_gradient", gradient)
+    result = methods.REGISTRY["grad-ff"](ctx)
+    assert result.parts["grad_ff_pick"] == seen["start"]  # for grad-adapt's start
     zn_pi = zn_rules(ultimate.ku, ultimate.tu)["pi"]
     expected = {"kp": 2.5, "ki": 3e3} if objective == "topography" else {"kp": zn_pi["kp"], "ki": zn_pi["ki"]}
     assert {k: seen["start"][k] for k in ("kp", "ki")} == pytest.approx(expected)
