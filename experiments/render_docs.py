@@ -430,9 +430,17 @@ RECORDS = {
     ),
     "image_speed.json": ("Image error against scan speed", "python experiments/image_speed.py", _rows()),
     "adaptive_images.json": (
-        "Self-retuning gains against fixed loops on the mixed sample (flat, 2 nm terraces, 20-30 nm particles)",
+        "Self-retuning gains against fixed loops on the mixed sample (flat, 2 nm terraces, 20-30 nm particles); "
+        "the tune's loops over heights 0.3-6x, drift 0-5 % of the line per line",
         "python experiments/adaptive_images.py --record results/adapt_tune_drift/results.json "
         "--default-record results/default_tune/results.json --hand",
+        _adaptive,
+    ),
+    "adaptive_images_jitter.json": (
+        "The same with the loops tuned over lines whose heights change from line to line (jitter)",
+        "python experiments/adaptive_images.py --record results/adapt_tune_jitter/results.json "
+        "--default-record results/default_tune/results.json --hand --out results/adaptive_images_jitter.json "
+        "--plot /tmp/adaptive_images_jitter.png",
         _adaptive,
     ),
     "fit_apd.json": ("Fitting synthetic APD curves", "python experiments/fit_apd.py", _fit),
