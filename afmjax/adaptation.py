@@ -47,7 +47,7 @@ import jax.numpy as jnp
 __all__ = [
     "ADAPTED",
     "height_estimate",
-    "height_scale",
+    "detrended_rms",
     "line_change",
     "schedule_weight",
     "scheduled",
@@ -66,18 +66,16 @@ def height_estimate(base, estimate, setpoint):
 
 def line_change(height, before):
     """How much a line's ``height`` estimate changed from ``before`` (the last scan in the same
-    direction, `height_estimate`, records on the last axis): `height_scale` of the difference."""
-    return height_scale(height - before, jnp.zeros_like(height), 0.0)
+    direction, `height_estimate`, records on the last axis): `detrended_rms` of the difference."""
+    return detrended_rms(height - before)
 
 
-def height_scale(base, estimate, setpoint):
-    """The RMS of a scan's height estimate b + (A_r - A) about its least-squares line, over its
-    records (last axis): ``base`` b, ``estimate`` A, ``setpoint`` A_r, all in one length unit,
-    which the result is in."""
-    h = height_estimate(base, estimate, setpoint)
-    n = h.shape[-1]
-    t = jnp.linspace(-1.0, 1.0, n, dtype=h.dtype)
-    centred = h - jnp.mean(h, axis=-1, keepdims=True)
+def detrended_rms(values):
+    """The RMS of ``values`` (records on the last axis) about their least-squares line (a tilt,
+    and an offset, are no change of the specimen's features)."""
+    n = values.shape[-1]
+    t = jnp.linspace(-1.0, 1.0, n, dtype=values.dtype)
+    centred = values - jnp.mean(values, axis=-1, keepdims=True)
     slope = jnp.sum(centred * t, axis=-1, keepdims=True) / jnp.maximum(jnp.sum(t * t), 1.0)
     return jnp.sqrt(jnp.mean((centred - slope * t) ** 2, axis=-1))
 

@@ -11,8 +11,8 @@ import pytest
 import afmjax as aj
 from afmjax.adaptation import (
     bumpless_shift,
+    detrended_rms,
     height_estimate,
-    height_scale,
     line_change,
     schedule_weight,
     scheduled,
@@ -46,17 +46,15 @@ def setup():
     return p, fixed, fixed_run, adaptive, run, start
 
 
-def test_height_scale_is_the_rms_about_the_fitted_line():
+def test_detrended_rms_removes_the_fitted_line():
     # a tilted line (removed) plus a +-1 square wave: RMS 1 whatever the tilt and the offset
     n = 400
     t = np.linspace(-1.0, 1.0, n)
     wave = np.where(np.arange(n) % 20 < 10, 1.0, -1.0)
-    base = 40.0 + 7.0 * t + wave
-    assert float(height_scale(jnp.asarray(base), jnp.full(n, 45.0), 45.0)) == pytest.approx(1.0, rel=2e-3)
+    assert float(detrended_rms(jnp.asarray(40.0 + 7.0 * t + wave))) == pytest.approx(1.0, rel=2e-3)
     # the amplitude error adds to the base: a tip pressed by e sat on a sample e higher
-    error = 0.5 * wave
-    got = float(height_scale(jnp.asarray(40.0 + wave), jnp.asarray(45.0 - error), 45.0))
-    assert got == pytest.approx(1.5, rel=2e-3)
+    h = height_estimate(jnp.asarray(40.0 + wave), jnp.asarray(45.0 - 0.5 * wave), 45.0)
+    np.testing.assert_allclose(np.asarray(h), 40.0 + 1.5 * wave)
 
 
 def test_line_change_is_the_rms_of_the_difference_about_its_line():
