@@ -313,8 +313,8 @@ def _picked(r: MethodResult) -> MethodResult:
     return r._replace(parts=r.parts | {"grad_ff_pick": dict(r.gains)})
 
 
-# grad-adapt's schedule starts with its midpoint at 2 nm, between the calibration shapes' 5 nm
-# features and their few-angstrom noise
+# grad-adapt's schedule starts with its midpoint at 2 nm of change from line to line: between the
+# few angstroms the noise changes a line by and a 5 nm calibration edge that moved
 ADAPT_START = {"adapt_height": 2e-9}
 
 
@@ -333,8 +333,8 @@ def _grad_adapt(ctx: Context) -> MethodResult:
     flat = {k: float(v) for k, v in flat.items()}
     # the tall set starts equal to the flat one: the start is that fixed loop exactly (the schedule
     # blends two equal sets), a candidate of the final pick, so the schedule must earn its place;
-    # measured: started at the grid's feedback (ZN-PI's gains on a tall family) it judged 0.55x
-    # ZN-PI where grad-ff's fixed loop judged 0.31x
+    # measured (with the first, height-scale schedule): started at the grid's feedback (ZN-PI's
+    # gains on a tall family) it judged 0.55x ZN-PI where grad-ff's fixed loop judged 0.31x
     start = flat | {"kp_tall": flat["kp"], "ki_tall": flat["ki"], "ff_gain_tall": flat["ff_gain"]} | ADAPT_START
     return _gradient(ctx, start, "history_adapt")
 
