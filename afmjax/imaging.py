@@ -117,29 +117,24 @@ def _rotated(size):
     return Sample("rotated", size, h, description=f"the grating rotated {ROTATION_DEG:g} deg (edges move line to line)")
 
 
-def _spheres(size):
-    centres = [(0.25, 0.3), (0.7, 0.35), (0.45, 0.75)]
-    cap_r, cap_h = size / 8, 8 * NM
-    radius = (cap_r**2 + cap_h**2) / (2 * cap_h)  # sphere through the cap's rim and top
-
-    def h(x, y):  # three spherical caps 8 nm high, base radius size/8, on a flat at 0
-        out = np.zeros(np.broadcast(x, y).shape)
-        for a, b in centres:
-            rho2 = (x - a * size) ** 2 + (y - b * size) ** 2
-            out = np.maximum(out, np.sqrt(np.maximum(radius**2 - rho2, 0.0)) - (radius - cap_h))
-        return out
-
-    return Sample("spheres", size, h, description="3 spherical caps, 8 nm high, on a flat")
-
-
 def _caps(x, y, size, caps, cap_r):
-    """Spherical caps (x, y, height as fractions of the side and metres) of base radius ``cap_r``."""
+    """Spherical caps (x, y as fractions of the side, height [m]) of base radius ``cap_r`` [m] on a
+    flat at 0."""
     out = np.zeros(np.broadcast(x, y).shape)
     for a, b, cap_h in caps:
         radius = (cap_r**2 + cap_h**2) / (2 * cap_h)  # sphere through the cap's rim and top
         rho2 = (x - a * size) ** 2 + (y - b * size) ** 2
         out = np.maximum(out, np.sqrt(np.maximum(radius**2 - rho2, 0.0)) - (radius - cap_h))
     return out
+
+
+def _spheres(size):
+    caps = [(0.25, 0.3, 8 * NM), (0.7, 0.35, 8 * NM), (0.45, 0.75, 8 * NM)]
+
+    def h(x, y):  # three spherical caps 8 nm high, base radius size/8, on a flat at 0
+        return _caps(x, y, size, caps, size / 8)
+
+    return Sample("spheres", size, h, description="3 spherical caps, 8 nm high, on a flat")
 
 
 def _mixed(size):
