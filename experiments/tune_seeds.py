@@ -3,14 +3,15 @@
     python experiments/tune_seeds.py [--seeds 0,1,2,3,4] [--args "..."]
 
 Each seed runs `afmjax tune`'s problem and search (its flags parsed as the CLI parses them,
-``--args`` added: the problem's flags, --steps, --starts, --race-fraction, --finalists, --screen, --learning-rate) with
-methods zn and grad-ff, in this process: ZN-PI first (the sample budget and grad-ff's start),
-then grad-ff, whose search does not depend on the grid or zn-ff (on the ISE objective), so its pick
-is the default tune's. Each pick is judged as the tune judges it (32 runs per surface, paired to
+``--args`` added: the problem's flags, --steps, --starts, --race-fraction, --finalists, --screen,
+--learning-rate, --stall) with methods zn and grad-ff, in this process: ZN-PI first (the sample
+budget and grad-ff's start), then grad-ff, whose search does not depend on the grid or zn-ff (on
+the ISE objective), so its pick is the default tune's. Each pick is judged as the tune judges it (32 runs per surface, paired to
 ZN-PI; held out: twice the speed, another square, fresh noise). The search's own best (before
 `tuning.finalist.final_pick`) is judged on the same runs, so both selections of one search path
 sit side by side. Prints a row per seed and the spread over seeds (median, max / median - 1),
-and writes results/tune_seeds.json with the machine and versions after every seed.
+and writes results/tune_seeds.json with the machine and versions after every seed, each seed's
+search path with it (every iteration's value, the work), to judge a stopping rule on afterwards.
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ def main(argv=None):
             continue
         t0 = time.perf_counter()
         how = dict(steps=flags.steps, starts=flags.starts, race_fraction=flags.race_fraction, finalists=flags.finalists)
-        how |= dict(screen=flags.screen, learning_rate=flags.learning_rate)
+        how |= dict(screen=flags.screen, learning_rate=flags.learning_rate, stall=flags.stall)
         comp = tuning.compare(problem, methods=("zn", "grad-ff"), seed=seed, progress=False, **how)
         wall = time.perf_counter() - t0
         zn, ff = comp.results
@@ -106,6 +107,17 @@ def main(argv=None):
                 "picked": ff["final"]["picked"],
                 "incumbent": ff["final"].get("incumbent"),
                 "finalists": ff["final"]["finalists"],
+            },
+            # the search's path, for judging a stopping rule on it afterwards
+            "path": {
+                "history": [
+                    {k: r.get(k) for k in ("iteration", "chain", "exact_objective")}
+                    for r in comp.extra.get("history_ff", [])
+                ],
+                "chains": ff.get("chains"),
+                "screen": ff.get("screen"),
+                "evaluations": ff["evaluations"],
+                "trajectory_steps": ff["trajectory_steps"],
             },
             "search": {
                 "gains": search,

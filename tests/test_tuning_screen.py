@@ -85,10 +85,11 @@ def test_raced_chains_start_from_their_origins(small):
 
 def test_the_search_screens_over_lines_and_not_on_one_line(capsys):
     from tuning.cli import main
-    from tuning.methods import search_defaults
+    from tuning.methods import STALL, search_defaults
 
-    assert search_defaults(tuning.make_problem(lines=4)) == {"steps": 12, "learning_rate": 0.3, "screen": 128}
-    assert search_defaults(tuning.make_problem()) == {"steps": 24, "learning_rate": 1.0, "screen": 0}
+    over_lines = {"steps": 12, "learning_rate": 0.3, "screen": 128, "stall": STALL}
+    assert search_defaults(tuning.make_problem(lines=4)) == over_lines
+    assert search_defaults(tuning.make_problem()) == {"steps": 24, "learning_rate": 1.0, "screen": 0, "stall": 0}
     assert main(["tune", "--dry-run", "--no-calibrate"]) == 0
     out = capsys.readouterr().out
     assert "grad-ff's screen: 128 points" in out and "2 chains of 12," in out
@@ -96,3 +97,5 @@ def test_the_search_screens_over_lines_and_not_on_one_line(capsys):
     out = capsys.readouterr().out
     assert "screen" not in out and "2 chains of 20," in out
     assert main(["tune", "--dry-run", "--no-calibrate", "--screen", "8"]) == 2  # too few to screen
+    assert main(["tune", "--dry-run", "--no-calibrate", "--stall", "-1"]) == 2
+    assert "--stall" in capsys.readouterr().err

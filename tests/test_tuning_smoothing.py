@@ -85,11 +85,51 @@ def test_lockstep_chains_are_the_chains_alone():
     start = {"kp": 1.0, "ki": 1e4}
     opts = dict(robust="mean", weights=(0.0, 0.0, 0.0), truncate=None, gradient="smoothing", directions=2, sigma=0.1)
     evaluators = _evaluators(None, exact, tuple(start), **opts)
-    together = _lockstep(exact, [start, start], evaluators, starts=2, steps=3, seed=5, progress=False, directions=2)
-    for k in range(2):
-        alone = tuning.autotune(None, exact, start, steps=3, seed=5 + k, evaluators=evaluators, progress=False, **opts)
-        assert [r["gains"] for r in together[k].history] == [r["gains"] for r in alone.history]
-        assert together[k].objective == alone.objective
+    for stall in (None, 1):  # 1: a chain ends at its first iteration without a new best
+        together = _lockstep(
+            exact, [start, start], evaluators, starts=2, steps=4, seed=5, stall=stall, progress=False, directions=2
+        )
+        for k in range(2):
+            alone = tuning.autotune(
+                None, exact, start, steps=4, seed=5 + k, stall=stall, evaluators=evaluators, progress=False, **opts
+            )
+            assert [r["gains"] for r in together[k].history] == [r["gains"] for r in alone.history]
+            assert together[k].objective == alone.objective
+            values = [r["exact_objective"] for r in alone.history]
+            worse = [i for i in range(1, len(values)) if values[i] >= min(values[:i])]
+            ran = 4 if stall is None or not worse else worse[0] + 1  # through its first non-improving iteration
+            assert len(values) == ran
+
+
+def _driven(values, **options):
+    """A smoothing chain (`_chain`) sent ``values`` in turn (a zero gradient): the points it asked
+    for and its result."""
+    from tuning.autotune import _chain
+
+    opts = dict(steps=len(values), learning_rate=0.1, clip=1e9, eval_every=3, patience=4, directions=2) | options
+    lower, upper = jnp.full(2, -20.0), jnp.full(2, 20.0)
+    start = {"kp": 1.0, "ki": 1.0}
+    chain = _chain(None, ("kp", "ki"), start, lower, upper, jnp.float32, gradient="smoothing", progress=False, **opts)
+    asked, (x, _) = 0, next(chain)
+    try:
+        while True:
+            asked += 1
+            x, _ = chain.send((jnp.float32(values[asked - 1]), jnp.zeros(2, jnp.float32)))
+    except StopIteration as stop:
+        return asked, stop.value
+
+
+def test_a_stalled_chain_ends_after_its_stall_and_keeps_its_best():
+    # every iteration's value is exact on the same runs: 'stall' iterations in a row without a new
+    # best end the chain; a new best (here the 5th value) resets the count; None runs every step
+    values = [5.0, 4.0, 4.5, 4.6, 3.0, 3.5, 3.6, 3.7, 3.8]
+    assert _driven(values, stall=2)[0] == 4  # 4.5, 4.6 after the best 4.0
+    asked, result = _driven(values, stall=3)
+    assert asked == 8 and result.objective == 3.0  # 3.5, 3.6, 3.7 after the best 3.0
+    assert _driven(values, stall=None)[0] == len(values)
+    assert _driven([1.0] + [float("nan")] * 4, stall=2)[0] == 3  # a non-finite value is no new best
+    with pytest.raises(aj.ParameterError, match="stall"):
+        tuning.raced(None, None, {"kp": 1.0}, starts=2, steps=6, stall=0, gradient="smoothing", progress=False)
 
 
 def test_a_rejected_step_is_taken_back_half_way_without_rerunning_its_origin():

@@ -7,7 +7,9 @@ and undoes any step that raised the smooth objective (its forward value is exact
 gradient is truncated) or made it non-finite, halving the step size and resetting Adam's
 moments. Every ``eval_every`` iterations the current gains are evaluated on the exact
 hybrid model, and the best exact-mode gains seen are kept; the tuner stops after ``steps``
-iterations or when ``patience`` exact evaluations in a row brought no improvement.
+iterations or when ``patience`` exact evaluations in a row brought no improvement. With the
+smoothing gradient every iteration is an exact evaluation, and ``stall`` iterations in a row
+without a new best end a chain.
 """
 
 from __future__ import annotations
@@ -120,6 +122,7 @@ def autotune(
     clip: float = 1.0,
     eval_every: int = 3,
     patience: int = 4,
+    stall: int | None = None,
     robust: str = "mean",
     weights=(0.0, 0.0, 0.0),
     truncate: float | None = 20.0,
@@ -146,7 +149,9 @@ def autotune(
     ``evaluators``: the compiled (objective, value-and-gradient, batched value-and-gradient or
     None) of `_evaluators` for these settings, which `raced`'s chains share (built here when None).
     ``deadline``: a `time.perf_counter` time by which the iterations end: none starts that the
-    last one's duration says would end after it (the best so far is kept; ``history`` is short)."""
+    last one's duration says would end after it (the best so far is kept; ``history`` is short).
+    ``stall``: with the smoothing gradient, the chain ends after this many iterations in a row
+    without a new best value on ``exact`` (None: it runs its ``steps``)."""
     if gradient not in GRADIENTS:
         raise aj.ParameterError("gradient", gradient, f"one of {', '.join(GRADIENTS)}")
     if gradient == "smoothing" and not (isinstance(directions, int) and directions >= 1):
@@ -155,6 +160,7 @@ def autotune(
         raise aj.ParameterError("sigma", sigma, "a smoothing width > 0 (log units)")
     if smooth is None and gradient != "smoothing":
         raise aj.ParameterError("smooth", smooth, f"a smooth-mode Prepared for the {gradient} gradient")
+    _check_stall(stall)
     names = tuple(start)
     for name, value in start.items():
         if not (np.isfinite(value) and value > 0):
@@ -188,6 +194,7 @@ def autotune(
         clip=clip,
         eval_every=eval_every,
         patience=patience,
+        stall=stall,
         gradient=gradient,
         directions=directions,
         progress=progress,
@@ -238,6 +245,7 @@ def _chain(
     directions,
     progress,
     deadline=None,
+    stall=None,
 ):
     """One tuner chain as a generator: it yields (log point, iteration) and is sent back that
     point's (value, gradient); it returns its `TuneResult` (`_drive` runs chains). ``deadline``:
@@ -253,7 +261,7 @@ def _chain(
     optimiser = optax.chain(optax.clip_by_global_norm(clip), optax.adam(learning_rate))
     state = optimiser.init(log_g)
     best = (float("inf"), None)
-    history, n_grad, n_exact, stale = [], 1, 0, 0
+    history, n_grad, n_exact, stale, stalled = [], 1, 0, 0, 0
     previous = None  # the last accepted point, for backing off a bad step
     best_smooth, step_scale = float("inf"), 1.0
     bar = aj.progress.bar(steps, desc="gradient tuner", unit="iteration", quiet=not progress)
@@ -271,9 +279,12 @@ def _chain(
         if gradient == "smoothing" and finite:  # the value is already the exact one, on the same runs
             row["exact_objective"] = float(value)
             if float(value) < best[0]:
-                best, stale = (float(value), gains), 0
-            elif it % eval_every == 0:
-                stale += 1
+                best, stale, stalled = (float(value), gains), 0, 0
+            else:
+                stalled += 1
+                stale += it % eval_every == 0
+        elif gradient == "smoothing":
+            stalled += 1
         elif finite and (it % eval_every == 0 or it == steps - 1):
             exact_value = float(exact_loss(jnp.exp(log_g)))
             n_exact += 1
@@ -286,7 +297,7 @@ def _chain(
         exact_txt = f", exact {row['exact_objective']:.4g}" if row["exact_objective"] is not None else ""
         bar.set_postfix_str(f"smooth {float(value):.4g}{exact_txt}", refresh=False)
         bar.update(1)
-        if stale >= patience:
+        if stale >= patience or (stall is not None and stalled >= stall):
             break
         # the forward value is the whole run's (only the gradient is truncated): a step that raised
         # it (by more than its 2 % scatter) or left it non-finite is taken back half way and the step
@@ -343,6 +354,7 @@ def raced(
         raise aj.ParameterError("starts", starts, "a whole number of tuner chains >= 1")
     if not (0.0 < race_fraction <= 1.0):
         raise aj.ParameterError("race_fraction", race_fraction, "a fraction of the steps in (0, 1]")
+    _check_stall(options.get("stall"))
     origins = [dict(start)] * starts if origins is None else list(origins)
     if len(origins) != starts or any(set(o) != set(start) for o in origins):
         raise aj.ParameterError("origins", origins, f"{starts} starting points over {', '.join(start)}")
@@ -422,14 +434,18 @@ def raced(
 def _lockstep(exact: Prepared, origins, evaluators, *, starts, steps, seed, progress, deadline=None, **options):
     """``starts`` smoothing chains of ``steps`` from ``origins`` (seeds ``seed``, ``seed`` + 1, ...), every
     round's probes of every chain one vmapped call (the batch padded to ``starts`` chains with
-    copies, so that one compilation serves every round): as many calls as one chain makes.
+    copies, so that one compilation serves every round): as many calls as one chain makes; once
+    the others have stalled (``stall``), the last one's probes alone, in the one-chain program.
     Each chain's numbers are those it has run alone."""
     t0 = time.perf_counter()
     defaults = {k: v.default for k, v in inspect.signature(autotune).parameters.items()}
-    opts = {k: options.get(k, defaults[k]) for k in ("learning_rate", "clip", "eval_every", "patience", "directions")}
+    opts = {
+        k: options.get(k, defaults[k])
+        for k in ("learning_rate", "clip", "eval_every", "patience", "stall", "directions")
+    }
     names = tuple(origins[0])
     lower, upper = (jnp.asarray(b, exact.initial.dtype) for b in log_bounds(names))
-    exact_loss, _, many = evaluators
+    exact_loss, single, many = evaluators
     chains = [
         _chain(
             exact_loss,
@@ -449,6 +465,9 @@ def _lockstep(exact: Prepared, origins, evaluators, *, starts, steps, seed, prog
     roots = [jax.random.key(seed + k) for k in range(starts)]
 
     def evaluate(points):
+        if len(points) == 1 < starts:  # the others stalled: the one chain's own program (the continuation's)
+            i, lg, it = points[0]
+            return [single(np.asarray(lg), jax.random.fold_in(roots[i], it))]
         rows = points + [points[-1]] * (starts - len(points))  # a fixed batch: one compilation
         x = np.stack([np.asarray(lg) for _, lg, _ in rows])
         keys = np.stack([np.asarray(jax.random.key_data(jax.random.fold_in(roots[i], it))) for i, _, it in rows])
@@ -457,6 +476,11 @@ def _lockstep(exact: Prepared, origins, evaluators, *, starts, steps, seed, prog
 
     results = _drive(chains, evaluate)
     return [r._replace(wall_s=time.perf_counter() - t0) for r in results]
+
+
+def _check_stall(stall) -> None:
+    if stall is not None and not (isinstance(stall, int | np.integer) and not isinstance(stall, bool) and stall >= 1):
+        raise aj.ParameterError("stall", stall, "a whole number of iterations >= 1, or None (no stopping on a stall)")
 
 
 def _evaluators(

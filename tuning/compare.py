@@ -112,6 +112,7 @@ def compare(
     time_budget_s: float | None = None,
     finalists: int = FINALISTS,
     screen: int | None = None,
+    stall: int | None = None,
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` and judge every result on the same exact runs.
 
@@ -176,6 +177,8 @@ def compare(
         screen: grad-ff first screens this many points of its search box on one run per surface
             and starts its chains from the best (`tuning.screen`); 0: every chain at ZN-PI's point;
             None: `search_defaults`'.
+        stall: a smoothing chain ends after this many iterations without a new best (0: never;
+            None: `search_defaults`').
 
     Returns:
         A `Comparison`: ``results`` (one dict per method), the judge's prepared problem and
@@ -200,8 +203,10 @@ def compare(
     if robust not in ("mean", "worst"):
         raise aj.ParameterError("robust", robust, "mean or worst")
     start = default_start(problem) if start is None else dict(start)
-    given = dict(steps=steps, learning_rate=learning_rate, screen=screen)
-    steps, learning_rate, screen = (v if v is not None else search_defaults(problem)[k] for k, v in given.items())
+    given = dict(steps=steps, learning_rate=learning_rate, screen=screen, stall=stall)
+    steps, learning_rate, screen, stall = (
+        v if v is not None else search_defaults(problem)[k] for k, v in given.items()
+    )
     if not (isinstance(screen, int) and (screen == 0 or screen >= 2)):
         raise aj.ParameterError("screen", screen, "0 (no screen) or a whole number >= 2 of points screened")
     auto_kp, auto_ki = gain_ranges(problem)
@@ -222,34 +227,6 @@ def compare(
     judges = {problem.q_effective: replicate(exact, replicas, **noise)}
     judge = judges[problem.q_effective]
     results, extra = [], {}
-    settings = {
-        "problem": problem_dict(problem),
-        "replicas": replicas,
-        "select_replicas": select_replicas,
-        "robust": robust,
-        "grid": grid,
-        "kp_range": list(kp_range),
-        "ki_range": list(ki_range),
-        "start": start,
-        "steps": steps,
-        "learning_rate": learning_rate,
-        "starts": starts,
-        "race_fraction": race_fraction,
-        "truncate": truncate,
-        "traces": traces,
-        "replica_noise": replica_noise,
-        "temperature": temperature if replica_noise != "offset" else None,
-        "detector_noise": detector_noise if replica_noise == "instrument" else None,
-        "gradient": gradient,
-        "max_dissipation_aj": max_dissipation_aj,
-        "max_force_nn": max_force_nn,
-        "references": references,
-        "held_out": held_out,
-        "seed": seed,
-        "finalists": finalists,
-        "screen": screen,
-    }
-    keep = Kept(out, settings) if out is not None else None
     options = dict(
         grid=grid,
         kp_range=kp_range,
@@ -265,7 +242,23 @@ def compare(
         seed=seed,
         finalists=finalists,
         screen=screen,
+        stall=stall,
     )
+    settings = {k: v for k, v in options.items() if k != "grid_out"} | {
+        "problem": problem_dict(problem),
+        "replicas": replicas,
+        "select_replicas": select_replicas,
+        "robust": robust,
+        "traces": traces,
+        "replica_noise": replica_noise,
+        "temperature": temperature if replica_noise != "offset" else None,
+        "detector_noise": detector_noise if replica_noise == "instrument" else None,
+        "max_dissipation_aj": max_dissipation_aj,
+        "max_force_nn": max_force_nn,
+        "references": references,
+        "held_out": held_out,
+    }
+    keep = Kept(out, settings) if out is not None else None
     labels = surface_labels(problem)
     judging = []  # seconds each judged evaluation took, for the time budget's reserve
 

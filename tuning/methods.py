@@ -53,13 +53,19 @@ def default_start(problem) -> dict:
     return DEFAULT_START | {"ki": DEFAULT_START["ki"] * ki_lo / KI_RANGE[0]}
 
 
+# over lines a chain ends after this many iterations without a new best on its selecting runs
+# (0: never; being measured on five seeds of the default tune, `experiments/tune_seeds.py`)
+STALL = 0
+
+
 def search_defaults(problem: Problem) -> dict:
     """The gradient search's defaults on ``problem``: over several lines grad-ff screens
     `tuning.screen.SCREEN_POINTS` points first and its chains refine from the best (12 steps
-    of 0.3 in log units); on one line, where no method screens, 24 steps of 1.0 from the start."""
+    of 0.3 in log units, a chain ending after `STALL` without a new best); on one line, where
+    no method screens, 24 steps of 1.0 from the start, every one run."""
     if problem.lines > 1:
-        return {"steps": 12, "learning_rate": 0.3, "screen": SCREEN_POINTS}
-    return {"steps": 24, "learning_rate": 1.0, "screen": 0}
+        return {"steps": 12, "learning_rate": 0.3, "screen": SCREEN_POINTS, "stall": STALL}
+    return {"steps": 24, "learning_rate": 1.0, "screen": 0, "stall": 0}
 
 
 # grad-ff's feedforward start (its gains start at ZN-PI's): the untuned defaults
@@ -256,6 +262,7 @@ def _gradient(ctx: Context, start: dict, history: str, screened: dict | None = N
         deadline=o.get("deadline"),
         race_fraction=o.get("race_fraction", RACE_FRACTION),
         origins=origins,
+        stall=o.get("stall") or None,
     )
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
     instrument = "q_effective" in start
@@ -264,7 +271,7 @@ def _gradient(ctx: Context, start: dict, history: str, screened: dict | None = N
     info = {"chains": list(tuned.chains)} if tuned.chains else {}  # each raced chain's best, for the record
     if screened is not None:
         info["screen"] = {"points": n_screen - len(groups[0]), "best": groups[0][0][0], "wall_s": screened["wall_s"]}
-    if o.get("deadline") is not None:  # what the time budget left of the planned iterations
+    if o.get("deadline") is not None or o.get("stall"):  # what the time budget or a stall left of the plan
         info["iterations"] = [len(tuned.history), o["steps"]]  # the winning path's, run and planned
     gains, more_eval, more = _finally(ctx, tuned.gains, [*tuned.points, *groups], info, instrument)
     return MethodResult(gains, n_eval + more_eval, work + more, info, {history: tuned.history})

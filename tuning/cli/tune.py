@@ -127,6 +127,13 @@ def add_arguments(p):
         "and starts its chains from the best, confirmed on the selecting runs (0: from ZN-PI's point; default 128)",
     )
     p.add_argument(
+        "--stall",
+        type=int,
+        default=None,
+        help="a gradient chain ends after this many iterations without a new best on its selecting runs "
+        "(0: it runs its --steps; default 3 over several lines, 0 on one)",
+    )
+    p.add_argument(
         "--out",
         help="folder for the plots and results.json; finished methods are kept there and a "
         "rerun of the same command resumes",
@@ -225,6 +232,8 @@ def run(args) -> int:
         raise aj.ParameterError("--race-fraction", args.race_fraction, "a fraction of --steps in (0, 1]")
     if not (args.screen == 0 or 16 <= args.screen <= 4096):
         raise aj.ParameterError("--screen", args.screen, "0 (off) or 16 to 4096 points screened")
+    if not 0 <= args.stall <= 64:
+        raise aj.ParameterError("--stall", args.stall, "0 (off) or 1 to 64 iterations without a new best")
     if not 0 <= args.finalists <= 64:
         raise aj.ParameterError("--finalists", args.finalists, "0 to 64 points re-selected (0: off)")
     budget = args.max_dissipation_aj
@@ -264,6 +273,7 @@ def run(args) -> int:
         select_replicas=args.select_replicas,
         finalists=args.finalists,
         screen=args.screen,
+        stall=args.stall,
         max_dissipation_aj=budget,
         max_force_nn=force,
         references=not args.no_references,
