@@ -21,6 +21,7 @@ def test_draws_lie_in_the_stated_ranges_and_fill_them():
         drift=(0.002, 0.004),
         speed=(0.7, 1.4),
         jitter=(0.1, 0.3),
+        surge=(1.5, 3.0),
     )
     draws = [draw_factors(family, 0, s, k) for s in range(3) for k in range(400)]
     for axis in FAMILY_AXES:
@@ -57,6 +58,27 @@ def test_jitter_scales_each_line_within_its_bounds_and_leaves_the_other_draws():
             np.testing.assert_allclose(h, h0 * top[:, None], rtol=1e-6, atol=1e-15)
             np.testing.assert_array_equal(np.asarray(blocks[s][k].x_start), np.asarray(plain[s][k].x_start))
     assert draw_factors(Family(), 0, 1, 5)["jitter"] == 0.0
+
+
+def test_a_surge_scales_the_later_lines_of_a_run_and_leaves_the_other_draws():
+    # the later half of a run's lines (from line lines // 2) times the run's one drawn factor; the
+    # draws before it (jitter's included) are those of a family without the axis
+    problem = tuning.make_problem(lines=4, family=Family(jitter=(0.2, 0.2), surge=(2.0, 4.0)), periods=40.0)
+    line = line_of(problem)
+    blocks = draw_surfaces(problem, line, problem.scan_speed, seed=0, streams=np.arange(3))
+    jittered = tuning.make_problem(lines=4, family=Family(jitter=(0.2, 0.2)), periods=40.0)
+    plain = draw_surfaces(jittered, line, problem.scan_speed, seed=0, streams=np.arange(3))
+    for k in range(3):
+        a, b = draw_factors(problem.family, 0, 2, k), draw_factors(jittered.family, 0, 2, k)
+        assert 2.0 <= a["surge"] <= 4.0 and b["surge"] == 1.0
+        assert {x: v for x, v in a.items() if x != "surge"} == {x: v for x, v in b.items() if x != "surge"}
+        h, h0 = np.asarray(blocks[2][k].table_h), np.asarray(plain[2][k].table_h)  # the square
+        factor = h.max(axis=1) / h0.max(axis=1)
+        np.testing.assert_allclose(factor[:2], 1.0, rtol=1e-6)
+        np.testing.assert_allclose(factor[2:], draw_factors(problem.family, 0, 2, k)["surge"], rtol=1e-6)
+    assert draw_factors(Family(), 0, 1, 5)["surge"] == 1.0
+    with pytest.raises(aj.ParameterError, match="surge"):
+        parse_family("surge=0.01:2", 4)
 
 
 def test_a_runs_draw_is_its_streams_whatever_the_batch():
