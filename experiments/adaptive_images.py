@@ -48,6 +48,7 @@ SELECT_KEYS = 1000  # the specimen-tuned grid selects on keys from here: none ju
 GRID_KP = np.geomspace(1.0, 20.0, 7)
 GRID_KI = np.geomspace(1e3, 1e5, 7)
 SHORT = {"grad-ff (default tune)": "default grad-ff", "schedule by hand": "by hand"}  # the figure's row labels
+SPECIMEN_SETTINGS = ("select_seeds", "lines", "pixels", "size_um", "speed_um_s")  # what the specimen grid rests on
 HAND_HEIGHT = 2e-9  # the hand schedule's midpoint: between the flat third's and the particles' line changes
 
 
@@ -89,6 +90,12 @@ def main(argv=None):
     ap.add_argument("--size-um", type=float, default=0.5)
     ap.add_argument("--speed-um-s", type=float, default=250.0)
     ap.add_argument("--hand", action="store_true", help="also the schedule with sets by hand (needs --default-record)")
+    ap.add_argument(
+        "--specimen-from",
+        default=None,
+        help="an earlier record of this script on the same specimen and settings: its specimen-tuned fixed loop "
+        "instead of the grid again (the grid's images are keyed alike: the same loop)",
+    )
     ap.add_argument("--out", default=results_path("adaptive_images.json"))
     ap.add_argument("--plot", default=os.path.join(HERE, "..", "docs", "img", "adaptive_images.png"))
     args = ap.parse_args(argv)
@@ -120,11 +127,21 @@ def main(argv=None):
     # the fixed loop tuned on this specimen: the grid's best mean RMSE on the selection keys
     t0 = time.perf_counter()
     scores = {}
-    for kp in GRID_KP:
-        for ki in GRID_KI:
-            g = {"kp": float(kp), "ki": float(ki)}
-            rmse = [image(g, SELECT_KEYS + k).topography_rmse_nm for k in range(args.select_seeds)]
-            scores[(float(kp), float(ki))] = float(np.mean(rmse))
+    if args.specimen_from:
+        with open(args.specimen_from) as fh:
+            earlier = json.load(fh)
+        mine = {k: v for k, v in vars(args).items() if k in SPECIMEN_SETTINGS}
+        theirs = {k: v for k, v in earlier["settings"].items() if k in SPECIMEN_SETTINGS}
+        if mine != theirs:
+            raise SystemExit(f"--specimen-from {args.specimen_from}: made with {theirs}, not {mine}")
+        grid = earlier["specimen_grid"]
+        scores = {tuple(grid["best"]): grid["best_rmse_nm"]}
+    else:
+        for kp in GRID_KP:
+            for ki in GRID_KI:
+                g = {"kp": float(kp), "ki": float(ki)}
+                rmse = [image(g, SELECT_KEYS + k).topography_rmse_nm for k in range(args.select_seeds)]
+                scores[(float(kp), float(ki))] = float(np.mean(rmse))
     best = min(scores, key=scores.get)
     loops["fixed, tuned on this specimen"] = {"kp": best[0], "ki": best[1]}
     if args.hand and "grad-ff (default tune)" in loops:
