@@ -503,6 +503,16 @@ RECORDS = {
         'python experiments/tune_seeds.py --args "--steps 8" --record results/tune_seeds_steps_8.json',
         _seeds,
     ),
+    "stall_rule.json": (
+        "Stopping a stalled chain, replayed on the five seeds' search paths (no stopping rule when they ran)",
+        "python experiments/stall_rule.py --record results/tune_seeds_base.json --stall 2,3,4,5",
+        _rows(["stall", "seed", "continued", "best_at", "saved_fraction", "pick_unchanged", "ratio", "held_out"]),
+    ),
+    "tune_seeds_stall.json": (
+        "The default tune's grad-ff with chains stopped after 3 iterations without a new best (the default now)",
+        "python experiments/tune_seeds.py --record results/tune_seeds_stall.json",
+        _seeds,
+    ),
     "step_fidelity.json": (
         "grad-ff's screen points scored at coarser time steps: does the ranking hold? (24 points, 8 runs a surface)",
         "python experiments/step_fidelity.py --dt-ns 8,12,16",
