@@ -4,15 +4,15 @@
 
 Each seed runs `afmjax tune`'s problem and search (its flags parsed as the CLI parses them,
 ``--args`` added: the problem's flags, --steps, --starts, --race-fraction, --finalists, --screen,
---learning-rate, --stall, --select-replicas) with methods zn and grad-ff, in this process: ZN-PI first (the sample
-budget and grad-ff's start), then grad-ff, whose search does not depend on the grid or zn-ff (on
-the ISE objective), so its pick is the default tune's. Each pick is judged as the tune judges it
-(32 runs per surface, paired to ZN-PI; held out: twice the speed, another square, fresh noise).
-The search's own best (before `tuning.finalist.final_pick`) is judged on the same runs, so both
-selections of one search path sit side by side. Prints a row per seed and the spread over seeds
-(median, max / median - 1), and writes results/tune_seeds.json with the machine and versions
-after every seed, each seed's search path with it (every iteration's value, the work), to judge
-a stopping rule on afterwards (`experiments/stall_rule.py`).
+--learning-rate, --stall, --select-replicas, --directions) with methods zn and grad-ff, in this
+process: ZN-PI first (the sample budget and grad-ff's start), then grad-ff, whose search does not
+depend on the grid or zn-ff (on the ISE objective), so its pick is the default tune's. Each pick is
+judged as the tune judges it (32 runs per surface, paired to ZN-PI; held out: twice the speed,
+another square, fresh noise). The search's own best (before `tuning.finalist.final_pick`) is judged
+on the same runs, so both selections of one search path sit side by side. Prints a row per seed and
+the spread over seeds (median, max / median - 1), and writes results/tune_seeds.json with the
+machine and versions after every seed, each seed's search path with it (every iteration's value,
+the work), to judge a stopping rule on afterwards (`experiments/stall_rule.py`).
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         how = dict(steps=flags.steps, starts=flags.starts, race_fraction=flags.race_fraction, finalists=flags.finalists)
         how |= dict(screen=flags.screen, learning_rate=flags.learning_rate, stall=flags.stall)
-        how |= dict(select_replicas=flags.select_replicas)
+        how |= dict(select_replicas=flags.select_replicas, directions=flags.directions)
         comp = tuning.compare(problem, methods=("zn", "grad-ff"), seed=seed, progress=False, **how)
         wall = time.perf_counter() - t0
         zn, ff = comp.results

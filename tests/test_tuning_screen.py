@@ -85,11 +85,12 @@ def test_raced_chains_start_from_their_origins(small):
 
 def test_the_search_screens_over_lines_and_not_on_one_line(capsys):
     from tuning.cli import main
-    from tuning.methods import STALL, search_defaults
+    from tuning.methods import DIRECTIONS, STALL, search_defaults
 
-    over_lines = {"steps": 12, "learning_rate": 0.3, "screen": 128, "stall": STALL}
+    over_lines = {"steps": 12, "learning_rate": 0.3, "screen": 128, "stall": STALL, "directions": DIRECTIONS}
+    one_line = {"steps": 24, "learning_rate": 1.0, "screen": 0, "stall": 0, "directions": 4}
     assert search_defaults(tuning.make_problem(lines=4)) == over_lines
-    assert search_defaults(tuning.make_problem()) == {"steps": 24, "learning_rate": 1.0, "screen": 0, "stall": 0}
+    assert search_defaults(tuning.make_problem()) == one_line
     assert main(["tune", "--dry-run", "--no-calibrate"]) == 0
     out = capsys.readouterr().out
     assert "grad-ff's screen: 128 points" in out and "2 chains of 12," in out

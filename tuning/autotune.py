@@ -502,7 +502,15 @@ def _evaluators(
     return exact_loss, lambda lg, key: ad(lg), None
 
 
-def time_rounds(exact: Prepared, start: dict, *, starts: int = 1, robust: str = "mean", seed: int = 0) -> dict:
+def time_rounds(
+    exact: Prepared,
+    start: dict,
+    *,
+    starts: int = 1,
+    robust: str = "mean",
+    seed: int = 0,
+    directions: int = SMOOTHING_DIRECTIONS,
+) -> dict:
     """What one iteration of the smoothing tuner costs on this machine: each of its two programs
     (``starts`` chains in lockstep, the race's, and one chain, the continuation's; one if
     ``starts`` is 1) compiled and run once on ``exact`` (the selecting runs) from ``start``.
@@ -518,7 +526,7 @@ def time_rounds(exact: Prepared, start: dict, *, starts: int = 1, robust: str = 
         weights=(0.0, 0.0, 0.0),
         truncate=None,
         gradient="smoothing",
-        directions=SMOOTHING_DIRECTIONS,
+        directions=directions,
         sigma=0.1,
     )
     many = ev[2]
@@ -537,7 +545,7 @@ def time_rounds(exact: Prepared, start: dict, *, starts: int = 1, robust: str = 
         out[label] = max(first - overhead, 0.0)
         compile_s += overhead
     out.setdefault("race_s", out["single_s"])
-    return out | {"compile_s": compile_s, "trajectory_steps": (2 * SMOOTHING_DIRECTIONS + 1) * evaluation_steps(exact)}
+    return out | {"compile_s": compile_s, "trajectory_steps": (2 * directions + 1) * evaluation_steps(exact)}
 
 
 def race_length(steps: int, starts: int, race_fraction: float = RACE_FRACTION) -> int:

@@ -113,6 +113,7 @@ def compare(
     finalists: int = FINALISTS,
     screen: int | None = None,
     stall: int | None = None,
+    directions: int | None = None,
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` and judge every result on the same exact runs.
 
@@ -179,6 +180,8 @@ def compare(
             None: `search_defaults`'.
         stall: a smoothing chain ends after this many iterations without a new best (0: never;
             None: `search_defaults`').
+        directions: the smoothing gradient's antithetic pairs per iteration (2 K + 1 exact
+            evaluations); None: `search_defaults`'.
 
     Returns:
         A `Comparison`: ``results`` (one dict per method), the judge's prepared problem and
@@ -203,8 +206,8 @@ def compare(
     if robust not in ("mean", "worst"):
         raise aj.ParameterError("robust", robust, "mean or worst")
     start = default_start(problem) if start is None else dict(start)
-    given = dict(steps=steps, learning_rate=learning_rate, screen=screen, stall=stall)
-    steps, learning_rate, screen, stall = (
+    given = dict(steps=steps, learning_rate=learning_rate, screen=screen, stall=stall, directions=directions)
+    steps, learning_rate, screen, stall, directions = (
         v if v is not None else search_defaults(problem)[k] for k, v in given.items()
     )
     if not (isinstance(screen, int) and (screen == 0 or screen >= 2)):
@@ -243,6 +246,7 @@ def compare(
         finalists=finalists,
         screen=screen,
         stall=stall,
+        directions=directions,
     )
     settings = {k: v for k, v in options.items() if k != "grid_out"} | {
         "problem": problem_dict(problem),

@@ -56,6 +56,7 @@ def default_start(problem) -> dict:
 # over lines a chain ends after this many iterations without a new best on its selecting runs
 # (0: never; being measured on five seeds of the default tune, `experiments/tune_seeds.py`)
 STALL = 0
+DIRECTIONS = SMOOTHING_DIRECTIONS  # over lines: the smoothing gradient's pairs per iteration
 
 
 def search_defaults(problem: Problem) -> dict:
@@ -64,8 +65,8 @@ def search_defaults(problem: Problem) -> dict:
     of 0.3 in log units, a chain ending after `STALL` without a new best); on one line, where
     no method screens, 24 steps of 1.0 from the start, every one run."""
     if problem.lines > 1:
-        return {"steps": 12, "learning_rate": 0.3, "screen": SCREEN_POINTS, "stall": STALL}
-    return {"steps": 24, "learning_rate": 1.0, "screen": 0, "stall": 0}
+        return {"steps": 12, "learning_rate": 0.3, "screen": SCREEN_POINTS, "stall": STALL, "directions": DIRECTIONS}
+    return {"steps": 24, "learning_rate": 1.0, "screen": 0, "stall": 0, "directions": SMOOTHING_DIRECTIONS}
 
 
 # grad-ff's feedforward start (its gains start at ZN-PI's): the untuned defaults
@@ -263,6 +264,7 @@ def _gradient(ctx: Context, start: dict, history: str, screened: dict | None = N
         race_fraction=o.get("race_fraction", RACE_FRACTION),
         origins=origins,
         stall=o.get("stall") or None,
+        directions=o.get("directions", SMOOTHING_DIRECTIONS),
     )
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
     instrument = "q_effective" in start

@@ -39,7 +39,7 @@ def _calibrate(args, problem, methods, start) -> dict:
     )
     exact = prepare(problem)
     select = replicate(exact, args.select_replicas, offset=args.replicas, **noise)
-    t = time_rounds(select, first, starts=args.starts, robust=args.robust, seed=args.seed)
+    t = time_rounds(select, first, starts=args.starts, robust=args.robust, seed=args.seed, directions=args.directions)
     race = race_length(args.steps, args.starts, args.race_fraction)
     per_method = race * t["race_s"] + (args.steps - race) * t["single_s"]
     rate = t["single_s"] / t["trajectory_steps"]  # s per trajectory-step, the tuner's batch
@@ -126,7 +126,8 @@ def dry_run(args, problem, methods, start) -> int:
             print(
                 f"  gradient tuners: up to {total} iterations ({args.starts} chains of {args.steps}"
                 + (f", racing {race} before the best goes on alone" if race < args.steps else "")
-                + f"), each 9 exact evaluations on {args.select_replicas} replicas per surface (one vmapped call)"
+                + f"), each {2 * args.directions + 1} exact evaluations on {args.select_replicas} replicas per surface "
+                "(one vmapped call)" + (f"; a chain ends after {args.stall} without a new best" if args.stall else "")
             )
             if calibrate:
                 c = parts["calibration"]

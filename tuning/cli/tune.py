@@ -134,6 +134,12 @@ def add_arguments(p):
         "(0: it runs its --steps; default 3 over several lines, 0 on one)",
     )
     p.add_argument(
+        "--directions",
+        type=int,
+        default=None,
+        help="the smoothing gradient's antithetic pairs per iteration: 2 K + 1 exact evaluations each (default 4)",
+    )
+    p.add_argument(
         "--out",
         help="folder for the plots and results.json; finished methods are kept there and a "
         "rerun of the same command resumes",
@@ -234,6 +240,8 @@ def run(args) -> int:
         raise aj.ParameterError("--screen", args.screen, "0 (off) or 16 to 4096 points screened")
     if not 0 <= args.stall <= 64:
         raise aj.ParameterError("--stall", args.stall, "0 (off) or 1 to 64 iterations without a new best")
+    if not 1 <= args.directions <= 32:
+        raise aj.ParameterError("--directions", args.directions, "1 to 32 antithetic pairs per iteration")
     if not 0 <= args.finalists <= 64:
         raise aj.ParameterError("--finalists", args.finalists, "0 to 64 points re-selected (0: off)")
     budget = args.max_dissipation_aj
@@ -274,6 +282,7 @@ def run(args) -> int:
         finalists=args.finalists,
         screen=args.screen,
         stall=args.stall,
+        directions=args.directions,
         max_dissipation_aj=budget,
         max_force_nn=force,
         references=not args.no_references,
