@@ -100,3 +100,7 @@ def test_the_search_screens_over_lines_and_not_on_one_line(capsys):
     assert main(["tune", "--dry-run", "--no-calibrate", "--screen", "8"]) == 2  # too few to screen
     assert main(["tune", "--dry-run", "--no-calibrate", "--stall", "-1"]) == 2
     assert "--stall" in capsys.readouterr().err
+    assert main(["tune", "--dry-run", "--no-calibrate", "--directions", "2", "--stall", "3"]) == 0
+    assert "each 5 exact evaluations" in (out := capsys.readouterr().out) and "ends after 3 without" in out
+    assert main(["tune", "--dry-run", "--no-calibrate", "--directions", "0"]) == 2
+    assert "--directions" in capsys.readouterr().err
