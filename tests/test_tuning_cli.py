@@ -255,6 +255,20 @@ def test_a_time_budget_cuts_the_gradient_iterations():
     zn = comp.results[0]["gains"] | {"lockin_bandwidth": problem.lockin_bandwidth}
     assert final["incumbent"] == 1 and final["finalists"][1]["gains"] == pytest.approx(zn, rel=1e-6)
     assert grad["gains"] == final["finalists"][final["picked"]]["gains"]
+    # two antithetic pairs per iteration: 5 evaluations a chain's round, not 9
+    fewer = tuning.compare(
+        problem,
+        methods=("grad",),
+        replicas=2,
+        select_replicas=2,
+        steps=6,
+        directions=2,
+        progress=False,
+        references=False,
+        held_out=False,
+        time_budget_s=1e-3,
+    )
+    assert fewer.results[0]["evaluations"] == 2 * 5 + 2
     with pytest.raises(aj.ParameterError, match="time_budget_s"):
         tuning.compare(problem, methods=("zn",), replicas=2, progress=False, time_budget_s=0.0)
 
