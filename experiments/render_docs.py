@@ -505,12 +505,19 @@ RECORDS = {
     ),
     "stall_rule.json": (
         "Stopping a stalled chain, replayed on the five seeds' search paths (no stopping rule when they ran)",
-        "python experiments/stall_rule.py --record results/tune_seeds_base.json --stall 2,3,4,5",
+        "python experiments/stall_rule.py --record results/tune_seeds_base.json --stall 3,4,5",
         _rows(["stall", "seed", "continued", "best_at", "saved_fraction", "pick_unchanged", "ratio", "held_out"]),
     ),
     "tune_seeds_stall.json": (
-        "The default tune's grad-ff with chains stopped after 3 iterations without a new best (the default now)",
-        "python experiments/tune_seeds.py --record results/tune_seeds_stall.json",
+        "Seed 4 run with its chains ended after 3 iterations without a new best (the default now)",
+        'python experiments/tune_seeds.py --seeds 4 --args "--stall 3" --record results/tune_seeds_stall.json',
+        _seeds,
+    ),
+    "tune_seeds_directions_2.json": (
+        "Two smoothing directions instead of four (5 evaluations an iteration), chains ended on a stall of 3: "
+        "seeds 0-2, stopped there",
+        'python experiments/tune_seeds.py --args "--directions 2 --stall 3" '
+        "--record results/tune_seeds_directions_2.json",
         _seeds,
     ),
     "step_fidelity.json": (

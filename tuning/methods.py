@@ -54,9 +54,13 @@ def default_start(problem) -> dict:
 
 
 # over lines a chain ends after this many iterations without a new best on its selecting runs
-# (0: never; being measured on five seeds of the default tune, `experiments/tune_seeds.py`)
-STALL = 0
-DIRECTIONS = SMOOTHING_DIRECTIONS  # over lines: the smoothing gradient's pairs per iteration
+# (the same runs every iteration: no new best is no noise's verdict). Five seeds of the default
+# tune: 0-16 % of grad-ff's work saved, four picks as without it, the fifth a better one
+# (`experiments/stall_rule.py`, docs/tuning.md "What three minutes would take")
+STALL = 3
+# the smoothing gradient's pairs per iteration over lines: 2 (5 evaluations, not 9) judged worse
+# held out on each of three seeds (0.57-0.68x ZN-PI against 0.44-0.52x)
+DIRECTIONS = SMOOTHING_DIRECTIONS
 
 
 def search_defaults(problem: Problem) -> dict:
