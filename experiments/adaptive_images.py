@@ -52,12 +52,16 @@ SPECIMEN_SETTINGS = ("select_seeds", "lines", "pixels", "size_um", "speed_um_s")
 HAND_HEIGHT = 2e-9  # the hand schedule's midpoint: between the flat third's and the particles' line changes
 
 
-def _loops(record_path, default_path):
-    """{label: gains} of the tune's picks (and the default tune's grad-ff)."""
+def _loops(record_path, default_path, finalist=None):
+    """{label: gains} of the tune's picks (and the default tune's grad-ff); ``finalist`` k:
+    grad-adapt's finalist k of its final pick in place of the pick (a schedule the search found
+    and the fresh runs did not choose)."""
     loops = {}
     with open(record_path) as fh:
         for e in json.load(fh)["results"]:
             loops[e["method"]] = dict(e["gains"])
+            if e["method"] == "grad-adapt" and finalist is not None:
+                loops[e["method"]] = dict(e["final"]["finalists"][finalist]["gains"])
     if default_path:
         with open(default_path) as fh:
             picks = {e["method"]: e["gains"] for e in json.load(fh)["results"]}
@@ -91,6 +95,12 @@ def main(argv=None):
     ap.add_argument("--speed-um-s", type=float, default=250.0)
     ap.add_argument("--hand", action="store_true", help="also the schedule with sets by hand (needs --default-record)")
     ap.add_argument(
+        "--adapt-finalist",
+        type=int,
+        default=None,
+        help="image grad-adapt's finalist K of its final pick instead of the pick (default: the pick)",
+    )
+    ap.add_argument(
         "--specimen-from",
         default=None,
         help="an earlier record of this script on the same specimen and settings: its specimen-tuned fixed loop "
@@ -117,7 +127,7 @@ def main(argv=None):
     size = args.size_um * 1e-6
     smp = sample("mixed", size)
     opts = dict(dt=8e-9, scan_speed=args.speed_um_s * 1e-6, lines=args.lines, pixels=args.pixels, warm_periods=800)
-    loops = _loops(args.record, args.default_record)
+    loops = _loops(args.record, args.default_record, args.adapt_finalist)
     if "grad-adapt" not in loops:
         raise SystemExit(f"{args.record}: no grad-adapt pick (tune with --methods ...,grad-adapt)")
 

@@ -443,6 +443,14 @@ RECORDS = {
         "--plot /tmp/adaptive_images_jitter.png",
         _adaptive,
     ),
+    "adaptive_images_surge.json": (
+        "Tuned over runs that change within the run (their later lines 2-6x taller, surge): grad-adapt's "
+        "two-set finalist with the best selecting score, which the fresh runs did not pick",
+        "python experiments/adaptive_images.py --record results/adapt_tune_surge/results.json "
+        "--default-record results/default_tune/results.json --hand --specimen-from results/adaptive_images.json "
+        "--adapt-finalist 0 --out results/adaptive_images_surge.json --plot /tmp/adaptive_images_surge.png",
+        _adaptive,
+    ),
     "fit_apd.json": ("Fitting synthetic APD curves", "python experiments/fit_apd.py", _fit),
     "time_budget.json": (
         "The default tune under a time budget (each run a fresh process, the compile cache warm)",
