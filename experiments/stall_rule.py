@@ -69,21 +69,23 @@ def replay(row: dict, stall: int, one: int) -> dict:
     }
 
 
-def iteration_steps(args: str, select_replicas: int = 8) -> int:
+def iteration_steps(args: str) -> int:
     """Trajectory-steps of one chain's iteration on the problem of ``afmjax tune`` ``args``: 2 K + 1
-    evaluations of the selecting runs, the envelope's corner included."""
+    evaluations (K its --directions) of its selecting runs, the envelope's corner included."""
     import shlex
 
     import afmjax as aj
 
     aj.configure_xla()
-    from tuning.autotune import SMOOTHING_DIRECTIONS
     from tuning.cli import build_parser
     from tuning.cli.options import problem_from_flags
+    from tuning.methods import search_defaults
     from tuning.problem import evaluation_steps, prepare
 
-    problem = problem_from_flags(build_parser().parse_args(["tune", *shlex.split(args)]))
-    return (2 * SMOOTHING_DIRECTIONS + 1) * evaluation_steps(prepare(problem), select_replicas)
+    flags = build_parser().parse_args(["tune", *shlex.split(args)])
+    problem = problem_from_flags(flags)
+    directions = flags.directions or search_defaults(problem)["directions"]
+    return (2 * directions + 1) * evaluation_steps(prepare(problem), flags.select_replicas)
 
 
 def main(argv=None):
