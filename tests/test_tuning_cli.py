@@ -235,17 +235,8 @@ def test_a_time_budget_cuts_the_gradient_iterations():
     # a budget already spent when the tuner starts: each raced chain makes its first evaluation
     # (the common start) and stops; nothing continues; the pick is the start, judged as usual
     problem = tuning.make_problem(surfaces=("flat",), periods=20.0, warm_periods=100.0)
-    comp = tuning.compare(
-        problem,
-        methods=("zn", "grad"),
-        replicas=2,
-        select_replicas=2,
-        steps=6,
-        progress=False,
-        references=False,
-        held_out=False,
-        time_budget_s=1e-3,
-    )
+    spent = dict(replicas=2, select_replicas=2, steps=6, progress=False, references=False, held_out=False)
+    comp = tuning.compare(problem, methods=("zn", "grad"), time_budget_s=1e-3, **spent)
     grad = comp.results[1]
     # two chains' first rounds, then the final pick: the start against ZN-PI's loop (its gains,
     # the problem's lock-in bandwidth) on fresh runs, the better of the two the pick
@@ -256,18 +247,7 @@ def test_a_time_budget_cuts_the_gradient_iterations():
     assert final["incumbent"] == 1 and final["finalists"][1]["gains"] == pytest.approx(zn, rel=1e-6)
     assert grad["gains"] == final["finalists"][final["picked"]]["gains"]
     # two antithetic pairs per iteration: 5 evaluations a chain's round, not 9
-    fewer = tuning.compare(
-        problem,
-        methods=("grad",),
-        replicas=2,
-        select_replicas=2,
-        steps=6,
-        directions=2,
-        progress=False,
-        references=False,
-        held_out=False,
-        time_budget_s=1e-3,
-    )
+    fewer = tuning.compare(problem, methods=("grad",), time_budget_s=1e-3, directions=2, **spent)
     assert fewer.results[0]["evaluations"] == 2 * 5 + 2
     with pytest.raises(aj.ParameterError, match="time_budget_s"):
         tuning.compare(problem, methods=("zn",), replicas=2, progress=False, time_budget_s=0.0)
