@@ -528,6 +528,13 @@ RECORDS = {
         "--record results/tune_seeds_directions_2.json",
         _seeds,
     ),
+    "tune_seeds_select_4.json": (
+        "Selecting on 4 runs a surface instead of 8 (the search's work about halved), chains ended on a stall of 3: "
+        "seeds 0-1, stopped there",
+        'python experiments/tune_seeds.py --seeds 0,1,2 --args "--select-replicas 4" '
+        "--record results/tune_seeds_select_4.json",
+        _seeds,
+    ),
     "step_fidelity.json": (
         "grad-ff's screen points scored at coarser time steps: does the ranking hold? (24 points, 8 runs a surface)",
         "python experiments/step_fidelity.py --dt-ns 8,12,16",
