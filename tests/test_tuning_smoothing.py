@@ -130,6 +130,8 @@ def test_a_stalled_chain_ends_after_its_stall_and_keeps_its_best():
     assert _driven([1.0] + [float("nan")] * 4, stall=2)[0] == 3  # a non-finite value is no new best
     with pytest.raises(aj.ParameterError, match="stall"):
         tuning.raced(None, None, {"kp": 1.0}, starts=2, steps=6, stall=0, gradient="smoothing", progress=False)
+    with pytest.raises(aj.ParameterError, match="directions"):  # named before any run, as autotune names it
+        tuning.raced(None, None, {"kp": 1.0}, starts=2, steps=6, directions=0, gradient="smoothing", progress=False)
 
 
 def test_a_rejected_step_is_taken_back_half_way_without_rerunning_its_origin():

@@ -154,8 +154,7 @@ def autotune(
     without a new best value on ``exact`` (None: it runs its ``steps``)."""
     if gradient not in GRADIENTS:
         raise aj.ParameterError("gradient", gradient, f"one of {', '.join(GRADIENTS)}")
-    if gradient == "smoothing" and not (isinstance(directions, int) and directions >= 1):
-        raise aj.ParameterError("directions", directions, "at least 1 direction")
+    _check_directions(gradient, directions)
     if gradient == "smoothing" and not (np.isfinite(sigma) and sigma > 0):
         raise aj.ParameterError("sigma", sigma, "a smoothing width > 0 (log units)")
     if smooth is None and gradient != "smoothing":
@@ -355,6 +354,7 @@ def raced(
     if not (0.0 < race_fraction <= 1.0):
         raise aj.ParameterError("race_fraction", race_fraction, "a fraction of the steps in (0, 1]")
     _check_stall(options.get("stall"))
+    _check_directions(options.get("gradient", "reverse"), options.get("directions", SMOOTHING_DIRECTIONS))
     origins = [dict(start)] * starts if origins is None else list(origins)
     if len(origins) != starts or any(set(o) != set(start) for o in origins):
         raise aj.ParameterError("origins", origins, f"{starts} starting points over {', '.join(start)}")
@@ -476,6 +476,11 @@ def _lockstep(exact: Prepared, origins, evaluators, *, starts, steps, seed, prog
 
     results = _drive(chains, evaluate)
     return [r._replace(wall_s=time.perf_counter() - t0) for r in results]
+
+
+def _check_directions(gradient: str, directions) -> None:
+    if gradient == "smoothing" and not (isinstance(directions, int) and directions >= 1):
+        raise aj.ParameterError("directions", directions, "at least 1 direction")
 
 
 def _check_stall(stall) -> None:

@@ -19,7 +19,7 @@ from afmjax.cli.app import Command
 from ..autotune import RACE_FRACTION
 from ..compare import DEFAULT_METHODS, LINE_METHODS, METHODS, check_force_bound
 from ..finalist import FINAL_REPLICAS, FINALISTS, RESOLVE_Z
-from ..methods import ADAPT_METHODS, LOOP_PREFIX, search_defaults
+from ..methods import ADAPT_METHODS, DIRECTIONS, LOOP_PREFIX, STALL, search_defaults
 from ..problem import surface_labels
 from . import options
 from .dry_run import dry_run, family_text
@@ -131,13 +131,14 @@ def add_arguments(p):
         type=int,
         default=None,
         help="a gradient chain ends after this many iterations without a new best on its selecting runs "
-        "(0: it runs its --steps; default 3 over several lines, 0 on one)",
+        f"(0: it runs its --steps; default {STALL} over several lines, 0 on one)",
     )
     p.add_argument(
         "--directions",
         type=int,
         default=None,
-        help="the smoothing gradient's antithetic pairs per iteration: 2 K + 1 exact evaluations each (default 4)",
+        help="the smoothing gradient's antithetic pairs per iteration: 2 K + 1 exact evaluations each "
+        f"(default {DIRECTIONS})",
     )
     p.add_argument(
         "--out",
