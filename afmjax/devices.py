@@ -15,7 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["host_cores", "use_host_cores", "spread_vmap"]
+__all__ = ["host_cores", "use_host_cores", "spread_vmap", "lane_vmap", "lanes", "VECTOR_BYTES"]
+
+# the vector width XLA's CPU backend emits: AVX's 256 bits (afmjax caps x86-64 at AVX,
+# `afmjax.xla_loops`; XLA prefers 256-bit vectors on AVX-512 hosts too); a multiple of NEON's 128
+VECTOR_BYTES = 32
 
 
 def host_cores() -> int:
@@ -41,25 +45,67 @@ def use_host_cores(n: int | None = None) -> int:
     return len(jax.devices())
 
 
-def spread_vmap(fun, *, devices=None):
+def lanes(dtype) -> int:
+    """Trajectories per vector of ``dtype`` (8 for float32, 4 for float64)."""
+    return max(1, VECTOR_BYTES // np.dtype(dtype).itemsize)
+
+
+def _lane_multiple(size: int, width: int) -> int:
+    """``size`` rounded up to whole vectors of ``width``, where it exceeds one vector (a batch of
+    a few trajectories ran fastest as it was: 3 runs 1.9 us a step, padded to 8 3.2 us)."""
+    return size if size <= width else -(-size // width) * width
+
+
+def _pad_rows(args, size: int, to: int):
+    """Every leaf of ``args`` padded from ``size`` to ``to`` rows with copies of its last row."""
+    if to == size:
+        return args
+    return jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], to - size, axis=0)]), args)
+
+
+def _lanes_of(args) -> int:
+    floats = [a for a in jax.tree.leaves(args) if jnp.issubdtype(jnp.result_type(a), jnp.floating)]
+    return lanes(jnp.result_type(floats[0])) if floats else 1
+
+
+def lane_vmap(fun):
+    """``jax.vmap(fun)`` over the leading axis of every argument, the batch padded to whole
+    vector lanes (`lanes` of its first floating argument) with copies of its last element and the
+    padding dropped from the result: the same numbers as ``jax.vmap(fun)``, bit for bit."""
+    batched = jax.vmap(fun)
+
+    def call(*args):
+        size = jax.tree.leaves(args)[0].shape[0]
+        to = _lane_multiple(size, _lanes_of(args))
+        if to == size:
+            return batched(*args)
+        return jax.tree.map(lambda a: a[:size], batched(*_pad_rows(args, size, to)))
+
+    return call
+
+
+def spread_vmap(fun, *, devices=None, lane_pad: bool = False):
     """``jax.vmap(fun)`` over the leading axis of every argument, the batch split evenly over
     ``devices`` (default all, `jax.devices()`; with `jax.shard_map`, the batch padded with copies
     of its last element to a multiple of the device count, the padding dropped from the result).
     Each device runs ``fun`` on its share as vmap would on one device. The results are those of
     the same batch on one device up to float32 rounding: a share's vector width can change it,
     and an impacting orbit can amplify that into another sample of its error history (judged
-    means then agree within their standard errors, measured on 96 four-line runs)."""
+    means then agree within their standard errors, measured on 96 four-line runs). ``lane_pad``:
+    each device's share also padded to whole vector lanes, as `lane_vmap` pads (for a batch of
+    trajectories, the step's vector axis; not for a batch of points whose runs are batched inside)."""
     batched = jax.vmap(fun)
 
     def call(*args):
         use = list(jax.devices() if devices is None else devices)
         n = len(use)
         if n < 2:
-            return batched(*args)
+            return lane_vmap(fun)(*args) if lane_pad else batched(*args)
         size = jax.tree.leaves(args)[0].shape[0]
-        pad = -size % n
-        if pad:
-            args = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), args)
+        share = -(-size // n)
+        if lane_pad:
+            share = _lane_multiple(share, _lanes_of(args))
+        args = _pad_rows(args, size, share * n)
         mesh = jax.sharding.Mesh(np.asarray(use), ("batch",))
         rows = jax.sharding.PartitionSpec("batch")
         out = jax.shard_map(batched, mesh=mesh, in_specs=rows, out_specs=rows, check_vma=False)(*args)

@@ -31,6 +31,7 @@ import jax
 import numpy as np
 
 from . import surfaces as surf
+from .devices import lane_vmap
 from .engage import engaging_run, moved_to
 from .errors import ParameterError
 from .feedforward import record_times
@@ -364,7 +365,7 @@ def scan_image(
             schedule = None
             initial = moved_to(warm.state, params, warm_run, first)
             keys = None if key is None else jax.random.split(key, lines)
-            result = jax.vmap(lambda s, y0, k: simulate(params, s, run, initial=y0, control=control, key=k))(
+            result = lane_vmap(lambda s, y0, k: simulate(params, s, run, initial=y0, control=control, key=k))(
                 stacked, initial, keys
             )
             result = jax.block_until_ready(result)

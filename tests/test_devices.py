@@ -70,3 +70,34 @@ def test_batched_layout_gives_the_packed_layouts_trajectories():
     # leaves 6x, and is ~1e-4 of the replicas' 20-50 % scatter of the ISE
     for a, b in zip(out[False, "full"], out[True, "full"], strict=True):
         np.testing.assert_allclose(b, a, rtol=2e-5, atol=1e-9)
+
+
+def test_lane_padding_rounds_batches_past_one_vector_up_to_whole_vectors():
+    assert aj.devices.lanes(np.float32) == 8 and aj.devices.lanes(np.float64) == 4
+    multiple = aj.devices._lane_multiple
+    # a batch within one vector stays as it is (padding it only added work); past one, whole vectors
+    assert [multiple(n, 8) for n in (1, 3, 8, 9, 16, 105, 108, 112)] == [1, 3, 8, 16, 16, 112, 112, 112]
+
+
+def test_lane_vmap_pads_without_changing_a_trajectory():
+    prep = tuning.prepare(tuning.make_problem(surfaces=("square",), periods=10.0, warm_periods=100.0))
+    surface = jax.tree.map(lambda a: a[0], prep.surfaces)
+    kps = jnp.linspace(1.0, 30.0, 11, dtype=jnp.float32)  # 11: padded to 16, 5 copies of the last
+
+    def one(kp):
+        control = dataclasses.replace(prep.control, kp=kp, ki=6.6e4)
+        r = aj.simulate(prep.params, surface, prep.run, initial=prep.initial[0], control=control)
+        return r.trace.estimate, loop_sums(r, prep.params)
+
+    plain = [np.asarray(a) for a in jax.jit(jax.vmap(one))(kps)]
+    padded = [np.asarray(a) for a in jax.jit(aj.devices.lane_vmap(one))(kps)]
+    assert [p.shape[0] for p in padded] == [11, 11]
+    # each trajectory's arithmetic is elementwise over the batch, and the AVX cap leaves no fused
+    # multiply-add to fall differently in the padded vectors: the very same numbers
+    for a, b in zip(plain, padded, strict=True):
+        np.testing.assert_array_equal(b, a)
+    spread = [
+        np.asarray(a) for a in jax.jit(aj.devices.spread_vmap(one, lane_pad=True, devices=jax.devices()[:1]))(kps)
+    ]
+    for a, b in zip(plain, spread, strict=True):
+        np.testing.assert_array_equal(b, a)

@@ -70,7 +70,7 @@ def _judging(prep: Prepared, names: tuple, traces: bool):
         if np.ndim(single.p) == 3:  # blocks of lines (a family's or a specimen's): the first line's trace
             single = jax.tree.map(lambda a: a[:, 0], single)
         keys = () if tuned.keys is None else (jnp.asarray(tuned.keys[first]),)
-        return runs, jax.vmap(one)(single, tuned.initial[first], *keys)
+        return runs, aj.devices.lane_vmap(one)(single, tuned.initial[first], *keys)
 
     compiled = jax.jit(judge)
     if len(_JUDGING) >= 16:  # judges of finished comparisons go first

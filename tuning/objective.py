@@ -259,7 +259,8 @@ def surface_metrics(
     (the same numbers; a sweep's vmap over points then reads one surface for all its points
     instead of gathering each run's, several times faster per trajectory-step). ``devices``:
     split the runs over the host's devices (`afmjax.devices.spread_vmap`: each core runs its
-    share; the numbers are one device's up to float32 rounding)."""
+    share; the numbers are one device's up to float32 rounding). The runs are padded to whole
+    vector lanes (`afmjax.devices.lane_vmap`; the numbers unchanged)."""
     params = prep.params if params is None else params
 
     def one(surface, y0, key=None):
@@ -274,19 +275,23 @@ def surface_metrics(
     if truncate is not None and truncate < prep.problem.periods and prep.problem.lines > 1:
         raise aj.ParameterError("truncate", truncate, "None over several lines (or the smoothing gradient)")
     if truncate is not None and truncate < prep.problem.periods:
-        runs = jax.vmap(lambda s, y0, *key: _truncated_run(prep, params, control, s, y0, truncate, *key))(*args)
+
+        def segmented(s, y0, *key):
+            return _truncated_run(prep, params, control, s, y0, truncate, *key)
+
+        runs = aj.devices.lane_vmap(segmented)(*args)
     elif by_surface and (prep.problem.family is None or prep.replicas == 1):  # a family's runs differ
         r = prep.replicas
         runs = jnp.concatenate(
             [
-                jax.vmap(lambda *a, s=s: one(jax.tree.map(lambda x: x[s * r], prep.surfaces), *a))(
+                aj.devices.lane_vmap(lambda *a, s=s: one(jax.tree.map(lambda x: x[s * r], prep.surfaces), *a))(
                     *(a[s * r : (s + 1) * r] for a in args[1:])
                 )
                 for s in range(prep.initial.shape[0] // r)
             ]
         )
     else:
-        runs = (aj.devices.spread_vmap(one) if devices else jax.vmap(one))(*args)
+        runs = (aj.devices.spread_vmap(one, lane_pad=True) if devices else aj.devices.lane_vmap(one))(*args)
     runs = runs.reshape(-1, prep.replicas, runs.shape[-1])
     if per_replica:
         return runs
