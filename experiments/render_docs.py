@@ -421,6 +421,14 @@ RECORDS = {
         "python experiments/bench_step.py",
         _step,
     ),
+    "bench_lanes.json": (
+        "A batch of trajectories as it is and padded to whole vector lanes (8 float32 a vector under the AVX cap)",
+        "python experiments/bench_lanes.py --repeat 9",
+        _rows(
+            ["shape", "runs", "padded_to", "plain_us_per_step", "padded_us_per_step", "speedup", "identical"]
+            + ["plain_ns_per_trajectory_step", "padded_ns_per_trajectory_step"]
+        ),
+    ),
     "bench_image.json": (
         "A 64 x 64 image of the grating, lines in order against independent lines, and what it is made of",
         "python experiments/bench_image.py",
