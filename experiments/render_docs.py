@@ -429,6 +429,15 @@ RECORDS = {
             + ["plain_ns_per_trajectory_step", "padded_ns_per_trajectory_step"]
         ),
     ),
+    "recovery_images.json": (
+        "Probe-loss recovery: the default tune's grad-ff with and without it, beside ZN-PI, on every measured "
+        "image and two synthetic ones (16 lines in order, 48 pixels, 250 um/s, 4 noisy images a loop)",
+        "python experiments/recovery_images.py --files DIR --loops DIR/loops",
+        _rows(
+            ["sample", "size_um", "falling_slope", "loop", "ki_lost_per_s", "topography_rmse_nm", "x_zn", "x_zn_ci95"]
+            + ["probe_loss_fraction"]
+        ),
+    ),
     "bench_image.json": (
         "A 64 x 64 image of the grating, lines in order against independent lines, and what it is made of",
         "python experiments/bench_image.py",

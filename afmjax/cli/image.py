@@ -60,6 +60,13 @@ def add_arguments(p):
         help="image the same sample with each loop file (afmjax tune --out writes them) and show their images and "
         "error maps side by side (--plot); replaces --loop and the loop flags",
     )
+    p.add_argument(
+        "--recover",
+        default="off",
+        help="probe-loss recovery: while the tip is off the sample the loop's Ki is raised so that the base comes "
+        "down as fast as the sample falls away (afmjax.recovery): auto (the sample's own steepest slopes along "
+        "the scanned lines), a falling slope (height per length, e.g. 0.5) or off (default)",
+    )
     p.add_argument("--plot", metavar="FILE", help="save the images (PNG)")
     p.add_argument("--npz", metavar="FILE", help="save the image arrays (NumPy .npz)")
     p.add_argument("--json", action="store_true", help="print one JSON object, images included")
@@ -120,6 +127,13 @@ def run(args) -> int:
         mode=mode,
         impact=preset.impact,
     )
+    recovery = _recovery(args, smp)
+    if recovery is not None:
+        loops = [_recovered(p, c, s, speed, recovery) for p, c, s in loops] if loops else None
+        if loops:
+            params, control, spec = loops[0]
+        else:
+            params, control, spec = _recovered(params, control, spec, speed, recovery)
     for _, _, s in loops or [(None, None, spec)]:
         if order == "independent" and s.feedforward:
             raise ParameterError("--order", order, "sequential with feedforward (it learns from the line before)")
@@ -168,6 +182,9 @@ def run(args) -> int:
         "topography_offset_nm": im.offset_nm,
         "amplitude_error_mean_abs_nm": float(np.mean(np.abs(im.error))),
         "probe_loss_fraction": im.probe_loss_fraction,
+        "recovery": None
+        if recovery is None
+        else {"falling_slope": recovery, "ki_lost_per_s": float(control.ki2), "loss_ratio": float(control.loss_ratio)},
         "schedule": _schedule(im),
         "noise": {"temperature_k": float(params.temperature), "detector_fm": float(params.detector_noise) * 1e15}
         | ({"seed": args.seed} if opts["key"] is not None else {}),
@@ -206,13 +223,18 @@ def run(args) -> int:
     else:
         print(
             f"afmjax image: {smp.name} ({out['size_um']:g} um, {args.lines} x {args.pixels}) at "
-            f"{args.scan_speed_um_s:g} um/s, {preset.name}, {args.controller.upper()} loop, {spec.estimator}"
+            f"{args.scan_speed_um_s:g} um/s, {preset.name}, {spec.form.upper()} loop, {spec.estimator}"
         )
         print(
             f"  topography RMSE {im.topography_rmse_nm:.3f} nm (offset {im.offset_nm:.3f} nm removed), "
             f"mean |amplitude error| {out['amplitude_error_mean_abs_nm']:.3f} nm, "
             f"probe loss {im.probe_loss_fraction:.3f}; {wall:.1f} s"
         )
+        if recovery is not None:
+            print(
+                f"  probe-loss recovery: Ki {float(control.ki2):.4g} /s while the tip is lost (falling slope "
+                f"{recovery:.3g} at {args.scan_speed_um_s:g} um/s)"
+            )
         if out["schedule"] is not None:
             sched = out["schedule"]
             print(
@@ -224,6 +246,37 @@ def run(args) -> int:
             if path:
                 print(f"written: {path}")
     return 0
+
+
+def _recovery(args, smp) -> float | None:
+    """The falling slope ``--recover`` sizes the lost set for (None: off)."""
+    from ..recovery import falling_slope
+
+    text = str(args.recover).strip().lower()
+    if text == "off":
+        return None
+    if text == "auto":
+        return falling_slope(smp, args.lines)
+    try:
+        slope = float(text)
+    except ValueError:
+        slope = float("nan")
+    if not (math.isfinite(slope) and slope > 0):
+        raise ParameterError("--recover", args.recover, "auto, a falling slope > 0 (height per length) or off")
+    return slope
+
+
+def _recovered(params, control, spec, speed: float, slope: float):
+    """(params, control, spec) with the probe-loss recovery of ``slope`` at ``speed`` [m/s]."""
+    from ..recovery import recovery_ki, with_recovery
+
+    if spec is None:
+        raise ParameterError("--recover", "on", "a feedback loop (not --controller off)")
+    try:
+        control, spec = with_recovery(control, spec, recovery_ki(params, control, speed=speed, slope=slope))
+    except ParameterError as e:
+        raise ParameterError("--recover", "on", e.allowed) from None
+    return params, control, spec
 
 
 def _schedule(im):
@@ -267,6 +320,7 @@ def _compare(args, preset, smp, files, loops, opts) -> int:
                 "topography_rmse_nm": im.topography_rmse_nm,
                 "amplitude_error_mean_abs_nm": float(np.mean(np.abs(im.error))),
                 "probe_loss_fraction": im.probe_loss_fraction,
+                "ki_lost_per_s": float(control.ki2) if spec.form == "hybrid" else None,
             }
         )
     labels = [os.path.splitext(os.path.basename(f))[0] for f in files]
