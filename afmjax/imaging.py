@@ -28,9 +28,11 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import surfaces as surf
+from . import units
 from .devices import lane_vmap
 from .engage import engaging_run, moved_to
 from .errors import ParameterError
@@ -208,7 +210,10 @@ class Image(NamedTuple):
     ``x_nm``, ``y_nm`` pixel centres; ``topography_rmse_nm`` and ``offset_nm`` (see the module);
     ``probe_loss_fraction`` of records with the estimate above (A_r + A_f)/2; ``schedule`` per
     scan (trace 0, retrace 0, trace 1, ...) the (theta, Kp, Ki [1/s], feedforward gain) a
-    self-retuning loop ran with (`afmjax.adaptation`; None for a fixed loop)."""
+    self-retuning loop ran with (`afmjax.adaptation`; None for a fixed loop). What the sample
+    feels over every scan (trace and retrace, turnarounds included): ``sample_aj_per_period``
+    the energy it takes per drive period [aJ] and ``impulse_fn_s`` the mean impulse of an
+    impact [fN s] (0 without impacts)."""
 
     topography: np.ndarray
     truth: np.ndarray
@@ -221,6 +226,8 @@ class Image(NamedTuple):
     offset_nm: float
     probe_loss_fraction: float
     schedule: np.ndarray | None = None
+    sample_aj_per_period: float = float("nan")
+    impulse_fn_s: float = float("nan")
 
 
 _MAX_RECORD = 4096
@@ -271,7 +278,7 @@ def image_runs(
         params,
         dt=dt,
         periods=line_time * f_low,
-        window=1.0,
+        window=line_time * f_low,  # the whole scan: what the sample takes (the steps are the same)
         mode=mode,
         impact=impact,
         loop=spec,
@@ -360,6 +367,7 @@ def scan_image(
             start = moved_to(warm.state, params, warm_run, float(first[0]))
             scanned = jax.block_until_ready(_raster_jit(params, stacked, run, start, control, key))
             counters, trace = scanned.counters, jax.tree.map(lambda a: a[0::2], scanned.trace)
+            acc = scanned.acc
             schedule = None if scanned.schedule is None else np.asarray(scanned.schedule, dtype=float)
         else:
             schedule = None
@@ -369,7 +377,7 @@ def scan_image(
                 stacked, initial, keys
             )
             result = jax.block_until_ready(result)
-            counters, trace = result.counters, result.trace
+            counters, trace, acc = result.counters, result.trace, result.acc
     check_counters(counters, run)
     trace = jax.tree.map(lambda a: np.asarray(a, dtype=float), trace)  # each (lines, records, ...)
     t = record_times(run)
@@ -404,4 +412,22 @@ def scan_image(
         offset_nm=offset,
         probe_loss_fraction=float(lost),
         schedule=schedule,
+        **_sample_load(acc, params, run),
+    )
+
+
+def _sample_load(acc, params: Params, run) -> dict:
+    """The image's `Image.sample_aj_per_period` and `Image.impulse_fn_s` from its scans' packed
+    window sums ``acc`` (scans, ...): each scan's window is the whole scan."""
+    from .params import modal_mass
+    from .reductions import Acc
+
+    w = jax.vmap(Acc.of(acc[0], params.n_modes, params.n_tones).unpack)(jnp.asarray(acc))
+    periods = float(np.sum(w.count)) * run.dt * float(np.min(np.asarray(params.drive_frequency)))
+    impacts = float(np.sum(w.impacts))
+    m_eff = 1.0 / float(np.sum(1.0 / np.asarray(modal_mass(params))))
+    impulse = (1.0 + float(params.restitution)) * m_eff * float(np.sum(w.sum_speed)) * units.VELOCITY / 1e-15
+    return dict(
+        sample_aj_per_period=float(np.sum(w.sample_loss)) / periods,
+        impulse_fn_s=impulse / impacts if impacts > 0 else 0.0,
     )

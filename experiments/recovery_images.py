@@ -10,7 +10,8 @@ noise (300 K, 100 fm/sqrt(Hz)), image k of every loop on key k (common random nu
 the default tune's grad-ff, and the same with `afmjax.recovery` (``--recover auto``: Ki raised
 while the tip is lost, for the image's own falling slope). Per image: the mean topography RMSE,
 its paired ratio to ZN-PI's with a 95 % bootstrap interval over the keys, the time with the tip
-off the sample, and the set-point's worth of the lost set. Writes results/recovery_images.json.
+off the sample, what the sample takes (aJ per drive period, impulse per impact) and the lost
+set's Ki. Writes results/recovery_images.json.
 """
 
 from __future__ import annotations
@@ -83,7 +84,12 @@ def main(argv=None):
         t0 = time.perf_counter()
         for label, (c, s) in variants.items():
             ims = [scan_image(noisy, smp, c, s, **opts, key=jax.random.key(k)) for k in range(args.seeds)]
-            per[label] = dict(rmse=[im.topography_rmse_nm for im in ims], loss=[im.probe_loss_fraction for im in ims])
+            per[label] = dict(
+                rmse=[im.topography_rmse_nm for im in ims],
+                loss=[im.probe_loss_fraction for im in ims],
+                aj=[im.sample_aj_per_period for im in ims],
+                impulse=[im.impulse_fn_s for im in ims],
+            )
         zn = np.asarray([per["zn"]["rmse"]])
         for label, p in per.items():
             ratio = paired_ratio(np.asarray([p["rmse"]]), zn)
@@ -97,6 +103,8 @@ def main(argv=None):
                 x_zn=float(ratio["robust"]),
                 x_zn_ci95=[float(v) for v in ratio["robust_ci"]],
                 probe_loss_fraction=float(np.mean(p["loss"])),
+                sample_aj_per_period=float(np.mean(p["aj"])),
+                impulse_fn_s=float(np.mean(p["impulse"])),
                 per_image_rmse_nm=p["rmse"],
                 per_image_probe_loss=p["loss"],
             )
@@ -104,7 +112,8 @@ def main(argv=None):
             lo, hi = row["x_zn_ci95"]
             print(
                 f"{name:24} {label:20} {row['topography_rmse_nm']:8.3f} nm  x ZN {row['x_zn']:.3f} "
-                f"[{lo:.3f}, {hi:.3f}]  tip off {row['probe_loss_fraction']:7.2%}",
+                f"[{lo:.3f}, {hi:.3f}]  tip off {row['probe_loss_fraction']:7.2%}  "
+                f"{row['sample_aj_per_period']:.3g} aJ/period {row['impulse_fn_s']:.3g} fN s",
                 flush=True,
             )
         print(f"  {name}: slope {slope:.3g}, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)

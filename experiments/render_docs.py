@@ -435,7 +435,7 @@ RECORDS = {
         "python experiments/recovery_images.py --files DIR --loops DIR/loops",
         _rows(
             ["sample", "size_um", "falling_slope", "loop", "ki_lost_per_s", "topography_rmse_nm", "x_zn", "x_zn_ci95"]
-            + ["probe_loss_fraction"]
+            + ["probe_loss_fraction", "sample_aj_per_period", "impulse_fn_s"]
         ),
     ),
     "bench_image.json": (

@@ -182,6 +182,8 @@ def run(args) -> int:
         "topography_offset_nm": im.offset_nm,
         "amplitude_error_mean_abs_nm": float(np.mean(np.abs(im.error))),
         "probe_loss_fraction": im.probe_loss_fraction,
+        "sample_aj_per_period": im.sample_aj_per_period,
+        "impulse_fn_s": im.impulse_fn_s,
         "recovery": None
         if recovery is None
         else {"falling_slope": recovery, "ki_lost_per_s": float(control.ki2), "loss_ratio": float(control.loss_ratio)},
@@ -230,6 +232,7 @@ def run(args) -> int:
             f"mean |amplitude error| {out['amplitude_error_mean_abs_nm']:.3f} nm, "
             f"probe loss {im.probe_loss_fraction:.3f}; {wall:.1f} s"
         )
+        print(f"  the sample takes {im.sample_aj_per_period:.3g} aJ per period, {im.impulse_fn_s:.3g} fN s an impact")
         if recovery is not None:
             print(
                 f"  probe-loss recovery: Ki {float(control.ki2):.4g} /s while the tip is lost (falling slope "
@@ -320,6 +323,8 @@ def _compare(args, preset, smp, files, loops, opts) -> int:
                 "topography_rmse_nm": im.topography_rmse_nm,
                 "amplitude_error_mean_abs_nm": float(np.mean(np.abs(im.error))),
                 "probe_loss_fraction": im.probe_loss_fraction,
+                "sample_aj_per_period": im.sample_aj_per_period,
+                "impulse_fn_s": im.impulse_fn_s,
                 "ki_lost_per_s": float(control.ki2) if spec.form == "hybrid" else None,
             }
         )
