@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 import os
 import sys
-import time
 
 import afmjax
 
@@ -29,14 +28,9 @@ PROBES, PROBE_RUNS = 9, (12, 16, 36, 40)
 
 
 def _best(fn, repeat):
-    import jax
+    from machine import best_wall  # on the path once main has run
 
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return best_wall(fn, repeat)
 
 
 def _cases(periods: float):

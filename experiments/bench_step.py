@@ -32,14 +32,9 @@ afmjax.configure_xla()  # its XLA options, before the first JAX computation
 
 
 def _best(fn, repeat):
-    import jax
+    from machine import best_wall  # on the path once main has run
 
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return best_wall(fn, repeat)
 
 
 CASES = (

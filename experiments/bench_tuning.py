@@ -45,14 +45,10 @@ REPEAT = 3
 
 def _best(fn, repeat=REPEAT):
     import jax
+    from machine import best_wall  # on the path once main has run
 
     jax.block_until_ready(fn())  # compile
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return best_wall(fn, repeat)
 
 
 def _sweep_part(arg: str) -> dict:

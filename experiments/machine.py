@@ -26,6 +26,19 @@ def machine_info(*modules: str) -> dict:
     return info
 
 
+def best_wall(fn, repeat: int) -> float:
+    """The shortest wall time [s] of ``repeat`` calls of ``fn`` (each waited for: JAX dispatches
+    asynchronously); compile before, so that no call pays for it."""
+    import jax
+
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 # afmjax's XLA options (`afmjax.xla_loops`: loops compiled whole, no FMA), then XLA's defaults
 XLA_SETTINGS = ("afmjax", "xla-default")
 
