@@ -343,7 +343,9 @@ def _compare(args, preset, smp, files, loops, opts) -> int:
     for label, r in zip(labels, rows, strict=True):
         print(
             f"  {label:16} topography RMSE {r['topography_rmse_nm']:.3f} nm, mean |amplitude error| "
-            f"{r['amplitude_error_mean_abs_nm']:.3f} nm, probe loss {r['probe_loss_fraction']:.3f}"
+            f"{r['amplitude_error_mean_abs_nm']:.3f} nm, probe loss {r['probe_loss_fraction']:.3f}, "
+            f"the sample {r['sample_aj_per_period']:.3g} aJ per period"
+            + ("" if r["ki_lost_per_s"] is None else f", Ki {r['ki_lost_per_s']:.3g} /s while lost")
         )
     if args.plot:
         print(f"written: {args.plot}")
