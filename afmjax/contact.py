@@ -26,7 +26,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["SMOOTH_EPS", "penalty_coefficients", "penalty_force", "smooth_penetration", "MIN_CONTACT_STEPS"]
+__all__ = [
+    "SMOOTH_EPS",
+    "penalty_coefficients",
+    "penalty_force",
+    "smooth_penetration",
+    "MIN_CONTACT_STEPS",
+    "impulse_fn_s",
+]
 
 SMOOTH_EPS = 0.005  # nm: well below the ~0.1-1 nm penetrations of a calibrated contact
 MIN_CONTACT_STEPS = 8  # a smooth contact must be resolved by at least this many steps
@@ -65,3 +72,15 @@ def penalty_force(l, l_rate, k_c, c_c, eps=SMOOTH_EPS):
     every l."""
     depth, gate = smooth_penetration(l, eps)
     return k_c * depth - c_c * gate * l_rate
+
+
+def impulse_fn_s(params, approach_speed):
+    """The impulse [fN s] of exact-mode impacts whose approach speeds sum to ``approach_speed``
+    (internal velocity units, as the window sums carry it): J = (1 + r) m_eff s each, m_eff the
+    tip's mass for an impulse, 1 / sum(1/m_i) (``params`` an `afmjax.Params`; a plastic resting
+    contact, r = 0, counts as r: an upper bound there)."""
+    from . import units
+    from .params import modal_mass
+
+    m_eff = 1.0 / jnp.sum(1.0 / jnp.asarray(modal_mass(params)))  # [kg]
+    return (1.0 + params.restitution) * m_eff * approach_speed * units.VELOCITY / 1e-15

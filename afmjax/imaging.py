@@ -32,7 +32,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import surfaces as surf
-from . import units
 from .devices import lane_vmap
 from .engage import engaging_run, moved_to
 from .errors import ParameterError
@@ -419,14 +418,13 @@ def scan_image(
 def _sample_load(acc, params: Params, run) -> dict:
     """The image's `Image.sample_aj_per_period` and `Image.impulse_fn_s` from its scans' packed
     window sums ``acc`` (scans, ...): each scan's window is the whole scan."""
-    from .params import modal_mass
+    from .contact import impulse_fn_s
     from .reductions import Acc
 
     w = jax.vmap(Acc.of(acc[0], params.n_modes, params.n_tones).unpack)(jnp.asarray(acc))
     periods = float(np.sum(w.count)) * run.dt * float(np.min(np.asarray(params.drive_frequency)))
     impacts = float(np.sum(w.impacts))
-    m_eff = 1.0 / float(np.sum(1.0 / np.asarray(modal_mass(params))))
-    impulse = (1.0 + float(params.restitution)) * m_eff * float(np.sum(w.sum_speed)) * units.VELOCITY / 1e-15
+    impulse = float(impulse_fn_s(params, np.sum(w.sum_speed)))
     return dict(
         sample_aj_per_period=float(np.sum(w.sample_loss)) / periods,
         impulse_fn_s=impulse / impacts if impacts > 0 else 0.0,

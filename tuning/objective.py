@@ -158,8 +158,7 @@ def sums_metrics(sums, params: aj.Params, dt):
     [fN s]) from the `loop_sums` ``sums`` of a run with time step ``dt`` [s]."""
     ise, topo_sq, lost, count, dissipated, impacts, speed, force = (sums[i] for i in range(8))
     periods = count * dt * jnp.min(jnp.asarray(params.drive_frequency))
-    m_eff = 1.0 / jnp.sum(1.0 / jnp.asarray(aj.modal_mass(params)))  # [kg]
-    impulse = (1.0 + params.restitution) * m_eff * speed * aj.units.VELOCITY / 1e-15  # [fN s]
+    impulse = aj.contact.impulse_fn_s(params, speed)
     per_tap = jnp.where(impacts > 0, impulse / jnp.maximum(impacts, 1.0), 0.0)
     loop = (ise, jnp.sqrt(topo_sq / count), lost / count, force)
     return loop, (dissipated / periods, impacts / periods, per_tap)
