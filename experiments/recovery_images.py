@@ -4,7 +4,7 @@ Run: python experiments/recovery_images.py --files DIR --loops DIR [--seeds 4] [
 a folder of instrument files (AFMReader's tests/resources: https://github.com/AFM-SPM/AFMReader; not
 part of its package, so not part of this repository); ``--loops``: a tune's loop files (``afmjax
 tune --out DIR`` writes DIR/loops/zn.toml and grad-ff.toml). Every image in the folder that
-afmjax reads, and the grating and the spheres, imaged as `afmjax image` does (16 lines in order,
+afmjax reads, and the grating, the spheres and the mixed sample, imaged as `afmjax image` does (16 lines in order,
 48 pixels, 250 um/s, the images' own sizes, 0.5 um for the synthetic ones) with the instrument's
 noise (300 K, 100 fm/sqrt(Hz)), image k of every loop on key k (common random numbers): ZN-PI,
 the default tune's grad-ff, and the same with `afmjax.recovery` (``--recover auto``: Ki raised
@@ -29,7 +29,7 @@ afmjax.configure_xla()
 afmjax.devices.use_host_cores()
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SYNTHETIC = ("grating", "spheres")
+SYNTHETIC = ("grating", "spheres", "mixed")
 
 
 def main(argv=None):
