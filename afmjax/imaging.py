@@ -24,6 +24,7 @@ true height being the sample's height under the tip averaged over the same recor
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import surfaces as surf
-from .devices import lane_vmap
+from .devices import lane_vmap, spread_vmap
 from .engage import engaging_run, moved_to
 from .errors import ParameterError
 from .feedforward import record_times
@@ -53,6 +54,7 @@ __all__ = [
     "Image",
     "image_runs",
     "scan_image",
+    "scan_images",
     "ORDERS",
 ]
 
@@ -377,6 +379,96 @@ def scan_image(
             )
             result = jax.block_until_ready(result)
             counters, trace, acc = result.counters, result.trace, result.acc
+    return _image_of(params, smp, control, run, lead, ys, pixels, scan_speed, counters, trace, acc, schedule)
+
+
+@functools.lru_cache(maxsize=8)
+def _over_keys(warm_run, run):
+    """(engaging runs, lines in order) of one key each, the keys spread over the devices."""
+
+    def warm(p, c, k):
+        return spread_vmap(lambda kk: simulate(p, surf.flat(0.0), warm_run, control=c, key=kk), lane_pad=True)(k)
+
+    def lines(p, s, y0, c, k):
+        return spread_vmap(lambda y, kk: raster(p, s, run, y, c, key=kk), lane_pad=True)(y0, k)
+
+    return jax.jit(warm), jax.jit(lines)
+
+
+def scan_images(
+    params: Params,
+    smp: Sample,
+    control: Control,
+    spec: LoopSpec,
+    *,
+    keys,
+    dt: float,
+    scan_speed: float,
+    lines: int = 16,
+    pixels: int = 32,
+    warm_periods: float = 600.0,
+    lead_periods: float = 100.0,
+    mode: str = "exact",
+    impact: str = "reset",
+    order: str = "sequential",
+) -> list[Image]:
+    """`scan_image` of one sample on each of ``keys`` (a sequence of random keys: the noise's
+    replicas), every key's engaging run and lines at once under vmap: several images of one loop
+    for little more than the time of one (a single image's step runs one trajectory; a batch of
+    them fills the vector lanes, and the keys are spread over the devices,
+    `afmjax.devices`). The other arguments are `scan_image`'s; image k is
+    ``scan_image(..., key=keys[k])``'s (tested). No progress bars."""
+    keys = list(keys)
+    if not keys:
+        raise ParameterError("keys", keys, "one or more random keys (jax.random.key(seed))")
+    if order not in ORDERS:
+        raise ParameterError("order", order, f"one of {', '.join(ORDERS)}")
+    if order == "independent" and (spec.feedforward or spec.adapt):
+        wanted = "sequential for a loop that learns from the last line (feedforward or adapt)"
+        raise ParameterError("order", order, wanted)
+    opts = dict(dt=dt, scan_speed=scan_speed, lines=lines, pixels=pixels, warm_periods=warm_periods)
+    warm_run, run, lead = image_runs(
+        params, smp, spec, **opts, lead_periods=lead_periods, mode=mode, impact=impact, progress=False
+    )
+    split = jax.vmap(jax.random.split)(jnp.stack(keys))  # (keys, 2): as scan_image splits each
+    warm_keys, line_keys = split[:, 0], split[:, 1]
+    warm_fn, lines_fn = _over_keys(warm_run, run)
+    warm = warm_fn(params, control, warm_keys)
+    check_counters(warm.counters, warm_run)
+    ys = (np.arange(lines) + 0.5) * smp.size / lines
+    stacked = line_surfaces(smp, ys, scan_speed=scan_speed, lead=lead, e_base=float(params.E_sample))
+    first = np.array([smp.height(np.zeros(1), np.full(1, y))[0] for y in ys])
+    if order == "sequential":
+        start = jax.vmap(lambda st: moved_to(st, params, warm_run, float(first[0])))(warm.state)
+        scanned = jax.block_until_ready(lines_fn(params, stacked, start, control, line_keys))
+        per = [
+            (
+                scanned.counters[i],
+                jax.tree.map(lambda a, i=i: a[i, 0::2], scanned.trace),
+                scanned.acc[i],
+                None if scanned.schedule is None else np.asarray(scanned.schedule[i], dtype=float),
+            )
+            for i in range(len(keys))
+        ]
+    else:
+
+        def one_key(state, key):
+            initial = moved_to(state, params, warm_run, first)
+            line_key = jax.random.split(key, lines)
+            return lane_vmap(lambda s, y0, k: simulate(params, s, run, initial=y0, control=control, key=k))(
+                stacked, initial, line_key
+            )
+
+        result = jax.block_until_ready(jax.vmap(one_key)(warm.state, line_keys))
+        per = [
+            (result.counters[i], jax.tree.map(lambda a, i=i: a[i], result.trace), result.acc[i], None)
+            for i in range(len(keys))
+        ]
+    return [_image_of(params, smp, control, run, lead, ys, pixels, scan_speed, *p) for p in per]
+
+
+def _image_of(params, smp, control, run, lead, ys, pixels, scan_speed, counters, trace, acc, schedule) -> Image:
+    """The `Image` of one scan's records: ``trace`` (lines, records, ...), ``acc`` (scans, ...)."""
     check_counters(counters, run)
     trace = jax.tree.map(lambda a: np.asarray(a, dtype=float), trace)  # each (lines, records, ...)
     t = record_times(run)

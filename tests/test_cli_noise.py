@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 import afmjax as aj
@@ -87,3 +88,21 @@ def test_simulate_with_temperature_and_seed(capsys):
     # change with the seed, not by much
     assert hot["mean_deflection_nm"] != other["mean_deflection_nm"]
     assert hot["mean_deflection_nm"] == pytest.approx(quiet["mean_deflection_nm"], abs=0.5)
+
+
+def test_image_seeds_are_each_seeds_own_image_and_their_means(capsys):
+    flags = ["image", "--sample", "grating", "--size-um", "0.1", "--lines", "2", "--pixels", "8"]
+    flags += ["--warm-periods", "200", "--temperature", "300", "--json", "--quiet"]
+    assert main(flags + ["--seeds", "2", "--seed", "5"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    seeds = out["per_seed"]
+    assert [r["seed"] for r in seeds] == [5, 6] and out["seeds"] == 2
+    assert seeds[0]["topography_rmse_nm"] != seeds[1]["topography_rmse_nm"]  # two noise histories
+    for k in ("topography_rmse_nm", "probe_loss_fraction", "sample_aj_per_period"):
+        assert out[k] == pytest.approx(np.mean([r[k] for r in seeds]), rel=1e-12)
+    assert main(flags + ["--seed", "6"]) == 0  # the second seed imaged alone: the very same image
+    alone = json.loads(capsys.readouterr().out)
+    assert alone["topography_rmse_nm"] == seeds[1]["topography_rmse_nm"] and alone["per_seed"] is None
+    assert main(["image", "--seeds", "2", "--quiet"]) == 2  # quiet: every seed would image alike
+    assert "--seeds" in capsys.readouterr().err
+    assert main(["image", "--seeds", "0", "--temperature", "300", "--quiet"]) == 2

@@ -85,3 +85,27 @@ def test_bimodal_loop_holds_mode_1_while_mode_2_phase_reads_the_modulus():
     # each mean
     shift = np.degrees(phase[soft, 1]).mean() - np.degrees(phase[stiff, 1]).mean()
     assert abs(shift) > 5.0
+
+
+def test_scan_images_of_several_keys_are_each_keys_own_image():
+    # the noise's replicas at once (vmapped, spread over the devices): image k must be the one
+    # scan_image draws on key k, bit for bit (each trajectory's arithmetic is elementwise)
+    import jax
+
+    from afmjax.imaging import scan_images
+
+    tapping = aj.get_preset("tapping")
+    params = aj.replace(tapping.params, base=tapping.base_height, temperature=300.0, detector_noise=100e-15)
+    control, spec = make_control("pi", kp=2.3, ki=1.46e4, feedforward=True, ff_gain=0.5, ff_lead=3e-5, ff_bandwidth=2e4)
+    opts = dict(dt=8e-9, scan_speed=100e-6, lines=2, pixels=8, warm_periods=200)
+    smp = sample("grating", 0.1e-6)
+    keys = [jax.random.key(k) for k in (0, 1, 2)]
+    many = scan_images(params, smp, control, spec, keys=keys, **opts)
+    assert len(many) == 3 and len({im.topography_rmse_nm for im in many}) == 3  # three noise histories
+    for key, im in zip(keys, many, strict=True):
+        one = scan_image(params, smp, control, spec, key=key, **opts)
+        for field in ("topography", "error", "tone_phase_deg"):
+            np.testing.assert_array_equal(getattr(im, field), getattr(one, field))
+        assert (im.sample_aj_per_period, im.probe_loss_fraction) == (one.sample_aj_per_period, one.probe_loss_fraction)
+    with pytest.raises(aj.ParameterError, match="keys"):
+        scan_images(params, smp, control, spec, keys=[], **opts)

@@ -67,6 +67,14 @@ def add_arguments(p):
         "down as fast as the sample falls away (afmjax.recovery): auto (the sample's own steepest slopes along "
         "the scanned lines), a falling slope (height per length, e.g. 0.5) or off (default)",
     )
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="noisy images of each loop, on seeds --seed, --seed + 1, ... all at once (needs the instrument's "
+        "noise); the numbers are their means, each image's in per_seed; the plot and --npz show the first "
+        "(default 1)",
+    )
     p.add_argument("--plot", metavar="FILE", help="save the images (PNG)")
     p.add_argument("--npz", metavar="FILE", help="save the image arrays (NumPy .npz)")
     p.add_argument("--json", action="store_true", help="print one JSON object, images included")
@@ -80,7 +88,7 @@ def run(args) -> int:
     import time
 
     from ..estimate import check, estimate
-    from ..imaging import image_runs, scan_image
+    from ..imaging import image_runs
     from ..params import replace
     from ..progress import bar
 
@@ -143,6 +151,12 @@ def run(args) -> int:
 
         opts["key"] = jax.random.key(args.seed)
     opts["order"] = order
+    if not (isinstance(args.seeds, int) and args.seeds >= 1):
+        raise ParameterError("--seeds", args.seeds, "a whole number of noisy images >= 1")
+    if args.seeds > 1 and opts["key"] is None:
+        raise ParameterError(
+            "--seeds", args.seeds, "1 for a quiet image (every seed would image alike): add --temperature"
+        )
     scans = 2 * args.lines if order == "sequential" else 1  # sequential scans run one after another
     est = estimate(run, params.n_modes, params.n_tones, trajectories=1 if scans > 1 else args.lines, slowdown=3.0)
     est = est._replace(steps=est.steps * scans, seconds=est.seconds * scans)
@@ -150,6 +164,7 @@ def run(args) -> int:
     est = est._replace(seconds=est.seconds + warm_est.seconds)
     if loops is not None:
         est = est._replace(seconds=est.seconds * len(loops))
+    est = est._replace(seconds=est.seconds * args.seeds)  # at most: the seeds run at once
     if args.dry_run:
         return common.dry_run(args, est)
     check(est, flags="--lines/--pixels/--size-um/--scan-speed-um-s/--dt-ns", what="scan")
@@ -160,11 +175,13 @@ def run(args) -> int:
         bar(run.n_steps * scans, desc=f"{args.lines} lines ({order})", unit="step", quiet=args.quiet),
     )
     t0 = time.perf_counter()
-    im = scan_image(params, smp, control, spec, progress=bars, **opts)
+    ims = _images(args, params, smp, control, spec, opts, progress=bars)
+    im = ims[0]
     for b in bars:
         b.update(b.total - b.n)
         b.close()
     wall = time.perf_counter() - t0
+    mean = _means(ims)
     out = {
         "preset": preset.name,
         "sample": smp.name,
@@ -178,12 +195,10 @@ def run(args) -> int:
         "controller": spec.form if spec is not None else "off",
         "loop_file": args.loop,
         "estimator": spec.estimator,
-        "topography_rmse_nm": im.topography_rmse_nm,
+        **mean,
         "topography_offset_nm": im.offset_nm,
-        "amplitude_error_mean_abs_nm": float(np.mean(np.abs(im.error))),
-        "probe_loss_fraction": im.probe_loss_fraction,
-        "sample_aj_per_period": im.sample_aj_per_period,
-        "impulse_fn_s": im.impulse_fn_s,
+        "seeds": args.seeds,
+        "per_seed": _per_seed(args, ims) if args.seeds > 1 else None,
         "recovery": None
         if recovery is None
         else {"falling_slope": recovery, "ki_lost_per_s": float(control.ki2), "loss_ratio": float(control.loss_ratio)},
@@ -227,12 +242,23 @@ def run(args) -> int:
             f"afmjax image: {smp.name} ({out['size_um']:g} um, {args.lines} x {args.pixels}) at "
             f"{args.scan_speed_um_s:g} um/s, {preset.name}, {spec.form.upper()} loop, {spec.estimator}"
         )
+        if args.seeds > 1:
+            rmse = [r["topography_rmse_nm"] for r in out["per_seed"]]
+            print(
+                f"  the means over {args.seeds} noisy images (seeds {args.seed}-{args.seed + args.seeds - 1}; "
+                f"topography RMSE {min(rmse):.3f}-{max(rmse):.3f} nm among them):"
+            )
         print(
-            f"  topography RMSE {im.topography_rmse_nm:.3f} nm (offset {im.offset_nm:.3f} nm removed), "
+            f"  topography RMSE {out['topography_rmse_nm']:.3f} nm ("
+            + ("each image's offset" if args.seeds > 1 else f"offset {im.offset_nm:.3f} nm")
+            + " removed), "
             f"mean |amplitude error| {out['amplitude_error_mean_abs_nm']:.3f} nm, "
-            f"probe loss {im.probe_loss_fraction:.3f}; {wall:.1f} s"
+            f"probe loss {out['probe_loss_fraction']:.3f}; {wall:.1f} s"
         )
-        print(f"  the sample takes {im.sample_aj_per_period:.3g} aJ per period, {im.impulse_fn_s:.3g} fN s an impact")
+        print(
+            f"  the sample takes {out['sample_aj_per_period']:.3g} aJ per period, "
+            f"{out['impulse_fn_s']:.3g} fN s an impact"
+        )
         if recovery is not None:
             print(
                 f"  probe-loss recovery: Ki {float(control.ki2):.4g} /s while the tip is lost (falling slope "
@@ -249,6 +275,42 @@ def run(args) -> int:
             if path:
                 print(f"written: {path}")
     return 0
+
+
+def _images(args, params, smp, control, spec, opts, progress=None) -> list:
+    """The image of the loop on ``--seed`` (with ``progress``), or with ``--seeds`` N > 1 its N
+    noisy images on seeds --seed, --seed + 1, ... at once (`afmjax.imaging.scan_images`)."""
+    import jax
+
+    from ..imaging import scan_image, scan_images
+
+    if args.seeds == 1:
+        return [scan_image(params, smp, control, spec, progress=progress, **opts)]
+    keys = [jax.random.key(args.seed + k) for k in range(args.seeds)]
+    rest = {k: v for k, v in opts.items() if k != "key"}
+    return scan_images(params, smp, control, spec, keys=keys, **rest)
+
+
+def _metrics(im) -> dict:
+    """One image's numbers as the JSON reports them."""
+    return {
+        "topography_rmse_nm": im.topography_rmse_nm,
+        "amplitude_error_mean_abs_nm": float(np.mean(np.abs(im.error))),
+        "probe_loss_fraction": im.probe_loss_fraction,
+        "sample_aj_per_period": im.sample_aj_per_period,
+        "impulse_fn_s": im.impulse_fn_s,
+    }
+
+
+def _per_seed(args, ims) -> list:
+    """Every image's `_metrics` with its seed."""
+    return [_metrics(m) | {"seed": args.seed + k} for k, m in enumerate(ims)]
+
+
+def _means(ims) -> dict:
+    """`_metrics` averaged over the images (one image: its own)."""
+    rows = [_metrics(im) for im in ims]
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
 def _recovery(args, smp) -> float | None:
@@ -309,24 +371,21 @@ def _compare(args, preset, smp, files, loops, opts) -> int:
     """``image --compare``: the same sample imaged with each loop file, side by side."""
     import os
 
-    from ..imaging import scan_image
     from ..plotting import plot_image_compare
 
     images, rows = [], []
     for path, (params, control, spec) in zip(files, loops, strict=True):
-        im = scan_image(params, smp, control, spec, **opts)
-        images.append(im)
+        ims = _images(args, params, smp, control, spec, opts)  # every loop on the same seeds
+        images.append(ims[0])
         rows.append(
-            {
-                "loop_file": path,
-                "controller": spec.form,
-                "topography_rmse_nm": im.topography_rmse_nm,
-                "amplitude_error_mean_abs_nm": float(np.mean(np.abs(im.error))),
-                "probe_loss_fraction": im.probe_loss_fraction,
-                "sample_aj_per_period": im.sample_aj_per_period,
-                "impulse_fn_s": im.impulse_fn_s,
-                "ki_lost_per_s": float(control.ki2) if spec.form == "hybrid" else None,
-            }
+            {"loop_file": path, "controller": spec.form}
+            | _means(ims)
+            | {"ki_lost_per_s": float(control.ki2) if spec.form == "hybrid" else None}
+            | (
+                {"per_seed": [_metrics(m) | {"seed": args.seed + k} for k, m in enumerate(ims)]}
+                if args.seeds > 1
+                else {}
+            )
         )
     labels = [os.path.splitext(os.path.basename(f))[0] for f in files]
     out = {"preset": preset.name, "sample": smp.name, "size_um": smp.size * 1e6, "lines": args.lines}
