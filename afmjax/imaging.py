@@ -241,6 +241,15 @@ def _tracking(bar):
     return contextlib.nullcontext() if bar is None else tracking(bar)
 
 
+def _check_order(order: str, spec: LoopSpec) -> None:
+    """``order`` one of `ORDERS`, and sequential for a loop that learns from the last line."""
+    if order not in ORDERS:
+        raise ParameterError("order", order, f"one of {', '.join(ORDERS)}")
+    if order == "independent" and (spec.feedforward or spec.adapt):
+        wanted = "sequential for a loop that learns from the last line (feedforward or adapt)"
+        raise ParameterError("order", order, wanted)
+
+
 def image_runs(
     params: Params,
     smp: Sample,
@@ -333,11 +342,7 @@ def scan_image(
     Returns:
         An `Image` (topography, truth, amplitude error and the tones' harmonics, in nm and deg).
     """
-    if order not in ORDERS:
-        raise ParameterError("order", order, f"one of {', '.join(ORDERS)}")
-    if order == "independent" and (spec.feedforward or spec.adapt):
-        wanted = "sequential for a loop that learns from the last line (feedforward or adapt)"
-        raise ParameterError("order", order, wanted)
+    _check_order(order, spec)
     warm_bar, line_bar = (None, None) if progress is None else progress
     warm_run, run, lead = image_runs(
         params,
@@ -421,11 +426,7 @@ def scan_images(
     keys = list(keys)
     if not keys:
         raise ParameterError("keys", keys, "one or more random keys (jax.random.key(seed))")
-    if order not in ORDERS:
-        raise ParameterError("order", order, f"one of {', '.join(ORDERS)}")
-    if order == "independent" and (spec.feedforward or spec.adapt):
-        wanted = "sequential for a loop that learns from the last line (feedforward or adapt)"
-        raise ParameterError("order", order, wanted)
+    _check_order(order, spec)
     opts = dict(dt=dt, scan_speed=scan_speed, lines=lines, pixels=pixels, warm_periods=warm_periods)
     warm_run, run, lead = image_runs(
         params, smp, spec, **opts, lead_periods=lead_periods, mode=mode, impact=impact, progress=False
