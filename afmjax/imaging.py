@@ -55,6 +55,7 @@ __all__ = [
     "image_runs",
     "scan_image",
     "scan_images",
+    "line_positions",
     "ORDERS",
 ]
 
@@ -241,6 +242,19 @@ def _tracking(bar):
     return contextlib.nullcontext() if bar is None else tracking(bar)
 
 
+def line_positions(smp: Sample, lines: int) -> np.ndarray:
+    """The y [m] of the ``lines`` lines an image scans: (k + 1/2) size / lines."""
+    return (np.arange(lines) + 0.5) * smp.size / lines
+
+
+def _scanned_lines(smp: Sample, lines: int, params: Params, scan_speed: float, lead: float):
+    """(y of each line [m], the lines as stacked surfaces, each line's first height [m])."""
+    ys = line_positions(smp, lines)
+    stacked = line_surfaces(smp, ys, scan_speed=scan_speed, lead=lead, e_base=float(params.E_sample))
+    first = np.array([smp.height(np.zeros(1), np.full(1, y))[0] for y in ys])
+    return ys, stacked, first
+
+
 def _check_order(order: str, spec: LoopSpec) -> None:
     """``order`` one of `ORDERS`, and sequential for a loop that learns from the last line."""
     if order not in ORDERS:
@@ -365,9 +379,7 @@ def scan_image(
         warm_key, key = jax.random.split(key)
     with _tracking(warm_bar):
         warm = simulate(params, surf.flat(0.0), warm_run, control=control, throw=True, key=warm_key)
-    ys = (np.arange(lines) + 0.5) * smp.size / lines
-    stacked = line_surfaces(smp, ys, scan_speed=scan_speed, lead=lead, e_base=float(params.E_sample))
-    first = np.array([smp.height(np.zeros(1), np.full(1, y))[0] for y in ys])
+    ys, stacked, first = _scanned_lines(smp, lines, params, scan_speed, lead)
     with _tracking(line_bar):
         if order == "sequential":
             start = moved_to(warm.state, params, warm_run, float(first[0]))
@@ -436,9 +448,7 @@ def scan_images(
     warm_fn, lines_fn = _over_keys(warm_run, run)
     warm = warm_fn(params, control, warm_keys)
     check_counters(warm.counters, warm_run)
-    ys = (np.arange(lines) + 0.5) * smp.size / lines
-    stacked = line_surfaces(smp, ys, scan_speed=scan_speed, lead=lead, e_base=float(params.E_sample))
-    first = np.array([smp.height(np.zeros(1), np.full(1, y))[0] for y in ys])
+    ys, stacked, first = _scanned_lines(smp, lines, params, scan_speed, lead)
     if order == "sequential":
         start = jax.vmap(lambda st: moved_to(st, params, warm_run, float(first[0])))(warm.state)
         scanned = jax.block_until_ready(lines_fn(params, stacked, start, control, line_keys))

@@ -43,10 +43,12 @@ def falling_slope(sample, lines: int, *, quantile: float = SLOPE_QUANTILE, point
         raise ParameterError("lines", lines, "a whole number of scan lines >= 1")
     if not (0.0 < quantile <= 1.0):
         raise ParameterError("quantile", quantile, "a fraction in (0, 1]")
+    from .imaging import line_positions
+
     x = np.linspace(0.0, sample.size, int(points))
     slopes = []
-    for k in range(lines):
-        y = np.full_like(x, (k + 0.5) * sample.size / lines)
+    for y_line in line_positions(sample, lines):
+        y = np.full_like(x, y_line)
         h = np.asarray(sample.height(x, y), dtype=float)
         slopes.append(np.abs(np.diff(h)) / np.diff(x))
     s = float(np.quantile(np.concatenate(slopes), quantile))
