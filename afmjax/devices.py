@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["host_cores", "use_host_cores", "spread_vmap", "lane_vmap", "lanes", "VECTOR_BYTES"]
+__all__ = ["host_cores", "use_host_cores", "spread_vmap", "spread_batch", "lane_vmap", "lanes", "VECTOR_BYTES"]
 
 # the vector width XLA's CPU backend emits: AVX's 256 bits (afmjax caps x86-64 at AVX,
 # `afmjax.xla_loops`; XLA prefers 256-bit vectors on AVX-512 hosts too); a multiple of NEON's 128
@@ -94,13 +94,23 @@ def spread_vmap(fun, *, devices=None, lane_pad: bool = False):
     means then agree within their standard errors, measured on 96 four-line runs). ``lane_pad``:
     each device's share also padded to whole vector lanes, as `lane_vmap` pads (for a batch of
     trajectories, the step's vector axis; not for a batch of points whose runs are batched inside)."""
-    batched = jax.vmap(fun)
+    return _spread(jax.vmap(fun), devices=devices, lane_pad=lane_pad, alone=lane_vmap(fun) if lane_pad else None)
 
+
+def spread_batch(fun, *, devices=None):
+    """``fun``, a function of batches (the leading axis of every argument, rows independent),
+    called on ``devices`` (default all) with each device's share of the rows, as `spread_vmap`
+    splits a vmapped function's: for a function that batches its rows itself (e.g. with the rows
+    as the inner axis of a nested vmap)."""
+    return _spread(fun, devices=devices, lane_pad=False)
+
+
+def _spread(batched, *, devices, lane_pad, alone=None):
     def call(*args):
         use = list(jax.devices() if devices is None else devices)
         n = len(use)
         if n < 2:
-            return lane_vmap(fun)(*args) if lane_pad else batched(*args)
+            return (alone or batched)(*args)
         size = jax.tree.leaves(args)[0].shape[0]
         share = -(-size // n)
         if lane_pad:

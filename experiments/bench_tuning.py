@@ -12,7 +12,8 @@ repeats after a compiling call (this machine is shared and noisy).
 - sweep: `tuning.sweep` in float32 (every point runs the three calibration surfaces) at a
   batch (chunk) of 1024 points, 60-period horizon, 1 device and all cores;
 - cli sweep: ``afmjax sweep --grid 16 --replicas 2 --chunk 512`` at 600 and 60 periods, the
-  wall difference over the step difference (compilation cancels);
+  wall difference over the step difference (compilation cancels), as shipped (the instrument's
+  noise on every replica) and quiet (``--replica-noise offset``);
 - gradient: the default objective (600 periods, 3 surfaces, 8 replicas) alone, and value and
   gradient by the tuner's default estimator (Gaussian smoothing, 4 directions: 9 exact
   evaluations) and by reverse mode through the smooth surrogate (20-period segments), each per
@@ -143,7 +144,10 @@ def _grad_part(arg: str) -> dict:
     return out
 
 
-def _cli_sweep(grid: int, replicas: int, periods: float, chunk: int) -> float:
+def _cli_sweep(grid: int, replicas: int, periods: float, chunk: int, extra=()) -> float:
+    # no compile cache: both horizons compile their programs anew, so that compiling cancels in
+    # the difference (with the cache one would load what the other compiled)
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"} | {"AFMJAX_COMPILE_CACHE": "off"}
     with tempfile.TemporaryDirectory() as folder:
         t0 = time.perf_counter()
         subprocess.run(
@@ -164,9 +168,11 @@ def _cli_sweep(grid: int, replicas: int, periods: float, chunk: int) -> float:
                 folder,
                 "--quiet",
                 "--json",
+                *extra,
             ],
             check=True,
             capture_output=True,
+            env=env,
         )
         return time.perf_counter() - t0
 
@@ -179,7 +185,9 @@ def _cli_part(arg: str) -> dict:
 
     # 600 periods, not 300: with the loops compiled whole 300 - 60 periods was ~1 s, inside the
     # noise of the two runs' fixed costs (it once came out negative)
-    walls = {p: _cli_sweep(16, 2, p, 512) for p in (60.0, 600.0)}
+    # "small": the sweep as it ships (the instrument's noise on every replica); "quiet": offsets only
+    extra = ("--replica-noise", "offset") if arg == "quiet" else ()
+    walls = {p: min(_cli_sweep(16, 2, p, 512, extra) for _ in range(2)) for p in (60.0, 600.0)}
     params = aj.get_preset("tapping").params  # the CLI's default problem: 8 ns steps
     steps = {p: aj.make_run(params, dt=8e-9, periods=p, window=p).n_steps for p in walls}
     runs = 16 * 16 * 2 * 3
@@ -261,8 +269,10 @@ def main(argv=None):
 
     def cli_rows():
         for xla in XLA_SETTINGS:
-            r = run("cli", "small", xla)
-            show("afmjax sweep --grid 16 --replicas 2, 600 - 60 periods", r | {"wall_s": r["wall_600_s"]})
+            for noise, what in (("small", "instrument noise (as shipped)"), ("quiet", "--replica-noise offset")):
+                r = run("cli", noise, xla)
+                label = f"afmjax sweep --grid 16 --replicas 2, {what}, 600 - 60 periods"
+                show(label, r | {"wall_s": r["wall_600_s"]})
 
     if args.cli_only:
         cli_rows()

@@ -106,6 +106,26 @@ def test_surface_by_surface_gives_the_batched_surfaces_numbers(prep):
         np.testing.assert_allclose(b, a, rtol=2e-3, atol=1e-12)
 
 
+def test_points_inside_the_runs_give_each_points_numbers(prep):
+    # the sweep's evaluator batches the points inside every run (`points_metrics`: a step's
+    # arrays (replicas, points)), not each point's replicas inside a vmap over points: the same
+    # arithmetic, so the same bits as the vmap of `surface_metrics` over the points
+    from tuning.objective import points_metrics, surface_metrics, with_gains
+
+    rep = tuning.replicate(prep, 3, noise="instrument")
+    names, values = ("kp", "ki"), np.array([[1.0, 2e3], [4.0, 2e4], [9.0, 5e4]], dtype=np.float32)
+    inside = np.asarray(jax.jit(lambda vs: points_metrics(rep, names, vs))(values))
+    outside = np.asarray(
+        jax.jit(jax.vmap(lambda v: surface_metrics(rep, with_gains(rep.control, names, v), by_surface=True)))(values)
+    )
+    assert inside.shape == (3, 2, len(tuning.METRICS)) and np.all(np.isfinite(inside[..., 0]))
+    assert not np.array_equal(inside[0], inside[1])  # the points differ
+    if xla_loops.in_effect():
+        np.testing.assert_array_equal(inside, outside)
+    else:  # with FMA, where it falls depends on the program: float32 rounding, amplified
+        np.testing.assert_allclose(inside, outside, rtol=2e-3, atol=1e-12)
+
+
 def test_a_chunk_of_one_point_runs_as_in_a_batch(prep):
     # XLA compiles a batch of one as scalars, another program: the chunk is padded to 2 points
     names, values = tuning.log_grid(ki=(2e3, 2e4, 2))
@@ -141,7 +161,9 @@ def test_regimes_label_each_point():
 
 _TWO_DEVICES = """
 import os, sys, numpy as np
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+from afmjax import xla_loops
+# afmjax's own XLA options (no FMA: a point's arithmetic is then the same in any program)
+os.environ["XLA_FLAGS"] = " ".join(["--xla_force_host_platform_device_count=2", *xla_loops.options()])
 import jax
 assert len(jax.devices()) == 2
 import tuning
@@ -158,5 +180,5 @@ def test_two_host_devices_give_the_same_sweep(tmp_path):
     subprocess.run([sys.executable, "-c", _TWO_DEVICES.format(small=SMALL), target], check=True)
     data = np.load(target)
     assert np.all(np.isfinite(data["one"]))
-    # each point runs the same arithmetic wherever it is placed
-    np.testing.assert_allclose(data["two"], data["one"], rtol=1e-6, atol=1e-12)
+    # each point runs the same arithmetic wherever it is placed (afmjax's XLA options: no FMA)
+    np.testing.assert_array_equal(data["two"], data["one"])

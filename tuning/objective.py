@@ -263,14 +263,9 @@ def surface_metrics(
     params = prep.params if params is None else params
 
     def one(surface, y0, key=None):
-        if prep.problem.lines > 1:
-            return _lines_row(prep, params, control, surface, y0, key)
-        result = aj.simulate(params, surface, prep.run, initial=y0, control=control, key=key)
-        estimate = result.trace.estimate
-        late = estimate[-max(2, estimate.shape[0] // 5) :]
-        return _metrics_row(loop_sums(result, params), params, prep.run.dt, late)
+        return _run_row(prep, params, control, surface, y0, key)
 
-    args = (prep.surfaces, prep.initial) + (() if prep.keys is None else (jnp.asarray(prep.keys),))
+    args = _run_args(prep)
     if truncate is not None and truncate < prep.problem.periods and prep.problem.lines > 1:
         raise aj.ParameterError("truncate", truncate, "None over several lines (or the smoothing gradient)")
     if truncate is not None and truncate < prep.problem.periods:
@@ -298,6 +293,49 @@ def surface_metrics(
     if not spread:
         return mean
     return mean, jnp.std(runs, axis=1) / jnp.sqrt(max(prep.replicas - 1, 1))
+
+
+def _run_row(prep: Prepared, params, control, surface, y0, key=None):
+    """One run's row of `METRICS`."""
+    if prep.problem.lines > 1:
+        return _lines_row(prep, params, control, surface, y0, key)
+    result = aj.simulate(params, surface, prep.run, initial=y0, control=control, key=key)
+    estimate = result.trace.estimate
+    late = estimate[-max(2, estimate.shape[0] // 5) :]
+    return _metrics_row(loop_sums(result, params), params, prep.run.dt, late)
+
+
+def _run_args(prep: Prepared) -> tuple:
+    """Every run's (surface, initial state[, noise key]), stacked."""
+    return (prep.surfaces, prep.initial) + (() if prep.keys is None else (jnp.asarray(prep.keys),))
+
+
+def points_metrics(prep: Prepared, names, values):
+    """(points, surfaces, len(METRICS)): `surface_metrics` (``by_surface=True``) of
+    ``with_gains(prep.control, names, v)`` for every row v of ``values`` (points, len(names)),
+    the same numbers.
+
+    Why: vmapping `surface_metrics` over points puts each surface's replicas innermost, so that a
+    step's arrays are (points, replicas) and every operand that is the points' (their gains) or
+    the replicas' (their states, keys) is broadcast along the other axis; XLA's CPU loops then
+    vectorise badly (measured: a sweep of 2 replicas a surface ~4x, of 8 ~2.5x the cost a
+    trajectory-step of 1). Here the points are the inner vmap, a step's arrays (replicas, points):
+    each surface read once, and a run's vectors run along the points."""
+    params = prep.params
+    r = prep.replicas
+    args = _run_args(prep)
+    same = prep.problem.family is None or r == 1  # a family's runs differ: each run its own surface
+    rows = []
+    for s in range(prep.initial.shape[0] // r):
+        shared = jax.tree.map(lambda x, s=s: x[s * r], prep.surfaces)
+
+        def replica(surface, *a, shared=shared):
+            surface = shared if same else surface
+            return jax.vmap(lambda v: _run_row(prep, params, with_gains(prep.control, names, v), surface, *a))(values)
+
+        rows.append(jax.vmap(replica)(*(jax.tree.map(lambda x, s=s: x[s * r : (s + 1) * r], a) for a in args)))
+    runs = jnp.moveaxis(jnp.concatenate(rows), 1, 0)  # (points, runs, METRICS)
+    return jnp.mean(runs.reshape(runs.shape[0], -1, r, runs.shape[-1]), axis=2)
 
 
 BUDGET_PENALTY = 30.0  # a surface 10 % over the sample budget counts 4x its error

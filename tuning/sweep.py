@@ -24,7 +24,7 @@ import numpy as np
 
 import afmjax as aj
 
-from .objective import METRICS, budget_at, combine, over_envelope, surface_metrics, with_gains
+from .objective import METRICS, budget_at, combine, over_envelope, points_metrics
 from .problem import Prepared, problem_dict
 
 __all__ = ["log_grid", "sweep", "objectives", "run_chunk", "regimes", "REGIMES"]
@@ -243,8 +243,9 @@ def run_chunk(
     if key not in _EVALUATORS:
         _EVALUATORS.clear()  # one sweep at a time keeps its function
         # the chunk's points split over the devices (padded to a multiple of their number)
-        one = lambda v: surface_metrics(prep, with_gains(prep.control, names, v), by_surface=True)  # noqa: E731
-        _EVALUATORS[key] = jax.jit(aj.devices.spread_vmap(one, devices=devices))
+        # the points batched inside each run (`points_metrics`), not the runs inside each point
+        rows = lambda vs: points_metrics(prep, names, vs)  # noqa: E731
+        _EVALUATORS[key] = jax.jit(aj.devices.spread_batch(rows, devices=devices))
     x = jnp.asarray(block, dtype=prep.initial.dtype)
     # at least 2 points per device: XLA compiles a batch of one as scalars, a program of its own
     # (measured: ~2e-4 relative apart from the same point in a batch, amplified by the orbit)
