@@ -416,6 +416,16 @@ RECORDS = {
         _rows(["method", "xla", "ns_per_step", "impact_time_error_us", "wall_s"]),
     ),
     "bench_tuning_quick.json": ("The tuning workload (quick)", "python experiments/bench_tuning.py --quick", _rows()),
+    "bench_sweep.json": (
+        "A sweep's two layouts: each point's replicas inside a vmap over the points, or the points inside every run",
+        "python experiments/bench_sweep.py",
+        _rows(["case", "outside_ns_per_trajectory_step", "inside_ns_per_trajectory_step", "speedup", "identical"]),
+    ),
+    "bench_tuning_cli.json": (
+        "afmjax sweep --grid 16 --replicas 2 from the command line: 600 less 60 periods, no compile cache",
+        "python experiments/bench_tuning.py --cli-only",
+        _rows(["part", "xla", "wall_60_s", "wall_600_s", "ns_per_trajectory_step"]),
+    ),
     "bench_step.json": (
         "One closed-loop step on the tuner's runs: lines in order, feedforward, noise, against the plain scan",
         "python experiments/bench_step.py",
