@@ -24,7 +24,7 @@ import numpy as np
 
 import afmjax as aj
 
-from .objective import METRICS, budget_at, combine, over_envelope, points_metrics
+from .objective import METRICS, budget_at, combine, over_envelope, points_metrics, surface_metrics, with_gains
 from .problem import Prepared, problem_dict
 
 __all__ = ["log_grid", "sweep", "objectives", "run_chunk", "regimes", "REGIMES"]
@@ -239,13 +239,21 @@ def run_chunk(
         jax.config.update("jax_enable_x64", x64)
         _EVALUATORS.clear()
     devices = list(jax.devices() if devices is None else devices)
-    key = (token, tuple(names), len(devices))
+    # the step's vectors along the wider batch: a device's points inside each run
+    # (`points_metrics`) where they outnumber a point's runs, else each point's runs inside a
+    # vmap over the points (the same numbers either way; measured on a family problem of 24 runs a
+    # point: 4 points a device 3x slower inside, 32 a device 1.1x faster; `bench_sweep.py`)
+    inside = -(-block.shape[0] // len(devices)) >= prep.initial.shape[0]
+    key = (token, tuple(names), len(devices), inside)
     if key not in _EVALUATORS:
         _EVALUATORS.clear()  # one sweep at a time keeps its function
         # the chunk's points split over the devices (padded to a multiple of their number)
-        # the points batched inside each run (`points_metrics`), not the runs inside each point
-        rows = lambda vs: points_metrics(prep, names, vs)  # noqa: E731
-        _EVALUATORS[key] = jax.jit(aj.devices.spread_batch(rows, devices=devices))
+        if inside:
+            rows = lambda vs: points_metrics(prep, names, vs)  # noqa: E731
+            _EVALUATORS[key] = jax.jit(aj.devices.spread_batch(rows, devices=devices))
+        else:
+            one = lambda v: surface_metrics(prep, with_gains(prep.control, names, v), by_surface=True)  # noqa: E731
+            _EVALUATORS[key] = jax.jit(aj.devices.spread_vmap(one, devices=devices))
     x = jnp.asarray(block, dtype=prep.initial.dtype)
     # at least 2 points per device: XLA compiles a batch of one as scalars, a program of its own
     # (measured: ~2e-4 relative apart from the same point in a batch, amplified by the orbit)
