@@ -241,8 +241,9 @@ def run_chunk(
     devices = list(jax.devices() if devices is None else devices)
     # the step's vectors along the wider batch: a device's points inside each run
     # (`points_metrics`) where they outnumber a point's runs, else each point's runs inside a
-    # vmap over the points (the same numbers either way; measured on a family problem of 24 runs a
-    # point: 4 points a device 3x slower inside, 32 a device 1.1x faster; `bench_sweep.py`)
+    # vmap over the points (the same numbers either way; measured by hand on a family problem of
+    # 24 runs a point: 4 points a device 3x slower inside, 32 a device 1.1x faster; replicated
+    # single scans in `experiments/bench_sweep.py`)
     inside = -(-block.shape[0] // len(devices)) >= prep.initial.shape[0]
     key = (token, tuple(names), len(devices), inside)
     if key not in _EVALUATORS:
