@@ -233,11 +233,23 @@ def fit_apd(
     # 55 s; on a 100-point one of 2.1e7, 9.4 -> 10.2 s)
     drop = len(curve.height) * (runs.settle.n_steps + runs.observe.n_steps) > DROP_TANGENT_STEPS
 
+    swept = {}  # the last sweeps, unweighted, by point: a re-weighted pass starts where one ended
+
     def evaluate(theta, weights, jacobian=True):
-        if not jacobian:
-            return _residuals(theta, weights, params, *data, fit=fit, runs=runs)
         free = tuple(int(i) for i in np.flatnonzero(hold["free"])) if drop else tuple(range(len(fit)))
-        return _evaluate(theta, weights, params, *data, fit=fit, runs=runs, free=free or (0,))
+        at, tangents = np.asarray(theta, dtype=np.float64).tobytes(), free or (0,)
+        hit = swept.get((at, tangents)) or (None if jacobian else swept.get((at, None)))
+        if hit is None:
+            if jacobian:
+                out = _evaluate(jnp.asarray(theta), params, *data, fit=fit, runs=runs, free=tangents)
+                counter["jacobians"] = counter.get("jacobians", 0) + 1
+            else:
+                out = (None, *_residuals(jnp.asarray(theta), params, *data, fit=fit, runs=runs))
+            hit = tuple(None if x is None else np.asarray(x, dtype=float) for x in out)
+            if len(swept) >= 4:
+                swept.pop(next(iter(swept)))
+            swept[(at, tangents if jacobian else None)] = hit
+        return _weighted(hit, kept, np.asarray(weights, dtype=float))
 
     sa = sigma_amplitude if sigma_amplitude is not None else 0.5e-9  # a first guess, re-estimated
     sp = sigma_phase if sigma_phase is not None else math.radians(0.5)
@@ -329,35 +341,41 @@ def _raw(theta, params, heights, amplitude, phase, fit, runs):
 
 
 @functools.partial(jax.jit, static_argnames=("fit", "runs"))
-def _residuals(theta, weights, params, heights, amplitude, phase, mask, *, fit, runs):
-    """`_evaluate` without the Jacobian (None in its place): one forward sweep, for trial steps."""
-    ra, rp, amp, ph = _raw(theta, params, heights, amplitude, phase, fit, runs)
-    return _weighted(ra, rp, mask, weights), None, ra, rp, amp, ph
+def _residuals(theta, params, heights, amplitude, phase, mask, *, fit, runs):
+    """`_evaluate` without the Jacobian: one forward sweep, for trial steps."""
+    return _raw(theta, params, heights, amplitude, phase, fit, runs)
 
 
-def _weighted(ra, rp, mask, weights):
-    """The residual vector: amplitude then phase, each over its noise, the left-out points 0."""
-    return jnp.concatenate([jnp.where(mask, ra, 0.0) * weights[0], jnp.where(mask, rp, 0.0) * weights[1]])
+def _weighted(swept, mask, weights):
+    """(residual vector, its Jacobian or None, ra, rp, amp, ph) from a sweep's unweighted parts
+    (Jacobian or None, ra, rp, amp, ph): amplitude then phase, each over its noise (``weights``
+    (1 / sigma_amplitude, 1 / sigma_phase)), the left-out points 0. On the host in float64, so
+    that one sweep serves every weighting alike."""
+    jac, ra, rp, amp, ph = swept
+    rows = np.repeat(weights, ra.shape[0]) * np.concatenate([mask, mask])
+    r = np.concatenate([ra, rp]) * rows
+    return r, None if jac is None else jac * rows[:, None], ra, rp, amp, ph
 
 
 @functools.partial(jax.jit, static_argnames=("fit", "runs", "free"))
-def _evaluate(theta, weights, params, heights, amplitude, phase, mask, *, fit, runs, free):
-    """(weighted residuals, their Jacobian in the log values ``theta``, the raw amplitude and
-    phase residuals, the model's amplitude and phase) at ``theta``; the Jacobian's columns of
-    the values not in ``free`` (indices; held) are zero, their tangents not swept (each costs
-    about a sweep). Compiled once per fitted fields, free set, runs and curve shape, so that fits
-    of curves alike share it."""
+def _evaluate(theta, params, heights, amplitude, phase, mask, *, fit, runs, free):
+    """(the Jacobian of the amplitude then phase residuals in the log values ``theta``, the left-out
+    points' rows 0; the raw amplitude and phase residuals; the model's amplitude and phase) at
+    ``theta``, unweighted (`_weighted` weighs them); the Jacobian's columns of the values not in
+    ``free`` (indices; held) are zero, their tangents not swept (each costs about a sweep).
+    Compiled once per fitted fields, free set, runs and curve shape, so that fits of curves
+    alike share it."""
     idx = jnp.asarray(free)
 
     def res(t_free):
         ra, rp, amp, ph = _raw(theta.at[idx].set(t_free), params, heights, amplitude, phase, fit, runs)
-        r = _weighted(ra, rp, mask, weights)
-        return r, (r, ra, rp, amp, ph)
+        r = jnp.concatenate([jnp.where(mask, ra, 0.0), jnp.where(mask, rp, 0.0)])
+        return r, (ra, rp, amp, ph)
 
     # one forward pass with a tangent per free value
-    jac_free, (r, ra, rp, amp, ph) = jax.jacfwd(res, has_aux=True)(theta[idx])
-    jac = jnp.zeros((r.shape[0], theta.shape[0]), r.dtype).at[:, idx].set(jac_free)
-    return r, jac, ra, rp, amp, ph
+    jac_free, (ra, rp, amp, ph) = jax.jacfwd(res, has_aux=True)(theta[idx])
+    jac = jnp.zeros((jac_free.shape[0], theta.shape[0]), jac_free.dtype).at[:, idx].set(jac_free)
+    return jac, ra, rp, amp, ph
 
 
 def _candidates(best, lo, hi, evaluate, weights, counter, free=None) -> list:
@@ -395,9 +413,8 @@ def _levenberg_marquardt(evaluate, theta, weights, *, lo, hi, max_steps, tol, pr
     ``judge(ra, rp, weights)`` finds the residuals unlike the noise (a crawl along a valley that
     would end at the same inadequate point, measured: from 266.4 to 266.3 in 5 iterations).
     Returns the best point seen with its parts."""
-    w = jnp.asarray(weights)
-    r, J, ra, rp, amp, ph = (np.asarray(x, dtype=float) for x in evaluate(jnp.asarray(theta), w))
-    counter["jacobians"] = counter.get("jacobians", 0) + 1
+    w = np.asarray(weights, dtype=float)
+    r, J, ra, rp, amp, ph = (np.asarray(x, dtype=float) for x in evaluate(theta, w))
     cost = float(r @ r)
     lam, converged, history = 1e-3, False, []
     it = 0
@@ -438,8 +455,7 @@ def _levenberg_marquardt(evaluate, theta, weights, *, lo, hi, max_steps, tol, pr
             # a trial is swept with its tangents: most trials are accepted, and an accepted one's
             # Jacobian is then at hand (one call an iteration, and one compiled function, not two:
             # a forward sweep alone is ~2.6x cheaper than one with two tangents, its compilation ~3 s)
-            at_trial = tuple(np.asarray(x, dtype=float) for x in evaluate(jnp.asarray(trial), w))
-            counter["jacobians"] += 1
+            at_trial = tuple(np.asarray(x, dtype=float) for x in evaluate(trial, w))
             new = float(at_trial[0] @ at_trial[0])
             if np.isfinite(new) and new < cost:
                 accepted = True

@@ -72,6 +72,40 @@ def test_the_noise_estimated_from_the_residuals_is_the_noise_added(truth):
     assert 0.4 * SIGMA_P < r.sigma_phase < 2.0 * SIGMA_P
 
 
+def test_no_point_is_swept_twice_and_every_sweep_is_counted(truth, monkeypatch):
+    # the noise-estimated fit re-weights and polishes from the first pass's end: that point's
+    # sweep is re-weighted on the host, not run again (a sweep of a long curve costs ~10 s)
+    import afmjax.fit as fit_module
+
+    calls = []
+    real = fit_module._evaluate
+
+    def counted(theta, *args, **kw):
+        calls.append((np.asarray(theta).tobytes(), kw["free"]))
+        return real(theta, *args, **kw)
+
+    monkeypatch.setattr(fit_module, "_evaluate", counted)
+    r = _fit(truth, _noisy(truth, 3), sigma_amplitude=None, sigma_phase=None)
+    assert r.converged and len(calls) >= 2
+    assert len(calls) == len(set(calls)) == r.jacobians
+
+
+def test_the_weights_act_on_the_host_as_on_the_sweep():
+    # one sweep's unweighted parts weighed twice give the residuals and Jacobian of each weighting:
+    # rows scaled by 1 / sigma of their block, the left-out points' rows 0
+    from afmjax.fit import _weighted
+
+    rng = np.random.default_rng(0)
+    ra, rp, jac = rng.standard_normal(5), rng.standard_normal(5), rng.standard_normal((10, 2))
+    mask = np.array([True, True, False, True, True])
+    jac[[2, 7]] = 0.0  # as the sweep gives them
+    for w in ([2.0, 3.0], [1e9, 0.5]):
+        r, J, *_ = _weighted((jac, ra, rp, ra, rp), mask, np.asarray(w))
+        want = np.concatenate([np.where(mask, ra, 0) * w[0], np.where(mask, rp, 0) * w[1]])
+        np.testing.assert_array_equal(r, want)
+        np.testing.assert_array_equal(J, jac * np.repeat(w, 5)[:, None])
+
+
 def test_points_next_to_a_jump_are_left_out():
     a = np.array([50.0, 49.5, 49.0, 48.5, 40.0, 39.5, 39.0, 38.5])
     assert jump_points(a).tolist() == [False, False, False, True, True, False, False, False]
