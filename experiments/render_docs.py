@@ -352,6 +352,31 @@ def _seeds(record: dict) -> str:
     return "\n".join(rows) + "\n\n" + "\n".join(lines)
 
 
+def _finalists(record: dict) -> str:
+    rows = [
+        "| seed | finalist | picked | selecting | fresh | x ZN-PI [95 % CI] | held out x ZN-PI [95 % CI] "
+        "| Kp / Ki [1/s] / L |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in record["rows"]:
+        g = r["gains"]
+        rows.append(
+            f"| {r['seed']} | {r['finalist']} | {'**yes**' if r['picked'] else ''} | {r['selecting']:.3g} | "
+            f"{r['fresh']:.3g} | {r['ratio']:.3g} [{r['ci95'][0]:.3g}, {r['ci95'][1]:.3g}] | "
+            f"{r['held_out']:.3g} [{r['held_out_ci95'][0]:.3g}, {r['held_out_ci95'][1]:.3g}] | "
+            f"{g['kp']:.3g} / {g['ki']:.3g} / {g['ff_gain']:.2f} |"
+        )
+    s = record["summary"]
+    lines = [
+        f"- {label}: median {s[key]['median']:.3g} x ZN-PI, seeds from {100 * s[key]['below']:+.0f} % to "
+        f"{100 * s[key]['above']:+.0f} % of it, held out worst {s[key + '_held_out_worst']:.3g}"
+        for key, label in (("picks", "the final picks"), ("oracle", "each seed's best judged finalist (an oracle)"))
+    ]
+    seeds = len({r["seed"] for r in record["rows"]})
+    lines.append(f"- the final pick is its seed's best judged finalist on {s['pick_is_best']} seeds of {seeds}")
+    return "\n".join(rows) + "\n\n" + "\n".join(lines)
+
+
 RECORDS = {
     "tuner_comparison.json": (
         "Every tuning method on the one-line problem, judged on the same runs",
@@ -542,6 +567,11 @@ RECORDS = {
         "Stopping a stalled chain, replayed on the five seeds' search paths (no stopping rule when they ran)",
         "python experiments/stall_rule.py --record results/tune_seeds_base.json --stall 3,4,5",
         _rows(["stall", "seed", "continued", "best_at", "saved_fraction", "pick_unchanged", "ratio", "held_out"]),
+    ),
+    "finalists_judged.json": (
+        "Every finalist of the five seeds' final picks judged (stall 3, the default): the picks against the best",
+        "python experiments/finalists_judged.py",
+        _finalists,
     ),
     "tune_seeds_stall.json": (
         "Seed 4 run with its chains ended after 3 iterations without a new best (the default now)",
