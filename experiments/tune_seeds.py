@@ -4,7 +4,7 @@
 
 Each seed runs `afmjax tune`'s problem and search (its flags parsed as the CLI parses them,
 ``--args`` added: the problem's flags, --steps, --starts, --race-fraction, --finalists, --screen,
---learning-rate, --stall, --select-replicas, --directions) with methods zn and grad-ff, in this
+--learning-rate, --stall, --select-replicas, --directions, --race-directions) with methods zn and grad-ff, in this
 process: ZN-PI first (the sample budget and grad-ff's start), then grad-ff, whose search does not
 depend on the grid or zn-ff (on the ISE objective), so its pick is the default tune's. Each pick is
 judged as the tune judges it (32 runs per surface, paired to ZN-PI; held out: twice the speed,
@@ -85,6 +85,7 @@ def main(argv=None):
         how = dict(steps=flags.steps, starts=flags.starts, race_fraction=flags.race_fraction, finalists=flags.finalists)
         how |= dict(screen=flags.screen, learning_rate=flags.learning_rate, stall=flags.stall)
         how |= dict(select_replicas=flags.select_replicas, directions=flags.directions)
+        how |= dict(race_directions=flags.race_directions)
         comp = tuning.compare(problem, methods=("zn", "grad-ff"), seed=seed, progress=False, **how)
         wall = time.perf_counter() - t0
         zn, ff = comp.results

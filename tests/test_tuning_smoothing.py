@@ -75,6 +75,25 @@ def test_raced_chains_continue_the_best_and_count_every_evaluation():
         tuning.raced(exact, exact, start, starts=0, steps=3, gradient="smoothing", progress=False)
 
 
+def test_a_race_of_fewer_directions_counts_its_own_and_continues_on_the_full():
+    # three chains race 2 iterations of 1 pair each (3 evaluations), the winner goes on for 4 of
+    # 2 pairs (5): each raced chain is the chain run alone with 1 pair, from its own seed
+    problem = tuning.make_problem(surfaces=("flat", "ramp"), periods=20.0, warm_periods=100.0)
+    exact = tuning.replicate(tuning.prepare(problem), 2)
+    start = {"kp": 1.0, "ki": 1e4}
+    kw = dict(gradient="smoothing", directions=2, progress=False, seed=3)
+    raced = tuning.raced(None, exact, start, starts=3, steps=6, race_directions=1, **kw)
+    assert raced.evaluations == {"gradients": 0, "exact": 3 * 2 * 3 + 4 * 5}
+    for k in range(3):
+        alone = tuning.autotune(None, exact, start, steps=2, **(kw | {"directions": 1, "seed": 3 + k}))
+        assert raced.chains[k] == alone.objective
+    same = tuning.raced(None, exact, start, starts=3, steps=6, race_directions=2, **kw)  # the continuation's
+    plain = tuning.raced(None, exact, start, starts=3, steps=6, **kw)
+    assert same.chains == plain.chains and same.objective == plain.objective
+    with pytest.raises(aj.ParameterError, match="directions"):
+        tuning.raced(None, exact, start, starts=2, steps=6, race_directions=0, **kw)
+
+
 def test_lockstep_chains_are_the_chains_alone():
     # the race runs its chains' probes in one call per round; each chain's path is the one it
     # takes alone from the same seed (every run is its own trajectory under vmap: equal numbers)

@@ -334,6 +334,7 @@ def raced(
     progress: bool = True,
     deadline: float | None = None,
     origins=None,
+    race_directions: int | None = None,
     **options,
 ) -> TuneResult:
     """`autotune` from ``starts`` independent chains: each runs ``race_fraction`` of ``steps``
@@ -347,14 +348,18 @@ def raced(
     chain runs all ``steps`` and none goes on (the best is the best of any chain; ``points`` keeps
     each chain's for a final pick among them). ``deadline``: as `autotune`'s,
     over the race and what follows it. ``origins``: each chain's start, a list of ``starts``
-    dicts over ``start``'s names (None: every chain at ``start``). ``options``: `autotune`'s.
-    Evaluations add up over every chain."""
+    dicts over ``start``'s names (None: every chain at ``start``). ``race_directions``: with the
+    smoothing gradient, the antithetic pairs of the race's iterations (None: ``directions``, as
+    the continuation's), so that more chains race at the cost of fewer: the race only has to
+    tell the basins apart. ``options``: `autotune`'s. Evaluations add up over every chain."""
     if not (isinstance(starts, int) and starts >= 1):
         raise aj.ParameterError("starts", starts, "a whole number of tuner chains >= 1")
     if not (0.0 < race_fraction <= 1.0):
         raise aj.ParameterError("race_fraction", race_fraction, "a fraction of the steps in (0, 1]")
     _check_stall(options.get("stall"))
     _check_directions(options.get("gradient", "reverse"), options.get("directions", SMOOTHING_DIRECTIONS))
+    if race_directions is not None:
+        _check_directions("smoothing", race_directions)
     origins = [dict(start)] * starts if origins is None else list(origins)
     if len(origins) != starts or any(set(o) != set(start) for o in origins):
         raise aj.ParameterError("origins", origins, f"{starts} starting points over {', '.join(start)}")
@@ -372,16 +377,18 @@ def raced(
     }
     evaluators = _evaluators(smooth, exact, tuple(start), **chosen)
     if chosen["gradient"] == "smoothing":  # every chain's probes in one call per round
+        few = race_directions is not None and race_directions != chosen["directions"]
+        racing = _evaluators(smooth, exact, tuple(start), **(chosen | {"directions": race_directions})) if few else None
         chains = _lockstep(
             exact,
             origins,
-            evaluators,
+            racing or evaluators,
             starts=starts,
             steps=race,
             seed=seed,
             progress=progress,
             deadline=deadline,
-            **options,
+            **(options | {"directions": race_directions} if few else options),
         )
     else:
         chains = [
@@ -515,26 +522,31 @@ def time_rounds(
     robust: str = "mean",
     seed: int = 0,
     directions: int = SMOOTHING_DIRECTIONS,
+    race_directions: int | None = None,
 ) -> dict:
     """What one iteration of the smoothing tuner costs on this machine: each of its two programs
-    (``starts`` chains in lockstep, the race's, and one chain, the continuation's; one if
-    ``starts`` is 1) compiled and run once on ``exact`` (the selecting runs) from ``start``.
+    (``starts`` chains in lockstep, the race's, of ``race_directions`` pairs (None:
+    ``directions``), and one chain, the continuation's; one if ``starts`` is 1) compiled and run
+    once on ``exact`` (the selecting runs) from ``start``.
     Returns {'race_s', 'single_s': seconds per iteration (the call less its tracing, lowering and
     compiling, as `afmjax.compiles` counts them), 'compile_s': those, 'trajectory_steps': of one
     chain's iteration}."""
     names = tuple(start)
-    ev = _evaluators(
-        None,
-        exact,
-        names,
-        robust=robust,
-        weights=(0.0, 0.0, 0.0),
-        truncate=None,
-        gradient="smoothing",
-        directions=directions,
-        sigma=0.1,
-    )
-    many = ev[2]
+
+    def many(pairs):
+        return _evaluators(
+            None,
+            exact,
+            names,
+            robust=robust,
+            weights=(0.0, 0.0, 0.0),
+            truncate=None,
+            gradient="smoothing",
+            directions=pairs,
+            sigma=0.1,
+        )[2]
+
+    programs = {"race_s": many(race_directions or directions), "single_s": many(directions)}
     x = np.log(np.asarray([[start[n] for n in names]], dtype=exact.initial.dtype))
     out, compile_s = {}, 0.0
     for label, chains in (("race_s", starts), ("single_s", 1)):
@@ -544,7 +556,7 @@ def time_rounds(
         points = np.repeat(x, chains, axis=0)
         with aj.compiles.counting() as counted:
             t0 = time.perf_counter()
-            jax.block_until_ready(many(points, keys))
+            jax.block_until_ready(programs[label](points, keys))
             first = time.perf_counter() - t0
         overhead = counted.compile_s + counted.trace_s + counted.lower_s
         out[label] = max(first - overhead, 0.0)

@@ -114,6 +114,7 @@ def compare(
     screen: int | None = None,
     stall: int | None = None,
     directions: int | None = None,
+    race_directions: int | None = None,
 ) -> Comparison:
     """Tune ``problem`` with each of ``methods`` and judge every result on the same exact runs.
 
@@ -182,6 +183,8 @@ def compare(
             None: `search_defaults`').
         directions: the smoothing gradient's antithetic pairs per iteration (2 K + 1 exact
             evaluations); None: `search_defaults`'.
+        race_directions: the pairs of the raced chains' iterations (`tuning.autotune.raced`);
+            None: ``directions``.
 
     Returns:
         A `Comparison`: ``results`` (one dict per method), the judge's prepared problem and
@@ -247,6 +250,7 @@ def compare(
         screen=screen,
         stall=stall,
         directions=directions,
+        race_directions=race_directions,
     )
     settings = {k: v for k, v in options.items() if k != "grid_out"} | {
         "problem": problem_dict(problem),

@@ -269,6 +269,7 @@ def _gradient(ctx: Context, start: dict, history: str, screened: dict | None = N
         origins=origins,
         stall=o.get("stall") or None,
         directions=o.get("directions", SMOOTHING_DIRECTIONS),
+        race_directions=o.get("race_directions"),
     )
     n_eval = tuned.evaluations["gradients"] + tuned.evaluations["exact"]
     instrument = "q_effective" in start

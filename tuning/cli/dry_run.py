@@ -39,7 +39,15 @@ def _calibrate(args, problem, methods, start) -> dict:
     )
     exact = prepare(problem)
     select = replicate(exact, args.select_replicas, offset=args.replicas, **noise)
-    t = time_rounds(select, first, starts=args.starts, robust=args.robust, seed=args.seed, directions=args.directions)
+    t = time_rounds(
+        select,
+        first,
+        starts=args.starts,
+        robust=args.robust,
+        seed=args.seed,
+        directions=args.directions,
+        race_directions=args.race_directions,
+    )
     race = race_length(args.steps, args.starts, args.race_fraction)
     per_method = race * t["race_s"] + (args.steps - race) * t["single_s"]
     rate = t["single_s"] / t["trajectory_steps"]  # s per trajectory-step, the tuner's batch

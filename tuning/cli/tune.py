@@ -141,6 +141,13 @@ def add_arguments(p):
         f"(default {DIRECTIONS})",
     )
     p.add_argument(
+        "--race-directions",
+        type=int,
+        default=None,
+        help="the antithetic pairs of the raced chains' iterations, so that more chains race at the cost of fewer "
+        "(default: --directions)",
+    )
+    p.add_argument(
         "--out",
         help="folder for the plots and results.json; finished methods are kept there and a "
         "rerun of the same command resumes",
@@ -243,6 +250,8 @@ def run(args) -> int:
         raise aj.ParameterError("--stall", args.stall, "0 (off) or 1 to 64 iterations without a new best")
     if not 1 <= args.directions <= 32:
         raise aj.ParameterError("--directions", args.directions, "1 to 32 antithetic pairs per iteration")
+    if args.race_directions is not None and not 1 <= args.race_directions <= 32:
+        raise aj.ParameterError("--race-directions", args.race_directions, "1 to 32 antithetic pairs per iteration")
     if not 0 <= args.finalists <= 64:
         raise aj.ParameterError("--finalists", args.finalists, "0 to 64 points re-selected (0: off)")
     budget = args.max_dissipation_aj
@@ -284,6 +293,7 @@ def run(args) -> int:
         screen=args.screen,
         stall=args.stall,
         directions=args.directions,
+        race_directions=args.race_directions,
         max_dissipation_aj=budget,
         max_force_nn=force,
         references=not args.no_references,
