@@ -585,6 +585,13 @@ RECORDS = {
         "--record results/tune_seeds_directions_2.json",
         _seeds,
     ),
+    "tune_seeds_race_4x2.json": (
+        "Four raced chains of two smoothing pairs each instead of two of four (the race's cost the same), "
+        "continued on four pairs, stall 3: seeds 0-2, stopped there",
+        'python experiments/tune_seeds.py --args "--starts 4 --race-directions 2 --stall 3" '
+        "--record results/tune_seeds_race_4x2.json",
+        _seeds,
+    ),
     "tune_seeds_select_4.json": (
         "Selecting on 4 runs a surface instead of 8 (the search's work about halved), chains ended on a stall of 3: "
         "seeds 0-1, stopped there",
