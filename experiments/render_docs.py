@@ -592,6 +592,13 @@ RECORDS = {
         "--record results/tune_seeds_race_4x2.json",
         _seeds,
     ),
+    "tune_seeds_span_16.json": (
+        "grad-ff's screen over a box twice as wide (x/÷ 16 about ZN-PI's point and the untuned feedforward), "
+        "stall 3: seeds 0-1, stopped there",
+        'python experiments/tune_seeds.py --seeds 0,1,2 --screen-span 16 --args "--stall 3" '
+        "--record results/tune_seeds_span_16.json",
+        _seeds,
+    ),
     "tune_seeds_select_4.json": (
         "Selecting on 4 runs a surface instead of 8 (the search's work about halved), chains ended on a stall of 3: "
         "seeds 0-1, stopped there",

@@ -51,12 +51,26 @@ def main(argv=None):
         action="store_true",
         help="keep the seeds the record already holds (run with the same --args) and run only the others",
     )
+    ap.add_argument(
+        "--screen-span",
+        type=float,
+        default=None,
+        help="the screen's box half-width, a factor about the start (default tuning.screen.SCREEN_SPAN); "
+        "an experiment's setting, not the CLI's",
+    )
     args = ap.parse_args(argv)
 
     import afmjax as aj
 
     aj.devices.use_host_cores()
     import tuning
+
+    if args.screen_span is not None:  # grad-ff's screen over a wider (or narrower) box
+        import functools
+
+        import tuning.methods
+
+        tuning.methods.screen = functools.partial(tuning.methods.screen, span=args.screen_span)
     from tuning.cli import options
     from tuning.cli import tune as tune_cli
     from tuning.objective import METRICS
