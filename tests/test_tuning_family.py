@@ -22,6 +22,7 @@ def test_draws_lie_in_the_stated_ranges_and_fill_them():
         speed=(0.7, 1.4),
         jitter=(0.1, 0.3),
         surge=(1.5, 3.0),
+        scatter=(0.2, 0.6),
     )
     draws = [draw_factors(family, 0, s, k) for s in range(3) for k in range(400)]
     for axis in FAMILY_AXES:
@@ -79,6 +80,31 @@ def test_a_surge_scales_the_later_lines_of_a_run_and_leaves_the_other_draws():
     assert draw_factors(Family(), 0, 1, 5)["surge"] == 1.0
     with pytest.raises(aj.ParameterError, match="surge"):
         parse_family("surge=0.01:2", 4)
+
+
+def test_a_scatter_makes_the_later_lines_unlike_and_leaves_the_earlier_lines_and_other_draws():
+    # from line lines // 2 on every line's heights times its own factor in 1 +- s (s drawn per
+    # run), on top of the surge; the lines before and every other draw are the family's without it
+    surged = Family(jitter=(0.2, 0.2), surge=(2.0, 4.0))
+    problem = tuning.make_problem(lines=6, family=dataclasses.replace(surged, scatter=(0.5, 0.8)), periods=40.0)
+    plain_problem = tuning.make_problem(lines=6, family=surged, periods=40.0)
+    line = line_of(problem)
+    blocks = draw_surfaces(problem, line, problem.scan_speed, seed=0, streams=np.arange(3))
+    plain = draw_surfaces(plain_problem, line, problem.scan_speed, seed=0, streams=np.arange(3))
+    for k in range(3):
+        a, b = draw_factors(problem.family, 0, 2, k), draw_factors(surged, 0, 2, k)
+        assert 0.5 <= a["scatter"] <= 0.8 and b["scatter"] == 0.0
+        assert {x: v for x, v in a.items() if x != "scatter"} == {x: v for x, v in b.items() if x != "scatter"}
+        h, h0 = np.asarray(blocks[2][k].table_h), np.asarray(plain[2][k].table_h)  # the square
+        factor = h.max(axis=1) / h0.max(axis=1)
+        np.testing.assert_allclose(factor[:3], 1.0, rtol=1e-6)
+        late = factor[3:]
+        assert np.all((late >= 1 - a["scatter"] - 1e-6) & (late <= 1 + a["scatter"] + 1e-6))
+        assert np.ptp(late) > 0.05  # the later lines differ from one another
+        np.testing.assert_allclose(h, h0 * factor[:, None], rtol=1e-6, atol=1e-15)
+    assert draw_factors(Family(), 0, 1, 5)["scatter"] == 0.0
+    with pytest.raises(aj.ParameterError, match="scatter"):
+        parse_family("scatter=0:1.5", 4)
 
 
 def test_a_runs_draw_is_its_streams_whatever_the_batch():

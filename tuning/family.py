@@ -9,7 +9,9 @@ features' heights change from one line to the next (``jitter``: each line's heig
 factor in 1 +- j, j drawn per run; particles, which every line crosses at another chord, change
 so; off by default) and a change of specimen within the run (``surge``: the later half of its
 lines times a factor drawn per run, as a scan goes from a flat onto tall features, which a loop
-that retunes itself must notice; off by default). `draw_surfaces`
+that retunes itself must notice; ``scatter``: the later half's lines unlike one another, each
+times its own factor in 1 +- s, as a scan goes from repeating features onto particles; both off
+by default). `draw_surfaces`
 gives every run of a replicated problem (`tuning.problem.replicate`) its own draw, keyed by the
 run's stream exactly as its noise is: every gain set meets the same draws (common random
 numbers), and the judging, selecting and fresh runs, which sit on disjoint streams, meet
@@ -37,7 +39,7 @@ from .calibration import SINE_POINTS, TABLE, pad_table, shape_sizes
 __all__ = ["Family", "FAMILY_AXES", "draw_factors", "draw_surfaces", "family_dict", "parse_family", "check_family"]
 
 NM, UM = 1e-9, 1e-6
-FAMILY_AXES = ("height", "pitch", "edge", "drift", "speed", "jitter", "surge")
+FAMILY_AXES = ("height", "pitch", "edge", "drift", "speed", "jitter", "surge", "scatter")
 _LOG_AXES = ("height", "pitch", "speed", "surge")  # factors, drawn log-uniform
 _TAG = 0x46414D  # the draws' own stream, apart from the noise's under the same seed
 
@@ -53,7 +55,10 @@ class Family:
     the family's far corner; held out lie beyond it); ``jitter`` j: every line's heights times
     its own factor drawn uniformly in [1 - j, 1 + j] (default 0: lines alike but for the drift);
     ``surge``: the heights of the run's later half of lines (from line ``lines // 2`` on) times a
-    factor drawn log-uniform over it, one per run (default 1: the same specimen throughout)."""
+    factor drawn log-uniform over it, one per run (default 1: the same specimen throughout);
+    ``scatter`` s: the heights of each of those later lines times its own factor uniform in
+    [1 - s, 1 + s], s drawn per run (default 0: the later lines alike), on top of the jitter and
+    the surge: the specimen's lines stop repeating within the run."""
 
     height: tuple = (0.6, 1.3)
     pitch: tuple = (0.8, 1.25)
@@ -62,6 +67,7 @@ class Family:
     speed: tuple = (0.7, 1.5)
     jitter: tuple = (0.0, 0.0)
     surge: tuple = (1.0, 1.0)
+    scatter: tuple = (0.0, 0.0)
 
 
 # per axis (lowest, highest, the lowest allowed itself, what the values are)
@@ -73,6 +79,7 @@ _LIMITS = {
     "speed": (0.2, 5.0, True, "factors"),
     "jitter": (0.0, 0.9, True, "fractions of the height"),
     "surge": (0.1, 10.0, True, "factors"),
+    "scatter": (0.0, 0.9, True, "fractions of the height"),
 }
 
 
@@ -135,7 +142,7 @@ def draw_factors(family: Family, seed: int, surface: int, stream: int) -> dict:
     ``seed`` (its own generator, so a run's draw is the same in any batch it is part of)."""
     rng = np.random.default_rng([_TAG, int(seed), int(surface), int(stream)])
     out = {}
-    for axis in FAMILY_AXES[:5]:  # the jitter and the surge are drawn after the rest: those stay as they were
+    for axis in FAMILY_AXES[:5]:  # the axes after these are drawn after the rest: those stay as they were
         lo, hi = getattr(family, axis)
         u = rng.random()
         out[axis] = (
@@ -146,18 +153,24 @@ def draw_factors(family: Family, seed: int, surface: int, stream: int) -> dict:
     out["jitter"] = lo + rng.random() * (hi - lo) if hi > 0 else 0.0
     lo, hi = family.surge
     out["surge"] = float(np.exp(np.log(lo) + rng.random() * (np.log(hi) - np.log(lo)))) if (lo, hi) != (1, 1) else 1.0
+    lo, hi = family.scatter
+    out["scatter"] = lo + rng.random() * (hi - lo) if hi > 0 else 0.0
     return out
 
 
 def line_factors(family: Family, draw: dict, seed: int, surface: int, stream: int, lines: int) -> np.ndarray:
     """Each of ``lines`` lines' height factor in the run ``draw`` (`draw_factors`): 1 +- its
-    jitter, uniform, from the run's own generator, times its surge from line ``lines // 2`` on
-    (all ones without either)."""
-    surge = np.where(np.arange(lines) >= lines // 2, draw.get("surge", 1.0), 1.0)
-    if draw["jitter"] == 0:
-        return np.ones(lines) * surge
-    rng = np.random.default_rng([_TAG, int(seed), int(surface), int(stream), lines])
-    return (1.0 + draw["jitter"] * (2.0 * rng.random(lines) - 1.0)) * surge
+    jitter, uniform, from the run's own generator, times its surge and 1 +- its scatter from
+    line ``lines // 2`` on (all ones without any)."""
+    late = np.arange(lines) >= lines // 2
+    factors = np.where(late, draw.get("surge", 1.0), 1.0)
+    if draw["jitter"] != 0:
+        rng = np.random.default_rng([_TAG, int(seed), int(surface), int(stream), lines])
+        factors = (1.0 + draw["jitter"] * (2.0 * rng.random(lines) - 1.0)) * factors
+    if draw.get("scatter", 0.0) != 0:  # a generator of its own: the jitter's lines stay as they were
+        rng = np.random.default_rng([_TAG, int(seed), int(surface), int(stream), lines, 1])
+        factors = np.where(late, 1.0 + draw["scatter"] * (2.0 * rng.random(lines) - 1.0), 1.0) * factors
+    return factors
 
 
 def _points(name: str, h: float, p: float, edge: float, line: float, covered: float):

@@ -84,10 +84,11 @@ def add_problem_flags(p, *, lines: int = 1, envelope: bool = True):
             help="the specimens the tuners select on: every run its own draw of the calibration shapes, "
             "AXIS=LOW:HIGH,... over height (a factor), pitch (a factor), edge (a fraction of the pitch), drift "
             "(a fraction of the line per line, either way), speed (a factor), jitter (each line's heights times "
-            "its own factor in 1 +- j, as particles change from line to line) and surge (a factor on the heights "
-            "of the run's later half of lines: the specimen changes within the run); off: the shapes as given "
+            "its own factor in 1 +- j, as particles change from line to line), surge (a factor on the heights "
+            "of the run's later half of lines: the specimen changes within the run) and scatter (those later lines' "
+            "heights each times its own factor in 1 +- s: the lines stop repeating); off: the shapes as given "
             "(default auto: height=0.6:1.3,pitch=0.8:1.25,edge=0.005:0.03,drift=0:0.01,speed=0.7:1.5,jitter=0,"
-            "surge=1 over several lines of named shapes, beside the envelope's corner; off over one line)",
+            "surge=1,scatter=0 over several lines of named shapes, beside the envelope's corner; off over one line)",
         )
     p.add_argument("--dt-ns", type=float, default=8.0, help="time step [ns] (default 8)")
     p.add_argument("--robust", default="mean", help="mean or worst over the surfaces (default mean)")
