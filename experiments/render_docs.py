@@ -377,6 +377,28 @@ def _finalists(record: dict) -> str:
     return "\n".join(rows) + "\n\n" + "\n".join(lines)
 
 
+def _flat_pattern(record: dict) -> str:
+    rows = []
+    for r in record["rows"]:
+        g = r["gains"]
+        ff = f" / L {g['ff_gain']:.2f}" if g.get("ff_gain") else ""
+        row = {"loop": r["loop"], "Kp / Ki [1/s]": f"{g['kp']:.3g} / {g['ki']:.3g}{ff}"}
+        for name in ("quiet", "noisy"):
+            q = r[name]
+            row[f"{name}: RMSE [nm]"] = f"{q['topography_rmse_nm']:.3g}"
+            row[f"{name}: line to line, median (max) [nm]"] = (
+                f"{q['line_change_median_nm']:.2f} ({q['line_change_max_nm']:.2f})"
+            )
+        rows.append(row)
+    s = record["settings"]
+    return (
+        table(rows, list(rows[0]))
+        + f"\n\nA flat of {s['size_um']:g} um, {s['lines']} x {s['pixels']} pixels at {s['speed_um_s']:g} um/s, "
+        "lines in order, each loop fixed (the schedule off); noisy: 300 K, 100 fm/sqrt(Hz), key 0. Line to line: "
+        "the RMS of two consecutive lines' topography difference."
+    )
+
+
 RECORDS = {
     "tuner_comparison.json": (
         "Every tuning method on the one-line problem, judged on the same runs",
@@ -502,6 +524,26 @@ RECORDS = {
         "--default-record results/default_tune/results.json --hand --specimen-from results/adaptive_images.json "
         "--adapt-finalist 0 --out results/adaptive_images_surge.json --plot /tmp/adaptive_images_surge.png",
         _adaptive,
+    ),
+    "adaptive_images_scatter.json": (
+        "Tuned over runs whose later lines stop repeating (8 lines; the later four 2-6x taller and each "
+        "its own factor in 1 +- 0.5-0.9, scatter): grad-adapt's pick, two sets apart",
+        "python experiments/adaptive_images.py --record results/adapt_tune_scatter/results.json "
+        "--default-record results/default_tune/results.json --hand --specimen-from results/adaptive_images.json "
+        "--out results/adaptive_images_scatter.json --plot /tmp/adaptive_images_scatter.png",
+        _adaptive,
+    ),
+    "adaptive_images_scatter_topo.json": (
+        "The same family tuned on the topography (--objective topography): grad-adapt's pick",
+        "python experiments/adaptive_images.py --record results/adapt_tune_scatter_topo/results.json "
+        "--default-record results/default_tune/results.json --hand --specimen-from results/adaptive_images.json "
+        "--out results/adaptive_images_scatter_topo.json --plot /tmp/adaptive_images_scatter_topo.png",
+        _adaptive,
+    ),
+    "flat_pattern.json": (
+        "What each loop does to a flat: its own line-to-line pattern, the floor under the schedule's midpoint",
+        "python experiments/flat_pattern.py",
+        _flat_pattern,
     ),
     "fit_apd.json": ("Fitting synthetic APD curves", "python experiments/fit_apd.py", _fit),
     "time_budget.json": (
