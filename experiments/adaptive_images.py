@@ -69,7 +69,23 @@ def _loops(record_path, default_path, finalist=None):
     return loops
 
 
-def _control(template, gains):
+def imaging_setup(speed_um_s: float, lines: int, pixels: int):
+    """(quiet params, the judging's noisy params, the self-retuning control template, its spec,
+    `scan_image` options) that every loop here is imaged with: the tapping preset, lines in order."""
+    import afmjax as aj
+    from tuning.problem import DETECTOR_NOISE, REPLICA_TEMPERATURE
+
+    tapping = aj.get_preset("tapping")
+    params = aj.replace(tapping.params, base=tapping.base_height)
+    noisy = aj.replace(params, temperature=REPLICA_TEMPERATURE, detector_noise=DETECTOR_NOISE)
+    template, spec = aj.make_control(
+        "pi", kp=1.0, ki=1.0, setpoint=0.9, feedforward=True, ff_gain=0.0, ff_lead=0.0, ff_bandwidth=0.0, adapt=True
+    )
+    opts = dict(dt=8e-9, scan_speed=speed_um_s * 1e-6, lines=lines, pixels=pixels, warm_periods=800)
+    return params, noisy, template, spec, opts
+
+
+def loop_control(template, gains):
     # every loop on the one self-retuning spec (one compiled program): a fixed loop is the
     # schedule off (adapt_height 0), its tall set its own gains
     tall = {"kp_tall": gains.get("kp", 1.0), "ki_tall": gains.get("ki", 1.0), "adapt_height": 0.0}
@@ -112,27 +128,19 @@ def main(argv=None):
 
     import jax
 
-    import afmjax as aj
     from afmjax.imaging import sample, scan_image
     from afmjax.plotting import plot_image_compare
-    from tuning.problem import DETECTOR_NOISE, REPLICA_TEMPERATURE
     from tuning.stats import paired_ratio
 
-    tapping = aj.get_preset("tapping")
-    params = aj.replace(tapping.params, base=tapping.base_height)
-    noisy = aj.replace(params, temperature=REPLICA_TEMPERATURE, detector_noise=DETECTOR_NOISE)
-    template, spec = aj.make_control(
-        "pi", kp=1.0, ki=1.0, setpoint=0.9, feedforward=True, ff_gain=0.0, ff_lead=0.0, ff_bandwidth=0.0, adapt=True
-    )
+    params, noisy, template, spec, opts = imaging_setup(args.speed_um_s, args.lines, args.pixels)
     size = args.size_um * 1e-6
     smp = sample("mixed", size)
-    opts = dict(dt=8e-9, scan_speed=args.speed_um_s * 1e-6, lines=args.lines, pixels=args.pixels, warm_periods=800)
     loops = _loops(args.record, args.default_record, args.adapt_finalist)
     if "grad-adapt" not in loops:
         raise SystemExit(f"{args.record}: no grad-adapt pick (tune with --methods ...,grad-adapt)")
 
     def image(gains, key):
-        return scan_image(noisy, smp, _control(template, gains), spec, **opts, key=jax.random.key(key))
+        return scan_image(noisy, smp, loop_control(template, gains), spec, **opts, key=jax.random.key(key))
 
     # the fixed loop tuned on this specimen: the grid's best mean RMSE on the selection keys
     t0 = time.perf_counter()

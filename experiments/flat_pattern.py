@@ -21,7 +21,6 @@ Loops: the default tune's grad-ff, the fixed feedback-only loop tuned on the mix
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -30,6 +29,7 @@ import time
 sys.path.insert(0, os.path.dirname(__file__))
 
 import numpy as np  # noqa: E402
+from adaptive_images import imaging_setup, loop_control  # noqa: E402
 from machine import machine_info, results_path, save_record  # noqa: E402
 
 import afmjax  # noqa: E402
@@ -66,32 +66,17 @@ def main(argv=None):
 
     import jax
 
-    import afmjax as aj
     from afmjax.imaging import Sample, scan_image
-    from tuning.problem import DETECTOR_NOISE, REPLICA_TEMPERATURE
 
-    tapping = aj.get_preset("tapping")
-    params = aj.replace(tapping.params, base=tapping.base_height)
-    noisy = aj.replace(params, temperature=REPLICA_TEMPERATURE, detector_noise=DETECTOR_NOISE)
-    template, spec = aj.make_control(
-        "pi", kp=1.0, ki=1.0, setpoint=0.9, feedforward=True, ff_gain=0.0, ff_lead=0.0, ff_bandwidth=0.0, adapt=True
-    )
+    params, noisy, template, spec, opts = imaging_setup(args.speed_um_s, args.lines, args.pixels)
     size = args.size_um * 1e-6
     flat = Sample("flat", size, lambda x, y: np.zeros(np.broadcast(np.asarray(x), np.asarray(y)).shape))
-    opts = dict(dt=8e-9, scan_speed=args.speed_um_s * 1e-6, lines=args.lines, pixels=args.pixels, warm_periods=800)
     loops = [("fixed, tuned on the mixed sample", SPECIMEN_LOOP, "experiments/adaptive_images.py")]
     loops += [_pick(s) for s in (args.record or DEFAULT_RECORDS)]
 
     rows = []
     for label, gains, source in loops:
-        # the schedule off (adapt_height 0): every loop on one compiled program, as adaptive_images.py
-        control = dataclasses.replace(
-            template,
-            **(
-                {"kp_tall": gains["kp"], "ki_tall": gains["ki"], "adapt_height": 0.0}
-                | {k: float(v) for k, v in gains.items()}
-            ),
-        )
+        control = loop_control(template, gains)  # the schedule off: one compiled program for every loop
         row = {"loop": label, "source": source, "gains": gains}
         for name, p in (("quiet", params), ("noisy", noisy)):
             t0 = time.perf_counter()
