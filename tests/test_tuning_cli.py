@@ -293,3 +293,23 @@ def test_the_grids_ki_range_follows_the_levers_time_constant():
     assert default_start(tuning.make_problem()) == DEFAULT_START
     start = default_start(tuning.make_problem(params=soft))
     assert start["ki"] == pytest.approx(DEFAULT_START["ki"] * lo / KI_RANGE[0]) and start["kp"] == DEFAULT_START["kp"]
+
+
+def test_an_ise_pick_whose_topography_is_resolvably_worse_is_flagged():
+    # a pick that beats ZN-PI's ISE with its topography interval above 1 gets the note; an
+    # interval that holds 1, a topography tune, ZN-PI itself and a pick without the ratio do not
+    from tuning.cli.tune import topography_note
+
+    worse = {
+        "method": "grid",
+        "ratio_to_zn": 0.297,
+        "topography_ratio_to_zn": 5.08,
+        "topography_ratio_to_zn_ci95": [3.37, 6.88],
+    }
+    note = topography_note(worse, "ise")
+    assert note is not None and "5.08 [3.37, 6.88]" in note and "--objective topography" in note
+    assert topography_note(worse | {"topography_ratio_to_zn_ci95": [0.84, 1.10]}, "ise") is None
+    assert topography_note(worse | {"ratio_to_zn": 1.2}, "ise") is None
+    assert topography_note(worse, "topography") is None
+    assert topography_note(worse | {"method": "zn"}, "ise") is None
+    assert topography_note({"method": "grid", "ratio_to_zn": 0.5}, "ise") is None

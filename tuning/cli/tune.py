@@ -282,7 +282,7 @@ def run(args) -> int:
         truncate=args.truncate_periods or None,
         traces=bool(args.out),
         progress=not args.quiet,
-        on_result=None if args.json else (lambda e: _print_row(e, surface_labels(problem))),
+        on_result=None if args.json else (lambda e: _print_row(e, surface_labels(problem), problem.objective)),
         out=args.out,
         replica_noise=args.replica_noise,
         temperature=args.temperature,
@@ -371,7 +371,23 @@ def _write_loops(comp, problem, folder):
     return {"file": os.path.join(folder, "loop.toml"), "method": best["method"]}
 
 
-def _print_row(entry, surfaces):
+def topography_note(entry: dict, objective: str) -> str | None:
+    """The line under a pick of an ISE tune that beats ZN-PI's ISE while its topography is
+    resolvably worse (the interval of its paired ratio above 1), else None. While the tip is off
+    the sample the amplitude error is capped at A_f - A_r, so the ISE stops counting how far the
+    base has run away (measured on a soft lever: 0.297x ZN-PI's ISE at 5.08x its topography)."""
+    ci = entry.get("topography_ratio_to_zn_ci95")
+    if objective != "ise" or entry["method"] == "zn" or ci is None or not entry.get("ratio_to_zn", 1.0) < 1.0:
+        return None
+    if not ci[0] > 1.0:
+        return None
+    return (
+        f"{'':10} ^ its topography {entry['topography_ratio_to_zn']:.3g} [{ci[0]:.3g}, {ci[1]:.3g}] x ZN-PI's: the "
+        "amplitude error is capped while the tip is off; --objective topography tunes what the image shows"
+    )
+
+
+def _print_row(entry, surfaces, objective="ise"):
     if not hasattr(_print_row, "header"):
         columns = " ".join(f"{s + ' ISE':>11} {'x ZN':>5}" for s in surfaces)
         print(
@@ -402,6 +418,9 @@ def _print_row(entry, surfaces):
         print(
             f"{'':10} ^ on the grid's range bound ({', '.join(entry['on_range_bound'])}): widen --kp-range/--ki-range"
         )
+    note = topography_note(entry, objective)
+    if note:
+        print(note)
     final = entry.get("final") or {}
     if final.get("incumbent") is not None and final.get("picked") == final["incumbent"]:
         m = final.get("margin")
