@@ -84,7 +84,15 @@ def _read_image(path: str, *, channel: str | None, pixel_nm: float | None):
     """`read_image`'s heights and pixel size, and the channel it read (None for a grid's only array)."""
     if not os.path.isfile(path):
         raise ParameterError("sample", path, "an existing file")
+    # an empty file (an interrupted download) sends AFMReader's .gwy and .spm readers into an
+    # endless loop of empty reads; so does a .gwy without Gwyddion's magic number
+    if os.path.getsize(path) == 0:
+        raise ParameterError("sample", path, "a file with an image in it (this one has 0 bytes)")
     suffix = file_format(path)
+    if suffix == ".gwy":
+        with open(path, "rb") as fh:
+            if fh.read(4) != b"GWYP":
+                raise ParameterError("sample", path, "a Gwyddion file (it begins with GWYP)")
     if suffix in GRIDS:
         heights, pixel = _read_grid(path, suffix, channel)
         pixel = pixel_nm if pixel_nm is not None else pixel

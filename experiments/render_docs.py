@@ -399,6 +399,32 @@ def _flat_pattern(record: dict) -> str:
     )
 
 
+def _measured_loops(record: dict) -> str:
+    s = record["settings"]
+    against = os.path.basename(s["against"])
+    rows = []
+    for r in record["rows"]:
+        for e in r["loops"]:
+            ci = e["against_over_this_ci95"]
+            rows.append(
+                {
+                    "image": f"{r['file']} ({r['size_um']:.3g} um)",
+                    "loop": "/".join(e["loop_file"].split("/")[-3::2]),
+                    "topography RMSE [nm]": f"{e['topography_rmse_nm']:.3g}",
+                    "tip off": f"{e['probe_loss_fraction']:.1%}",
+                    "sample [aJ/period]": f"{e['sample_aj_per_period']:.3g}",
+                    f"{against} / this [95 %]": "-"
+                    if ci is None
+                    else f"{e['against_over_this']:.3g} [{ci[0]:.3g}, {ci[1]:.3g}]",
+                }
+            )
+    return table(rows, list(rows[0])) + (
+        f"\n\n{s['lines']} lines in order, {s['pixels']} pixels, {s['speed_um_s']:g} um/s, each image's own size; "
+        f"{s['seeds']} images a loop with the instrument's noise (300 K, 100 fm/sqrt(Hz)), "
+        "image k of every loop on key k."
+    )
+
+
 RECORDS = {
     "tuner_comparison.json": (
         "Every tuning method on the one-line problem, judged on the same runs",
@@ -544,6 +570,15 @@ RECORDS = {
         "What each loop does to a flat: its own line-to-line pattern, the floor under the schedule's midpoint",
         "python experiments/flat_pattern.py",
         _flat_pattern,
+    ),
+    "measured_loops_scatter_topo.json": (
+        "The scatter family's topography-tuned loops and the default tune's on the measured images",
+        "python experiments/measured_loops.py --files AFMReader/tests/resources --loops "
+        "results/default_tune/loops/zn.toml,results/default_tune/loops/grad-ff.toml,"
+        "results/adapt_tune_scatter_topo/loops/grid.toml,results/adapt_tune_scatter_topo/loops/grad-ff.toml,"
+        "results/adapt_tune_scatter_topo/loops/grad-adapt.toml --against "
+        "results/adapt_tune_scatter_topo/loops/grad-adapt.toml --out results/measured_loops_scatter_topo.json",
+        _measured_loops,
     ),
     "fit_apd.json": ("Fitting synthetic APD curves", "python experiments/fit_apd.py", _fit),
     "time_budget.json": (

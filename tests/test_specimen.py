@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import afmjax as aj
-from afmjax.specimen import image_sample, level_image, read_image
+from afmjax.specimen import FORMATS, image_sample, level_image, read_image
 
 
 def _features(n=24):
@@ -89,6 +89,15 @@ def test_bad_images_are_refused_naming_what_is_wrong(tmp_path):
     np.savez(tmp_path / "two.npz", a=z, b=z)
     with pytest.raises(aj.ParameterError, match="one of the file's arrays: a, b"):
         read_image(str(tmp_path / "two.npz"), pixel_nm=1.0)
+    # an empty file of every format is refused before any reader sees it (AFMReader's .gwy and
+    # .spm readers loop forever on one), and a .gwy without its magic number too
+    for suffix in (*FORMATS, ".npy"):
+        (tmp_path / f"empty{suffix}").write_bytes(b"")
+        with pytest.raises(aj.ParameterError, match="0 bytes"):
+            read_image(str(tmp_path / f"empty{suffix}"), pixel_nm=1.0)
+    (tmp_path / "not.gwy").write_bytes(b"GWY")
+    with pytest.raises(aj.ParameterError, match="GWYP"):
+        read_image(str(tmp_path / "not.gwy"))
 
 
 def _write_top(path, image, z_amplitude: str, x_nm: float):
